@@ -9,7 +9,7 @@
 //! sets the budget per run, default 40000).
 
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, StartData};
+use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -81,12 +81,17 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
     let test_contexts: Vec<Vec<f64>> = (0..50)
         .map(|_| (0..problem.c).map(|_| rng.random_range(1.0..2.0)).collect())
         .collect();
+    let context_box = SearchBox {
+        lower: vec![1.0; problem.c],
+        upper: vec![2.0; problem.c],
+    };
     let mut state = OptimizerState::start(
         &settings(kind, problem.n),
         &StartData {
             parameter_dim: problem.n,
             context_dim: problem.c,
             bounds: None,
+            context_box: &context_box,
             demonstrations: &[],
             start_from: None,
             seed,

@@ -213,6 +213,13 @@ pub struct NewModel {
     /// Iteration cap of the fit.
     #[serde(default)]
     pub max_iters: Option<u32>,
+    /// Widening of each side of the latent search box, as a fraction of the fitted
+    /// points' extent (default 0.1).
+    #[serde(default)]
+    pub margin: Option<f64>,
+    /// Seed of the fit (default 0).
+    #[serde(default)]
+    pub seed: Option<u64>,
 }
 
 /// A latent model of a task's demonstrations.
@@ -241,6 +248,30 @@ pub struct Model {
     pub error: Option<String>,
     /// Creation time (RFC 3339 UTC).
     pub created_at: String,
+    /// Fitted latent point of each demonstration (in demonstration order), once ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latent: Option<Vec<Vec<f64>>>,
+    /// Quality of the fit, once ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub summary: Option<ModelSummary>,
+}
+
+/// How well a ready latent model fits its demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ModelSummary {
+    /// Relevance of each latent dimension: the ARD inverse squared length-scale
+    /// (GPLVM, c-GPLVM) or the explained variance ratio (PCA).
+    pub relevance: Vec<f64>,
+    /// Root-mean-square error of the demonstrations' weights decoded from their latent points.
+    pub weights_rmse: f64,
+    /// The same for their trajectories (absent for `raw` tasks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory_rmse: Option<f64>,
+    /// The search box of latent runs: the fitted points' bounding box, each side
+    /// widened by the margin times its width.
+    pub latent_box: Bounds,
+    /// Number of demonstrations fitted.
+    pub demonstrations: usize,
 }
 
 /// Body of `POST .../models/{model_id}/decode`.
@@ -252,6 +283,19 @@ pub struct DecodeRequest {
     /// Context (length C).
     #[serde(default)]
     pub context: Vec<f64>,
+}
+
+/// Answer of `POST .../models/{model_id}/decode`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Decoded {
+    /// Decoded parameters (length D): the model's posterior mean.
+    pub weights: Vec<f64>,
+    /// Predictive variance of each parameter.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variance: Option<Vec<f64>>,
+    /// Decoded trajectory (absent for `raw` tasks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<Vec<Vec<f64>>>,
 }
 
 /// Where a run searches.
@@ -465,6 +509,9 @@ pub struct Policy {
     /// Reward the optimiser's model predicts, where it has one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub predicted_reward: Option<f64>,
+    /// Standard deviation of that prediction.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predicted_std: Option<f64>,
     /// The completed trial the policy comes from, where it is one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trial_id: Option<i64>,
@@ -484,6 +531,7 @@ pub struct Page<T> {
 
 /// Pagination query (`?limit=` 1..=1000, default 100; `?after=` an id).
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct PageQuery {
     /// Items per page (1..=1000, default 100).
@@ -494,6 +542,7 @@ pub struct PageQuery {
 
 /// Query of `GET /v1/runs/{run_id}/trials`.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct TrialListQuery {
     /// Items per page (1..=1000, default 100).
@@ -506,6 +555,7 @@ pub struct TrialListQuery {
 
 /// Query of `GET /v1/runs/{run_id}/trials/{trial_id}`.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct TrialQuery {
     /// Also return the decoded trajectory.
@@ -514,6 +564,7 @@ pub struct TrialQuery {
 
 /// Query of `GET /v1/runs/{run_id}/policy`.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyQuery {
     /// Comma-separated context values (`c1,c2,...`); omit when C = 0.

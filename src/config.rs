@@ -40,6 +40,9 @@ pub struct ServeConfig {
     /// Default trial lease in seconds, for runs that do not set `lease_seconds`.
     #[arg(long, env = "APPRENTICE_LEASE_SECONDS", default_value_t = 300)]
     pub lease_seconds: u32,
+    /// Latent-model fits that may run at once (each takes one core); later ones wait `queued`.
+    #[arg(long, env = "APPRENTICE_CONCURRENT_FITS", default_value_t = 1)]
+    pub concurrent_fits: usize,
     /// Body limit of every route but demonstration uploads, in bytes.
     #[arg(long, env = "APPRENTICE_BODY_LIMIT", default_value_t = 1 << 20)]
     pub body_limit: usize,

@@ -25,8 +25,10 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         Arc::new(Metrics::default()),
         Limits {
             default_lease_seconds: config.lease_seconds,
+            concurrent_fits: config.concurrent_fits,
         },
     );
+    app.recover_models().await?;
     let listener = TcpListener::bind(&config.bind).await?;
     let address = listener.local_addr()?;
     tracing::info!(%address, db = %config.db.display(), "apprentice listening");

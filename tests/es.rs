@@ -258,6 +258,16 @@ async fn es_settings_are_validated_with_the_field_named() {
 }
 
 #[tokio::test]
+async fn the_summary_reports_the_population_a_ccmaes_run_uses() {
+    let server = Server::start();
+    let task = create_task(&server, sphere_task()).await;
+    let run = create_run(&server, task, json!({"optimizer": {"kind": "ccmaes"}})).await;
+    let summary = server.get_json(&format!("/v1/runs/{run}")).await;
+    // BOLeRo's λ = 4 + ⌊3 ln(n + c)⌋·(1 + 2c) with n = 3, c = 2.
+    assert_eq!(summary["optimizer"]["population"], 4 + 4 * 5, "{summary}");
+}
+
+#[tokio::test]
 async fn es_runs_start_from_demonstrations() {
     let server = Server::start();
     let task = create_task(&server, sphere_task()).await;

@@ -92,3 +92,31 @@ async fn every_documented_operation_is_routed() {
         assert!(!fallback, "{method} {path} is documented but not routed");
     }
 }
+
+/// Path parameters are exactly the `{names}` of their path; every other parameter
+/// is an optional query parameter (a generated client would otherwise put `limit`
+/// into the path and make it mandatory).
+#[tokio::test]
+async fn parameters_are_where_the_server_reads_them() {
+    let server = Server::start();
+    let document = server.get_json("/openapi.json").await;
+    let mut queries = 0;
+    for (path, item) in document["paths"].as_object().expect("paths") {
+        for (method, operation) in item.as_object().expect("path item") {
+            for parameter in operation["parameters"].as_array().into_iter().flatten() {
+                let name = parameter["name"].as_str().expect("name");
+                let in_path = path.contains(&format!("{{{name}}}"));
+                let expected = if in_path { "path" } else { "query" };
+                assert_eq!(
+                    parameter["in"], expected,
+                    "{method} {path} parameter {name}"
+                );
+                if !in_path {
+                    queries += 1;
+                    assert_ne!(parameter["required"], true, "{method} {path} {name}");
+                }
+            }
+        }
+    }
+    assert!(queries >= 10, "only {queries} query parameters documented");
+}

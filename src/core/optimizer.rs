@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
+use crate::core::bo_ucb::{BoUcbSettings, BoUcbState};
 use crate::core::es::ccmaes::{CcmaesSettings, CcmaesState};
 use crate::core::es::cmore::{MoreSettings, MoreState};
 use crate::core::es::creps::{CovarianceUpdate, RepsSettings, RepsState};
@@ -41,7 +42,15 @@ pub const DEFAULT_SIGMA: f64 = 1.0;
 pub const BOUNDS_SIGMA_FRACTION: f64 = 0.25;
 
 /// Names of the optimisers this version serves.
-pub const OPTIMIZER_KINDS: [&str; 6] = ["random", "creps", "creps-cma", "cecer", "ccmaes", "cmore"];
+pub const OPTIMIZER_KINDS: [&str; 7] = [
+    "random",
+    "bo-ucb",
+    "creps",
+    "creps-cma",
+    "cecer",
+    "ccmaes",
+    "cmore",
+];
 
 /// The start standard deviation: one number or one per parameter.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -98,6 +107,8 @@ pub enum OptimizerSettings {
         /// Explicit start distribution.
         start: StartSettings,
     },
+    /// Bayesian optimisation with UCB on a GP surrogate.
+    BoUcb(BoUcbSettings),
 }
 
 impl OptimizerSettings {
@@ -127,6 +138,7 @@ impl OptimizerSettings {
                 from_value_strict::<RandomSettings>(Value::Object(object))?;
                 OptimizerSettings::Random
             }
+            "bo-ucb" => OptimizerSettings::BoUcb(BoUcbSettings::parse(object)?),
             "creps" | "creps-cma" | "cecer" => {
                 let start = start()?;
                 let settings: RepsSettings = from_value_strict(Value::Object(object))?;
@@ -178,6 +190,21 @@ impl OptimizerSettings {
             },
             OptimizerSettings::Ccmaes { .. } => "ccmaes",
             OptimizerSettings::Cmore { .. } => "cmore",
+            OptimizerSettings::BoUcb(_) => "bo-ucb",
+        }
+    }
+
+    /// These settings with the defaults that depend on the task (C-CMA-ES's
+    /// population) taken from the run's initial `state`.
+    pub fn resolved_by(self, state: &OptimizerState) -> OptimizerSettings {
+        match (self, state) {
+            (OptimizerSettings::Ccmaes { start, .. }, OptimizerState::Ccmaes { settings, .. }) => {
+                OptimizerSettings::Ccmaes {
+                    settings: settings.clone(),
+                    start,
+                }
+            }
+            (settings, _) => settings,
         }
     }
 
@@ -190,6 +217,7 @@ impl OptimizerSettings {
             } => (to_value(settings), Some(start)),
             OptimizerSettings::Ccmaes { settings, start } => (to_value(settings), Some(start)),
             OptimizerSettings::Cmore { settings, start } => (to_value(settings), Some(start)),
+            OptimizerSettings::BoUcb(settings) => (to_value(settings), None),
         };
         let mut object = Map::new();
         object.insert("kind".into(), Value::String(self.kind().into()));
@@ -252,7 +280,8 @@ impl SearchBox {
         Some(SearchBox { lower, upper })
     }
 
-    fn centre(&self) -> Vec<f64> {
+    /// The centre of the box.
+    pub fn centre(&self) -> Vec<f64> {
         self.lower
             .iter()
             .zip(&self.upper)
@@ -270,12 +299,39 @@ pub struct StartData<'a> {
     pub context_dim: usize,
     /// The task's parameter bounds, if any.
     pub bounds: Option<&'a SearchBox>,
+    /// The task's context bounds (empty boxes for C = 0).
+    pub context_box: &'a SearchBox,
     /// The task's demonstrations as (context, weights).
     pub demonstrations: &'a [(Vec<f64>, Vec<f64>)],
     /// The requested start, if any (otherwise: explicit mean, demonstrations, bounds, zero).
     pub start_from: Option<StartFrom>,
     /// The run's seed (random features are drawn from it).
     pub seed: u64,
+}
+
+impl StartData<'_> {
+    /// The box of optimisers that search one (`random`, `bo-ucb`): the task's
+    /// bounds, else the demonstrations' bounding box widened by
+    /// [`DEMONSTRATION_BOX_WIDENING`] (a requested `init` picks one).
+    fn search_box(&self) -> Result<SearchBox, SettingError> {
+        let weights: Vec<Vec<f64>> = self.demonstrations.iter().map(|(_, w)| w.clone()).collect();
+        let from_demonstrations = || SearchBox::around_points(&weights, DEMONSTRATION_BOX_WIDENING);
+        let search_box = match self.start_from {
+                    Some(StartFrom::Bounds) => self
+                        .bounds
+                        .cloned()
+                        .ok_or_else(|| SettingError::new("init", "the task has no parameter bounds"))?,
+                    Some(StartFrom::Demonstrations) => from_demonstrations()
+                        .ok_or_else(|| SettingError::new("init", "the task has no demonstrations"))?,
+                    None => self.bounds.cloned().or_else(from_demonstrations).ok_or_else(|| {
+                        SettingError::new(
+                            "",
+                            "this optimiser searches a box: it needs parameter bounds on the task or at least one demonstration",
+                        )
+                    })?,
+                };
+        Ok(search_box)
+    }
 }
 
 /// State of `random`: the box it samples from, fixed at run creation.
@@ -313,6 +369,19 @@ pub enum OptimizerState {
         /// Algorithm state.
         state: MoreState,
     },
+    /// State of `bo-ucb` (its settings inside).
+    BoUcb(BoUcbState),
+}
+
+/// Why an ask could not sample.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AskError {
+    /// The search distribution could not be factored.
+    #[error(transparent)]
+    Linalg(#[from] LinalgError),
+    /// The optimiser proposes from its observations, through [`BoUcbState::suggest`].
+    #[error("{0} asks from its observations, not by sampling")]
+    ModelBased(&'static str),
 }
 
 /// What an ask proposes.
@@ -439,25 +508,16 @@ impl OptimizerState {
     ) -> Result<OptimizerState, SettingError> {
         match settings {
             OptimizerSettings::Random => {
-                let weights: Vec<Vec<f64>> =
-                    data.demonstrations.iter().map(|(_, w)| w.clone()).collect();
-                let from_demonstrations =
-                    || SearchBox::around_points(&weights, DEMONSTRATION_BOX_WIDENING);
-                let search_box = match data.start_from {
-                    Some(StartFrom::Bounds) => data
-                        .bounds
-                        .cloned()
-                        .ok_or_else(|| SettingError::new("init", "the task has no parameter bounds"))?,
-                    Some(StartFrom::Demonstrations) => from_demonstrations()
-                        .ok_or_else(|| SettingError::new("init", "the task has no demonstrations"))?,
-                    None => data.bounds.cloned().or_else(from_demonstrations).ok_or_else(|| {
-                        SettingError::new(
-                            "",
-                            "random needs parameter bounds on the task or at least one demonstration",
-                        )
-                    })?,
-                };
+                let search_box = data.search_box()?;
                 Ok(OptimizerState::Random(RandomState { search_box }))
+            }
+            OptimizerSettings::BoUcb(settings) => {
+                let search_box = data.search_box()?;
+                Ok(OptimizerState::BoUcb(BoUcbState::new(
+                    settings.clone(),
+                    search_box,
+                    data.context_box.clone(),
+                )))
             }
             OptimizerSettings::Reps {
                 variant,
@@ -482,12 +542,13 @@ impl OptimizerState {
                             .sqrt()
                     }
                 };
+                // The population depends on the dimensions: resolve it, so the run
+                // reports the λ it uses.
+                let mut settings = settings.clone();
+                settings.population = Some(settings.lambda(policy.dim, data.context_dim));
                 let state =
-                    CcmaesState::new(settings, policy, sigma0, data.context_dim, data.seed)?;
-                Ok(OptimizerState::Ccmaes {
-                    settings: settings.clone(),
-                    state,
-                })
+                    CcmaesState::new(&settings, policy, sigma0, data.context_dim, data.seed)?;
+                Ok(OptimizerState::Ccmaes { settings, state })
             }
             OptimizerSettings::Cmore { settings, start } => {
                 let policy = start_policy(&settings.policy_features, start, data)?;
@@ -501,7 +562,7 @@ impl OptimizerState {
     }
 
     /// The proposal for trial `number` (1-based) of a run seeded with `seed`.
-    pub fn ask(&self, seed: u64, number: u64, context: &[f64]) -> Result<Proposal, LinalgError> {
+    pub fn ask(&self, seed: u64, number: u64, context: &[f64]) -> Result<Proposal, AskError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(number);
         let weights = match self {
@@ -515,6 +576,7 @@ impl OptimizerState {
             OptimizerState::Reps { state, .. } => state.sample(context, &mut rng)?,
             OptimizerState::Ccmaes { state, .. } => state.sample(context, &mut rng),
             OptimizerState::Cmore { state, .. } => state.sample(context, &mut rng)?,
+            OptimizerState::BoUcb(_) => return Err(AskError::ModelBased("bo-ucb")),
         };
         Ok(Proposal {
             weights,
@@ -529,13 +591,15 @@ impl OptimizerState {
             OptimizerState::Reps { state, .. } => state.generation,
             OptimizerState::Ccmaes { state, .. } => state.generation,
             OptimizerState::Cmore { state, .. } => state.generation,
+            OptimizerState::BoUcb(state) => state.generation,
         }
     }
 
-    /// When this optimiser updates; `None` for optimisers that do not learn from tells.
+    /// When this optimiser updates; `None` for optimisers that do not learn from
+    /// generations of tells (`random`; `bo-ucb` refits on its own schedule).
     pub fn update_rule(&self) -> Option<UpdateRule> {
         match self {
-            OptimizerState::Random(_) => None,
+            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
             OptimizerState::Reps { settings, .. } => Some(UpdateRule {
                 samples_needed: RepsState::samples_needed(settings),
                 pool: RepsState::pool(settings),
@@ -554,7 +618,7 @@ impl OptimizerState {
     /// Runs one update from told samples and returns its telemetry.
     pub fn update(&mut self, samples: &[Sample]) -> Option<Telemetry> {
         match self {
-            OptimizerState::Random(_) => None,
+            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
             OptimizerState::Reps { settings, state } => Some(state.update(settings, samples)),
             OptimizerState::Ccmaes { settings, state } => Some(state.update(settings, samples)),
             OptimizerState::Cmore { settings, state } => Some(state.update(settings, samples)),
@@ -564,7 +628,7 @@ impl OptimizerState {
     /// Telemetry of the last update, if any.
     pub fn telemetry(&self) -> Option<&Telemetry> {
         match self {
-            OptimizerState::Random(_) => None,
+            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
             OptimizerState::Reps { state, .. } => state.last.as_ref(),
             OptimizerState::Ccmaes { state, .. } => state.last(),
             OptimizerState::Cmore { state, .. } => state.last.as_ref(),
@@ -575,7 +639,7 @@ impl OptimizerState {
     /// for optimisers without a distribution.
     pub fn greedy(&self, context: &[f64]) -> Option<Vec<f64>> {
         match self {
-            OptimizerState::Random(_) => None,
+            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
             OptimizerState::Reps { state, .. } => Some(state.mean(context)),
             OptimizerState::Ccmaes { state, .. } => Some(state.mean(context)),
             OptimizerState::Cmore { state, .. } => Some(state.mean(context)),
@@ -615,6 +679,11 @@ mod tests {
     use super::*;
     use serde_json::json;
 
+    static NO_CONTEXT: SearchBox = SearchBox {
+        lower: Vec::new(),
+        upper: Vec::new(),
+    };
+
     fn unit_box(d: usize) -> SearchBox {
         SearchBox {
             lower: vec![-1.0; d],
@@ -634,6 +703,7 @@ mod tests {
             ),
             context_dim: demonstrations.first().map_or(0, |d| d.0.len()),
             bounds,
+            context_box: &NO_CONTEXT,
             demonstrations,
             start_from,
             seed: 1,

@@ -8,10 +8,10 @@ use axum::{Json, Router};
 use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
-    CreatedIds, DecodeRequest, Demonstration, Model, NewDemonstrations, NewModel, NewTask, Page,
-    PageQuery, ProblemDetails, Task,
+    CreatedIds, DecodeRequest, Decoded, Demonstration, Model, NewDemonstrations, NewModel, NewTask,
+    Page, PageQuery, ProblemDetails, Task,
 };
-use crate::service::{App, ServiceError};
+use crate::service::App;
 
 pub(super) fn router(demonstration_body_limit: usize) -> Router<App> {
     Router::new()
@@ -113,8 +113,7 @@ pub async fn list_demonstrations(
     responses(
         (status = 202, body = Model),
         (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 422, body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 501, body = ProblemDetails, content_type = "application/problem+json")))]
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
 pub async fn create_model(
     State(app): State<App>,
     PathIds(task_id): PathIds<i64>,
@@ -156,23 +155,20 @@ pub async fn get_model(
     Ok(Json(app.model(task_id, model_id).await?))
 }
 
-/// Decode a latent point at a context into weights and a trajectory (reserved).
+/// Decode a latent point at a context into weights and a trajectory.
 #[utoipa::path(post, path = "/v1/tasks/{task_id}/models/{model_id}/decode", tag = "models",
     params(("task_id" = i64, Path, description = "Task id"),
            ("model_id" = i64, Path, description = "Model id")),
     request_body = DecodeRequest,
     responses(
-        (status = 200, body = Object),
+        (status = 200, body = Decoded),
         (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 501, body = ProblemDetails, content_type = "application/problem+json")))]
+        (status = 409, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
 pub async fn decode(
     State(app): State<App>,
     PathIds((task_id, model_id)): PathIds<(i64, i64)>,
-    JsonBody(_request): JsonBody<DecodeRequest>,
-) -> Result<Json<serde_json::Value>, Problem> {
-    app.model(task_id, model_id).await?;
-    Err(ServiceError::NotImplemented(
-        "decoding latent models is not available in this version".into(),
-    )
-    .into())
+    JsonBody(request): JsonBody<DecodeRequest>,
+) -> Result<Json<Decoded>, Problem> {
+    Ok(Json(app.decode(task_id, model_id, request).await?))
 }

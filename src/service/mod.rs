@@ -5,8 +5,10 @@
 //! request either changes everything it should or nothing at all.
 
 pub mod metrics;
+mod models;
 mod motion;
 mod runs;
+mod surrogate;
 mod tasks;
 mod trials;
 mod validate;
@@ -26,12 +28,15 @@ use crate::store::{self, Store, StoreError};
 pub struct Limits {
     /// Default lease of a trial in seconds when a run does not set one.
     pub default_lease_seconds: u32,
+    /// Latent-model fits that may run at once; more wait `queued`.
+    pub concurrent_fits: usize,
 }
 
 impl Default for Limits {
     fn default() -> Self {
         Limits {
             default_lease_seconds: 300,
+            concurrent_fits: 1,
         }
     }
 }
@@ -44,6 +49,18 @@ pub struct App {
     limits: Limits,
     run_specs: Arc<RwLock<HashMap<i64, Arc<RunSpec>>>>,
     states: Arc<RwLock<HashMap<i64, CachedState>>>,
+    /// Progress of latent-model fits in flight, by model id.
+    model_progress: Arc<RwLock<HashMap<i64, models::FitProgress>>>,
+    /// Fitted latent models, decoded once, by model id.
+    latent_models: Arc<RwLock<HashMap<i64, Arc<models::StoredModel>>>>,
+    /// Concurrent latent-model fits allowed (each uses one core of the blocking pool).
+    fit_slots: Arc<tokio::sync::Semaphore>,
+    /// `bo-ucb` surrogates by run id, extended as tells arrive.
+    surrogates: Arc<std::sync::Mutex<HashMap<i64, surrogate::CachedSurrogate>>>,
+    /// Telemetry of each `bo-ucb` run's last ask served by this process.
+    last_asks: Arc<RwLock<HashMap<i64, crate::core::bo_ucb::AskReport>>>,
+    /// Serializes `bo-ucb` kernel refits (CPU-bound; one at a time).
+    refit_lock: Arc<tokio::sync::Mutex<()>>,
 }
 
 /// A run's decoded optimiser state with the id of the snapshot it came from.
@@ -56,6 +73,10 @@ struct RunSpec {
     task: crate::api::Task,
     seed: u64,
     lease_seconds: u32,
+    /// Whether the optimiser proposes from a surrogate of its observations (`bo-ucb`).
+    model_based: bool,
+    /// The space the run searches.
+    space: models::RunSpace,
 }
 
 /// Why a use case did not succeed; `http` maps each to a problem+json response.
@@ -99,6 +120,12 @@ impl App {
             limits,
             run_specs: Arc::default(),
             states: Arc::default(),
+            model_progress: Arc::default(),
+            latent_models: Arc::default(),
+            fit_slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrent_fits.max(1))),
+            surrogates: Arc::default(),
+            last_asks: Arc::default(),
+            refit_lock: Arc::default(),
         }
     }
 
@@ -119,10 +146,18 @@ impl App {
             return Ok(spec);
         }
         let record = self.run_record(run_id).await?;
+        let space = match record.space {
+            crate::api::Space::Weights => models::RunSpace::Weights,
+            crate::api::Space::Latent { model_id } => {
+                models::RunSpace::Latent(self.stored_model(model_id).await?)
+            }
+        };
         let spec = Arc::new(RunSpec {
+            space,
             task: self.task(record.task_id).await?,
             seed: record.seed,
             lease_seconds: record.lease_seconds,
+            model_based: record.settings["kind"] == "bo-ucb",
         });
         self.run_specs
             .write()
@@ -140,6 +175,15 @@ impl App {
         conn: &mut sqlx::SqliteConnection,
         run_id: i64,
     ) -> ServiceResult<Arc<OptimizerState>> {
+        Ok(self.optimizer_snapshot(conn, run_id).await?.1)
+    }
+
+    /// [`App::optimizer_state`] with the id of its snapshot.
+    async fn optimizer_snapshot(
+        &self,
+        conn: &mut sqlx::SqliteConnection,
+        run_id: i64,
+    ) -> ServiceResult<(i64, Arc<OptimizerState>)> {
         let id = store::optimizer_states::latest_id(conn, run_id)
             .await?
             .ok_or_else(|| {
@@ -153,7 +197,7 @@ impl App {
             .filter(|(cached_id, _)| *cached_id == id)
             .map(|(_, state)| state.clone());
         if let Some(state) = cached {
-            return Ok(state);
+            return Ok((id, state));
         }
         let (version, json) = store::optimizer_states::get(conn, id)
             .await?
@@ -170,7 +214,7 @@ impl App {
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .insert(run_id, (id, state.clone()));
-        Ok(state)
+        Ok((id, state))
     }
 
     /// True when the database answers and the schema is current.

@@ -48,6 +48,7 @@ impl App {
         let settings = parse_settings(&request.optimizer)?;
         let mut errors = FieldErrors::default();
         let space = request.space.unwrap_or(Space::Weights);
+        let mut latent_model = None;
         if let Space::Latent { model_id } = space {
             match store::models::get(self.store.reader(), task_id, model_id).await? {
                 None => errors.push(
@@ -60,10 +61,7 @@ impl App {
                         model.status
                     )))
                 }
-                Some(_) => errors.push(
-                    "space",
-                    "latent-space search is not available in this version",
-                ),
+                Some(_) => latent_model = Some((model_id, self.stored_model(model_id).await?)),
             }
         }
         let seed = request.seed.unwrap_or_else(fresh_seed);
@@ -81,32 +79,58 @@ impl App {
         }
         errors.into_result()?;
 
-        let bounds = task.bounds.as_ref().map(|b| SearchBox {
-            lower: b.lower.clone(),
-            upper: b.upper.clone(),
-        });
+        // A latent run searches the model's latent box, starting from the
+        // demonstrations' latent points; a weight-space run the task's bounds.
+        let bounds = match &latent_model {
+            Some((_, stored)) => Some(SearchBox {
+                lower: stored.summary.latent_box.lower.clone(),
+                upper: stored.summary.latent_box.upper.clone(),
+            }),
+            None => task.bounds.as_ref().map(|b| SearchBox {
+                lower: b.lower.clone(),
+                upper: b.upper.clone(),
+            }),
+        };
         let start_from = request.init.map(|init| match init {
             Init::Demonstrations => StartFrom::Demonstrations,
             Init::Bounds => StartFrom::Bounds,
         });
+        let context_box = SearchBox {
+            lower: task.context.iter().map(|c| c.lower).collect(),
+            upper: task.context.iter().map(|c| c.upper).collect(),
+        };
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
-        let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
+        let demonstrations: Vec<(Vec<f64>, Vec<f64>)> =
+            store::demonstrations::all_points(&mut tx, task_id)
+                .await?
+                .into_iter()
+                .filter_map(|(id, context, weights)| match &latent_model {
+                    Some((_, stored)) => stored.latent_of(id).map(|x| (context, x.to_vec())),
+                    None => Some((context, weights)),
+                })
+                .collect();
+        let parameter_dim = match &latent_model {
+            Some((_, stored)) => stored.model.latent_dim(),
+            None => task.parameter_dim as usize,
+        };
         let state = OptimizerState::start(
             &settings,
             &StartData {
-                parameter_dim: task.parameter_dim as usize,
+                parameter_dim,
                 context_dim: task.context.len(),
                 bounds: bounds.as_ref(),
+                context_box: &context_box,
                 demonstrations: &demonstrations,
                 start_from,
                 seed,
             },
         )
         .map_err(|e| setting_error(&e))?;
+        let settings = settings.resolved_by(&state);
         let record = store::runs::NewRunRecord {
             task_id,
-            model_id: None,
+            model_id: latent_model.as_ref().map(|(id, _)| *id),
             optimizer_kind: settings.kind().to_owned(),
             settings_json: to_json(&settings.to_json()),
             space_json: to_json(&space),
@@ -131,6 +155,10 @@ impl App {
             seed,
             "run created"
         );
+        if matches!(settings, OptimizerSettings::BoUcb(_)) {
+            // Rewarded demonstrations are observations: fit the kernel to them now.
+            self.refit_if_due(run_id).await?;
+        }
         self.run(run_id).await
     }
 
@@ -150,15 +178,28 @@ impl App {
     async fn summarize(&self, record: RunRecord) -> ServiceResult<Run> {
         let stats = store::runs::stats(self.store.reader(), record.id).await?;
         let mut conn = self.store.reader().acquire().await?;
-        let telemetry = match self
-            .optimizer_state(&mut conn, record.id)
-            .await?
-            .telemetry()
-        {
-            Some(telemetry) => serde_json::to_value(telemetry).map_err(|e| {
-                ServiceError::Internal(format!("telemetry does not serialize: {e}"))
-            })?,
-            None => serde_json::json!({}),
+        let state = self.optimizer_state(&mut conn, record.id).await?;
+        let serialize = |value: Result<serde_json::Value, serde_json::Error>| {
+            value.map_err(|e| ServiceError::Internal(format!("telemetry does not serialize: {e}")))
+        };
+        let telemetry = match (state.as_ref(), state.telemetry()) {
+            (OptimizerState::BoUcb(bo), _) => {
+                let mut telemetry = match &bo.last_refit {
+                    Some(refit) => serialize(serde_json::to_value(refit))?,
+                    None => serde_json::json!({"generation": 0}),
+                };
+                let run = self.run_spec(record.id).await?;
+                let data = self
+                    .bo_observation_count(&mut conn, record.id, &run, bo)
+                    .await?;
+                telemetry["observations"] = data.into();
+                if let Some(ask) = self.last_ask(record.id) {
+                    telemetry["last_ask"] = serialize(serde_json::to_value(ask))?;
+                }
+                telemetry
+            }
+            (_, Some(telemetry)) => serialize(serde_json::to_value(telemetry))?,
+            (_, None) => serde_json::json!({}),
         };
         Ok(Run {
             id: record.id,
@@ -208,14 +249,31 @@ impl App {
         let mut conn = self.store.reader().acquire().await?;
         let state = self.optimizer_state(&mut conn, run_id).await?;
         drop(conn);
-        if let Some(weights) = state.greedy(&context) {
+        if run.model_based {
+            let greedy = self.greedy_bo(run_id, &run, &state, &context).await?;
+            let (latent, weights) = run.space.weights_of(greedy.x, &context)?;
             let trajectory = self.trajectory_of(task, &weights).await?;
             return Ok(Policy {
                 context,
-                latent: None,
+                latent,
+                weights,
+                trajectory,
+                predicted_reward: greedy.mean,
+                predicted_std: greedy.std,
+                trial_id: None,
+                observed_reward: None,
+            });
+        }
+        if let Some(mean) = state.greedy(&context) {
+            let (latent, weights) = run.space.weights_of(mean, &context)?;
+            let trajectory = self.trajectory_of(task, &weights).await?;
+            return Ok(Policy {
+                context,
+                latent,
                 weights,
                 trajectory,
                 predicted_reward: None,
+                predicted_std: None,
                 trial_id: None,
                 observed_reward: None,
             });
@@ -238,6 +296,7 @@ impl App {
             weights: best.weights.clone(),
             trajectory,
             predicted_reward: None,
+            predicted_std: None,
             trial_id: Some(best.id),
             observed_reward: Some(best.reward),
         })

@@ -1,12 +1,10 @@
-//! Use cases of tasks, demonstrations and (the read side of) latent models.
+//! Use cases of tasks and demonstrations.
 
 use std::collections::HashSet;
 
 use super::motion;
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
-use crate::api::{
-    CreatedIds, Demonstration, Encoding, Model, NewDemonstrations, NewModel, NewTask, Page, Task,
-};
+use crate::api::{CreatedIds, Demonstration, Encoding, NewDemonstrations, NewTask, Page, Task};
 use crate::core::primitives::Dmp;
 use crate::store::{self, demonstrations::NewDemonstrationRecord, to_json, Timestamp};
 
@@ -297,48 +295,6 @@ impl App {
         let items =
             store::demonstrations::list(self.store.reader(), task_id, after, limit + 1).await?;
         Ok(page(items, limit, |d| d.id))
-    }
-
-    /// A page of a task's latent models.
-    pub async fn list_models(
-        &self,
-        task_id: i64,
-        limit: Option<i64>,
-        after: Option<i64>,
-    ) -> ServiceResult<Page<Model>> {
-        let (after, limit) = page_bounds(limit, after)?;
-        self.task(task_id).await?;
-        let items = store::models::list(self.store.reader(), task_id, after, limit + 1).await?;
-        Ok(page(items, limit, |m| m.id))
-    }
-
-    /// The latent model `model_id` of task `task_id`.
-    pub async fn model(&self, task_id: i64, model_id: i64) -> ServiceResult<Model> {
-        self.task(task_id).await?;
-        store::models::get(self.store.reader(), task_id, model_id)
-            .await?
-            .ok_or_else(|| ServiceError::NotFound(format!("no model {model_id} of task {task_id}")))
-    }
-
-    /// Checks a model request; fitting itself is not available in this version.
-    pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
-        self.task(task_id).await?;
-        let mut errors = FieldErrors::default();
-        if !["pca", "gplvm", "cgplvm"].contains(&request.kind.as_str()) {
-            errors.push("kind", "must be one of pca, gplvm, cgplvm");
-        }
-        if request.latent_dim == 0 {
-            errors.push("latent_dim", "must be at least 1");
-        }
-        if let Some(kernel) = &request.kernel {
-            if !["additive", "product"].contains(&kernel.as_str()) {
-                errors.push("kernel", "must be additive or product");
-            }
-        }
-        errors.into_result()?;
-        Err(ServiceError::NotImplemented(
-            "latent model fitting is not available in this version of Apprentice".into(),
-        ))
     }
 }
 

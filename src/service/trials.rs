@@ -33,10 +33,24 @@ impl App {
         let mut tx = self.store.begin_write().await?;
         let state = self.optimizer_state(&mut tx, run_id).await?;
         let number = store::trials::next_number(&mut tx, run_id).await?;
-        let proposal = state
-            .ask(run.seed, number as u64, &request.context)
-            .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot sample: {e}")))?;
-        if proposal.weights.iter().any(|w| !w.is_finite()) {
+        let proposal = if run.model_based {
+            optimizer::Proposal {
+                weights: self
+                    .suggest(&mut tx, run_id, &run, &state, number, &request.context)
+                    .await?,
+                generation: state.generation(),
+            }
+        } else {
+            state
+                .ask(run.seed, number as u64, &request.context)
+                .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot sample: {e}")))?
+        };
+        let (latent, weights) = run.space.weights_of(proposal.weights, &request.context)?;
+        if weights
+            .iter()
+            .chain(latent.iter().flatten())
+            .any(|w| !w.is_finite())
+        {
             return Err(ServiceError::Internal(format!(
                 "run {run_id} proposed non-finite weights"
             )));
@@ -45,8 +59,8 @@ impl App {
             run_id,
             number,
             context: request.context,
-            latent: None,
-            weights: proposal.weights,
+            latent,
+            weights,
             generation: proposal.generation,
             worker: request.worker,
             lease_expires_at: now.plus_seconds(i64::from(run.lease_seconds)),
@@ -94,7 +108,7 @@ impl App {
             errors.push("reward", "must be a finite number");
             errors.into_result()?;
         }
-        self.run_spec(run_id).await?;
+        let run = self.run_spec(run_id).await?;
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
@@ -128,6 +142,11 @@ impl App {
         store::trials::transition(&mut tx, trial_id, &trial.state, &outcome, now).await?;
         update_if_due(self, &mut tx, run_id, now).await?;
         tx.commit().await?;
+        if run.model_based {
+            if let Err(e) = self.refit_if_due(run_id).await {
+                tracing::warn!(run_id, error = %e, "bo-ucb refit after a tell failed");
+            }
+        }
         let told = Trial {
             state: "completed".into(),
             reward: Some(request.reward),
@@ -290,7 +309,7 @@ fn lease_lapsed(trial: &Trial, now: Timestamp) -> bool {
 /// The state as JSON, or `None` when it holds a non-finite number: serde_json
 /// writes NaN and ±inf as `null`, which no number field reads back, so a state
 /// that does not survive the round trip is refused instead of stored.
-fn finite_snapshot(state: &OptimizerState) -> Option<String> {
+pub(super) fn finite_snapshot(state: &OptimizerState) -> Option<String> {
     let json = store::to_json(state);
     serde_json::from_str::<OptimizerState>(&json)
         .ok()

@@ -83,13 +83,13 @@ pub async fn list(
     rows.iter().map(demonstration_from_row).collect()
 }
 
-/// Context and weights of every demonstration of a task, in id order.
+/// Id, context and weights of every demonstration of a task, in id order.
 pub async fn all_points(
     conn: &mut SqliteConnection,
     task_id: i64,
-) -> StoreResult<Vec<(Vec<f64>, Vec<f64>)>> {
+) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>)>> {
     let rows = sqlx::query(
-        "SELECT context_json, weights_json FROM demonstrations WHERE task_id = ? ORDER BY id",
+        "SELECT id, context_json, weights_json FROM demonstrations WHERE task_id = ? ORDER BY id",
     )
     .bind(task_id)
     .fetch_all(conn)
@@ -97,8 +97,34 @@ pub async fn all_points(
     rows.iter()
         .map(|row| {
             Ok((
+                row.get("id"),
                 from_json("demonstrations.context_json", row.get("context_json"))?,
                 from_json("demonstrations.weights_json", row.get("weights_json"))?,
+            ))
+        })
+        .collect()
+}
+
+/// Id, context, weights and reward of every demonstration of a task that carries
+/// a reward, in id order.
+pub async fn rewarded_points(
+    conn: &mut SqliteConnection,
+    task_id: i64,
+) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>, f64)>> {
+    let rows = sqlx::query(
+        "SELECT id, context_json, weights_json, reward FROM demonstrations
+         WHERE task_id = ? AND reward IS NOT NULL ORDER BY id",
+    )
+    .bind(task_id)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok((
+                row.get("id"),
+                from_json("demonstrations.context_json", row.get("context_json"))?,
+                from_json("demonstrations.weights_json", row.get("weights_json"))?,
+                row.get("reward"),
             ))
         })
         .collect()

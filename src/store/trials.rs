@@ -263,17 +263,18 @@ pub async fn expire_lapsed(conn: &mut SqliteConnection, now: Timestamp) -> Store
     Ok(ids.len() as u64)
 }
 
-/// Completed trials of a run as (id, context, latent, weights, reward).
-pub async fn completed_points(
-    pool: &sqlx::SqlitePool,
-    run_id: i64,
-) -> StoreResult<Vec<CompletedPoint>> {
+/// Completed trials of a run as (id, context, latent, weights, reward), in tell
+/// order (completion time, then id), so a surrogate sees them in the order they came.
+pub async fn completed_points<'e, E>(executor: E, run_id: i64) -> StoreResult<Vec<CompletedPoint>>
+where
+    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
+{
     let rows = sqlx::query(
         "SELECT id, context_json, latent_json, weights_json, reward FROM trials
-         WHERE run_id = ? AND state = 'completed' ORDER BY id",
+         WHERE run_id = ? AND state = 'completed' ORDER BY completed_at, id",
     )
     .bind(run_id)
-    .fetch_all(pool)
+    .fetch_all(executor)
     .await?;
     rows.iter()
         .map(|row| {
@@ -286,6 +287,41 @@ pub async fn completed_points(
             })
         })
         .collect()
+}
+
+/// Trials of a run that are leased and not yet told, as (context, latent, weights)
+/// in ask order: the pending points a surrogate must not suggest again.
+pub async fn pending_points(
+    conn: &mut SqliteConnection,
+    run_id: i64,
+) -> StoreResult<Vec<PendingPoint>> {
+    let rows = sqlx::query(
+        "SELECT context_json, latent_json, weights_json FROM trials
+         WHERE run_id = ? AND state = 'leased' ORDER BY id",
+    )
+    .bind(run_id)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(PendingPoint {
+                context: from_json("trials.context_json", row.get("context_json"))?,
+                latent: from_json_opt("trials.latent_json", row.get("latent_json"))?,
+                weights: from_json("trials.weights_json", row.get("weights_json"))?,
+            })
+        })
+        .collect()
+}
+
+/// One leased, untold trial.
+#[derive(Debug, Clone)]
+pub struct PendingPoint {
+    /// Context.
+    pub context: Vec<f64>,
+    /// Latent point, if any.
+    pub latent: Option<Vec<f64>>,
+    /// Parameters.
+    pub weights: Vec<f64>,
 }
 
 /// Number of completed trials of a run sampled in `generation`.
@@ -321,7 +357,9 @@ pub enum SampleSelection {
     },
 }
 
-/// Completed trials of a run as optimiser samples: (context, weights, reward, generation).
+/// Completed trials of a run as optimiser samples: (context, searched point,
+/// reward, generation) — the searched point is the latent point of latent-space
+/// runs, the weights otherwise.
 pub async fn samples(
     conn: &mut SqliteConnection,
     run_id: i64,
@@ -330,7 +368,7 @@ pub async fn samples(
     let rows = match selection {
         SampleSelection::Generation { generation, limit } => {
             sqlx::query(
-                "SELECT context_json, weights_json, reward, generation FROM trials
+                "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
                  WHERE run_id = ? AND state = 'completed' AND generation = ?
                  ORDER BY completed_at, id LIMIT ?",
             )
@@ -342,7 +380,7 @@ pub async fn samples(
         }
         SampleSelection::Recent { limit } => {
             let mut rows = sqlx::query(
-                "SELECT context_json, weights_json, reward, generation FROM trials
+                "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
                  WHERE run_id = ? AND state = 'completed'
                  ORDER BY completed_at DESC, id DESC LIMIT ?",
             )
@@ -358,7 +396,7 @@ pub async fn samples(
         .map(|row| {
             Ok((
                 from_json("trials.context_json", row.get("context_json"))?,
-                from_json("trials.weights_json", row.get("weights_json"))?,
+                from_json("trials.latent_json", row.get("searched_json"))?,
                 row.get("reward"),
                 row.get("generation"),
             ))

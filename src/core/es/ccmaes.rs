@@ -123,7 +123,7 @@ impl CcmaesSettings {
     }
 
     /// λ for parameter dimension `n` and context dimension `c`.
-    fn lambda(&self, n: usize, c: usize) -> usize {
+    pub fn lambda(&self, n: usize, c: usize) -> usize {
         self.population
             .unwrap_or_else(|| 4 + (3.0 * ((n + c) as f64).ln()).floor() as usize * (1 + 2 * c))
     }

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# bo-ucb ask latency over HTTP vs Optuna's GPSampler ask on the same data
+# (bench/bo_ask.py), N = 10..500 completed observations on a 2 + 4-D problem.
+# BO_LEVELS (default 10,50,100,200,500) and BO_ASKS (default 20) tune the run.
+# Writes /tmp/bo_ask.json and the plot docs/bo_ask.svg.
+set -euo pipefail
+
+cd "$(dirname "$0")/.."
+venv=bench/.venv-gp
+out=/tmp/bo_ask.json
+
+if [[ ! -x "$venv/bin/python" ]]; then
+    python3 -m venv "$venv"
+    # GPSampler needs torch (and scipy); without greenlet it runs 2-3x slower.
+    "$venv/bin/pip" install --quiet --disable-pip-version-check optuna torch scipy greenlet
+fi
+
+cargo build --release --locked --bin apprentice
+db=$(mktemp -d)/bo_ask.db
+log=$(mktemp)
+target/release/apprentice serve --bind 127.0.0.1:0 --db "$db" >"$log" 2>&1 &
+server=$!
+trap 'kill $server 2>/dev/null || true' EXIT
+for _ in $(seq 100); do
+    grep -q "listening on" "$log" && break
+    sleep 0.1
+done
+url=$(sed -n 's/.*listening on \(http:[^ ]*\).*/\1/p' "$log" | head -1)
+echo "server at $url; torch threads: $("$venv/bin/python" -c 'import torch; print(torch.get_num_threads())')"
+"$venv/bin/python" bench/bo_ask.py "$url" "$out"
+"$venv/bin/python" bench/plot_lines.py "$out" docs/bo_ask.svg

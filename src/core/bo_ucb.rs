@@ -1,0 +1,635 @@
+//! The `bo-ucb` run optimiser: a GP surrogate of the reward over (x, s) — x the
+//! searched parameters (weights, or a latent point), s the context — and the next
+//! trial by maximizing UCB at the requested context (c-GPLVM paper, Algorithm 1;
+//! BO-CPS of Metzen/Fabisch).
+//!
+//! The state stored in a snapshot holds the settings, the search box, the fitted
+//! kernel and the target standardization of the last refit. The surrogate itself
+//! is rebuilt from the observations (completed trials and rewarded
+//! demonstrations), which the service reads from the database; inputs are scaled
+//! to the unit cube by the search box and the context bounds, so the kernel's
+//! length-scales and the acquisition search live in [0, 1]^(P + C).
+
+use faer::Mat;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+use crate::core::bo::{self, AcquisitionSettings, BoError, Kappa, Suggestion};
+use crate::core::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardization};
+use crate::core::optimizer::{best_at_nearest_context, SearchBox};
+use crate::core::settings::{from_value_strict, SettingError};
+
+/// Salt of the refit RNG streams, so refits never share a stream with asks.
+const REFIT_SEED_SALT: u64 = 0x9E37_79B9_7F4A_7C15;
+/// Initial length-scale of every input column (inputs live in the unit cube).
+const INITIAL_LENGTHSCALE: f64 = 0.3;
+/// Initial noise variance, relative to the standardized targets' unit variance.
+const INITIAL_NOISE: f64 = 1e-2;
+/// Length-scale bounds of a fit (in unit-cube units): shorter than 1 % of the box
+/// is interpolating noise, longer than 100 boxes is a constant.
+const LENGTHSCALE_BOUNDS: [f64; 2] = [1e-2, 1e2];
+
+/// The stationary kernel of the surrogate (always · constant + white).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KernelChoice {
+    /// Squared exponential with ARD length-scales (the default).
+    Se,
+    /// Matérn 3/2 with ARD length-scales (`bo-cps`).
+    Matern32,
+    /// Matérn 5/2 with ARD length-scales.
+    Matern52,
+}
+
+/// How κ of UCB = μ + κσ is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KappaSchedule {
+    /// κ = `kappa` on every ask.
+    Fixed,
+    /// κ_t = sqrt(2 ln(t^{d/2+2} π² / (3δ))) with t the observations + 1 (Srinivas et al.).
+    GpUcb,
+}
+
+/// Where the first ask of a run (no completed or pending trial yet) goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BoStart {
+    /// The origin of the search space (the latent origin; the box centre if 0 is outside).
+    Origin,
+    /// The centre of the search box.
+    Centre,
+    /// The best rewarded demonstration among those at the nearest context.
+    BestDemonstration,
+    /// UCB on the surrogate like any later ask.
+    Ucb,
+}
+
+/// Named default sets of settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BoPreset {
+    /// Metzen/Fabisch BO-CPS: Matérn 3/2 ARD · constant + white, κ = 2.
+    BoCps,
+}
+
+/// Settings of `bo-ucb`; every field has a default and unknown keys are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BoUcbSettings {
+    /// Preset the other defaults come from, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preset: Option<BoPreset>,
+    /// Stationary kernel (default `se`; `matern32` under `bo-cps`).
+    pub kernel: KernelChoice,
+    /// κ of UCB (default 1, the c-GPLVM paper; 2 under `bo-cps`).
+    pub kappa: f64,
+    /// `fixed` κ (default) or the `gp-ucb` schedule.
+    pub kappa_schedule: KappaSchedule,
+    /// δ of the GP-UCB schedule, in (0, 1).
+    pub delta: f64,
+    /// Whether demonstrations that carry a reward join the surrogate's data.
+    pub demonstrations: bool,
+    /// The first ask; default: the best demonstration when there are rewarded
+    /// ones, else the origin.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start: Option<BoStart>,
+    /// Refit the kernel on every tell while there are fewer observations than this.
+    pub refit_every_tell_below: usize,
+    /// Beyond that, refit every this many new observations.
+    pub refit_every: usize,
+    /// Seeded restarts of the hyperparameter fit (besides the warm start).
+    pub restarts: usize,
+    /// L-BFGS iteration cap of a hyperparameter fit.
+    pub fit_iterations: u64,
+    /// Quasi-random candidates of the acquisition search.
+    pub candidates: usize,
+    /// Best candidates refined by bounded L-BFGS.
+    pub refine: usize,
+    /// L-BFGS iteration cap of one refinement.
+    pub refine_iterations: u64,
+}
+
+impl Default for BoUcbSettings {
+    fn default() -> Self {
+        BoUcbSettings {
+            preset: None,
+            kernel: KernelChoice::Se,
+            kappa: 1.0,
+            kappa_schedule: KappaSchedule::Fixed,
+            delta: 0.1,
+            demonstrations: true,
+            start: None,
+            refit_every_tell_below: 50,
+            refit_every: 10,
+            restarts: 2,
+            fit_iterations: 100,
+            candidates: 256,
+            refine: 4,
+            refine_iterations: 30,
+        }
+    }
+}
+
+impl BoUcbSettings {
+    /// Parses the settings object (without `kind`): a preset's values first, then
+    /// every explicit key over them.
+    pub fn parse(object: Map<String, Value>) -> Result<BoUcbSettings, SettingError> {
+        let mut object = object;
+        if let Some(Value::String(preset)) = object.get("preset") {
+            if preset == "bo-cps" {
+                object
+                    .entry("kernel")
+                    .or_insert_with(|| Value::String("matern32".into()));
+                object.entry("kappa").or_insert_with(|| Value::from(2.0));
+            }
+        }
+        let settings: BoUcbSettings = from_value_strict(Value::Object(object))?;
+        settings.validate()?;
+        Ok(settings)
+    }
+
+    fn validate(&self) -> Result<(), SettingError> {
+        if !(self.kappa.is_finite() && self.kappa >= 0.0) {
+            return Err(SettingError::new("kappa", "must be a finite number ≥ 0"));
+        }
+        if !(self.delta > 0.0 && self.delta < 1.0) {
+            return Err(SettingError::new("delta", "must be in (0, 1)"));
+        }
+        for (field, value, max) in [
+            (
+                "refit_every_tell_below",
+                self.refit_every_tell_below,
+                100_000,
+            ),
+            ("refit_every", self.refit_every, 100_000),
+            ("candidates", self.candidates, 100_000),
+            ("refine", self.refine, 1_000),
+        ] {
+            if value == 0 || value > max {
+                return Err(SettingError::new(field, format!("must be in 1..={max}")));
+            }
+        }
+        if self.refine > self.candidates {
+            return Err(SettingError::new("refine", "must not exceed candidates"));
+        }
+        if self.restarts > 100 {
+            return Err(SettingError::new("restarts", "must be at most 100"));
+        }
+        for (field, value) in [
+            ("fit_iterations", self.fit_iterations),
+            ("refine_iterations", self.refine_iterations),
+        ] {
+            if value == 0 || value > 10_000 {
+                return Err(SettingError::new(field, "must be in 1..=10000"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why the surrogate could not answer.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BoUcbError {
+    /// The GP could not be built, extended or fitted.
+    #[error("surrogate: {0}")]
+    Gp(#[from] GpError),
+    /// The acquisition search could not run.
+    #[error("acquisition: {0}")]
+    Acquisition(#[from] BoError),
+}
+
+/// One observation of the surrogate: searched point x, context s, reward.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Searched parameters (weights or latent point), length P.
+    pub x: Vec<f64>,
+    /// Context, length C.
+    pub context: Vec<f64>,
+    /// Observed reward.
+    pub reward: f64,
+}
+
+/// A leased, untold trial: a kriging-believer fantasy for the next ask.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pending {
+    /// Searched parameters, length P.
+    pub x: Vec<f64>,
+    /// Context, length C.
+    pub context: Vec<f64>,
+}
+
+/// What one ask decided, for the run's telemetry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AskReport {
+    /// How the point was chosen: `ucb`, or the configured start.
+    pub chosen_by: String,
+    /// UCB value at the point (absent for a start point).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub acquisition: Option<f64>,
+    /// Posterior mean there.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean: Option<f64>,
+    /// Posterior standard deviation there.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std: Option<f64>,
+    /// κ used.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kappa: Option<f64>,
+    /// Observations in the surrogate.
+    pub observations: usize,
+    /// Pending trials added as fantasies.
+    pub pending: usize,
+    /// Time of the acquisition search, in milliseconds.
+    pub milliseconds: f64,
+}
+
+/// What the policy query answers: argmax of the posterior mean at a context.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Greedy {
+    /// The searched parameters.
+    pub x: Vec<f64>,
+    /// Predicted reward (posterior mean).
+    pub mean: Option<f64>,
+    /// Its standard deviation (latent posterior std).
+    pub std: Option<f64>,
+}
+
+/// Telemetry of the last refit, reported in the run summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefitTelemetry {
+    /// Refits so far (the run's generation).
+    pub generation: i64,
+    /// Observations the last refit used.
+    pub observations: usize,
+    /// Log marginal likelihood of the standardized targets after the refit.
+    pub log_marginal_likelihood: f64,
+    /// The fitted kernel hyperparameters: length-scales per input (unit-cube
+    /// units; searched columns first, then the context), signal and noise variance.
+    pub hyperparameters: Value,
+    /// Milliseconds the refit took.
+    pub milliseconds: f64,
+}
+
+/// State of a `bo-ucb` run (stored in every snapshot).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoUcbState {
+    /// Settings of the run.
+    pub settings: BoUcbSettings,
+    /// Box of the searched parameters x.
+    pub search_box: SearchBox,
+    /// Box of the context (the task's context bounds).
+    pub context_box: SearchBox,
+    /// The surrogate's kernel with the hyperparameters of the last refit.
+    pub kernel: Kernel,
+    /// Target mean of the last refit (the first ask standardizes by its own data).
+    pub target_mean: Option<f64>,
+    /// Target scale of the last refit.
+    pub target_scale: Option<f64>,
+    /// Refits so far.
+    pub generation: i64,
+    /// Observations at the last refit.
+    pub fitted_on: usize,
+    /// Telemetry of the last refit.
+    pub last_refit: Option<RefitTelemetry>,
+}
+
+impl BoUcbState {
+    /// The state of a new run searching `search_box` over contexts in `context_box`.
+    pub fn new(settings: BoUcbSettings, search_box: SearchBox, context_box: SearchBox) -> Self {
+        let dim = search_box.lower.len() + context_box.lower.len();
+        let stationary = Ard::all(dim, INITIAL_LENGTHSCALE);
+        let stationary = match settings.kernel {
+            KernelChoice::Se => Kernel::SeArd(stationary),
+            KernelChoice::Matern32 => Kernel::Matern32Ard(stationary),
+            KernelChoice::Matern52 => Kernel::Matern52Ard(stationary),
+        };
+        let kernel = Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![Kernel::Constant { variance: 1.0 }, stationary],
+                },
+                Kernel::White {
+                    variance: INITIAL_NOISE,
+                },
+            ],
+        };
+        BoUcbState {
+            settings,
+            search_box,
+            context_box,
+            kernel,
+            target_mean: None,
+            target_scale: None,
+            generation: 0,
+            fitted_on: 0,
+            last_refit: None,
+        }
+    }
+
+    /// Dimension P of the searched parameters.
+    pub fn dim(&self) -> usize {
+        self.search_box.lower.len()
+    }
+
+    /// The GP input of (x, s): both scaled to the unit cube by their boxes.
+    fn input(&self, x: &[f64], context: &[f64]) -> Vec<f64> {
+        let scale = |v: f64, lo: f64, hi: f64| if hi > lo { (v - lo) / (hi - lo) } else { 0.0 };
+        let xs = x
+            .iter()
+            .zip(self.search_box.lower.iter().zip(&self.search_box.upper))
+            .map(|(v, (lo, hi))| scale(*v, *lo, *hi));
+        let ss = context
+            .iter()
+            .zip(self.context_box.lower.iter().zip(&self.context_box.upper))
+            .map(|(v, (lo, hi))| scale(*v, *lo, *hi));
+        xs.chain(ss).collect()
+    }
+
+    /// x from its unit-cube coordinates.
+    fn unscale(&self, u: &[f64]) -> Vec<f64> {
+        u.iter()
+            .zip(self.search_box.lower.iter().zip(&self.search_box.upper))
+            .map(|(u, (lo, hi))| (lo + u * (hi - lo)).clamp(*lo, *hi))
+            .collect()
+    }
+
+    /// The surrogate on `observations` (the kernel and standardization of the last
+    /// refit), or `None` without observations.
+    pub fn surrogate(
+        &self,
+        observations: &[Observation],
+    ) -> Result<Option<GaussianProcess>, GpError> {
+        if observations.is_empty() {
+            return Ok(None);
+        }
+        let inputs: Vec<Vec<f64>> = observations
+            .iter()
+            .map(|o| self.input(&o.x, &o.context))
+            .collect();
+        let x = Mat::from_fn(inputs.len(), inputs[0].len(), |i, j| inputs[i][j]);
+        let y: Vec<f64> = observations.iter().map(|o| o.reward).collect();
+        let standardization = match (self.target_mean, self.target_scale) {
+            (Some(mean), Some(scale)) => Standardization { mean, scale },
+            _ => Standardization::of(&y),
+        };
+        GaussianProcess::with_standardization(self.kernel.clone(), x.as_ref(), &y, standardization)
+            .map(Some)
+    }
+
+    /// Adds observations to a surrogate built on a prefix of the same data, in O(N²)
+    /// per observation.
+    pub fn extend(
+        &self,
+        gp: &mut GaussianProcess,
+        observations: &[Observation],
+    ) -> Result<(), GpError> {
+        for o in observations {
+            gp.push(&self.input(&o.x, &o.context), o.reward)?;
+        }
+        Ok(())
+    }
+
+    /// Whether a tell that brings the observations to `n` refits the kernel: on
+    /// every new observation below `refit_every_tell_below`, then every
+    /// `refit_every` (never on fewer than 2).
+    pub fn refit_due(&self, n: usize) -> bool {
+        let s = &self.settings;
+        n >= 2
+            && n != self.fitted_on
+            && (n < s.refit_every_tell_below || n >= self.fitted_on + s.refit_every)
+    }
+
+    /// Refits the kernel hyperparameters on `observations` (warm-started from the
+    /// current ones, plus seeded restarts) and the target standardization.
+    pub fn refit(&mut self, observations: &[Observation], seed: u64) -> Result<(), GpError> {
+        let started = std::time::Instant::now();
+        let Some(mut gp) = self.surrogate(observations)? else {
+            return Ok(());
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ REFIT_SEED_SALT);
+        rng.set_stream(self.generation as u64 + 1);
+        let fit = FitSettings {
+            restarts: self.settings.restarts,
+            max_iters: self.settings.fit_iterations,
+            lengthscale_bounds: LENGTHSCALE_BOUNDS,
+            ..FitSettings::default()
+        };
+        let report = gp.fit(&fit, &mut rng)?;
+        self.kernel = gp.kernel().clone();
+        let standardization = gp.standardization();
+        self.target_mean = Some(standardization.mean);
+        self.target_scale = Some(standardization.scale);
+        self.generation += 1;
+        self.fitted_on = observations.len();
+        self.last_refit = Some(RefitTelemetry {
+            generation: self.generation,
+            observations: observations.len(),
+            log_marginal_likelihood: report.log_marginal_likelihood,
+            hyperparameters: hyperparameters(&self.kernel),
+            milliseconds: started.elapsed().as_secs_f64() * 1e3,
+        });
+        Ok(())
+    }
+
+    fn acquisition_settings(&self) -> AcquisitionSettings {
+        AcquisitionSettings {
+            candidates: self.settings.candidates,
+            refine: self.settings.refine,
+            max_iters: self.settings.refine_iterations,
+            ..AcquisitionSettings::default()
+        }
+    }
+
+    /// The start point of the first ask, or `None` to use UCB.
+    fn start_point(
+        &self,
+        observations: &[Observation],
+        context: &[f64],
+    ) -> Option<(Vec<f64>, &'static str)> {
+        let origin_or_centre = || {
+            let inside = self
+                .search_box
+                .lower
+                .iter()
+                .zip(&self.search_box.upper)
+                .all(|(lo, hi)| *lo <= 0.0 && 0.0 <= *hi);
+            if inside {
+                (vec![0.0; self.dim()], "origin")
+            } else {
+                (self.search_box.centre(), "centre")
+            }
+        };
+        let best = || {
+            let scale: Vec<f64> = self
+                .context_box
+                .lower
+                .iter()
+                .zip(&self.context_box.upper)
+                .map(|(lo, hi)| if hi > lo { hi - lo } else { 1.0 })
+                .collect();
+            let points: Vec<(&[f64], f64)> = observations
+                .iter()
+                .map(|o| (o.context.as_slice(), o.reward))
+                .collect();
+            best_at_nearest_context(&points, context, &scale)
+                .map(|i| (observations[i].x.clone(), "best-demonstration"))
+        };
+        match self.settings.start {
+            Some(BoStart::Ucb) => None,
+            Some(BoStart::Centre) => Some((self.search_box.centre(), "centre")),
+            Some(BoStart::Origin) => Some(origin_or_centre()),
+            Some(BoStart::BestDemonstration) => best().or_else(|| Some(origin_or_centre())),
+            None => best().or_else(|| Some(origin_or_centre())),
+        }
+    }
+
+    /// The next point to try at `context`: the start point on a run's first ask
+    /// (`first` — no trial completed or pending yet), otherwise the UCB maximizer
+    /// on the surrogate `gp` (built on `observations`) with every pending trial
+    /// added as a kriging-believer fantasy. `rng` seeds the multi-start.
+    pub fn suggest(
+        &self,
+        gp: Option<&GaussianProcess>,
+        observations: &[Observation],
+        pending: &[Pending],
+        context: &[f64],
+        first: bool,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Vec<f64>, AskReport), BoUcbError> {
+        let started = std::time::Instant::now();
+        let report = |chosen_by: &str, s: Option<&Suggestion>, kappa: Option<f64>| AskReport {
+            chosen_by: chosen_by.to_owned(),
+            acquisition: s.map(|s| s.value),
+            mean: s.map(|s| s.mean),
+            std: s.map(|s| s.std),
+            kappa,
+            observations: observations.len(),
+            pending: pending.len(),
+            milliseconds: started.elapsed().as_secs_f64() * 1e3,
+        };
+        if first {
+            if let Some((x, how)) = self.start_point(observations, context) {
+                return Ok((x, report(how, None, None)));
+            }
+        }
+        let fantasies: Vec<Vec<f64>> = pending
+            .iter()
+            .map(|p| self.input(&p.x, &p.context))
+            .collect();
+        let surrogate = match (gp, fantasies.is_empty()) {
+            (Some(gp), true) => gp.clone(),
+            (Some(gp), false) => gp.with_fantasies(rows(&fantasies).as_ref())?,
+            // Only pending points: a prior GP believing the prior mean at each of them.
+            (None, false) => GaussianProcess::with_standardization(
+                self.kernel.clone(),
+                rows(&fantasies).as_ref(),
+                &vec![0.0; fantasies.len()],
+                Standardization {
+                    mean: 0.0,
+                    scale: 1.0,
+                },
+            )?,
+            (None, true) => {
+                let (x, how) = self
+                    .start_point(observations, context)
+                    .unwrap_or_else(|| (self.search_box.centre(), "centre"));
+                return Ok((x, report(how, None, None)));
+            }
+        };
+        let kappa = match self.settings.kappa_schedule {
+            KappaSchedule::Fixed => Kappa::Fixed {
+                value: self.settings.kappa,
+            },
+            KappaSchedule::GpUcb => Kappa::GpUcb {
+                delta: self.settings.delta,
+            },
+        }
+        .at(observations.len() + 1, surrogate.dim());
+        let unit_context = self.input(&[], context);
+        let unit_context = &unit_context[..];
+        let lower = vec![0.0; self.dim()];
+        let upper = vec![1.0; self.dim()];
+        let best = bo::maximize_ucb(
+            &surrogate,
+            unit_context,
+            &lower,
+            &upper,
+            kappa,
+            &self.acquisition_settings(),
+            rng,
+        )?;
+        Ok((
+            self.unscale(&best.x),
+            report("ucb", Some(&best), Some(kappa)),
+        ))
+    }
+
+    /// The policy at `context`: the argmax of the posterior mean, or the start
+    /// point without observations.
+    pub fn greedy(
+        &self,
+        gp: Option<&GaussianProcess>,
+        observations: &[Observation],
+        context: &[f64],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Greedy, BoUcbError> {
+        let Some(gp) = gp else {
+            let (x, _) = self
+                .start_point(observations, context)
+                .unwrap_or_else(|| (self.search_box.centre(), "centre"));
+            return Ok(Greedy {
+                x,
+                mean: None,
+                std: None,
+            });
+        };
+        let unit_context = self.input(&[], context);
+        let lower = vec![0.0; self.dim()];
+        let upper = vec![1.0; self.dim()];
+        let best = bo::maximize_mean(
+            gp,
+            &unit_context,
+            &lower,
+            &upper,
+            &self.acquisition_settings(),
+            rng,
+        )?;
+        Ok(Greedy {
+            x: self.unscale(&best.x),
+            mean: Some(best.mean),
+            std: Some(best.std),
+        })
+    }
+}
+
+fn rows(points: &[Vec<f64>]) -> Mat<f64> {
+    Mat::from_fn(points.len(), points.first().map_or(0, Vec::len), |i, j| {
+        points[i][j]
+    })
+}
+
+/// The kernel's hyperparameters as the run summary shows them.
+fn hyperparameters(kernel: &Kernel) -> Value {
+    let mut out = Map::new();
+    collect_hyperparameters(kernel, &mut out);
+    Value::Object(out)
+}
+
+fn collect_hyperparameters(kernel: &Kernel, out: &mut Map<String, Value>) {
+    match kernel {
+        Kernel::SeArd(ard) | Kernel::Matern32Ard(ard) | Kernel::Matern52Ard(ard) => {
+            out.insert("lengthscales".into(), Value::from(ard.lengthscales.clone()));
+        }
+        Kernel::Constant { variance } => {
+            out.insert("signal_variance".into(), Value::from(*variance));
+        }
+        Kernel::White { variance } => {
+            out.insert("noise_variance".into(), Value::from(*variance));
+        }
+        Kernel::Sum { terms } => terms.iter().for_each(|k| collect_hyperparameters(k, out)),
+        Kernel::Product { factors } => factors.iter().for_each(|k| collect_hyperparameters(k, out)),
+    }
+}

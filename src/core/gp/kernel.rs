@@ -1,0 +1,765 @@
+//! Covariance functions: SE-ARD, Matérn 3/2 and 5/2 ARD, white noise, constant,
+//! and sums and products of them; every stationary leaf reads a chosen subset of
+//! the input columns.
+//!
+//! Hyperparameters are stored as plain positive values (length-scales and
+//! variances, as written in a run's settings); optimisation and every gradient
+//! work on their natural logarithms, in depth-first order of the kernel tree
+//! (see [`Kernel::log_params`]).
+//!
+//! The stationary leaves have unit variance, as scikit-learn's `RBF`/`Matern`:
+//! scale them by a product with [`Kernel::Constant`]. [`Kernel::White`] adds its
+//! variance to the diagonal of the training matrix only (as scikit-learn's
+//! `WhiteKernel`): it is zero between distinct evaluations, so it never appears in
+//! a cross-covariance k(x*, X).
+
+use faer::{Mat, MatRef};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+const SQRT3: f64 = 1.732_050_807_568_877_2;
+const SQRT5: f64 = 2.236_067_977_499_79;
+
+/// A kernel that cannot be used, with the reason.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error("{0}")]
+pub struct KernelError(pub String);
+
+/// Columns and length-scales of a stationary ARD leaf.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ard {
+    /// Input columns the leaf reads (distinct, in any order).
+    pub columns: Vec<usize>,
+    /// One positive length-scale per entry of `columns`.
+    pub lengthscales: Vec<f64>,
+}
+
+impl Ard {
+    /// All columns `0..dim`, each with length-scale `lengthscale`.
+    pub fn all(dim: usize, lengthscale: f64) -> Ard {
+        Ard {
+            columns: (0..dim).collect(),
+            lengthscales: vec![lengthscale; dim],
+        }
+    }
+
+    /// The inputs' chosen columns divided by their length-scales, row-major n×p.
+    fn scaled(&self, x: MatRef<'_, f64>) -> Vec<f64> {
+        let p = self.columns.len();
+        let mut z = vec![0.0; x.nrows() * p];
+        for i in 0..x.nrows() {
+            for (c, (&col, &l)) in self.columns.iter().zip(&self.lengthscales).enumerate() {
+                z[i * p + c] = x[(i, col)] / l;
+            }
+        }
+        z
+    }
+}
+
+/// A covariance function; serialized as an object tagged by `kind`.
+///
+/// With r² = Σ_c ((x_c − x'_c)/ℓ_c)² over the leaf's columns:
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Kernel {
+    /// Squared exponential, exp(−r²/2).
+    SeArd(Ard),
+    /// Matérn 3/2, (1 + √3 r) exp(−√3 r).
+    Matern32Ard(Ard),
+    /// Matérn 5/2, (1 + √5 r + 5r²/3) exp(−√5 r).
+    Matern52Ard(Ard),
+    /// White noise: `variance` on the training diagonal, 0 elsewhere.
+    White {
+        /// Noise variance (positive).
+        variance: f64,
+    },
+    /// The constant `variance` for every pair of inputs.
+    Constant {
+        /// The constant (positive).
+        variance: f64,
+    },
+    /// Sum of the terms (at least one).
+    Sum {
+        /// The summed kernels.
+        terms: Vec<Kernel>,
+    },
+    /// Elementwise product of the factors (at least one).
+    Product {
+        /// The multiplied kernels.
+        factors: Vec<Kernel>,
+    },
+}
+
+/// What a hyperparameter is, which chooses its fitting bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ParamKind {
+    /// A length-scale of an ARD leaf.
+    Lengthscale,
+    /// The value of a [`Kernel::Constant`].
+    Variance,
+    /// The variance of a [`Kernel::White`].
+    Noise,
+}
+
+/// The radial profile of a stationary leaf.
+#[derive(Clone, Copy)]
+enum Shape {
+    Se,
+    Matern32,
+    Matern52,
+}
+
+impl Shape {
+    /// k and dk/du at u = r² (both finite at u = 0).
+    fn eval(self, u: f64) -> (f64, f64) {
+        match self {
+            Shape::Se => {
+                let k = (-0.5 * u).exp();
+                (k, -0.5 * k)
+            }
+            Shape::Matern32 => {
+                let s = SQRT3 * u.sqrt();
+                let e = (-s).exp();
+                ((1.0 + s) * e, -1.5 * e)
+            }
+            Shape::Matern52 => {
+                let s = SQRT5 * u.sqrt();
+                let e = (-s).exp();
+                ((1.0 + s + s * s / 3.0) * e, -5.0 / 6.0 * (1.0 + s) * e)
+            }
+        }
+    }
+}
+
+/// Squared distance of two scaled rows.
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// Elementwise product of every matrix but the `skip`-th (ones when there is none).
+fn product_except(mats: &[Mat<f64>], skip: usize, rows: usize, cols: usize) -> Mat<f64> {
+    let mut out = Mat::from_fn(rows, cols, |_, _| 1.0);
+    for (_, m) in mats.iter().enumerate().filter(|(i, _)| *i != skip) {
+        out = Mat::from_fn(rows, cols, |i, j| out[(i, j)] * m[(i, j)]);
+    }
+    out
+}
+
+fn positive(what: &str, v: f64) -> Result<(), KernelError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(KernelError(format!("{what} must be positive, got {v}")))
+    }
+}
+
+impl Kernel {
+    /// The default BO surrogate: constant · SE-ARD over all `dim` columns + white
+    /// (constant 1, length-scales 1, noise 1e-2, for standardized targets).
+    pub fn default_se(dim: usize) -> Kernel {
+        Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Constant { variance: 1.0 },
+                        Kernel::SeArd(Ard::all(dim, 1.0)),
+                    ],
+                },
+                Kernel::White { variance: 1e-2 },
+            ],
+        }
+    }
+
+    /// The `bo-cps` preset (Metzen/Fabisch): Matérn 3/2 ARD · constant + white over
+    /// all `dim` columns (length-scales 1, constant 1, noise 1e-2).
+    pub fn bo_cps(dim: usize) -> Kernel {
+        Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Matern32Ard(Ard::all(dim, 1.0)),
+                        Kernel::Constant { variance: 1.0 },
+                    ],
+                },
+                Kernel::White { variance: 1e-2 },
+            ],
+        }
+    }
+
+    /// Checks the kernel for inputs with `input_dim` columns: leaves' columns
+    /// non-empty, distinct and in range, one length-scale each, every
+    /// hyperparameter positive and finite, sums and products non-empty.
+    pub fn validate(&self, input_dim: usize) -> Result<(), KernelError> {
+        match self {
+            Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => {
+                if a.columns.is_empty() {
+                    return Err(KernelError("a leaf must read at least one column".into()));
+                }
+                if a.columns.len() != a.lengthscales.len() {
+                    return Err(KernelError(format!(
+                        "{} columns but {} lengthscales",
+                        a.columns.len(),
+                        a.lengthscales.len()
+                    )));
+                }
+                for (i, &c) in a.columns.iter().enumerate() {
+                    if c >= input_dim {
+                        return Err(KernelError(format!(
+                            "column {c} out of range for {input_dim} input columns"
+                        )));
+                    }
+                    if a.columns[..i].contains(&c) {
+                        return Err(KernelError(format!("column {c} repeated in a leaf")));
+                    }
+                }
+                a.lengthscales
+                    .iter()
+                    .try_for_each(|&l| positive("lengthscale", l))
+            }
+            Kernel::White { variance } => positive("white variance", *variance),
+            Kernel::Constant { variance } => positive("constant variance", *variance),
+            Kernel::Sum { terms: parts } | Kernel::Product { factors: parts } => {
+                if parts.is_empty() {
+                    return Err(KernelError("a sum or product needs a part".into()));
+                }
+                parts.iter().try_for_each(|k| k.validate(input_dim))
+            }
+        }
+    }
+
+    /// Number of hyperparameters.
+    pub fn n_params(&self) -> usize {
+        match self {
+            Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => {
+                a.lengthscales.len()
+            }
+            Kernel::White { .. } | Kernel::Constant { .. } => 1,
+            Kernel::Sum { terms: parts } | Kernel::Product { factors: parts } => {
+                parts.iter().map(Kernel::n_params).sum()
+            }
+        }
+    }
+
+    /// Natural logarithms of the hyperparameters, depth first (a leaf's
+    /// length-scales in the order of its columns).
+    pub fn log_params(&self) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.n_params());
+        self.visit_params(&mut |v, _| out.push(v.ln()));
+        out
+    }
+
+    /// The kind of each hyperparameter, in the order of [`Kernel::log_params`].
+    pub fn param_kinds(&self) -> Vec<ParamKind> {
+        let mut out = Vec::with_capacity(self.n_params());
+        self.visit_params(&mut |_, kind| out.push(kind));
+        out
+    }
+
+    fn visit_params(&self, f: &mut impl FnMut(f64, ParamKind)) {
+        match self {
+            Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => a
+                .lengthscales
+                .iter()
+                .for_each(|&l| f(l, ParamKind::Lengthscale)),
+            Kernel::White { variance } => f(*variance, ParamKind::Noise),
+            Kernel::Constant { variance } => f(*variance, ParamKind::Variance),
+            Kernel::Sum { terms: parts } | Kernel::Product { factors: parts } => {
+                parts.iter().for_each(|k| k.visit_params(f))
+            }
+        }
+    }
+
+    /// Sets the hyperparameters to `exp(log_params)` (order of [`Kernel::log_params`]).
+    pub fn set_log_params(&mut self, log_params: &[f64]) -> Result<(), KernelError> {
+        if log_params.len() != self.n_params() {
+            return Err(KernelError(format!(
+                "{} log parameters for a kernel with {}",
+                log_params.len(),
+                self.n_params()
+            )));
+        }
+        let mut it = log_params.iter();
+        self.assign(&mut || it.next().map_or(f64::NAN, |v| v.exp()));
+        Ok(())
+    }
+
+    fn assign(&mut self, next: &mut impl FnMut() -> f64) {
+        match self {
+            Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => {
+                a.lengthscales.iter_mut().for_each(|l| *l = next())
+            }
+            Kernel::White { variance } | Kernel::Constant { variance } => *variance = next(),
+            Kernel::Sum { terms: parts } | Kernel::Product { factors: parts } => {
+                parts.iter_mut().for_each(|k| k.assign(next))
+            }
+        }
+    }
+
+    fn leaf(&self) -> Option<(&Ard, Shape)> {
+        match self {
+            Kernel::SeArd(a) => Some((a, Shape::Se)),
+            Kernel::Matern32Ard(a) => Some((a, Shape::Matern32)),
+            Kernel::Matern52Ard(a) => Some((a, Shape::Matern52)),
+            _ => None,
+        }
+    }
+
+    /// k(x, x) = k(0): the prior variance (every supported kernel is stationary, so
+    /// it does not depend on x and its gradient in x is zero). `with_noise` adds
+    /// the white-noise terms (the variance of a noisy observation).
+    pub fn prior_variance(&self, with_noise: bool) -> f64 {
+        match self {
+            Kernel::SeArd(_) | Kernel::Matern32Ard(_) | Kernel::Matern52Ard(_) => 1.0,
+            Kernel::White { variance } => {
+                if with_noise {
+                    *variance
+                } else {
+                    0.0
+                }
+            }
+            Kernel::Constant { variance } => *variance,
+            Kernel::Sum { terms } => terms.iter().map(|k| k.prior_variance(with_noise)).sum(),
+            Kernel::Product { factors } => factors
+                .iter()
+                .map(|k| k.prior_variance(with_noise))
+                .product(),
+        }
+    }
+
+    /// The training covariance K(X, X) (n×n), white noise on the diagonal.
+    pub fn matrix(&self, x: MatRef<'_, f64>) -> Mat<f64> {
+        self.eval(x, x, true)
+    }
+
+    /// The cross-covariance K(A, B) (rows of `a` × rows of `b`), without white noise.
+    pub fn cross(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+        self.eval(a, b, false)
+    }
+
+    fn eval(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, train: bool) -> Mat<f64> {
+        let (na, nb) = (a.nrows(), b.nrows());
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let (za, zb) = (ard.scaled(a), ard.scaled(b));
+            return Mat::from_fn(na, nb, |i, j| {
+                shape
+                    .eval(sq_dist(&za[i * p..(i + 1) * p], &zb[j * p..(j + 1) * p]))
+                    .0
+            });
+        }
+        match self {
+            Kernel::White { variance } => {
+                Mat::from_fn(na, nb, |i, j| if train && i == j { *variance } else { 0.0 })
+            }
+            Kernel::Constant { variance } => Mat::from_fn(na, nb, |_, _| *variance),
+            Kernel::Sum { terms } => {
+                let mut out = Mat::zeros(na, nb);
+                for t in terms {
+                    out += t.eval(a, b, train);
+                }
+                out
+            }
+            Kernel::Product { factors } => {
+                let mats: Vec<Mat<f64>> = factors.iter().map(|k| k.eval(a, b, train)).collect();
+                product_except(&mats, usize::MAX, na, nb)
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+
+    /// k(x*, X) for one point `x` (length = input columns) against the rows of `b`,
+    /// and its Jacobian dk_j/dx*_c (rows of `b` × input columns).
+    pub fn cross_point_grad(&self, x: &[f64], b: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
+        let (n, d) = (b.nrows(), x.len());
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let zs: Vec<f64> = ard
+                .columns
+                .iter()
+                .zip(&ard.lengthscales)
+                .map(|(&c, &l)| x[c] / l)
+                .collect();
+            let zb = ard.scaled(b);
+            let mut k = vec![0.0; n];
+            let mut jac = Mat::zeros(n, d);
+            for j in 0..n {
+                let row = &zb[j * p..(j + 1) * p];
+                let (kv, dk) = shape.eval(sq_dist(&zs, row));
+                k[j] = kv;
+                for (c, (&col, &l)) in ard.columns.iter().zip(&ard.lengthscales).enumerate() {
+                    jac[(j, col)] = dk * 2.0 * (zs[c] - row[c]) / l;
+                }
+            }
+            return (k, jac);
+        }
+        match self {
+            Kernel::White { .. } => (vec![0.0; n], Mat::zeros(n, d)),
+            Kernel::Constant { variance } => (vec![*variance; n], Mat::zeros(n, d)),
+            Kernel::Sum { terms } => {
+                let mut k = vec![0.0; n];
+                let mut jac = Mat::zeros(n, d);
+                for t in terms {
+                    let (kt, jt) = t.cross_point_grad(x, b);
+                    k.iter_mut().zip(&kt).for_each(|(a, b)| *a += b);
+                    jac += jt;
+                }
+                (k, jac)
+            }
+            Kernel::Product { factors } => {
+                let parts: Vec<(Vec<f64>, Mat<f64>)> =
+                    factors.iter().map(|f| f.cross_point_grad(x, b)).collect();
+                let mut k = vec![1.0; n];
+                let mut jac = Mat::zeros(n, d);
+                for (i, (_, ji)) in parts.iter().enumerate() {
+                    let others: Vec<f64> = (0..n)
+                        .map(|j| {
+                            parts
+                                .iter()
+                                .enumerate()
+                                .filter(|(m, _)| *m != i)
+                                .map(|(_, (km, _))| km[j])
+                                .product()
+                        })
+                        .collect();
+                    jac += Mat::from_fn(n, d, |j, c| others[j] * ji[(j, c)]);
+                }
+                for (kf, _) in &parts {
+                    k.iter_mut().zip(kf).for_each(|(a, b)| *a *= b);
+                }
+                (k, jac)
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+
+    /// For a scalar L(K) with `g` = dL/dK (n×n, any shape of symmetry) and
+    /// K = [`Kernel::matrix`]`(x)`: returns dL/d(log θ) (order of
+    /// [`Kernel::log_params`]) and dL/dX (n × input columns).
+    ///
+    /// This is what a GPLVM needs to optimize the inputs jointly with the kernel.
+    pub fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
+        let mut dtheta = Vec::with_capacity(self.n_params());
+        let mut dx = Mat::zeros(x.nrows(), x.ncols());
+        self.backprop(x, g, &mut dtheta, Some(&mut dx));
+        (dtheta, dx)
+    }
+
+    /// dL/d(log θ) alone (as [`Kernel::gradients`], without the input gradient).
+    pub fn log_param_gradient(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> Vec<f64> {
+        let mut dtheta = Vec::with_capacity(self.n_params());
+        self.backprop(x, g, &mut dtheta, None);
+        dtheta
+    }
+
+    fn backprop(
+        &self,
+        x: MatRef<'_, f64>,
+        g: MatRef<'_, f64>,
+        dtheta: &mut Vec<f64>,
+        mut dx: Option<&mut Mat<f64>>,
+    ) {
+        let n = x.nrows();
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let z = ard.scaled(x);
+            // H_ij = G_ij · dk/du(u_ij).
+            let h = Mat::from_fn(n, n, |i, j| {
+                g[(i, j)]
+                    * shape
+                        .eval(sq_dist(&z[i * p..(i + 1) * p], &z[j * p..(j + 1) * p]))
+                        .1
+            });
+            let mut dlog = vec![0.0; p];
+            for i in 0..n {
+                for j in 0..n {
+                    let (hij, sym) = (h[(i, j)], h[(i, j)] + h[(j, i)]);
+                    for c in 0..p {
+                        let diff = z[i * p + c] - z[j * p + c];
+                        // du/d log ℓ_c = −2 (Δ_c/ℓ_c)².
+                        dlog[c] -= 2.0 * hij * diff * diff;
+                        if let Some(dx) = dx.as_deref_mut() {
+                            // K_ij and K_ji both depend on x_i: du/dx_ic = 2 Δ_c / ℓ_c².
+                            dx[(i, ard.columns[c])] += sym * 2.0 * diff / ard.lengthscales[c];
+                        }
+                    }
+                }
+            }
+            dtheta.extend(dlog);
+            return;
+        }
+        match self {
+            Kernel::White { variance } => {
+                dtheta.push(variance * (0..n).map(|i| g[(i, i)]).sum::<f64>());
+            }
+            Kernel::Constant { variance } => {
+                let mut total = 0.0;
+                for j in 0..n {
+                    for i in 0..n {
+                        total += g[(i, j)];
+                    }
+                }
+                dtheta.push(variance * total);
+            }
+            Kernel::Sum { terms } => {
+                for t in terms {
+                    t.backprop(x, g, dtheta, dx.as_deref_mut());
+                }
+            }
+            Kernel::Product { factors } => {
+                let mats: Vec<Mat<f64>> = factors.iter().map(|k| k.matrix(x)).collect();
+                for (i, f) in factors.iter().enumerate() {
+                    let others = product_except(&mats, i, n, n);
+                    let gi = Mat::from_fn(n, n, |a, b| g[(a, b)] * others[(a, b)]);
+                    f.backprop(x, gi.as_ref(), dtheta, dx.as_deref_mut());
+                }
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_mat(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
+        Mat::from_fn(rows, cols, |_, _| rng.random_range(-1.0..1.0))
+    }
+
+    fn se(columns: Vec<usize>, lengthscales: Vec<f64>) -> Kernel {
+        Kernel::SeArd(Ard {
+            columns,
+            lengthscales,
+        })
+    }
+
+    /// One kernel of each kind and several combinations, over 4 input columns.
+    pub(crate) fn zoo() -> Vec<Kernel> {
+        let m32 = Kernel::Matern32Ard(Ard {
+            columns: vec![0, 2],
+            lengthscales: vec![0.7, 1.9],
+        });
+        let m52 = Kernel::Matern52Ard(Ard {
+            columns: vec![3, 1],
+            lengthscales: vec![1.3, 0.6],
+        });
+        let latent = se(vec![0, 1], vec![0.8, 1.4]);
+        let context = se(vec![2, 3], vec![1.1, 0.5]);
+        vec![
+            se(vec![0, 1, 2, 3], vec![0.9, 1.7, 0.6, 2.2]),
+            m32.clone(),
+            m52.clone(),
+            Kernel::White { variance: 0.3 },
+            Kernel::Constant { variance: 1.7 },
+            Kernel::default_se(4),
+            Kernel::bo_cps(4),
+            Kernel::Sum {
+                terms: vec![latent.clone(), context.clone(), m52.clone()],
+            },
+            Kernel::Product {
+                factors: vec![
+                    Kernel::Constant { variance: 2.0 },
+                    latent,
+                    context,
+                    Kernel::White { variance: 0.2 },
+                ],
+            },
+            Kernel::Sum {
+                terms: vec![
+                    Kernel::Product {
+                        factors: vec![m32, Kernel::Constant { variance: 0.5 }, m52],
+                    },
+                    Kernel::White { variance: 0.05 },
+                ],
+            },
+        ]
+    }
+
+    /// max |a − f| / max(‖f‖∞, 1e-3): the relative error of a gradient vector.
+    pub(crate) fn rel_err(analytic: &[f64], numeric: &[f64]) -> f64 {
+        assert_eq!(analytic.len(), numeric.len());
+        let scale = numeric.iter().fold(1e-3_f64, |m, v| m.max(v.abs()));
+        analytic
+            .iter()
+            .zip(numeric)
+            .map(|(a, f)| (a - f).abs())
+            .fold(0.0, f64::max)
+            / scale
+    }
+
+    fn contract(k: &Kernel, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> f64 {
+        let m = k.matrix(x);
+        let mut s = 0.0;
+        for j in 0..m.ncols() {
+            for i in 0..m.nrows() {
+                s += g[(i, j)] * m[(i, j)];
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn matrix_gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let h = 1e-6;
+        for kernel in zoo() {
+            kernel.validate(4).unwrap();
+            let x = random_mat(7, 4, &mut rng);
+            let g = random_mat(7, 7, &mut rng);
+            let (dtheta, dx) = kernel.gradients(x.as_ref(), g.as_ref());
+            assert_eq!(dtheta, kernel.log_param_gradient(x.as_ref(), g.as_ref()));
+            let theta = kernel.log_params();
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        let mut k = kernel.clone();
+                        k.set_log_params(&t).unwrap();
+                        contract(&k, x.as_ref(), g.as_ref())
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let e = rel_err(&dtheta, &numeric);
+            assert!(e < 1e-5, "{kernel:?}: log-param gradient error {e}");
+            let mut analytic = Vec::new();
+            let mut numeric = Vec::new();
+            for i in 0..7 {
+                for c in 0..4 {
+                    let at = |delta: f64| {
+                        let mut xp = x.clone();
+                        xp[(i, c)] += delta;
+                        contract(&kernel, xp.as_ref(), g.as_ref())
+                    };
+                    analytic.push(dx[(i, c)]);
+                    numeric.push((at(h) - at(-h)) / (2.0 * h));
+                }
+            }
+            let e = rel_err(&analytic, &numeric);
+            assert!(e < 1e-5, "{kernel:?}: input gradient error {e}");
+        }
+    }
+
+    #[test]
+    fn cross_point_gradient_matches_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let h = 1e-6;
+        for kernel in zoo() {
+            let b = random_mat(6, 4, &mut rng);
+            let x: Vec<f64> = (0..4).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (k, jac) = kernel.cross_point_grad(&x, b.as_ref());
+            let xm = Mat::from_fn(1, 4, |_, c| x[c]);
+            let cross = kernel.cross(xm.as_ref(), b.as_ref());
+            for j in 0..6 {
+                assert!((cross[(0, j)] - k[j]).abs() < 1e-14);
+            }
+            for c in 0..4 {
+                let at = |delta: f64| {
+                    let mut xp = x.clone();
+                    xp[c] += delta;
+                    kernel.cross_point_grad(&xp, b.as_ref()).0
+                };
+                let (plus, minus) = (at(h), at(-h));
+                let numeric: Vec<f64> = (0..6).map(|j| (plus[j] - minus[j]) / (2.0 * h)).collect();
+                let analytic: Vec<f64> = (0..6).map(|j| jac[(j, c)]).collect();
+                let e = rel_err(&analytic, &numeric);
+                assert!(e < 1e-5, "{kernel:?}: cross gradient error {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn white_noise_only_on_the_training_diagonal() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let x = random_mat(5, 4, &mut rng);
+        for kernel in zoo() {
+            let train = kernel.matrix(x.as_ref());
+            let cross = kernel.cross(x.as_ref(), x.as_ref());
+            for i in 0..5 {
+                for j in 0..5 {
+                    assert!((train[(i, j)] - train[(j, i)]).abs() < 1e-15);
+                    if i != j {
+                        assert_eq!(train[(i, j)], cross[(i, j)]);
+                    }
+                }
+                assert!((train[(i, i)] - kernel.prior_variance(true)).abs() < 1e-14);
+                assert!((cross[(i, i)] - kernel.prior_variance(false)).abs() < 1e-14);
+            }
+        }
+        // Known values: SE at r = 1 and Matérn 3/2 / 5/2 at r = 1.
+        let a = Mat::from_fn(1, 1, |_, _| 0.0);
+        let b = Mat::from_fn(1, 1, |_, _| 2.0);
+        let ard = Ard {
+            columns: vec![0],
+            lengthscales: vec![2.0],
+        };
+        let value = |k: Kernel| k.cross(a.as_ref(), b.as_ref())[(0, 0)];
+        assert!((value(Kernel::SeArd(ard.clone())) - (-0.5f64).exp()).abs() < 1e-15);
+        let m32 = (1.0 + SQRT3) * (-SQRT3).exp();
+        assert!((value(Kernel::Matern32Ard(ard.clone())) - m32).abs() < 1e-15);
+        let m52 = (1.0 + SQRT5 + 5.0 / 3.0) * (-SQRT5).exp();
+        assert!((value(Kernel::Matern52Ard(ard)) - m52).abs() < 1e-15);
+    }
+
+    #[test]
+    fn serde_round_trip_and_validation() {
+        for kernel in zoo() {
+            let text = serde_json::to_string(&kernel).unwrap();
+            let back: Kernel = serde_json::from_str(&text).unwrap();
+            assert_eq!(back, kernel);
+        }
+        let json = serde_json::json!({
+            "kind": "sum",
+            "terms": [
+                {"kind": "product", "factors": [
+                    {"kind": "matern32-ard", "columns": [0, 1], "lengthscales": [1.0, 1.0]},
+                    {"kind": "constant", "variance": 1.0}
+                ]},
+                {"kind": "white", "variance": 0.01}
+            ]
+        });
+        let parsed: Kernel = serde_json::from_value(json).unwrap();
+        assert_eq!(parsed, Kernel::bo_cps(2));
+        let unknown = serde_json::json!({"kind": "white", "variance": 1.0, "extra": 2});
+        assert!(serde_json::from_value::<Kernel>(unknown).is_err());
+        let unknown_leaf = serde_json::json!({
+            "kind": "se-ard", "columns": [0], "lengthscales": [1.0], "variance": 2.0
+        });
+        assert!(serde_json::from_value::<Kernel>(unknown_leaf).is_err());
+
+        assert!(Kernel::default_se(3).validate(3).is_ok());
+        assert!(Kernel::default_se(3).validate(2).is_err());
+        assert!(se(vec![0, 0], vec![1.0, 1.0]).validate(2).is_err());
+        assert!(se(vec![0], vec![1.0, 1.0]).validate(2).is_err());
+        assert!(se(vec![], vec![]).validate(2).is_err());
+        assert!(se(vec![0], vec![-1.0]).validate(2).is_err());
+        assert!(Kernel::White { variance: 0.0 }.validate(1).is_err());
+        assert!(Kernel::Sum { terms: vec![] }.validate(1).is_err());
+    }
+
+    #[test]
+    fn log_params_round_trip_in_tree_order() {
+        let mut k = Kernel::default_se(2);
+        assert_eq!(k.n_params(), 4);
+        assert_eq!(
+            k.param_kinds(),
+            vec![
+                ParamKind::Variance,
+                ParamKind::Lengthscale,
+                ParamKind::Lengthscale,
+                ParamKind::Noise
+            ]
+        );
+        let p = [0.5f64.ln(), 2.0f64.ln(), 3.0f64.ln(), 1e-3f64.ln()];
+        k.set_log_params(&p).unwrap();
+        let back = k.log_params();
+        assert!(back.iter().zip(&p).all(|(a, b)| (a - b).abs() < 1e-15));
+        assert!(matches!(&k, Kernel::Sum { terms } if matches!(&terms[1],
+            Kernel::White { variance } if (variance - 1e-3).abs() < 1e-18)));
+        assert!(k.set_log_params(&p[..3]).is_err());
+    }
+}

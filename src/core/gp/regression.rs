@@ -1,0 +1,653 @@
+//! Exact GP regression on standardized targets: Cholesky of K (+ jitter), α = K⁻¹ỹ,
+//! posterior mean and variance in the original units with their input gradients,
+//! batched prediction, the log marginal likelihood and its gradient, one-row
+//! updates of the factor and kriging-believer fantasies.
+
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::{Mat, MatRef, Par};
+use thiserror::Error;
+
+use super::kernel::{Kernel, KernelError};
+use crate::core::linalg::{self, LinalgError};
+
+/// Targets whose std is at most this, relative to 1 + |mean|, are constant: they
+/// get scale 1 (scikit-learn's `normalize_y` does the same for a zero std).
+const STD_FLOOR: f64 = 1e-12;
+/// A pushed row whose squared pivot is at most this fraction of its diagonal
+/// entry triggers a full (jittered) refactorization instead.
+const PIVOT_FLOOR: f64 = 1e-12;
+
+/// Errors of the Gaussian-process code.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum GpError {
+    /// The kernel does not fit the inputs.
+    #[error("kernel: {0}")]
+    Kernel(#[from] KernelError),
+    /// An argument has the wrong size.
+    #[error("{what}: expected {expected}, got {found}")]
+    Shape {
+        /// Which argument.
+        what: &'static str,
+        /// Size expected.
+        expected: usize,
+        /// Size found.
+        found: usize,
+    },
+    /// No training points.
+    #[error("a GP needs at least one training point")]
+    Empty,
+    /// An argument contains NaN or an infinity.
+    #[error("{0} contains a non-finite value")]
+    NonFinite(&'static str),
+    /// A fit setting cannot be used.
+    #[error("{field}: {message}")]
+    Setting {
+        /// The offending field.
+        field: &'static str,
+        /// What is wrong with it.
+        message: &'static str,
+    },
+    /// The covariance could not be factored.
+    #[error(transparent)]
+    Linalg(#[from] LinalgError),
+}
+
+/// The affine map between original and standardized targets: ỹ = (y − mean) / scale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Standardization {
+    /// Mean of the targets.
+    pub mean: f64,
+    /// Their population standard deviation (1 for constant targets).
+    pub scale: f64,
+}
+
+impl Standardization {
+    /// Mean and population std of `y` (as numpy's `std`, i.e. scikit-learn's
+    /// `normalize_y`); a std ≤ 1e-12·(1 + |mean|) becomes 1.
+    pub fn of(y: &[f64]) -> Standardization {
+        let n = y.len().max(1) as f64;
+        let mean = y.iter().sum::<f64>() / n;
+        let std = (y.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n).sqrt();
+        let scale = if std > STD_FLOOR * (1.0 + mean.abs()) {
+            std
+        } else {
+            1.0
+        };
+        Standardization { mean, scale }
+    }
+}
+
+/// Posterior of the latent function at one point, in original units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Posterior mean.
+    pub mean: f64,
+    /// Posterior variance of the latent function (without white noise; add
+    /// [`GaussianProcess::noise_variance`] for a new observation's variance).
+    pub variance: f64,
+}
+
+/// A [`Prediction`] with its gradients in the query point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictionGrad {
+    /// Posterior mean.
+    pub mean: f64,
+    /// Posterior latent variance (clamped at 0).
+    pub variance: f64,
+    /// dmean/dx (one entry per input column).
+    pub mean_grad: Vec<f64>,
+    /// dvariance/dx (zero where the variance is clamped).
+    pub variance_grad: Vec<f64>,
+}
+
+/// An exact GP regressor: kernel, training data, the Cholesky factor of the
+/// training covariance and α = K⁻¹ỹ on the standardized targets.
+#[derive(Debug, Clone)]
+pub struct GaussianProcess {
+    pub(super) kernel: Kernel,
+    /// Training inputs, n × d.
+    pub(super) x: Mat<f64>,
+    /// Training targets in original units.
+    pub(super) y: Vec<f64>,
+    pub(super) standardization: Standardization,
+    /// Lower Cholesky factor of K(X, X) + jitter·I.
+    chol: Mat<f64>,
+    jitter: f64,
+    alpha: Vec<f64>,
+}
+
+fn column(v: &[f64]) -> Mat<f64> {
+    Mat::from_fn(v.len(), 1, |i, _| v[i])
+}
+
+impl GaussianProcess {
+    /// A GP on inputs `x` (n×d) and targets `y` (n), standardized by their own mean
+    /// and std.
+    pub fn new(kernel: Kernel, x: MatRef<'_, f64>, y: &[f64]) -> Result<Self, GpError> {
+        Self::with_standardization(kernel, x, y, Standardization::of(y))
+    }
+
+    /// A GP whose targets are standardized by the given map (e.g. that of another
+    /// GP, to reproduce the state [`GaussianProcess::push`] leads to).
+    pub fn with_standardization(
+        kernel: Kernel,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        standardization: Standardization,
+    ) -> Result<Self, GpError> {
+        if x.nrows() == 0 {
+            return Err(GpError::Empty);
+        }
+        if y.len() != x.nrows() {
+            return Err(GpError::Shape {
+                what: "targets",
+                expected: x.nrows(),
+                found: y.len(),
+            });
+        }
+        if !x.is_all_finite() {
+            return Err(GpError::NonFinite("inputs"));
+        }
+        if y.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::NonFinite("targets"));
+        }
+        kernel.validate(x.ncols())?;
+        let mut gp = GaussianProcess {
+            kernel,
+            x: x.to_owned(),
+            y: y.to_vec(),
+            standardization,
+            chol: Mat::zeros(0, 0),
+            jitter: 0.0,
+            alpha: Vec::new(),
+        };
+        gp.refactor()?;
+        Ok(gp)
+    }
+
+    /// Factors K(X, X) with [`linalg::jittered_cholesky`] and solves for α.
+    pub(super) fn refactor(&mut self) -> Result<(), GpError> {
+        let k = self.kernel.matrix(self.x.as_ref());
+        let (chol, jitter) = linalg::jittered_cholesky(k.as_ref())?;
+        self.chol = chol;
+        self.jitter = jitter;
+        self.solve_alpha()
+    }
+
+    fn solve_alpha(&mut self) -> Result<(), GpError> {
+        let yt = column(&self.standardized_targets());
+        let alpha = linalg::cholesky_solve(self.chol.as_ref(), yt.as_ref())?;
+        self.alpha = (0..alpha.nrows()).map(|i| alpha[(i, 0)]).collect();
+        Ok(())
+    }
+
+    /// The standardized targets ỹ = (y − mean) / scale.
+    pub fn standardized_targets(&self) -> Vec<f64> {
+        let s = self.standardization;
+        self.y.iter().map(|v| (v - s.mean) / s.scale).collect()
+    }
+
+    /// The kernel.
+    pub fn kernel(&self) -> &Kernel {
+        &self.kernel
+    }
+
+    /// Training inputs (n × d).
+    pub fn inputs(&self) -> MatRef<'_, f64> {
+        self.x.as_ref()
+    }
+
+    /// Training targets in original units.
+    pub fn targets(&self) -> &[f64] {
+        &self.y
+    }
+
+    /// The target standardization in force.
+    pub fn standardization(&self) -> Standardization {
+        self.standardization
+    }
+
+    /// Number of training points.
+    pub fn n_points(&self) -> usize {
+        self.x.nrows()
+    }
+
+    /// Input dimension d.
+    pub fn dim(&self) -> usize {
+        self.x.ncols()
+    }
+
+    /// Lower Cholesky factor of K(X, X) + jitter·I.
+    pub fn cholesky(&self) -> MatRef<'_, f64> {
+        self.chol.as_ref()
+    }
+
+    /// Jitter the factorization needed (0 when none).
+    pub fn jitter(&self) -> f64 {
+        self.jitter
+    }
+
+    /// α = (K + jitter·I)⁻¹ ỹ.
+    pub fn alpha(&self) -> &[f64] {
+        &self.alpha
+    }
+
+    /// Variance of the white-noise terms in original units (what a new noisy
+    /// observation adds to [`Prediction::variance`]).
+    pub fn noise_variance(&self) -> f64 {
+        let k = &self.kernel;
+        self.standardization.scale.powi(2) * (k.prior_variance(true) - k.prior_variance(false))
+    }
+
+    fn check_point(&self, x: &[f64]) {
+        assert_eq!(x.len(), self.dim(), "query point has the wrong dimension");
+    }
+
+    /// Posterior at one point.
+    ///
+    /// # Panics
+    /// If `x.len()` is not [`GaussianProcess::dim`].
+    pub fn predict(&self, x: &[f64]) -> Prediction {
+        self.check_point(x);
+        let (means, variances) = self.predict_batch(Mat::from_fn(1, x.len(), |_, c| x[c]).as_ref());
+        Prediction {
+            mean: means[0],
+            variance: variances[0],
+        }
+    }
+
+    /// Posterior at the rows of `xs` (m × d), with one triangular solve for all
+    /// m right-hand sides: (means, latent variances).
+    ///
+    /// # Panics
+    /// If `xs` does not have [`GaussianProcess::dim`] columns.
+    pub fn predict_batch(&self, xs: MatRef<'_, f64>) -> (Vec<f64>, Vec<f64>) {
+        assert_eq!(
+            xs.ncols(),
+            self.dim(),
+            "query points have the wrong dimension"
+        );
+        let s = self.standardization;
+        // N × m: column j is k(X, x_j).
+        let mut v = self.kernel.cross(self.x.as_ref(), xs);
+        let m = xs.nrows();
+        let means = (0..m)
+            .map(|j| {
+                let dot: f64 = (0..v.nrows()).map(|i| v[(i, j)] * self.alpha[i]).sum();
+                s.mean + s.scale * dot
+            })
+            .collect();
+        solve_lower_triangular_in_place(self.chol.as_ref(), v.as_mut(), Par::Seq);
+        let prior = self.kernel.prior_variance(false);
+        let variances = (0..m)
+            .map(|j| {
+                let q: f64 = v.col(j).iter().map(|a| a * a).sum();
+                s.scale * s.scale * (prior - q).max(0.0)
+            })
+            .collect();
+        (means, variances)
+    }
+
+    /// Posterior at one point with its gradients in the point.
+    ///
+    /// # Panics
+    /// If `x.len()` is not [`GaussianProcess::dim`].
+    pub fn predict_with_grad(&self, x: &[f64]) -> PredictionGrad {
+        self.check_point(x);
+        let s = self.standardization;
+        let (k, jac) = self.kernel.cross_point_grad(x, self.x.as_ref());
+        let n = k.len();
+        let d = x.len();
+        let mean = s.mean + s.scale * k.iter().zip(&self.alpha).map(|(a, b)| a * b).sum::<f64>();
+        let mean_grad = (0..d)
+            .map(|c| s.scale * (0..n).map(|i| jac[(i, c)] * self.alpha[i]).sum::<f64>())
+            .collect();
+        let mut w = column(&k);
+        solve_lower_triangular_in_place(self.chol.as_ref(), w.as_mut(), Par::Seq);
+        let q: f64 = w.col(0).iter().map(|a| a * a).sum();
+        let latent = self.kernel.prior_variance(false) - q;
+        let s2 = s.scale * s.scale;
+        let variance_grad = if latent > 0.0 {
+            // w ← K⁻¹k; dvar/dx = −2 Jᵀ K⁻¹ k (k(x, x) is constant).
+            solve_upper_triangular_in_place(self.chol.transpose(), w.as_mut(), Par::Seq);
+            (0..d)
+                .map(|c| -2.0 * s2 * (0..n).map(|i| jac[(i, c)] * w[(i, 0)]).sum::<f64>())
+                .collect()
+        } else {
+            vec![0.0; d]
+        };
+        PredictionGrad {
+            mean,
+            variance: s2 * latent.max(0.0),
+            mean_grad,
+            variance_grad,
+        }
+    }
+
+    /// Log marginal likelihood of the standardized targets at the current
+    /// hyperparameters: −½ ỹᵀα − ½ ln|K| − (n/2) ln 2π (scikit-learn's
+    /// `log_marginal_likelihood_value_` with `normalize_y=True`).
+    pub fn log_marginal_likelihood(&self) -> f64 {
+        let yt = self.standardized_targets();
+        let fit: f64 = yt.iter().zip(&self.alpha).map(|(a, b)| a * b).sum();
+        let n = self.n_points() as f64;
+        -0.5 * fit
+            - 0.5 * linalg::log_det_from_cholesky(self.chol.as_ref())
+            - 0.5 * n * (2.0 * std::f64::consts::PI).ln()
+    }
+
+    /// dLML/d(log θ) = ½ tr((ααᵀ − K⁻¹) dK/d log θ), order of [`Kernel::log_params`].
+    pub fn log_marginal_likelihood_gradient(&self) -> Result<Vec<f64>, GpError> {
+        let g = lml_dk(self.chol.as_ref(), &self.alpha)?;
+        Ok(self.kernel.log_param_gradient(self.x.as_ref(), g.as_ref()))
+    }
+
+    /// Adds the observation (`x`, `y`) keeping the standardization and the
+    /// hyperparameters: the factor gains one row in O(n²) (solve Lℓ = k(X, x),
+    /// pivot √(k(x, x) + jitter − ℓᵀℓ)) and α is re-solved. A pivot that is not
+    /// clearly positive (a duplicate point without noise) falls back to a full
+    /// jittered refactorization.
+    pub fn push(&mut self, x: &[f64], y: f64) -> Result<(), GpError> {
+        if x.len() != self.dim() {
+            return Err(GpError::Shape {
+                what: "pushed point",
+                expected: self.dim(),
+                found: x.len(),
+            });
+        }
+        if x.iter().any(|v| !v.is_finite()) || !y.is_finite() {
+            return Err(GpError::NonFinite("pushed observation"));
+        }
+        let n = self.n_points();
+        let (k, _) = self.kernel.cross_point_grad(x, self.x.as_ref());
+        let mut l = column(&k);
+        solve_lower_triangular_in_place(self.chol.as_ref(), l.as_mut(), Par::Seq);
+        let diag = self.kernel.prior_variance(true) + self.jitter;
+        let pivot2 = diag - l.col(0).iter().map(|a| a * a).sum::<f64>();
+        let d = self.dim();
+        let old_x = std::mem::replace(&mut self.x, Mat::zeros(0, 0));
+        self.x = Mat::from_fn(n + 1, d, |i, c| if i < n { old_x[(i, c)] } else { x[c] });
+        self.y.push(y);
+        if pivot2 > PIVOT_FLOOR * diag {
+            let pivot = pivot2.sqrt();
+            let old = std::mem::replace(&mut self.chol, Mat::zeros(0, 0));
+            self.chol = Mat::from_fn(n + 1, n + 1, |i, j| match (i < n, j < n) {
+                (true, true) => old[(i, j)],
+                (false, true) => l[(j, 0)],
+                (false, false) => pivot,
+                (true, false) => 0.0,
+            });
+            self.solve_alpha()
+        } else {
+            self.refactor()
+        }
+    }
+
+    /// A copy with every row of `points` (p × d) added as an observation whose
+    /// target is the posterior mean there (kriging believer), via
+    /// [`GaussianProcess::push`]. The posterior mean is unchanged everywhere;
+    /// the variance shrinks around the pending points.
+    pub fn with_fantasies(&self, points: MatRef<'_, f64>) -> Result<GaussianProcess, GpError> {
+        if points.ncols() != self.dim() {
+            return Err(GpError::Shape {
+                what: "fantasy points' columns",
+                expected: self.dim(),
+                found: points.ncols(),
+            });
+        }
+        let mut gp = self.clone();
+        for r in 0..points.nrows() {
+            let x: Vec<f64> = points.row(r).iter().copied().collect();
+            if x.iter().any(|v| !v.is_finite()) {
+                return Err(GpError::NonFinite("fantasy point"));
+            }
+            let mean = gp.predict(&x).mean;
+            gp.push(&x, mean)?;
+        }
+        Ok(gp)
+    }
+}
+
+/// dLML/dK = ½(ααᵀ − K⁻¹) from the Cholesky factor of K and α = K⁻¹ỹ.
+pub(super) fn lml_dk(chol: MatRef<'_, f64>, alpha: &[f64]) -> Result<Mat<f64>, GpError> {
+    let n = alpha.len();
+    let inv = linalg::cholesky_solve(chol, Mat::<f64>::identity(n, n).as_ref())?;
+    Ok(Mat::from_fn(n, n, |i, j| {
+        0.5 * (alpha[i] * alpha[j] - inv[(i, j)])
+    }))
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::core::gp::kernel::{Ard, Kernel};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// n points in [−1, 1]^d and a smooth noisy target.
+    pub(crate) fn data(n: usize, d: usize, seed: u64) -> (Mat<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = Mat::from_fn(n, d, |_, _| rng.random_range(-1.0..1.0));
+        let y = (0..n)
+            .map(|i| {
+                let s: f64 = (0..d).map(|c| x[(i, c)] * (c as f64 + 1.0)).sum();
+                (2.0 * s).sin() + 3.0 * x[(i, 0)] + 10.0 + 0.05 * rng.random_range(-1.0..1.0)
+            })
+            .collect();
+        (x, y)
+    }
+
+    fn kernels() -> Vec<Kernel> {
+        let latent = Kernel::SeArd(Ard {
+            columns: vec![0, 1],
+            lengthscales: vec![0.8, 1.4],
+        });
+        let context = Kernel::Matern52Ard(Ard {
+            columns: vec![2],
+            lengthscales: vec![0.9],
+        });
+        vec![
+            Kernel::default_se(3),
+            Kernel::bo_cps(3),
+            Kernel::Sum {
+                terms: vec![
+                    Kernel::Product {
+                        factors: vec![
+                            Kernel::Constant { variance: 1.3 },
+                            latent.clone(),
+                            context.clone(),
+                        ],
+                    },
+                    Kernel::White { variance: 0.05 },
+                ],
+            },
+            Kernel::Sum {
+                terms: vec![
+                    latent,
+                    Kernel::Product {
+                        factors: vec![Kernel::Constant { variance: 0.4 }, context],
+                    },
+                    Kernel::Matern32Ard(Ard {
+                        columns: vec![1, 2],
+                        lengthscales: vec![0.5, 2.0],
+                    }),
+                    Kernel::White { variance: 0.02 },
+                ],
+            },
+        ]
+    }
+
+    fn rel_err(a: &[f64], f: &[f64]) -> f64 {
+        let scale = f.iter().fold(1e-3_f64, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(f)
+            .map(|(a, f)| (a - f).abs())
+            .fold(0.0, f64::max)
+            / scale
+    }
+
+    #[test]
+    fn lml_gradient_matches_finite_differences() {
+        let (x, y) = data(15, 3, 1);
+        let h = 1e-6;
+        for kernel in kernels() {
+            let gp = GaussianProcess::new(kernel.clone(), x.as_ref(), &y).unwrap();
+            assert_eq!(gp.jitter(), 0.0);
+            let analytic = gp.log_marginal_likelihood_gradient().unwrap();
+            let theta = kernel.log_params();
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        let mut k = kernel.clone();
+                        k.set_log_params(&t).unwrap();
+                        GaussianProcess::new(k, x.as_ref(), &y)
+                            .unwrap()
+                            .log_marginal_likelihood()
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let e = rel_err(&analytic, &numeric);
+            assert!(e < 1e-5, "{kernel:?}: LML gradient error {e}");
+        }
+    }
+
+    #[test]
+    fn prediction_gradients_match_finite_differences() {
+        let (x, y) = data(12, 3, 2);
+        let h = 1e-6;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for kernel in kernels() {
+            let gp = GaussianProcess::new(kernel, x.as_ref(), &y).unwrap();
+            for _ in 0..3 {
+                let q: Vec<f64> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let p = gp.predict_with_grad(&q);
+                let plain = gp.predict(&q);
+                assert!((plain.mean - p.mean).abs() < 1e-12);
+                assert!((plain.variance - p.variance).abs() < 1e-12);
+                let mut dm = Vec::new();
+                let mut dv = Vec::new();
+                for c in 0..3 {
+                    let at = |delta: f64| {
+                        let mut qq = q.clone();
+                        qq[c] += delta;
+                        gp.predict(&qq)
+                    };
+                    let (a, b) = (at(h), at(-h));
+                    dm.push((a.mean - b.mean) / (2.0 * h));
+                    dv.push((a.variance - b.variance) / (2.0 * h));
+                }
+                let e = rel_err(&p.mean_grad, &dm);
+                assert!(e < 1e-5, "mean gradient error {e}");
+                let e = rel_err(&p.variance_grad, &dv);
+                assert!(e < 1e-5, "variance gradient error {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn batch_prediction_equals_pointwise() {
+        let (x, y) = data(20, 3, 4);
+        let gp = GaussianProcess::new(Kernel::bo_cps(3), x.as_ref(), &y).unwrap();
+        let (xs, _) = data(9, 3, 5);
+        let (means, vars) = gp.predict_batch(xs.as_ref());
+        for r in 0..9 {
+            let q: Vec<f64> = xs.row(r).iter().copied().collect();
+            let p = gp.predict_with_grad(&q);
+            assert!((means[r] - p.mean).abs() < 1e-12 * (1.0 + p.mean.abs()));
+            assert!((vars[r] - p.variance).abs() < 1e-12);
+        }
+        // At a training point the latent variance is below the noise.
+        let q: Vec<f64> = x.row(0).iter().copied().collect();
+        assert!(gp.predict(&q).variance < gp.noise_variance());
+    }
+
+    #[test]
+    fn push_matches_the_full_factorization() {
+        let (x, y) = data(30, 3, 6);
+        for kernel in kernels() {
+            let first = x.subrows(0, 25);
+            let mut gp = GaussianProcess::new(kernel.clone(), first, &y[..25]).unwrap();
+            let st = gp.standardization();
+            for (r, &target) in y.iter().enumerate().skip(25) {
+                let q: Vec<f64> = x.row(r).iter().copied().collect();
+                gp.push(&q, target).unwrap();
+            }
+            let k = kernel.matrix(x.as_ref());
+            let (full, jitter) = linalg::jittered_cholesky(k.as_ref()).unwrap();
+            assert_eq!(jitter, 0.0);
+            let mut diff = 0.0_f64;
+            for j in 0..30 {
+                for i in 0..30 {
+                    diff = diff.max((gp.cholesky()[(i, j)] - full[(i, j)]).abs());
+                }
+            }
+            assert!(diff < 1e-10, "factor differs by {diff}");
+            let reference =
+                GaussianProcess::with_standardization(kernel, x.as_ref(), &y, st).unwrap();
+            let (xs, _) = data(10, 3, 7);
+            let (m1, v1) = gp.predict_batch(xs.as_ref());
+            let (m2, v2) = reference.predict_batch(xs.as_ref());
+            for i in 0..10 {
+                assert!((m1[i] - m2[i]).abs() < 1e-9 * (1.0 + m2[i].abs()));
+                assert!((v1[i] - v2[i]).abs() < 1e-9 * (1.0 + v2[i]));
+            }
+            assert!(
+                (gp.log_marginal_likelihood() - reference.log_marginal_likelihood()).abs() < 1e-9
+            );
+        }
+    }
+
+    #[test]
+    fn push_of_a_duplicate_without_noise_refactors() {
+        let (x, y) = data(6, 1, 8);
+        let kernel = Kernel::SeArd(Ard::all(1, 0.5));
+        let mut gp = GaussianProcess::new(kernel, x.as_ref(), &y).unwrap();
+        let q = [x[(0, 0)]];
+        gp.push(&q, y[0]).unwrap();
+        assert_eq!(gp.n_points(), 7);
+        assert!(gp.jitter() > 0.0);
+        assert!(gp.alpha().iter().all(|a| a.is_finite()));
+        assert!(gp.push(&[0.0, 1.0], 1.0).is_err());
+        assert!(gp.push(&[f64::NAN], 1.0).is_err());
+    }
+
+    #[test]
+    fn fantasies_keep_the_mean_and_shrink_the_variance() {
+        let (x, y) = data(20, 3, 9);
+        let gp = GaussianProcess::new(Kernel::default_se(3), x.as_ref(), &y).unwrap();
+        let pending = Mat::from_fn(2, 3, |i, c| 0.3 * (i as f64) - 0.2 * c as f64);
+        let f = gp.with_fantasies(pending.as_ref()).unwrap();
+        assert_eq!(f.n_points(), 22);
+        assert_eq!(gp.n_points(), 20);
+        for r in 0..2 {
+            let q: Vec<f64> = pending.row(r).iter().copied().collect();
+            let (a, b) = (gp.predict(&q), f.predict(&q));
+            assert!((a.mean - b.mean).abs() < 1e-9);
+            assert!(b.variance < 0.5 * a.variance);
+        }
+        assert!(gp.with_fantasies(Mat::<f64>::zeros(1, 2).as_ref()).is_err());
+    }
+
+    #[test]
+    fn standardization_and_bad_input() {
+        let st = Standardization::of(&[1.0, 3.0]);
+        assert_eq!((st.mean, st.scale), (2.0, 1.0));
+        let st = Standardization::of(&[1.0, 5.0]);
+        assert_eq!((st.mean, st.scale), (3.0, 2.0));
+        let st = Standardization::of(&[7.0, 7.0, 7.0]);
+        assert_eq!((st.mean, st.scale), (7.0, 1.0));
+        let x = Mat::from_fn(3, 1, |i, _| i as f64);
+        let gp = GaussianProcess::new(Kernel::default_se(1), x.as_ref(), &[7.0; 3]).unwrap();
+        assert!((gp.predict(&[10.0]).mean - 7.0).abs() < 1e-12);
+        let k = Kernel::default_se(1);
+        assert!(GaussianProcess::new(k.clone(), x.as_ref(), &[1.0]).is_err());
+        assert!(GaussianProcess::new(k.clone(), x.subrows(0, 0), &[]).is_err());
+        assert!(GaussianProcess::new(k.clone(), x.as_ref(), &[1.0, f64::NAN, 2.0]).is_err());
+        assert!(GaussianProcess::new(Kernel::default_se(2), x.as_ref(), &[1.0; 3]).is_err());
+    }
+}

@@ -1,0 +1,477 @@
+//! Use cases of latent models: create (fit in the background), read, decode, and
+//! the latent spaces runs search in.
+//!
+//! `POST .../models` validates, stores a `queued` row and returns at once; a tokio
+//! task waits for a fitting slot, marks the row `fitting` and runs the fit on the
+//! blocking pool, off the async runtime. Progress (iterations, log-likelihood)
+//! lives in memory and shows in `GET` while fitting; the outcome — `ready` with the
+//! fitted state, or `failed` with the reason — is one write. A server that stops
+//! mid-fit leaves the row unfinished; the next start fails it ([`App::recover_models`]).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
+use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::core::latent::{KernelStructure, LatentError, LatentKind, LatentModel, LatentSettings};
+use crate::store::{self, models::FittedModel, to_json, Timestamp};
+
+/// Default widening of the latent search box: 10 % of the fitted points' extent.
+pub const DEFAULT_MARGIN: f64 = 0.10;
+
+/// What a ready model stores: the core's fitted model and its summary.
+#[derive(Debug, Serialize, Deserialize)]
+pub(super) struct StoredModel {
+    /// The fitted latent model.
+    pub model: LatentModel,
+    /// Fit quality and the latent search box.
+    pub summary: ModelSummary,
+    /// Ids of the fitted demonstrations, in the order of the latent points.
+    pub demonstration_ids: Vec<i64>,
+}
+
+impl StoredModel {
+    /// The fitted latent point of demonstration `id`, if the model was fitted on it.
+    pub fn latent_of(&self, id: i64) -> Option<&[f64]> {
+        let index = self.demonstration_ids.iter().position(|d| *d == id)?;
+        self.model.latent_points().get(index).map(Vec::as_slice)
+    }
+}
+
+/// The space a run searches: the task's weights, or a model's latent space.
+#[derive(Debug, Clone)]
+pub(super) enum RunSpace {
+    /// The D weights directly.
+    Weights,
+    /// The latent space of a ready model; asks decode (x, s) into weights.
+    Latent(Arc<StoredModel>),
+}
+
+impl RunSpace {
+    /// The (latent, weights) of a searched point at a context.
+    pub fn weights_of(
+        &self,
+        x: Vec<f64>,
+        context: &[f64],
+    ) -> ServiceResult<(Option<Vec<f64>>, Vec<f64>)> {
+        match self {
+            RunSpace::Weights => Ok((None, x)),
+            RunSpace::Latent(stored) => {
+                let decoded = stored.model.decode(&x, context).map_err(|e| {
+                    ServiceError::Internal(format!("a latent point does not decode: {e}"))
+                })?;
+                Ok((Some(x), decoded.mean))
+            }
+        }
+    }
+}
+
+/// Progress of a fit in flight, as `GET` reports it.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct FitProgress {
+    /// Optimiser iterations so far.
+    pub iterations: i64,
+    /// Current log-likelihood.
+    pub log_likelihood: Option<f64>,
+}
+
+impl App {
+    /// Fails the fits a previous server left `queued` or `fitting`; called at start-up.
+    pub async fn recover_models(&self) -> ServiceResult<u64> {
+        let mut tx = self.store.begin_write().await?;
+        let failed = store::models::fail_unfinished(&mut tx, Timestamp::now()).await?;
+        tx.commit().await?;
+        if failed > 0 {
+            tracing::warn!(failed, "failed latent-model fits interrupted by a restart");
+        }
+        Ok(failed)
+    }
+
+    /// Validates a model request, stores it `queued` and starts fitting it in the background.
+    pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
+        let task = self.task(task_id).await?;
+        let mut errors = FieldErrors::default();
+        let settings = latent_settings(&request, &task, &mut errors);
+        let margin = request.margin.unwrap_or(DEFAULT_MARGIN);
+        if !(margin.is_finite() && margin >= 0.0) {
+            errors.push("margin", "must be a finite number ≥ 0");
+        }
+        errors.into_result()?;
+        let mut errors = FieldErrors::default();
+        let seed = request.seed.unwrap_or(0);
+        let now = Timestamp::now();
+        let mut tx = self.store.begin_write().await?;
+        let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
+        if demonstrations.len() <= settings.latent_dim {
+            errors.push(
+                "latent_dim",
+                format!(
+                    "must be below the number of demonstrations ({})",
+                    demonstrations.len()
+                ),
+            );
+        }
+        errors.into_result()?;
+        let id = store::models::insert(
+            &mut tx,
+            task_id,
+            &request.kind,
+            request.latent_dim,
+            &to_json(&settings),
+            now,
+        )
+        .await?;
+        tx.commit().await?;
+        self.model_progress
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id, FitProgress::default());
+        tracing::info!(task_id, model_id = id, kind = %request.kind, "latent model queued");
+        let app = self.clone();
+        tokio::spawn(async move {
+            app.fit_in_background(id, task, settings, margin, seed, demonstrations)
+                .await
+        });
+        self.model(task_id, id).await
+    }
+
+    /// Waits for a fitting slot, fits on the blocking pool, stores the outcome.
+    async fn fit_in_background(
+        self,
+        id: i64,
+        task: Task,
+        settings: LatentSettings,
+        margin: f64,
+        seed: u64,
+        demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+    ) {
+        let outcome = async {
+            let _slot = self
+                .fit_slots
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(|_| "the server is shutting down".to_owned())?;
+            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
+            store::models::set_fitting(&mut tx, id, Timestamp::now())
+                .await
+                .map_err(|e| e.to_string())?;
+            tx.commit().await.map_err(|e| e.to_string())?;
+            let progress = self.model_progress.clone();
+            let started = Instant::now();
+            let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
+            let fit = tokio::task::spawn_blocking(move || {
+                fit_model(
+                    &settings,
+                    margin,
+                    seed,
+                    &demonstrations,
+                    |iterations, ll| {
+                        progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                            id,
+                            FitProgress {
+                                iterations: iterations as i64,
+                                log_likelihood: ll.is_finite().then_some(ll),
+                            },
+                        );
+                    },
+                )
+            })
+            .await
+            .map_err(|e| format!("the fit panicked: {e}"))??;
+            let mut fitted = fit.stored;
+            fitted.summary.trajectory_rmse = self
+                .trajectory_rmse(&task, &fit.reconstructed, &weights)
+                .await
+                .map_err(|e| e.to_string())?;
+            let fit_ms = started.elapsed().as_millis() as i64;
+            let state_json = to_json(&fitted);
+            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
+            store::models::set_ready(
+                &mut tx,
+                id,
+                &FittedModel {
+                    log_likelihood: fitted.model.log_likelihood(),
+                    iterations: fitted.model.iterations() as i64,
+                    fit_ms,
+                    state_json: &state_json,
+                },
+                Timestamp::now(),
+            )
+            .await
+            .map_err(|e| e.to_string())?;
+            tx.commit().await.map_err(|e| e.to_string())?;
+            tracing::info!(model_id = id, fit_ms, "latent model ready");
+            Ok::<(), String>(())
+        }
+        .await;
+        if let Err(reason) = outcome {
+            tracing::warn!(model_id = id, %reason, "latent model fit failed");
+            match self.store.begin_write().await {
+                Ok(mut tx) => {
+                    let stored = store::models::set_failed(&mut tx, id, &reason, Timestamp::now())
+                        .await
+                        .is_ok();
+                    if !(stored && tx.commit().await.is_ok()) {
+                        tracing::error!(model_id = id, "could not record the failed fit");
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(model_id = id, error = %e, "could not record the failed fit")
+                }
+            }
+        }
+        self.model_progress
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(&id);
+    }
+
+    /// RMSE between the trajectories of `reconstructed` and of `original` weights
+    /// (`None` for tasks without trajectories).
+    async fn trajectory_rmse(
+        &self,
+        task: &Task,
+        reconstructed: &[Vec<f64>],
+        original: &[Vec<f64>],
+    ) -> ServiceResult<Option<f64>> {
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        for (r, o) in reconstructed.iter().zip(original) {
+            match (
+                self.trajectory_of(task, r).await?,
+                self.trajectory_of(task, o).await?,
+            ) {
+                (Some(x), Some(y)) => {
+                    a.extend(x.into_iter().flatten());
+                    b.extend(y.into_iter().flatten());
+                }
+                _ => return Ok(None),
+            }
+        }
+        Ok(Some(rmse(a.iter(), b.iter())))
+    }
+
+    /// A page of a task's latent models.
+    pub async fn list_models(
+        &self,
+        task_id: i64,
+        limit: Option<i64>,
+        after: Option<i64>,
+    ) -> ServiceResult<Page<Model>> {
+        let (after, limit) = page_bounds(limit, after)?;
+        self.task(task_id).await?;
+        let records = store::models::list(self.store.reader(), task_id, after, limit + 1).await?;
+        let mut items = Vec::with_capacity(records.len());
+        for record in records {
+            items.push(self.complete_model(record).await?);
+        }
+        Ok(page(items, limit, |m| m.id))
+    }
+
+    /// The latent model `model_id` of task `task_id`, with its progress or fit.
+    pub async fn model(&self, task_id: i64, model_id: i64) -> ServiceResult<Model> {
+        self.task(task_id).await?;
+        let record = store::models::get(self.store.reader(), task_id, model_id)
+            .await?
+            .ok_or_else(|| {
+                ServiceError::NotFound(format!("no model {model_id} of task {task_id}"))
+            })?;
+        self.complete_model(record).await
+    }
+
+    /// Adds the in-memory progress of a fit in flight, or the fitted points and summary.
+    async fn complete_model(&self, mut model: Model) -> ServiceResult<Model> {
+        match model.status.as_str() {
+            "queued" | "fitting" => {
+                let progress = self
+                    .model_progress
+                    .read()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .get(&model.id)
+                    .copied();
+                if let Some(progress) = progress {
+                    model.iterations = progress.iterations;
+                    model.log_likelihood = progress.log_likelihood;
+                }
+            }
+            "ready" => {
+                let stored = self.stored_model(model.id).await?;
+                model.latent = Some(stored.model.latent_points().to_vec());
+                model.summary = Some(stored.summary.clone());
+            }
+            _ => {}
+        }
+        Ok(model)
+    }
+
+    /// The fitted state of a ready model, decoded once and cached (it never changes).
+    pub(super) async fn stored_model(&self, model_id: i64) -> ServiceResult<Arc<StoredModel>> {
+        let cached = self
+            .latent_models
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&model_id)
+            .cloned();
+        if let Some(model) = cached {
+            return Ok(model);
+        }
+        let json = store::models::state_json(self.store.reader(), model_id)
+            .await?
+            .ok_or_else(|| ServiceError::Conflict(format!("model {model_id} is not ready")))?;
+        let stored: Arc<StoredModel> = Arc::new(store::from_json("models.state_json", &json)?);
+        self.latent_models
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(model_id, stored.clone());
+        Ok(stored)
+    }
+
+    /// Decodes a latent point at a context into weights (and a trajectory).
+    pub async fn decode(
+        &self,
+        task_id: i64,
+        model_id: i64,
+        request: DecodeRequest,
+    ) -> ServiceResult<Decoded> {
+        let model = self.model(task_id, model_id).await?;
+        if model.status != "ready" {
+            return Err(ServiceError::Conflict(format!(
+                "model {model_id} is {}, not ready",
+                model.status
+            )));
+        }
+        let task = self.task(task_id).await?;
+        let mut errors = FieldErrors::default();
+        errors.vector("latent", &request.latent, model.latent_dim as usize);
+        errors.context("context", &request.context, &task.context);
+        errors.into_result()?;
+        let stored = self.stored_model(model_id).await?;
+        let decoded = stored
+            .model
+            .decode(&request.latent, &request.context)
+            .map_err(|e| ServiceError::Internal(format!("model {model_id} cannot decode: {e}")))?;
+        let trajectory = self.trajectory_of(&task, &decoded.mean).await?;
+        Ok(Decoded {
+            weights: decoded.mean,
+            variance: Some(decoded.variance),
+            trajectory,
+        })
+    }
+}
+
+/// A fitted model with its summary, before the trajectory error is added.
+struct Fit {
+    stored: StoredModel,
+    /// The demonstrations' weights decoded from their fitted latent points.
+    reconstructed: Vec<Vec<f64>>,
+}
+
+/// Fits a latent model of the demonstrations and summarizes it: latent box with
+/// `margin`, relevance and the reconstruction error of the weights.
+fn fit_model(
+    settings: &LatentSettings,
+    margin: f64,
+    seed: u64,
+    demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
+    mut progress: impl FnMut(usize, f64),
+) -> Result<Fit, String> {
+    let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
+    let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let model = LatentModel::fit(
+        settings,
+        &weights,
+        &contexts,
+        &mut rng,
+        &mut |iteration, ll| {
+            progress(iteration, ll);
+            true
+        },
+    )
+    .map_err(|e| format!("the fit failed: {e}"))?;
+    let mut reconstructed = Vec::with_capacity(weights.len());
+    for (context, point) in contexts.iter().zip(model.latent_points()) {
+        let decoded = model
+            .decode(point, context)
+            .map_err(|e| format!("cannot decode a fitted point: {e}"))?;
+        reconstructed.push(decoded.mean);
+    }
+    let (lower, upper) = model.bounding_box(margin);
+    let q = settings.latent_dim;
+    let relevance = model.ard_relevance().unwrap_or_else(|| {
+        let mut ratios = model.explained_variance_ratio().unwrap_or_default();
+        ratios.truncate(q);
+        ratios
+    });
+    let summary = ModelSummary {
+        relevance,
+        weights_rmse: model.reconstruction_rmse(),
+        trajectory_rmse: None,
+        latent_box: Bounds { lower, upper },
+        demonstrations: demonstrations.len(),
+    };
+    Ok(Fit {
+        stored: StoredModel {
+            model,
+            summary,
+            demonstration_ids: demonstrations.iter().map(|d| d.0).collect(),
+        },
+        reconstructed,
+    })
+}
+
+/// The core settings of a model request, with every problem pushed to `errors`.
+fn latent_settings(request: &NewModel, task: &Task, errors: &mut FieldErrors) -> LatentSettings {
+    let kind = match request.kind.as_str() {
+        "pca" => LatentKind::Pca,
+        "gplvm" => LatentKind::Gplvm,
+        "cgplvm" => LatentKind::Cgplvm,
+        _ => {
+            errors.push("kind", "must be one of pca, gplvm, cgplvm");
+            LatentKind::Pca
+        }
+    };
+    let mut settings = LatentSettings::new(kind, request.latent_dim as usize);
+    match request.kernel.as_deref() {
+        None => {}
+        Some(_) if kind != LatentKind::Cgplvm => {
+            errors.push("kernel", "applies to cgplvm models only");
+        }
+        Some("additive") => settings.kernel = KernelStructure::Additive,
+        Some("product") => settings.kernel = KernelStructure::Product,
+        Some(_) => errors.push("kernel", "must be additive or product"),
+    }
+    if let Some(max_iters) = request.max_iters {
+        settings.max_iters = max_iters as usize;
+    }
+    if kind == LatentKind::Cgplvm && task.context.is_empty() {
+        errors.push("kind", "cgplvm needs a task with a context");
+    }
+    if settings.latent_dim > task.parameter_dim as usize {
+        errors.push(
+            "latent_dim",
+            format!(
+                "must be at most the parameter dimension {}",
+                task.parameter_dim
+            ),
+        );
+    }
+    if let Err(LatentError::InvalidSetting { field, message }) = settings.validate() {
+        errors.push(field, message);
+    }
+    settings
+}
+
+/// Root-mean-square difference of two equally long sequences.
+fn rmse<'a>(a: impl Iterator<Item = &'a f64>, b: impl Iterator<Item = &'a f64>) -> f64 {
+    let (sum, count) = a
+        .zip(b)
+        .fold((0.0, 0usize), |(s, n), (x, y)| (s + (x - y).powi(2), n + 1));
+    (sum / count.max(1) as f64).sqrt()
+}

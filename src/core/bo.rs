@@ -13,16 +13,21 @@
 
 use std::time::{Duration, Instant};
 
-use faer::Mat;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::core::gp::dense::Rows;
 use crate::core::gp::optim::{minimize_in_box, Budget};
 use crate::core::gp::GaussianProcess;
 
 /// σ below this counts as zero for the gradient of the UCB (dσ = dvar / 2σ).
 const SIGMA_FLOOR: f64 = 1e-12;
+/// Refinement stops at this gradient norm (in the box coordinates)...
+const ACQ_TOL_GRAD: f64 = 1e-8;
+/// ...or when the acquisition changes by less than this in an iteration; both in
+/// units of the targets' std (the refinement works on acquisition / scale).
+const ACQ_TOL_COST: f64 = 1e-10;
 
 /// Errors of the acquisition optimiser.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -109,9 +114,9 @@ macro_rules! defaults {
     ($($name:ident: $ty:ty = $value:expr;)*) => { $(fn $name() -> $ty { $value })* };
 }
 defaults! {
-    default_candidates: usize = 256;
-    default_refine: usize = 3;
-    default_max_iters: u64 = 30;
+    default_candidates: usize = 128;
+    default_refine: usize = 2;
+    default_max_iters: u64 = 20;
     default_time_budget_ms: f64 = 50.0;
 }
 
@@ -119,13 +124,13 @@ defaults! {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AcquisitionSettings {
-    /// Quasi-random candidates evaluated in one batch (default 256).
+    /// Quasi-random candidates evaluated in one batch (default 128).
     #[serde(default = "default_candidates")]
     pub candidates: usize,
-    /// Best candidates refined by L-BFGS (default 3; 0 keeps the best candidate).
+    /// Best candidates refined by L-BFGS (default 2; 0 keeps the best candidate).
     #[serde(default = "default_refine")]
     pub refine: usize,
-    /// L-BFGS iterations per refinement (default 30).
+    /// L-BFGS iterations per refinement (default 20).
     #[serde(default = "default_max_iters")]
     pub max_iters: u64,
     /// Wall-clock bound of the whole optimisation in ms (default 50); no
@@ -313,24 +318,29 @@ pub fn maximize<R: Rng>(
     let bases = first_primes(nx);
     let shift: Vec<f64> = (0..nx).map(|_| rng.random::<f64>()).collect();
     let m = settings.candidates;
-    let candidates = Mat::from_fn(m, d, |i, c| {
-        if c < nx {
+    let mut candidates = Vec::with_capacity(m * d);
+    for i in 0..m {
+        candidates.extend((0..nx).map(|c| {
             let u = (radical_inverse(i as u64 + 1, bases[c]) + shift[c]).fract();
             lower[c] + (upper[c] - lower[c]) * u
-        } else {
-            context[c - nx]
-        }
+        }));
+        candidates.extend_from_slice(context);
+    }
+    let (means, variances) = gp.predict_rows(Rows {
+        data: &candidates,
+        n: m,
+        d,
     });
-    let (means, variances) = gp.predict_batch(candidates.as_ref());
     let values: Vec<f64> = (0..m)
         .map(|i| acquisition.value(means[i], variances[i]))
         .collect();
     let mut order: Vec<usize> = (0..m).collect();
     order.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
-    let row = |i: usize| -> Vec<f64> { (0..nx).map(|c| candidates[(i, c)]).collect() };
+    let row = |i: usize| -> Vec<f64> { candidates[i * d..i * d + nx].to_vec() };
     let (mut best_value, mut best_x) = (values[order[0]], row(order[0]));
     let mut evaluations = m;
 
+    let scale = gp.standardization().scale;
     let objective = |x: &[f64], grad: &mut [f64]| {
         let p = gp.predict_with_grad(&full(x));
         let (value, dvalue): (f64, Vec<f64>) = match acquisition {
@@ -352,13 +362,17 @@ pub fn maximize<R: Rng>(
                 )
             }
         };
-        grad.iter_mut().zip(&dvalue).for_each(|(g, v)| *g = -v);
-        Some(-value)
+        grad.iter_mut()
+            .zip(&dvalue)
+            .for_each(|(g, v)| *g = -v / scale);
+        Some(-value / scale)
     };
     let budget = Budget {
         max_iters: settings.max_iters,
         max_evaluations: 3 * settings.max_iters as usize + 10,
         deadline: Some(deadline),
+        tol_grad: ACQ_TOL_GRAD,
+        tol_cost: ACQ_TOL_COST,
     };
     for &i in order.iter().take(settings.refine) {
         if Instant::now() > deadline {
@@ -366,8 +380,8 @@ pub fn maximize<R: Rng>(
         }
         if let Some(found) = minimize_in_box(objective, &row(i), lower, upper, &budget) {
             evaluations += found.evaluations;
-            if -found.value > best_value {
-                best_value = -found.value;
+            if -found.value * scale > best_value {
+                best_value = -found.value * scale;
                 best_x = found.x;
             }
         }
@@ -387,6 +401,7 @@ pub fn maximize<R: Rng>(
 mod tests {
     use super::*;
     use crate::core::gp::{FitSettings, Kernel};
+    use faer::Mat;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -397,6 +412,15 @@ mod tests {
 
     fn regret(x: &[f64], s: f64) -> f64 {
         -quadratic(x, s)
+    }
+
+    /// Default settings with a time budget that never binds (deterministic tests in
+    /// unoptimized builds).
+    fn settings() -> AcquisitionSettings {
+        AcquisitionSettings {
+            time_budget_ms: 60_000.0,
+            ..AcquisitionSettings::default()
+        }
     }
 
     const LOWER: [f64; 2] = [-1.0, -1.0];
@@ -455,7 +479,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         assert!(maximize_ucb(&gp, &[0.0, 0.0], &LOWER, &UPPER, 1.0, &s, &mut rng).is_err());
         assert!(maximize_ucb(&gp, &[0.0], &LOWER, &[1.0], 1.0, &s, &mut rng).is_err());
-        assert!(maximize_ucb(&gp, &[0.0], &[1.0, 0.0], &UPPER, 1.0, &s, &mut rng).is_err());
+        assert!(maximize_ucb(&gp, &[0.0], &[1.5, 0.0], &UPPER, 1.0, &s, &mut rng).is_err());
         assert!(maximize_ucb(&gp, &[f64::NAN], &LOWER, &UPPER, 1.0, &s, &mut rng).is_err());
     }
 
@@ -471,11 +495,11 @@ mod tests {
     fn policy_query_finds_the_mean_maximum_and_refinement_helps() {
         let gp = quadratic_gp(60, 2);
         let s = 0.6;
-        let refined = AcquisitionSettings::default();
+        let refined = settings();
         let coarse = AcquisitionSettings {
             candidates: 16,
             refine: 0,
-            ..AcquisitionSettings::default()
+            ..settings()
         };
         let run = |settings: &AcquisitionSettings, seed: u64| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -498,8 +522,18 @@ mod tests {
 
     #[test]
     fn kriging_believer_gives_distinct_suggestions() {
-        let gp = quadratic_gp(20, 4);
-        let settings = AcquisitionSettings::default();
+        // Fixed hyperparameters: length-scales 0.5, noise 1e-3 of the targets' variance.
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let x = Mat::from_fn(10, 3, |_, _| rng.random_range(-1.0..1.0));
+        let y: Vec<f64> = (0..10)
+            .map(|i| quadratic(&[x[(i, 0)], x[(i, 1)]], x[(i, 2)]))
+            .collect();
+        let mut kernel = Kernel::default_se(3);
+        kernel
+            .set_log_params(&[0.0, 0.5f64.ln(), 0.5f64.ln(), 0.5f64.ln(), 1e-3f64.ln()])
+            .unwrap();
+        let gp = GaussianProcess::new(kernel, x.as_ref(), &y).unwrap();
+        let settings = settings();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let context = [0.2];
         let mut pending: Vec<Vec<f64>> = Vec::new();
@@ -523,7 +557,7 @@ mod tests {
                 let d = ((pending[i][0] - pending[j][0]).powi(2)
                     + (pending[i][1] - pending[j][1]).powi(2))
                 .sqrt();
-                assert!(d > 1e-3, "suggestions {i} and {j} coincide: {pending:?}");
+                assert!(d > 1e-2, "suggestions {i} and {j} coincide: {pending:?}");
             }
         }
     }
@@ -532,7 +566,7 @@ mod tests {
     fn sequential_bo_beats_random_search() {
         let mut rng = ChaCha8Rng::seed_from_u64(12);
         let mut random = ChaCha8Rng::seed_from_u64(13);
-        let settings = AcquisitionSettings::default();
+        let settings = settings();
         let fit = FitSettings {
             restarts: 1,
             ..FitSettings::default()
@@ -639,13 +673,16 @@ mod tests {
                 times.push((t.elapsed(), t_push, s.elapsed, s.evaluations));
             }
             times.sort();
-            let (total, push, acq, evals) = times[times.len() / 2];
-            println!(
-                "N={n}: ask median {:.2} ms (8 fantasies {:.2} ms, UCB {:.2} ms, {evals} evaluations)",
-                total.as_secs_f64() * 1e3,
-                push.as_secs_f64() * 1e3,
-                acq.as_secs_f64() * 1e3,
-            );
+            for (label, (total, push, acq, evals)) in
+                [("min", times[0]), ("median", times[times.len() / 2])]
+            {
+                println!(
+                    "N={n}: ask {label} {:.2} ms (8 fantasies {:.2} ms, UCB {:.2} ms, {evals} evaluations)",
+                    total.as_secs_f64() * 1e3,
+                    push.as_secs_f64() * 1e3,
+                    acq.as_secs_f64() * 1e3,
+                );
+            }
         }
     }
 }

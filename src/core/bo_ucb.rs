@@ -110,6 +110,10 @@ pub struct BoUcbSettings {
     pub refine: usize,
     /// L-BFGS iteration cap of one refinement.
     pub refine_iterations: u64,
+    /// Wall-clock cap of one acquisition search in milliseconds. It only binds
+    /// far beyond the usual few ms (then the ask is no longer a function of the
+    /// seed alone); it bounds the time an ask holds the writer.
+    pub acquisition_ms: f64,
 }
 
 impl Default for BoUcbSettings {
@@ -129,6 +133,7 @@ impl Default for BoUcbSettings {
             candidates: 256,
             refine: 4,
             refine_iterations: 30,
+            acquisition_ms: 1000.0,
         }
     }
 }
@@ -174,6 +179,12 @@ impl BoUcbSettings {
         }
         if self.refine > self.candidates {
             return Err(SettingError::new("refine", "must not exceed candidates"));
+        }
+        if !(self.acquisition_ms.is_finite() && self.acquisition_ms > 0.0) {
+            return Err(SettingError::new(
+                "acquisition_ms",
+                "must be a positive number",
+            ));
         }
         if self.restarts > 100 {
             return Err(SettingError::new("restarts", "must be at most 100"));
@@ -439,7 +450,7 @@ impl BoUcbState {
             candidates: self.settings.candidates,
             refine: self.settings.refine,
             max_iters: self.settings.refine_iterations,
-            ..AcquisitionSettings::default()
+            time_budget_ms: self.settings.acquisition_ms,
         }
     }
 

@@ -1,17 +1,24 @@
 //! Hyperparameter fitting: maximize the log marginal likelihood of the
 //! standardized targets over the log hyperparameters by L-BFGS with analytic
 //! gradients, inside per-kind log bounds (box reparametrisation, see
-//! [`super::optim`]), warm-started from the current values, plus seeded restarts
-//! drawn uniformly in the log box; the best start wins.
+//! `optim`), warm-started from the current values, plus seeded restarts
+//! drawn log-uniformly in a data-scaled box inside the bounds (see
+//! `restart_box`); the best start wins.
 
-use faer::{Mat, MatRef};
+use faer::MatRef;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::dense::{self, Rows};
 use super::kernel::{Kernel, ParamKind};
 use super::optim::{minimize_in_box, Budget};
-use super::regression::{lml_dk, GaussianProcess, GpError, Standardization};
+use super::regression::{lml_dk, lml_value, GaussianProcess, GpError, Standardization};
 use crate::core::linalg;
+
+/// L-BFGS stops at this gradient norm of the LML (in the box coordinates)...
+const FIT_TOL_GRAD: f64 = 1e-6;
+/// ...or when the LML changes by less than this in an iteration.
+const FIT_TOL_COST: f64 = 1e-9;
 
 macro_rules! defaults {
     ($($name:ident: $ty:ty = $value:expr;)*) => { $(fn $name() -> $ty { $value })* };
@@ -91,7 +98,7 @@ impl FitSettings {
             .into_iter()
             .map(|kind| {
                 let [lo, hi] = match kind {
-                    ParamKind::Lengthscale => self.lengthscale_bounds,
+                    ParamKind::Lengthscale { .. } => self.lengthscale_bounds,
                     ParamKind::Variance => self.variance_bounds,
                     ParamKind::Noise => self.noise_bounds,
                 };
@@ -99,6 +106,40 @@ impl FitSettings {
             })
             .unzip()
     }
+}
+
+/// The log box restarts are drawn from, inside the bounds `lower`..`upper`: a
+/// length-scale within [0.1, 10] × the range of its input column (1 for a constant
+/// column), a constant variance within [0.1, 10] and a noise within [1e-4, 0.1]
+/// (the targets are standardized).
+///
+/// Deliberately narrower than the bounds (scikit-learn draws from the whole
+/// bounds box): starts at length-scales of 1e±5 sit on flat plateaus of the LML,
+/// and with few points such a start can win with a degenerate fit (all
+/// length-scales at a bound) that later warm starts never leave.
+fn restart_box(kernel: &Kernel, x: Rows<'_>, lower: &[f64], upper: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    kernel
+        .param_kinds()
+        .into_iter()
+        .enumerate()
+        .map(|(i, kind)| {
+            let (lo, hi) = match kind {
+                ParamKind::Lengthscale { column } => {
+                    let values = (0..x.n).map(|r| x.row(r)[column]);
+                    let min = values.clone().fold(f64::INFINITY, f64::min);
+                    let max = values.fold(f64::NEG_INFINITY, f64::max);
+                    let range = if max > min { max - min } else { 1.0 };
+                    (0.1 * range, 10.0 * range)
+                }
+                ParamKind::Variance => (0.1, 10.0),
+                ParamKind::Noise => (1e-4, 0.1),
+            };
+            (
+                lo.ln().clamp(lower[i], upper[i]),
+                hi.ln().clamp(lower[i], upper[i]),
+            )
+        })
+        .unzip()
 }
 
 /// What a fit did.
@@ -119,23 +160,24 @@ pub struct FitReport {
 /// `None` where the covariance cannot be factored.
 fn lml_and_gradient(
     kernel: &Kernel,
-    x: MatRef<'_, f64>,
-    yt: &Mat<f64>,
+    x: Rows<'_>,
+    yt: &[f64],
     log_params: &[f64],
 ) -> Option<(f64, Vec<f64>)> {
     let mut kernel = kernel.clone();
     kernel.set_log_params(log_params).ok()?;
-    let k = kernel.matrix(x);
-    let (chol, _) = linalg::jittered_cholesky(k.as_ref()).ok()?;
-    let alpha = linalg::cholesky_solve(chol.as_ref(), yt.as_ref()).ok()?;
-    let alpha: Vec<f64> = (0..alpha.nrows()).map(|i| alpha[(i, 0)]).collect();
-    let n = alpha.len() as f64;
-    let fit: f64 = (0..alpha.len()).map(|i| yt[(i, 0)] * alpha[i]).sum();
-    let lml = -0.5 * fit
-        - 0.5 * linalg::log_det_from_cholesky(chol.as_ref())
-        - 0.5 * n * (2.0 * std::f64::consts::PI).ln();
-    let g = lml_dk(chol.as_ref(), &alpha).ok()?;
-    Some((lml, kernel.log_param_gradient(x, g.as_ref())))
+    let n = x.n;
+    let k = kernel.matrix_raw(x);
+    let (chol, _) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n)).ok()?;
+    let l = dense::col_major(chol.as_ref());
+    let mut alpha = yt.to_vec();
+    dense::forward_solve(&l, &mut alpha);
+    dense::backward_solve(&l, &mut alpha);
+    let lml = lml_value(yt, &alpha, chol.as_ref());
+    let g = lml_dk(chol.as_ref(), &alpha);
+    let mut dtheta = Vec::with_capacity(kernel.n_params());
+    kernel.backprop_raw(x, &g, 1.0, &mut dtheta, None);
+    Some((lml, dtheta))
 }
 
 impl GaussianProcess {
@@ -151,9 +193,8 @@ impl GaussianProcess {
     ) -> Result<FitReport, GpError> {
         settings.validate()?;
         self.standardization = Standardization::of(&self.y);
-        let yt = Mat::from_fn(self.y.len(), 1, |i, _| {
-            (self.y[i] - self.standardization.mean) / self.standardization.scale
-        });
+        let yt = self.standardized_targets();
+        let rows = self.rows();
         let (lower, upper) = settings.log_bounds(&self.kernel);
         let warm: Vec<f64> = self
             .kernel
@@ -163,26 +204,29 @@ impl GaussianProcess {
             .map(|(v, (lo, hi))| v.clamp(*lo, *hi))
             .collect();
         let objective = |p: &[f64], grad: &mut [f64]| {
-            let (lml, g) = lml_and_gradient(&self.kernel, self.x.as_ref(), &yt, p)?;
+            let (lml, g) = lml_and_gradient(&self.kernel, rows, &yt, p)?;
             grad.iter_mut().zip(&g).for_each(|(o, v)| *o = -v);
             Some(-lml)
         };
-        let initial = lml_and_gradient(&self.kernel, self.x.as_ref(), &yt, &warm)
-            .map_or(f64::NEG_INFINITY, |(v, _)| v);
+        let initial =
+            lml_and_gradient(&self.kernel, rows, &yt, &warm).map_or(f64::NEG_INFINITY, |(v, _)| v);
         let budget = Budget {
             max_iters: settings.max_iters,
             max_evaluations: 3 * settings.max_iters as usize + 20,
             deadline: None,
+            tol_grad: FIT_TOL_GRAD,
+            tol_cost: FIT_TOL_COST,
         };
+        let (start_lo, start_hi) = restart_box(&self.kernel, rows, &lower, &upper);
         let mut best: Option<(f64, Vec<f64>, usize)> = None;
         let mut evaluations = 0;
         for start in 0..=settings.restarts {
             let x0: Vec<f64> = if start == 0 {
                 warm.clone()
             } else {
-                lower
+                start_lo
                     .iter()
-                    .zip(&upper)
+                    .zip(&start_hi)
                     .map(|(lo, hi)| {
                         if lo < hi {
                             rng.random_range(*lo..*hi)
@@ -216,6 +260,7 @@ mod tests {
     use super::*;
     use crate::core::gp::kernel::Ard;
     use crate::core::gp::regression::tests::data;
+    use faer::Mat;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use serde::Deserialize;
@@ -355,7 +400,7 @@ mod tests {
         let kinds = Kernel::default_se(2).param_kinds();
         for (v, kind) in p1.iter().zip(kinds) {
             let [lo, hi] = match kind {
-                ParamKind::Lengthscale => settings.lengthscale_bounds,
+                ParamKind::Lengthscale { .. } => settings.lengthscale_bounds,
                 ParamKind::Variance => settings.variance_bounds,
                 ParamKind::Noise => settings.noise_bounds,
             };

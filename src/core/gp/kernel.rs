@@ -17,6 +17,8 @@ use faer::{Mat, MatRef};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::dense::{self, Rows};
+
 const SQRT3: f64 = 1.732_050_807_568_877_2;
 const SQRT5: f64 = 2.236_067_977_499_79;
 
@@ -44,14 +46,17 @@ impl Ard {
         }
     }
 
-    /// The inputs' chosen columns divided by their length-scales, row-major n×p.
-    fn scaled(&self, x: MatRef<'_, f64>) -> Vec<f64> {
-        let p = self.columns.len();
-        let mut z = vec![0.0; x.nrows() * p];
-        for i in 0..x.nrows() {
-            for (c, (&col, &l)) in self.columns.iter().zip(&self.lengthscales).enumerate() {
-                z[i * p + c] = x[(i, col)] / l;
-            }
+    /// The points' chosen columns divided by their length-scales, row-major n×p.
+    fn scaled(&self, x: Rows<'_>) -> Vec<f64> {
+        let mut z = Vec::with_capacity(x.n * self.columns.len());
+        for i in 0..x.n {
+            let row = x.row(i);
+            z.extend(
+                self.columns
+                    .iter()
+                    .zip(&self.lengthscales)
+                    .map(|(&c, &l)| row[c] / l),
+            );
         }
         z
     }
@@ -94,8 +99,11 @@ pub enum Kernel {
 /// What a hyperparameter is, which chooses its fitting bounds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ParamKind {
-    /// A length-scale of an ARD leaf.
-    Lengthscale,
+    /// A length-scale of an ARD leaf, for input column `column`.
+    Lengthscale {
+        /// The input column it scales.
+        column: usize,
+    },
     /// The value of a [`Kernel::Constant`].
     Variance,
     /// The variance of a [`Kernel::White`].
@@ -137,13 +145,18 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
-/// Elementwise product of every matrix but the `skip`-th (ones when there is none).
-fn product_except(mats: &[Mat<f64>], skip: usize, rows: usize, cols: usize) -> Mat<f64> {
-    let mut out = Mat::from_fn(rows, cols, |_, _| 1.0);
-    for (_, m) in mats.iter().enumerate().filter(|(i, _)| *i != skip) {
-        out = Mat::from_fn(rows, cols, |i, j| out[(i, j)] * m[(i, j)]);
+/// Elementwise product of every buffer but the `skip`-th (ones when there is none).
+fn product_except(parts: &[Vec<f64>], skip: usize, len: usize) -> Vec<f64> {
+    let mut out = vec![1.0; len];
+    for (_, p) in parts.iter().enumerate().filter(|(i, _)| *i != skip) {
+        out.iter_mut().zip(p).for_each(|(o, v)| *o *= v);
     }
     out
+}
+
+/// Row-major copy of a matrix as [`Rows`] storage.
+fn rows_of(m: MatRef<'_, f64>) -> (Vec<f64>, usize, usize) {
+    (dense::row_major(m), m.nrows(), m.ncols())
 }
 
 fn positive(what: &str, v: f64) -> Result<(), KernelError> {
@@ -261,7 +274,8 @@ impl Kernel {
             Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => a
                 .lengthscales
                 .iter()
-                .for_each(|&l| f(l, ParamKind::Lengthscale)),
+                .zip(&a.columns)
+                .for_each(|(&l, &column)| f(l, ParamKind::Lengthscale { column })),
             Kernel::White { variance } => f(*variance, ParamKind::Noise),
             Kernel::Constant { variance } => f(*variance, ParamKind::Variance),
             Kernel::Sum { terms: parts } | Kernel::Product { factors: parts } => {
@@ -329,108 +343,36 @@ impl Kernel {
 
     /// The training covariance K(X, X) (n×n), white noise on the diagonal.
     pub fn matrix(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-        self.eval(x, x, true)
+        let (data, n, d) = rows_of(x);
+        let k = self.matrix_raw(Rows { data: &data, n, d });
+        dense::mat_from_col_major(&k, n, n)
     }
 
     /// The cross-covariance K(A, B) (rows of `a` × rows of `b`), without white noise.
     pub fn cross(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
-        self.eval(a, b, false)
-    }
-
-    fn eval(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, train: bool) -> Mat<f64> {
-        let (na, nb) = (a.nrows(), b.nrows());
-        if let Some((ard, shape)) = self.leaf() {
-            let p = ard.columns.len();
-            let (za, zb) = (ard.scaled(a), ard.scaled(b));
-            return Mat::from_fn(na, nb, |i, j| {
-                shape
-                    .eval(sq_dist(&za[i * p..(i + 1) * p], &zb[j * p..(j + 1) * p]))
-                    .0
-            });
-        }
-        match self {
-            Kernel::White { variance } => {
-                Mat::from_fn(na, nb, |i, j| if train && i == j { *variance } else { 0.0 })
-            }
-            Kernel::Constant { variance } => Mat::from_fn(na, nb, |_, _| *variance),
-            Kernel::Sum { terms } => {
-                let mut out = Mat::zeros(na, nb);
-                for t in terms {
-                    out += t.eval(a, b, train);
-                }
-                out
-            }
-            Kernel::Product { factors } => {
-                let mats: Vec<Mat<f64>> = factors.iter().map(|k| k.eval(a, b, train)).collect();
-                product_except(&mats, usize::MAX, na, nb)
-            }
-            _ => unreachable!("leaves handled above"),
-        }
+        let (da, na, d) = rows_of(a);
+        let (db, nb, _) = rows_of(b);
+        let k = self.cross_raw(
+            Rows {
+                data: &da,
+                n: na,
+                d,
+            },
+            Rows {
+                data: &db,
+                n: nb,
+                d,
+            },
+        );
+        dense::mat_from_col_major(&k, na, nb)
     }
 
     /// k(x*, X) for one point `x` (length = input columns) against the rows of `b`,
     /// and its Jacobian dk_j/dx*_c (rows of `b` × input columns).
     pub fn cross_point_grad(&self, x: &[f64], b: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
-        let (n, d) = (b.nrows(), x.len());
-        if let Some((ard, shape)) = self.leaf() {
-            let p = ard.columns.len();
-            let zs: Vec<f64> = ard
-                .columns
-                .iter()
-                .zip(&ard.lengthscales)
-                .map(|(&c, &l)| x[c] / l)
-                .collect();
-            let zb = ard.scaled(b);
-            let mut k = vec![0.0; n];
-            let mut jac = Mat::zeros(n, d);
-            for j in 0..n {
-                let row = &zb[j * p..(j + 1) * p];
-                let (kv, dk) = shape.eval(sq_dist(&zs, row));
-                k[j] = kv;
-                for (c, (&col, &l)) in ard.columns.iter().zip(&ard.lengthscales).enumerate() {
-                    jac[(j, col)] = dk * 2.0 * (zs[c] - row[c]) / l;
-                }
-            }
-            return (k, jac);
-        }
-        match self {
-            Kernel::White { .. } => (vec![0.0; n], Mat::zeros(n, d)),
-            Kernel::Constant { variance } => (vec![*variance; n], Mat::zeros(n, d)),
-            Kernel::Sum { terms } => {
-                let mut k = vec![0.0; n];
-                let mut jac = Mat::zeros(n, d);
-                for t in terms {
-                    let (kt, jt) = t.cross_point_grad(x, b);
-                    k.iter_mut().zip(&kt).for_each(|(a, b)| *a += b);
-                    jac += jt;
-                }
-                (k, jac)
-            }
-            Kernel::Product { factors } => {
-                let parts: Vec<(Vec<f64>, Mat<f64>)> =
-                    factors.iter().map(|f| f.cross_point_grad(x, b)).collect();
-                let mut k = vec![1.0; n];
-                let mut jac = Mat::zeros(n, d);
-                for (i, (_, ji)) in parts.iter().enumerate() {
-                    let others: Vec<f64> = (0..n)
-                        .map(|j| {
-                            parts
-                                .iter()
-                                .enumerate()
-                                .filter(|(m, _)| *m != i)
-                                .map(|(_, (km, _))| km[j])
-                                .product()
-                        })
-                        .collect();
-                    jac += Mat::from_fn(n, d, |j, c| others[j] * ji[(j, c)]);
-                }
-                for (kf, _) in &parts {
-                    k.iter_mut().zip(kf).for_each(|(a, b)| *a *= b);
-                }
-                (k, jac)
-            }
-            _ => unreachable!("leaves handled above"),
-        }
+        let (db, n, d) = rows_of(b);
+        let (k, jac) = self.cross_point_grad_raw(x, Rows { data: &db, n, d });
+        (k, dense::mat_from_row_major(&jac, n, x.len()))
     }
 
     /// For a scalar L(K) with `g` = dL/dK (n×n, any shape of symmetry) and
@@ -439,80 +381,274 @@ impl Kernel {
     ///
     /// This is what a GPLVM needs to optimize the inputs jointly with the kernel.
     pub fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
+        let (data, n, d) = rows_of(x);
+        let g = dense::col_major(g);
         let mut dtheta = Vec::with_capacity(self.n_params());
-        let mut dx = Mat::zeros(x.nrows(), x.ncols());
-        self.backprop(x, g, &mut dtheta, Some(&mut dx));
-        (dtheta, dx)
+        let mut dx = vec![0.0; n * d];
+        self.backprop_raw(
+            Rows { data: &data, n, d },
+            &g,
+            1.0,
+            &mut dtheta,
+            Some(&mut dx),
+        );
+        (dtheta, dense::mat_from_row_major(&dx, n, d))
     }
 
     /// dL/d(log θ) alone (as [`Kernel::gradients`], without the input gradient).
     pub fn log_param_gradient(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> Vec<f64> {
+        let (data, n, d) = rows_of(x);
+        let g = dense::col_major(g);
         let mut dtheta = Vec::with_capacity(self.n_params());
-        self.backprop(x, g, &mut dtheta, None);
+        self.backprop_raw(Rows { data: &data, n, d }, &g, 1.0, &mut dtheta, None);
         dtheta
     }
 
-    fn backprop(
+    /// K(X, X) as an n×n column-major buffer (white noise on the diagonal).
+    pub(crate) fn matrix_raw(&self, x: Rows<'_>) -> Vec<f64> {
+        let mut out = vec![0.0; x.n * x.n];
+        self.eval_into(x, x, true, 1.0, &mut out);
+        out
+    }
+
+    /// K(A, B) as an na×nb column-major buffer (no white noise).
+    pub(crate) fn cross_raw(&self, a: Rows<'_>, b: Rows<'_>) -> Vec<f64> {
+        let mut out = vec![0.0; a.n * b.n];
+        self.eval_into(a, b, false, 1.0, &mut out);
+        out
+    }
+
+    /// The value of a [`Kernel::Constant`] (products fold these into a scale).
+    fn constant(&self) -> Option<f64> {
+        match self {
+            Kernel::Constant { variance } => Some(*variance),
+            _ => None,
+        }
+    }
+
+    /// Adds `scale`·K(A, B) to `out` (na×nb column-major). `train`: `a` and `b` are
+    /// the same training points (symmetric, white noise on the diagonal).
+    fn eval_into(&self, a: Rows<'_>, b: Rows<'_>, train: bool, scale: f64, out: &mut [f64]) {
+        let (na, nb) = (a.n, b.n);
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let za = ard.scaled(a);
+            if train {
+                for j in 0..na {
+                    let zj = &za[j * p..(j + 1) * p];
+                    out[j + j * na] += scale;
+                    for i in j + 1..na {
+                        let k = scale * shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
+                        out[i + j * na] += k;
+                        out[j + i * na] += k;
+                    }
+                }
+            } else {
+                let zb = ard.scaled(b);
+                for j in 0..nb {
+                    let zj = &zb[j * p..(j + 1) * p];
+                    let col = &mut out[j * na..(j + 1) * na];
+                    for (i, o) in col.iter_mut().enumerate() {
+                        *o += scale * shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
+                    }
+                }
+            }
+            return;
+        }
+        match self {
+            Kernel::White { variance } => {
+                if train {
+                    (0..na).for_each(|i| out[i + i * na] += scale * variance);
+                }
+            }
+            Kernel::Constant { variance } => out.iter_mut().for_each(|o| *o += scale * variance),
+            Kernel::Sum { terms } => {
+                for t in terms {
+                    t.eval_into(a, b, train, scale, out);
+                }
+            }
+            Kernel::Product { factors } => {
+                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+                let full: Vec<&Kernel> =
+                    factors.iter().filter(|f| f.constant().is_none()).collect();
+                match full.as_slice() {
+                    [] => out.iter_mut().for_each(|o| *o += scale),
+                    [only] => only.eval_into(a, b, train, scale, out),
+                    _ => {
+                        let mut prod = vec![1.0; na * nb];
+                        for f in full {
+                            let mut part = vec![0.0; na * nb];
+                            f.eval_into(a, b, train, 1.0, &mut part);
+                            prod.iter_mut().zip(&part).for_each(|(o, v)| *o *= v);
+                        }
+                        out.iter_mut().zip(&prod).for_each(|(o, v)| *o += scale * v);
+                    }
+                }
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+
+    /// k(x*, B) and its Jacobian, row-major (rows of `b`) × x.len().
+    pub(crate) fn cross_point_grad_raw(&self, x: &[f64], b: Rows<'_>) -> (Vec<f64>, Vec<f64>) {
+        let mut k = vec![0.0; b.n];
+        let mut jac = vec![0.0; b.n * x.len()];
+        self.cross_point_grad_into(x, b, 1.0, &mut k, &mut jac);
+        (k, jac)
+    }
+
+    /// Adds `scale`·k(x*, B) to `k` and `scale`·dk/dx* to `jac` (row-major n × d).
+    fn cross_point_grad_into(
         &self,
-        x: MatRef<'_, f64>,
-        g: MatRef<'_, f64>,
-        dtheta: &mut Vec<f64>,
-        mut dx: Option<&mut Mat<f64>>,
+        x: &[f64],
+        b: Rows<'_>,
+        scale: f64,
+        k: &mut [f64],
+        jac: &mut [f64],
     ) {
-        let n = x.nrows();
+        let (n, d) = (b.n, x.len());
+        if let Some((ard, shape)) = self.leaf() {
+            let inv: Vec<f64> = ard.lengthscales.iter().map(|l| 1.0 / l).collect();
+            let mut diff = vec![0.0; ard.columns.len()];
+            for j in 0..n {
+                let row = b.row(j);
+                for (c, &col) in ard.columns.iter().enumerate() {
+                    diff[c] = (x[col] - row[col]) * inv[c];
+                }
+                let (kv, dk) = shape.eval(diff.iter().map(|v| v * v).sum());
+                k[j] += scale * kv;
+                let jrow = &mut jac[j * d..(j + 1) * d];
+                for (c, &col) in ard.columns.iter().enumerate() {
+                    jrow[col] += scale * dk * 2.0 * diff[c] * inv[c];
+                }
+            }
+            return;
+        }
+        match self {
+            Kernel::White { .. } => {}
+            Kernel::Constant { variance } => k.iter_mut().for_each(|v| *v += scale * variance),
+            Kernel::Sum { terms } => {
+                for t in terms {
+                    t.cross_point_grad_into(x, b, scale, k, jac);
+                }
+            }
+            Kernel::Product { factors } => {
+                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+                let full: Vec<&Kernel> =
+                    factors.iter().filter(|f| f.constant().is_none()).collect();
+                match full.as_slice() {
+                    [] => k.iter_mut().for_each(|v| *v += scale),
+                    [only] => only.cross_point_grad_into(x, b, scale, k, jac),
+                    _ => {
+                        let (values, jacs): (Vec<Vec<f64>>, Vec<Vec<f64>>) =
+                            full.iter().map(|f| f.cross_point_grad_raw(x, b)).unzip();
+                        for (i, ji) in jacs.iter().enumerate() {
+                            let others = product_except(&values, i, n);
+                            for j in 0..n {
+                                for c in 0..d {
+                                    jac[j * d + c] += scale * others[j] * ji[j * d + c];
+                                }
+                            }
+                        }
+                        let all = product_except(&values, usize::MAX, n);
+                        k.iter_mut().zip(&all).for_each(|(v, a)| *v += scale * a);
+                    }
+                }
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+
+    /// For L = `scale`·Σ_ij G_ij K_ij with `g` = G an n×n column-major buffer:
+    /// appends dL/d(log θ) to `dtheta`, adds dL/dX (row-major n×d) to `dx` if
+    /// given, and returns L itself (what a constant factor's gradient is).
+    pub(crate) fn backprop_raw(
+        &self,
+        x: Rows<'_>,
+        g: &[f64],
+        scale: f64,
+        dtheta: &mut Vec<f64>,
+        mut dx: Option<&mut [f64]>,
+    ) -> f64 {
+        let n = x.n;
         if let Some((ard, shape)) = self.leaf() {
             let p = ard.columns.len();
             let z = ard.scaled(x);
-            // H_ij = G_ij · dk/du(u_ij).
-            let h = Mat::from_fn(n, n, |i, j| {
-                g[(i, j)]
-                    * shape
-                        .eval(sq_dist(&z[i * p..(i + 1) * p], &z[j * p..(j + 1) * p]))
-                        .1
-            });
             let mut dlog = vec![0.0; p];
-            for i in 0..n {
-                for j in 0..n {
-                    let (hij, sym) = (h[(i, j)], h[(i, j)] + h[(j, i)]);
+            // The diagonal: k(0) = 1, no gradient.
+            let mut contraction = scale * (0..n).map(|i| g[i + i * n]).sum::<f64>();
+            for j in 0..n {
+                let zj = &z[j * p..(j + 1) * p];
+                for i in j + 1..n {
+                    let zi = &z[i * p..(i + 1) * p];
+                    // K_ij and K_ji: the same value, both depending on x_i and x_j.
+                    let gs = scale * (g[i + j * n] + g[j + i * n]);
+                    let (k, dk) = shape.eval(sq_dist(zi, zj));
+                    contraction += gs * k;
+                    let sym = gs * dk;
                     for c in 0..p {
-                        let diff = z[i * p + c] - z[j * p + c];
+                        let diff = zi[c] - zj[c];
                         // du/d log ℓ_c = −2 (Δ_c/ℓ_c)².
-                        dlog[c] -= 2.0 * hij * diff * diff;
+                        dlog[c] -= 2.0 * sym * diff * diff;
                         if let Some(dx) = dx.as_deref_mut() {
-                            // K_ij and K_ji both depend on x_i: du/dx_ic = 2 Δ_c / ℓ_c².
-                            dx[(i, ard.columns[c])] += sym * 2.0 * diff / ard.lengthscales[c];
+                            // du/dx_ic = 2 Δ_c / ℓ_c = −du/dx_jc.
+                            let step = sym * 2.0 * diff / ard.lengthscales[c];
+                            dx[i * x.d + ard.columns[c]] += step;
+                            dx[j * x.d + ard.columns[c]] -= step;
                         }
                     }
                 }
             }
             dtheta.extend(dlog);
-            return;
+            return contraction;
         }
         match self {
             Kernel::White { variance } => {
-                dtheta.push(variance * (0..n).map(|i| g[(i, i)]).sum::<f64>());
+                let c = scale * variance * (0..n).map(|i| g[i + i * n]).sum::<f64>();
+                dtheta.push(c);
+                c
             }
             Kernel::Constant { variance } => {
-                let mut total = 0.0;
-                for j in 0..n {
-                    for i in 0..n {
-                        total += g[(i, j)];
-                    }
-                }
-                dtheta.push(variance * total);
+                let c = scale * variance * g.iter().sum::<f64>();
+                dtheta.push(c);
+                c
             }
-            Kernel::Sum { terms } => {
-                for t in terms {
-                    t.backprop(x, g, dtheta, dx.as_deref_mut());
-                }
-            }
+            Kernel::Sum { terms } => terms
+                .iter()
+                .map(|t| t.backprop_raw(x, g, scale, dtheta, dx.as_deref_mut()))
+                .sum(),
             Kernel::Product { factors } => {
-                let mats: Vec<Mat<f64>> = factors.iter().map(|k| k.matrix(x)).collect();
-                for (i, f) in factors.iter().enumerate() {
-                    let others = product_except(&mats, i, n, n);
-                    let gi = Mat::from_fn(n, n, |a, b| g[(a, b)] * others[(a, b)]);
-                    f.backprop(x, gi.as_ref(), dtheta, dx.as_deref_mut());
+                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+                let full: Vec<&Kernel> =
+                    factors.iter().filter(|f| f.constant().is_none()).collect();
+                // Every factor's L is the product's L; a constant's gradient is L.
+                let parts: Vec<Vec<f64>> = if full.len() > 1 {
+                    full.iter().map(|f| f.matrix_raw(x)).collect()
+                } else {
+                    Vec::new()
+                };
+                let mut constant_slots = Vec::new();
+                let mut contraction = None;
+                let mut index = 0;
+                for f in factors {
+                    if f.constant().is_some() {
+                        constant_slots.push(dtheta.len());
+                        dtheta.push(0.0);
+                        continue;
+                    }
+                    let c = if parts.is_empty() {
+                        f.backprop_raw(x, g, scale, dtheta, dx.as_deref_mut())
+                    } else {
+                        let mut gi = product_except(&parts, index, n * n);
+                        gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
+                        f.backprop_raw(x, &gi, scale, dtheta, dx.as_deref_mut())
+                    };
+                    index += 1;
+                    contraction = Some(c);
                 }
+                let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
+                constant_slots.into_iter().for_each(|i| dtheta[i] = c);
+                c
             }
             _ => unreachable!("leaves handled above"),
         }
@@ -749,8 +885,8 @@ mod tests {
             k.param_kinds(),
             vec![
                 ParamKind::Variance,
-                ParamKind::Lengthscale,
-                ParamKind::Lengthscale,
+                ParamKind::Lengthscale { column: 0 },
+                ParamKind::Lengthscale { column: 1 },
                 ParamKind::Noise
             ]
         );

@@ -2,6 +2,7 @@
 //! regression on standardized targets ([`regression`]) and hyperparameter
 //! fitting by L-BFGS on the log marginal likelihood ([`fit`]).
 
+pub(crate) mod dense;
 pub mod fit;
 pub mod kernel;
 pub(crate) mod optim;

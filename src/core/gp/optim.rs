@@ -28,6 +28,10 @@ pub(crate) struct Budget {
     pub max_evaluations: usize,
     /// No evaluation after this instant (the start is always evaluated).
     pub deadline: Option<Instant>,
+    /// L-BFGS stops when the gradient norm (in z) falls below this.
+    pub tol_grad: f64,
+    /// L-BFGS stops when the objective changes by less than this in an iteration.
+    pub tol_cost: f64,
 }
 
 /// The best point seen.
@@ -142,8 +146,17 @@ where
             best: None,
         }),
     };
+    // The outcome only matters through the best point seen (invalid tolerances
+    // leave argmin's defaults).
     let solver = LBFGS::new(MoreThuenteLineSearch::new(), MEMORY);
-    // The outcome only matters through the best point seen.
+    let solver = solver
+        .clone()
+        .with_tolerance_grad(budget.tol_grad)
+        .unwrap_or(solver);
+    let solver = solver
+        .clone()
+        .with_tolerance_cost(budget.tol_cost)
+        .unwrap_or(solver);
     let _ = Executor::new(&problem, solver)
         .configure(|s| s.param(z0).max_iters(budget.max_iters))
         .timer(false)
@@ -165,6 +178,8 @@ mod tests {
             max_iters: 100,
             max_evaluations: 500,
             deadline: None,
+            tol_grad: 1e-10,
+            tol_cost: 0.0,
         }
     }
 
@@ -192,6 +207,8 @@ mod tests {
             max_iters: 100,
             max_evaluations: 3,
             deadline: None,
+            tol_grad: 1e-10,
+            tol_cost: 0.0,
         };
         let m = minimize_in_box(f, &[0.5], &[-1.0], &[1.0], &tight).unwrap();
         assert!(m.evaluations <= 3);

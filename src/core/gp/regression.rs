@@ -3,12 +3,11 @@
 //! batched prediction, the log marginal likelihood and its gradient, one-row
 //! updates of the factor and kriging-believer fantasies.
 
-use faer::linalg::triangular_solve::{
-    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
-};
-use faer::{Mat, MatRef, Par};
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::{MatMut, MatRef, Par};
 use thiserror::Error;
 
+use super::dense::{self, Rows};
 use super::kernel::{Kernel, KernelError};
 use crate::core::linalg::{self, LinalgError};
 
@@ -107,19 +106,16 @@ pub struct PredictionGrad {
 #[derive(Debug, Clone)]
 pub struct GaussianProcess {
     pub(super) kernel: Kernel,
-    /// Training inputs, n × d.
-    pub(super) x: Mat<f64>,
+    /// Training inputs, row-major n × d.
+    pub(super) x: Vec<f64>,
+    pub(super) d: usize,
     /// Training targets in original units.
     pub(super) y: Vec<f64>,
     pub(super) standardization: Standardization,
-    /// Lower Cholesky factor of K(X, X) + jitter·I.
-    chol: Mat<f64>,
+    /// Lower Cholesky factor of K(X, X) + jitter·I, column-major n × n.
+    chol: Vec<f64>,
     jitter: f64,
     alpha: Vec<f64>,
-}
-
-fn column(v: &[f64]) -> Mat<f64> {
-    Mat::from_fn(v.len(), 1, |i, _| v[i])
 }
 
 impl GaussianProcess {
@@ -156,10 +152,11 @@ impl GaussianProcess {
         kernel.validate(x.ncols())?;
         let mut gp = GaussianProcess {
             kernel,
-            x: x.to_owned(),
+            x: dense::row_major(x),
+            d: x.ncols(),
             y: y.to_vec(),
             standardization,
-            chol: Mat::zeros(0, 0),
+            chol: Vec::new(),
             jitter: 0.0,
             alpha: Vec::new(),
         };
@@ -167,20 +164,30 @@ impl GaussianProcess {
         Ok(gp)
     }
 
-    /// Factors K(X, X) with [`linalg::jittered_cholesky`] and solves for α.
-    pub(super) fn refactor(&mut self) -> Result<(), GpError> {
-        let k = self.kernel.matrix(self.x.as_ref());
-        let (chol, jitter) = linalg::jittered_cholesky(k.as_ref())?;
-        self.chol = chol;
-        self.jitter = jitter;
-        self.solve_alpha()
+    pub(super) fn rows(&self) -> Rows<'_> {
+        Rows {
+            data: &self.x,
+            n: self.y.len(),
+            d: self.d,
+        }
     }
 
-    fn solve_alpha(&mut self) -> Result<(), GpError> {
-        let yt = column(&self.standardized_targets());
-        let alpha = linalg::cholesky_solve(self.chol.as_ref(), yt.as_ref())?;
-        self.alpha = (0..alpha.nrows()).map(|i| alpha[(i, 0)]).collect();
+    /// Factors K(X, X) with [`linalg::jittered_cholesky`] and solves for α.
+    pub(super) fn refactor(&mut self) -> Result<(), GpError> {
+        let n = self.n_points();
+        let k = self.kernel.matrix_raw(self.rows());
+        let (chol, jitter) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n))?;
+        self.chol = dense::col_major(chol.as_ref());
+        self.jitter = jitter;
+        self.solve_alpha();
         Ok(())
+    }
+
+    fn solve_alpha(&mut self) {
+        let mut alpha = self.standardized_targets();
+        dense::forward_solve(&self.chol, &mut alpha);
+        dense::backward_solve(&self.chol, &mut alpha);
+        self.alpha = alpha;
     }
 
     /// The standardized targets ỹ = (y − mean) / scale.
@@ -196,7 +203,7 @@ impl GaussianProcess {
 
     /// Training inputs (n × d).
     pub fn inputs(&self) -> MatRef<'_, f64> {
-        self.x.as_ref()
+        MatRef::from_row_major_slice(&self.x, self.n_points(), self.d)
     }
 
     /// Training targets in original units.
@@ -211,17 +218,18 @@ impl GaussianProcess {
 
     /// Number of training points.
     pub fn n_points(&self) -> usize {
-        self.x.nrows()
+        self.y.len()
     }
 
     /// Input dimension d.
     pub fn dim(&self) -> usize {
-        self.x.ncols()
+        self.d
     }
 
     /// Lower Cholesky factor of K(X, X) + jitter·I.
     pub fn cholesky(&self) -> MatRef<'_, f64> {
-        self.chol.as_ref()
+        let n = self.n_points();
+        MatRef::from_column_major_slice(&self.chol, n, n)
     }
 
     /// Jitter the factorization needed (0 when none).
@@ -251,10 +259,21 @@ impl GaussianProcess {
     /// If `x.len()` is not [`GaussianProcess::dim`].
     pub fn predict(&self, x: &[f64]) -> Prediction {
         self.check_point(x);
-        let (means, variances) = self.predict_batch(Mat::from_fn(1, x.len(), |_, c| x[c]).as_ref());
+        let s = self.standardization;
+        let mut v = self.kernel.cross_raw(
+            self.rows(),
+            Rows {
+                data: x,
+                n: 1,
+                d: self.d,
+            },
+        );
+        let mean = s.mean + s.scale * dense::dot(&v, &self.alpha);
+        dense::forward_solve(&self.chol, &mut v);
+        let latent = self.kernel.prior_variance(false) - dense::dot(&v, &v);
         Prediction {
-            mean: means[0],
-            variance: variances[0],
+            mean,
+            variance: s.scale * s.scale * latent.max(0.0),
         }
     }
 
@@ -269,22 +288,34 @@ impl GaussianProcess {
             self.dim(),
             "query points have the wrong dimension"
         );
-        let s = self.standardization;
-        // N × m: column j is k(X, x_j).
-        let mut v = self.kernel.cross(self.x.as_ref(), xs);
+        let query = dense::row_major(xs);
         let m = xs.nrows();
+        self.predict_rows(Rows {
+            data: &query,
+            n: m,
+            d: self.d,
+        })
+    }
+
+    /// [`GaussianProcess::predict_batch`] on row-major points.
+    pub(crate) fn predict_rows(&self, xs: Rows<'_>) -> (Vec<f64>, Vec<f64>) {
+        let (n, m) = (self.n_points(), xs.n);
+        let s = self.standardization;
+        // N × m, column j = k(X, x_j).
+        let mut v = self.kernel.cross_raw(self.rows(), xs);
         let means = (0..m)
-            .map(|j| {
-                let dot: f64 = (0..v.nrows()).map(|i| v[(i, j)] * self.alpha[i]).sum();
-                s.mean + s.scale * dot
-            })
+            .map(|j| s.mean + s.scale * dense::dot(&v[j * n..(j + 1) * n], &self.alpha))
             .collect();
-        solve_lower_triangular_in_place(self.chol.as_ref(), v.as_mut(), Par::Seq);
+        solve_lower_triangular_in_place(
+            self.cholesky(),
+            MatMut::from_column_major_slice_mut(&mut v, n, m),
+            Par::Seq,
+        );
         let prior = self.kernel.prior_variance(false);
         let variances = (0..m)
             .map(|j| {
-                let q: f64 = v.col(j).iter().map(|a| a * a).sum();
-                s.scale * s.scale * (prior - q).max(0.0)
+                let col = &v[j * n..(j + 1) * n];
+                s.scale * s.scale * (prior - dense::dot(col, col)).max(0.0)
             })
             .collect();
         (means, variances)
@@ -297,24 +328,28 @@ impl GaussianProcess {
     pub fn predict_with_grad(&self, x: &[f64]) -> PredictionGrad {
         self.check_point(x);
         let s = self.standardization;
-        let (k, jac) = self.kernel.cross_point_grad(x, self.x.as_ref());
-        let n = k.len();
+        let (k, jac) = self.kernel.cross_point_grad_raw(x, self.rows());
         let d = x.len();
-        let mean = s.mean + s.scale * k.iter().zip(&self.alpha).map(|(a, b)| a * b).sum::<f64>();
-        let mean_grad = (0..d)
-            .map(|c| s.scale * (0..n).map(|i| jac[(i, c)] * self.alpha[i]).sum::<f64>())
-            .collect();
-        let mut w = column(&k);
-        solve_lower_triangular_in_place(self.chol.as_ref(), w.as_mut(), Par::Seq);
-        let q: f64 = w.col(0).iter().map(|a| a * a).sum();
-        let latent = self.kernel.prior_variance(false) - q;
+        let mean = s.mean + s.scale * dense::dot(&k, &self.alpha);
+        // Jacobian-transpose products: Σ_i jac[i, c] · w_i.
+        let jt = |w: &[f64]| -> Vec<f64> {
+            let mut out = vec![0.0; d];
+            for (i, wi) in w.iter().enumerate() {
+                for (o, j) in out.iter_mut().zip(&jac[i * d..(i + 1) * d]) {
+                    *o += j * wi;
+                }
+            }
+            out
+        };
+        let mean_grad = jt(&self.alpha).into_iter().map(|g| s.scale * g).collect();
+        let mut w = k;
+        dense::forward_solve(&self.chol, &mut w);
+        let latent = self.kernel.prior_variance(false) - dense::dot(&w, &w);
         let s2 = s.scale * s.scale;
         let variance_grad = if latent > 0.0 {
             // w ← K⁻¹k; dvar/dx = −2 Jᵀ K⁻¹ k (k(x, x) is constant).
-            solve_upper_triangular_in_place(self.chol.transpose(), w.as_mut(), Par::Seq);
-            (0..d)
-                .map(|c| -2.0 * s2 * (0..n).map(|i| jac[(i, c)] * w[(i, 0)]).sum::<f64>())
-                .collect()
+            dense::backward_solve(&self.chol, &mut w);
+            jt(&w).into_iter().map(|g| -2.0 * s2 * g).collect()
         } else {
             vec![0.0; d]
         };
@@ -330,18 +365,16 @@ impl GaussianProcess {
     /// hyperparameters: −½ ỹᵀα − ½ ln|K| − (n/2) ln 2π (scikit-learn's
     /// `log_marginal_likelihood_value_` with `normalize_y=True`).
     pub fn log_marginal_likelihood(&self) -> f64 {
-        let yt = self.standardized_targets();
-        let fit: f64 = yt.iter().zip(&self.alpha).map(|(a, b)| a * b).sum();
-        let n = self.n_points() as f64;
-        -0.5 * fit
-            - 0.5 * linalg::log_det_from_cholesky(self.chol.as_ref())
-            - 0.5 * n * (2.0 * std::f64::consts::PI).ln()
+        lml_value(&self.standardized_targets(), &self.alpha, self.cholesky())
     }
 
     /// dLML/d(log θ) = ½ tr((ααᵀ − K⁻¹) dK/d log θ), order of [`Kernel::log_params`].
-    pub fn log_marginal_likelihood_gradient(&self) -> Result<Vec<f64>, GpError> {
-        let g = lml_dk(self.chol.as_ref(), &self.alpha)?;
-        Ok(self.kernel.log_param_gradient(self.x.as_ref(), g.as_ref()))
+    pub fn log_marginal_likelihood_gradient(&self) -> Vec<f64> {
+        let g = lml_dk(self.cholesky(), &self.alpha);
+        let mut dtheta = Vec::with_capacity(self.kernel.n_params());
+        self.kernel
+            .backprop_raw(self.rows(), &g, 1.0, &mut dtheta, None);
+        dtheta
     }
 
     /// Adds the observation (`x`, `y`) keeping the standardization and the
@@ -361,25 +394,30 @@ impl GaussianProcess {
             return Err(GpError::NonFinite("pushed observation"));
         }
         let n = self.n_points();
-        let (k, _) = self.kernel.cross_point_grad(x, self.x.as_ref());
-        let mut l = column(&k);
-        solve_lower_triangular_in_place(self.chol.as_ref(), l.as_mut(), Par::Seq);
+        let mut l = self.kernel.cross_raw(
+            self.rows(),
+            Rows {
+                data: x,
+                n: 1,
+                d: self.d,
+            },
+        );
+        dense::forward_solve(&self.chol, &mut l);
         let diag = self.kernel.prior_variance(true) + self.jitter;
-        let pivot2 = diag - l.col(0).iter().map(|a| a * a).sum::<f64>();
-        let d = self.dim();
-        let old_x = std::mem::replace(&mut self.x, Mat::zeros(0, 0));
-        self.x = Mat::from_fn(n + 1, d, |i, c| if i < n { old_x[(i, c)] } else { x[c] });
+        let pivot2 = diag - dense::dot(&l, &l);
+        self.x.extend_from_slice(x);
         self.y.push(y);
         if pivot2 > PIVOT_FLOOR * diag {
-            let pivot = pivot2.sqrt();
-            let old = std::mem::replace(&mut self.chol, Mat::zeros(0, 0));
-            self.chol = Mat::from_fn(n + 1, n + 1, |i, j| match (i < n, j < n) {
-                (true, true) => old[(i, j)],
-                (false, true) => l[(j, 0)],
-                (false, false) => pivot,
-                (true, false) => 0.0,
-            });
-            self.solve_alpha()
+            let m = n + 1;
+            let mut chol = vec![0.0; m * m];
+            for j in 0..n {
+                chol[j * m..j * m + n].copy_from_slice(&self.chol[j * n..(j + 1) * n]);
+                chol[j * m + n] = l[j];
+            }
+            chol[m * m - 1] = pivot2.sqrt();
+            self.chol = chol;
+            self.solve_alpha();
+            Ok(())
         } else {
             self.refactor()
         }
@@ -397,32 +435,44 @@ impl GaussianProcess {
                 found: points.ncols(),
             });
         }
+        let rows = dense::row_major(points);
         let mut gp = self.clone();
-        for r in 0..points.nrows() {
-            let x: Vec<f64> = points.row(r).iter().copied().collect();
+        for x in rows.chunks(self.d.max(1)).take(points.nrows()) {
             if x.iter().any(|v| !v.is_finite()) {
                 return Err(GpError::NonFinite("fantasy point"));
             }
-            let mean = gp.predict(&x).mean;
-            gp.push(&x, mean)?;
+            let mean = gp.predict(x).mean;
+            gp.push(x, mean)?;
         }
         Ok(gp)
     }
 }
 
-/// dLML/dK = ½(ααᵀ − K⁻¹) from the Cholesky factor of K and α = K⁻¹ỹ.
-pub(super) fn lml_dk(chol: MatRef<'_, f64>, alpha: &[f64]) -> Result<Mat<f64>, GpError> {
+/// −½ ỹᵀα − ½ ln|K| − (n/2) ln 2π.
+pub(super) fn lml_value(yt: &[f64], alpha: &[f64], chol: MatRef<'_, f64>) -> f64 {
+    -0.5 * dense::dot(yt, alpha)
+        - 0.5 * linalg::log_det_from_cholesky(chol)
+        - 0.5 * yt.len() as f64 * (2.0 * std::f64::consts::PI).ln()
+}
+
+/// dLML/dK = ½(ααᵀ − K⁻¹) (column-major n×n) from the Cholesky factor of K and
+/// α = K⁻¹ỹ.
+pub(super) fn lml_dk(chol: MatRef<'_, f64>, alpha: &[f64]) -> Vec<f64> {
     let n = alpha.len();
-    let inv = linalg::cholesky_solve(chol, Mat::<f64>::identity(n, n).as_ref())?;
-    Ok(Mat::from_fn(n, n, |i, j| {
-        0.5 * (alpha[i] * alpha[j] - inv[(i, j)])
-    }))
+    let mut g = dense::inverse_from_cholesky(chol);
+    for j in 0..n {
+        for i in 0..n {
+            g[i + j * n] = 0.5 * (alpha[i] * alpha[j] - g[i + j * n]);
+        }
+    }
+    g
 }
 
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
     use crate::core::gp::kernel::{Ard, Kernel};
+    use faer::Mat;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -495,7 +545,7 @@ pub(crate) mod tests {
         for kernel in kernels() {
             let gp = GaussianProcess::new(kernel.clone(), x.as_ref(), &y).unwrap();
             assert_eq!(gp.jitter(), 0.0);
-            let analytic = gp.log_marginal_likelihood_gradient().unwrap();
+            let analytic = gp.log_marginal_likelihood_gradient();
             let theta = kernel.log_params();
             let numeric: Vec<f64> = (0..theta.len())
                 .map(|p| {

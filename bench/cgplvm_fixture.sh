@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Regenerates tests/fixtures/cgplvm_gpy.json: synthetic demonstration weights and
+# GPy's (c-)GPLVM fits on them (log-likelihood, reconstruction RMSE, fit time).
+# Creates bench/.venv-gpy on first use (GPy from PyPI; tested with GPy 1.15.0,
+# numpy 2.x, scipy 1.17 on Python 3.11).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+venv="$here/.venv-gpy"
+if [ ! -x "$venv/bin/python" ]; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install --quiet GPy numpy
+fi
+export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
+"$venv/bin/python" "$here/cgplvm_fixture.py" "$here/../tests/fixtures/cgplvm_gpy.json"

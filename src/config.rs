@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
+use clap::{Args, Subcommand, ValueEnum};
 
 /// `--durability`: when a commit is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -46,4 +46,75 @@ pub struct ServeConfig {
     /// Body limit of demonstration uploads, in bytes.
     #[arg(long, env = "APPRENTICE_DEMONSTRATION_BODY_LIMIT", default_value_t = 64 << 20)]
     pub demonstration_body_limit: usize,
+    /// Request timeout in milliseconds, body upload included (503 problem+json
+    /// after it); 0 disables it.
+    #[arg(long, env = "APPRENTICE_REQUEST_TIMEOUT_MS", default_value_t = 30_000)]
+    pub request_timeout_ms: u64,
+    /// Rate limit of `/v1` requests per token (per client IP for requests without
+    /// a valid token), in requests per second; off when not set.
+    #[arg(long, env = "APPRENTICE_RATE_LIMIT_PER_SECOND", value_parser = positive_rate)]
+    pub rate_limit_per_second: Option<f64>,
+    /// Burst of the rate limit: requests allowed at once after a quiet period
+    /// (default: the per-second rate rounded up).
+    #[arg(
+        long,
+        env = "APPRENTICE_RATE_LIMIT_BURST",
+        requires = "rate_limit_per_second",
+        value_parser = clap::value_parser!(u32).range(1..)
+    )]
+    pub rate_limit_burst: Option<u32>,
+    /// How long the active tokens are cached before the table is read again, in
+    /// milliseconds (so a revocation takes effect within it); 0 reads it on every request.
+    #[arg(long, env = "APPRENTICE_AUTH_CACHE_MS", default_value_t = 1000)]
+    pub auth_cache_ms: u64,
+}
+
+fn positive_rate(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(rate) if rate.is_finite() && rate > 0.0 => Ok(rate),
+        _ => Err(format!("{text:?} is not a positive number")),
+    }
+}
+
+/// `--role` of `apprentice token create`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RoleFlag {
+    /// Everything: also create tasks, demonstrations, models and runs.
+    Admin,
+    /// Read, and ask/tell/heartbeat/fail.
+    Worker,
+}
+
+/// `apprentice token ...`: manage bearer tokens in a database file.
+#[derive(Debug, Clone, Subcommand)]
+pub enum TokenCommand {
+    /// Create a token and print it (once: only its hash is stored).
+    Create {
+        /// What the token may do.
+        #[arg(long, value_enum)]
+        role: RoleFlag,
+        /// Limit a worker token to this run.
+        #[arg(long)]
+        run: Option<i64>,
+        /// A label, e.g. the machine the token is for.
+        #[arg(long)]
+        name: Option<String>,
+        /// SQLite database file (created and migrated if needed).
+        #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
+        db: PathBuf,
+    },
+    /// List the tokens (ids, roles, scopes, names; never the tokens).
+    List {
+        /// SQLite database file.
+        #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
+        db: PathBuf,
+    },
+    /// Revoke a token by id.
+    Revoke {
+        /// The token's id, as printed by `create` and `list`.
+        id: i64,
+        /// SQLite database file.
+        #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
+        db: PathBuf,
+    },
 }

@@ -1,4 +1,5 @@
-//! The `apprentice` command: `serve` runs the service, `migrate` prepares a database.
+//! The `apprentice` command: `serve` runs the service, `migrate` prepares a
+//! database, `token` manages bearer tokens.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -6,7 +7,9 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
-use apprentice::config::ServeConfig;
+use apprentice::config::{RoleFlag, ServeConfig, TokenCommand};
+use apprentice::service::auth::{self, Role};
+use apprentice::store::{Durability, Store};
 
 /// Apprentice: contextual robot policy search over HTTP.
 #[derive(Debug, Parser)]
@@ -26,6 +29,9 @@ enum Command {
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
         db: PathBuf,
     },
+    /// Create, list or revoke bearer tokens (with any active token, `/v1` needs one).
+    #[command(subcommand)]
+    Token(TokenCommand),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,6 +54,63 @@ fn main() -> anyhow::Result<()> {
                 println!("{}: {applied} migrations applied", db.display());
                 Ok(())
             }
+            Command::Token(command) => token(command).await,
         }
     })
+}
+
+/// Runs an `apprentice token` command against its database file.
+async fn token(command: TokenCommand) -> anyhow::Result<()> {
+    let db = match &command {
+        TokenCommand::Create { db, .. }
+        | TokenCommand::List { db }
+        | TokenCommand::Revoke { db, .. } => db.clone(),
+    };
+    let store = Store::open(&db, 1, Durability::Full).await?;
+    let result = match command {
+        TokenCommand::Create {
+            role, run, name, ..
+        } => {
+            let role = match role {
+                RoleFlag::Admin => Role::Admin,
+                RoleFlag::Worker => Role::Worker,
+            };
+            auth::create_token(&store, role, run, name.as_deref())
+                .await
+                .map(|created| {
+                    eprintln!(
+                        "token {} ({}{}) created; it is shown only this once:",
+                        created.id,
+                        role.as_str(),
+                        run.map(|r| format!(", run {r}")).unwrap_or_default()
+                    );
+                    println!("{}", created.token);
+                })
+        }
+        TokenCommand::List { .. } => auth::list_tokens(&store).await.map(|tokens| {
+            println!("id\trole\trun\tname\tcreated_at\trevoked_at");
+            for t in tokens {
+                println!(
+                    "{}\t{}\t{}\t{}\t{}\t{}",
+                    t.id,
+                    t.role,
+                    t.run_id
+                        .map(|r| r.to_string())
+                        .unwrap_or_else(|| "-".into()),
+                    t.name.as_deref().unwrap_or("-"),
+                    t.created_at,
+                    t.revoked_at.as_deref().unwrap_or("-"),
+                );
+            }
+        }),
+        TokenCommand::Revoke { id, .. } => auth::revoke_token(&store, id).await.map(|revoked| {
+            if revoked {
+                println!("token {id} revoked");
+            } else {
+                println!("token {id} was already revoked");
+            }
+        }),
+    };
+    store.close().await;
+    Ok(result?)
 }

@@ -4,6 +4,7 @@
 //! change runs in one `BEGIN IMMEDIATE` transaction on the writer connection, so a
 //! request either changes everything it should or nothing at all.
 
+pub mod auth;
 pub mod metrics;
 mod motion;
 mod runs;

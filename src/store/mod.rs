@@ -11,6 +11,7 @@ pub mod models;
 pub mod optimizer_states;
 pub mod runs;
 pub mod tasks;
+pub mod tokens;
 pub mod trials;
 
 use std::path::Path;

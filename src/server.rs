@@ -2,6 +2,7 @@
 //! signal, then finish in-flight requests, checkpoint the WAL and exit.
 
 use std::io::Write;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -9,7 +10,10 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use crate::config::{DurabilityFlag, ServeConfig};
+use crate::http::auth::Guard;
+use crate::http::limits::{RateLimit, RateLimiter};
 use crate::http::{self, BodyLimits};
+use crate::service::auth::Authenticator;
 use crate::service::{App, Limits, Metrics};
 use crate::store::{Durability, Store};
 
@@ -40,16 +44,43 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         Duration::from_millis(config.reaper_interval_ms.max(10)),
         stop_rx.clone(),
     ));
+    let authenticator = Arc::new(Authenticator::new(
+        store.clone(),
+        Duration::from_millis(config.auth_cache_ms),
+    ));
+    // Reads the tokens table once now, which logs whether authentication is on.
+    authenticator.active_tokens().await?;
+    let rate_limiter = config.rate_limit_per_second.map(|per_second| {
+        let limit = RateLimit {
+            per_second,
+            burst: config
+                .rate_limit_burst
+                .unwrap_or(per_second.ceil().min(f64::from(u32::MAX)) as u32)
+                .max(1),
+        };
+        tracing::info!(per_second, burst = limit.burst, "rate limit on");
+        Arc::new(RateLimiter::new(limit))
+    });
     let router = http::router(
         app,
         BodyLimits {
             default: config.body_limit,
             demonstrations: config.demonstration_body_limit,
         },
+        Guard {
+            authenticator,
+            rate_limiter,
+        },
+        (config.request_timeout_ms > 0).then_some(Duration::from_millis(config.request_timeout_ms)),
     );
-    axum::serve(listener, router)
-        .with_graceful_shutdown(shutdown_signal())
-        .await?;
+    // Graceful shutdown stops accepting, lets every in-flight request run to
+    // its response (so its transaction commits), then returns.
+    axum::serve(
+        listener,
+        router.into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(shutdown_signal())
+    .await?;
     tracing::info!("shutting down: in-flight requests finished");
     stop_tx.send_replace(true);
     reaper.await?;

@@ -2,17 +2,20 @@
 //!
 //! Every error a client can see is problem+json: handlers return [`Problem`]s,
 //! extractors reject with them, and [`problems_only`] rewrites any other error
-//! response (axum's 405, a body-limit 413, ...) into one.
+//! response (axum's 405, a body-limit 413, ...) into one. [`auth::guard`]
+//! authenticates and rate-limits `/v1`; [`limits::timeout`] bounds every request.
 
+pub mod auth;
 pub mod error;
 pub mod extract;
 mod health;
+pub mod limits;
 pub mod openapi;
 mod runs;
 mod tasks;
 mod trials;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, StatusCode};
@@ -34,15 +37,26 @@ pub struct BodyLimits {
     pub demonstrations: usize,
 }
 
-/// The whole HTTP application.
-pub fn router(app: App, limits: BodyLimits) -> Router {
-    Router::new()
+/// The whole HTTP application: the routes behind `guard` (tokens and rate limit
+/// of `/v1`), then `timeout` (if any) over each request.
+pub fn router(
+    app: App,
+    limits: BodyLimits,
+    guard: auth::Guard,
+    timeout: Option<Duration>,
+) -> Router {
+    let mut router = Router::new()
         .merge(health::router())
         .merge(tasks::router(limits.demonstrations))
         .merge(runs::router())
         .merge(trials::router())
         .fallback(|| async { Problem::for_status(StatusCode::NOT_FOUND) })
         .layer(DefaultBodyLimit::max(limits.default))
+        .layer(middleware::from_fn_with_state(guard, auth::guard));
+    if let Some(timeout) = timeout {
+        router = router.layer(middleware::from_fn_with_state(timeout, limits::timeout));
+    }
+    router
         .layer(middleware::from_fn(problems_only))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
         .with_state(app)

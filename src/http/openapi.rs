@@ -2,7 +2,10 @@
 
 use std::sync::OnceLock;
 
-use utoipa::OpenApi;
+use utoipa::openapi::path::Operation;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme};
+use utoipa::openapi::{ContentBuilder, HeaderBuilder, Ref, ResponseBuilder};
+use utoipa::{Modify, OpenApi};
 
 use super::{health, runs, tasks, trials};
 use crate::api;
@@ -22,6 +25,7 @@ use crate::api;
         trials::list_trials, trials::get_trial,
     ),
     components(schemas(api::ProblemDetails, api::FieldError, api::Init, api::Space)),
+    modifiers(&BearerAuth),
     tags(
         (name = "health", description = "Liveness, readiness, metrics, this document"),
         (name = "tasks", description = "Tasks and their demonstrations"),
@@ -31,6 +35,99 @@ use crate::api;
     )
 )]
 pub struct ApiDoc;
+
+/// Adds the `bearer` security scheme and, on every `/v1` operation, the
+/// requirement and the 401, 403, 429 and 503 answers of the guard and limits.
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        openapi
+            .components
+            .get_or_insert_with(Default::default)
+            .add_security_scheme(
+                "bearer",
+                SecurityScheme::Http(
+                    HttpBuilder::new()
+                        .scheme(HttpAuthScheme::Bearer)
+                        .description(Some(
+                            "A token from `apprentice token create`. Required on /v1 while any token is active; \
+                             worker tokens may read and ask/tell/heartbeat/fail, admin tokens may do everything.",
+                        ))
+                        .build(),
+                ),
+            );
+        for (path, item) in openapi.paths.paths.iter_mut() {
+            if !path.starts_with("/v1/") {
+                continue;
+            }
+            let operations = [
+                &mut item.get,
+                &mut item.put,
+                &mut item.post,
+                &mut item.delete,
+                &mut item.patch,
+            ];
+            for operation in operations.into_iter().flatten() {
+                guard_operation(operation);
+            }
+        }
+    }
+}
+
+fn guard_operation(operation: &mut Operation) {
+    operation.security = Some(vec![SecurityRequirement::new(
+        "bearer",
+        Vec::<String>::new(),
+    )]);
+    let answers = [
+        (
+            "401",
+            "Missing, unknown or revoked token (with WWW-Authenticate: Bearer)",
+            false,
+        ),
+        (
+            "403",
+            "The token's role or run scope does not allow this",
+            false,
+        ),
+        (
+            "429",
+            "Over the rate limit; Retry-After gives the seconds to wait",
+            true,
+        ),
+        (
+            "503",
+            "Not answered within the request timeout; repeat it",
+            true,
+        ),
+    ];
+    for (status, description, retry_after) in answers {
+        let mut response = ResponseBuilder::new().description(description).content(
+            "application/problem+json",
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("ProblemDetails")))
+                .build(),
+        );
+        if retry_after {
+            response = response.header(
+                "Retry-After",
+                HeaderBuilder::new()
+                    .schema(
+                        utoipa::openapi::ObjectBuilder::new()
+                            .schema_type(utoipa::openapi::schema::Type::Integer),
+                    )
+                    .description(Some("seconds"))
+                    .build(),
+            );
+        }
+        operation
+            .responses
+            .responses
+            .entry(status.to_owned())
+            .or_insert_with(|| response.build().into());
+    }
+}
 
 /// The document as pretty JSON with a trailing newline (the form committed in `openapi/`).
 pub fn document_json() -> String {

@@ -139,15 +139,26 @@ impl Store {
         matches!(applied, Ok(n) if n as usize == MIGRATOR.iter().count())
     }
 
-    /// Checkpoints the WAL into the main file and closes every connection.
+    /// Closes the read pool, checkpoints the WAL into the main file
+    /// (`PRAGMA wal_checkpoint(TRUNCATE)`, which also empties the `-wal` file),
+    /// logs the outcome and closes the writer.
     pub async fn close(&self) {
-        if let Err(error) = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
-            .execute(&self.writer)
-            .await
-        {
-            tracing::warn!(%error, "WAL checkpoint on close failed");
-        }
         self.reader.close().await;
+        let checkpoint: Result<(i64, i64, i64), _> =
+            sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+                .fetch_one(&self.writer)
+                .await;
+        match checkpoint {
+            Ok((0, frames, checkpointed)) => {
+                tracing::info!(frames, checkpointed, "WAL checkpointed and truncated")
+            }
+            Ok((_, frames, checkpointed)) => tracing::warn!(
+                frames,
+                checkpointed,
+                "WAL checkpoint incomplete: another connection is reading"
+            ),
+            Err(error) => tracing::warn!(%error, "WAL checkpoint on close failed"),
+        }
         self.writer.close().await;
     }
 }

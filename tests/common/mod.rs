@@ -2,6 +2,8 @@
 //! SQLite file in a temporary directory, driven over HTTP with reqwest.
 #![allow(dead_code)] // each test binary uses a different part of the harness
 
+pub mod ops;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

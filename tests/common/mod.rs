@@ -30,6 +30,23 @@ impl Server {
 
     /// Starts a server on the database of `dir` with extra flags.
     pub fn start_with(dir: Arc<tempfile::TempDir>, extra: &[&str]) -> Server {
+        Server::start_on(dir, "127.0.0.1:0", extra)
+    }
+
+    /// Starts a server on the database of `dir`, listening on `bind` (e.g. the
+    /// address of a killed predecessor, to restart on the same port).
+    pub fn start_on(dir: Arc<tempfile::TempDir>, bind: &str, extra: &[&str]) -> Server {
+        Server::try_start_on(dir, bind, extra)
+            .unwrap_or_else(|log| panic!("server did not start; log: {log}"))
+    }
+
+    /// Like [`Server::start_on`], but a server that does not come up (e.g. the
+    /// port is taken) is an error carrying the server's log.
+    pub fn try_start_on(
+        dir: Arc<tempfile::TempDir>,
+        bind: &str,
+        extra: &[&str],
+    ) -> Result<Server, String> {
         let db = dir.path().join("apprentice.db");
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -38,7 +55,7 @@ impl Server {
             .expect("log file");
         let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
             .arg("serve")
-            .args(["--bind", "127.0.0.1:0", "--db"])
+            .args(["--bind", bind, "--db"])
             .arg(&db)
             .args(extra)
             .env("APPRENTICE_LOG", "info")
@@ -56,16 +73,18 @@ impl Server {
                 }
             }
         });
-        let base = rx
-            .recv_timeout(Duration::from_secs(60))
-            .unwrap_or_else(|_| panic!("server did not start; log: {}", read_log(dir.path())));
-        Server {
+        let Ok(base) = rx.recv_timeout(Duration::from_secs(60)) else {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(read_log(dir.path()));
+        };
+        Ok(Server {
             child: Some(child),
             base,
             db,
             dir,
             http: reqwest::Client::new(),
-        }
+        })
     }
 
     /// The temporary directory holding the database (to restart on it).

@@ -25,7 +25,9 @@ echo "== fuzz: build ($profile)"
 if [ "$profile" = release ]; then
     cargo build --release --locked --bin apprentice
 else
-    cargo build --locked --bin apprentice
+    # The same build as `cargo test` (dev-dependency features unified), so
+    # after the tests in .ci/run nothing is rebuilt.
+    cargo build --locked --workspace --tests
 fi
 bin=target/$profile/apprentice
 
@@ -67,16 +69,17 @@ post /v1/runs/1/ask '{"context": [0.5], "worker": "fuzz"}'
 
 echo "== fuzz: schemathesis $version, seed $seed, up to $max_examples examples per operation"
 status=0
-"$venv/bin/schemathesis" run "$base/openapi.json" \
+schemathesis=$PWD/$venv/bin/schemathesis
+# From the temp dir, so that schemathesis' own .schemathesis/ cache lands there.
+(cd "$work" && "$schemathesis" run "$base/openapi.json" \
     --checks all \
     --max-examples "$max_examples" \
     --seed "$seed" \
     --generation-deterministic \
-    --generation-database none \
     --workers 1 \
     --request-timeout 10 \
     --suppress-health-check all \
-    --no-color || status=$?
+    --no-color) || status=$?
 
 metrics=$(curl -sf "$base/metrics")
 requests=$(awk '/^apprentice_http_requests_total/ { n += $NF } END { print n + 0 }' <<<"$metrics")

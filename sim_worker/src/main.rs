@@ -1,14 +1,281 @@
 //! `apprentice-sim`: the simulated worker that stands in for the robots of the
 //! source papers. It talks to the Apprentice server over HTTP only.
 
-use clap::Parser;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
 
-/// Simulated robot worker for Apprentice (task models arrive with the sim-worker issue).
+use apprentice_sim::client::Client;
+use apprentice_sim::experiment::{self, LatentSpec};
+use apprentice_sim::tasks::{self, stream_rng, TaskModel};
+use apprentice_sim::worker::{self, WorkOptions, WorkSummary};
+use clap::{Args, Parser, Subcommand};
+
+/// Simulated robot worker for Apprentice: task models, demonstrators, and the
+/// ask → simulate → tell loop.
 #[derive(Parser, Debug)]
 #[command(name = "apprentice-sim", version, about)]
-struct Cli {}
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-fn main() {
-    let _cli = Cli::parse();
-    println!("apprentice-sim: no task models yet; see `apprentice-sim --help`");
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the task models with their context and parameter dimensions.
+    Tasks,
+    /// Create a task on the server and upload demonstrations; prints the task id.
+    Setup {
+        /// Task spec, e.g. `tetherball` or `sphere:8x4`.
+        task: String,
+        /// Server base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Demonstrations to upload.
+        #[arg(long, default_value_t = 10)]
+        demos: usize,
+        /// Seed of the task (benchmark G) and of the demonstrations.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Bearer token.
+        #[arg(long)]
+        token: Option<String>,
+    },
+    /// Run episodes of a run: sample a context, ask, simulate, tell.
+    Work {
+        /// Server base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Run id.
+        #[arg(long)]
+        run: i64,
+        /// Bearer token.
+        #[arg(long)]
+        token: Option<String>,
+        #[command(flatten)]
+        work: WorkArgs,
+    },
+    /// Set up a task, optionally fit a latent model, create a run, work it, and
+    /// write the learning curve (CSV + SVG).
+    Experiment {
+        /// Task spec.
+        task: String,
+        /// Optimizer kind (random, creps, creps-cma, cecer, ccmaes, cmore, bo-ucb).
+        #[arg(long)]
+        optimizer: String,
+        /// Latent model to fit and search in, `KIND:Q` (e.g. `cgplvm:2`).
+        #[arg(long)]
+        latent: Option<LatentSpec>,
+        /// Extra optimizer settings as a JSON object.
+        #[arg(long)]
+        settings: Option<String>,
+        /// Demonstrations to upload.
+        #[arg(long, default_value_t = 10)]
+        demos: usize,
+        /// Seed of task, demonstrations, run and contexts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Held-out contexts on which the final greedy policy is evaluated.
+        #[arg(long, default_value_t = 100)]
+        eval: usize,
+        /// Episodes per point of the learning curve.
+        #[arg(long, default_value_t = 25)]
+        bin: usize,
+        /// Output directory.
+        #[arg(long, default_value = "experiments")]
+        out: PathBuf,
+        /// Server base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Bearer token.
+        #[arg(long)]
+        token: Option<String>,
+        #[command(flatten)]
+        work: WorkArgs,
+    },
+    /// Measure simulated episodes per second on one core, per task model.
+    Bench {
+        /// Tasks to measure (default: all).
+        tasks: Vec<String>,
+        /// Seconds of measurement per task.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+    },
+}
+
+/// Options shared by `work` and `experiment`.
+#[derive(Args, Debug)]
+struct WorkArgs {
+    /// Episodes to run.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Episodes in flight at once.
+    #[arg(long, default_value_t = 2)]
+    concurrency: usize,
+    /// Seed of the sampled contexts.
+    #[arg(long = "context-seed", default_value_t = 1)]
+    context_seed: u64,
+    /// Worker name sent with every ask.
+    #[arg(long, default_value = "apprentice-sim")]
+    worker: String,
+    /// Decode weights locally instead of asking the server for the trajectory.
+    #[arg(long)]
+    local_decode: bool,
+    /// Pace every episode at the task's real duration (like a robot would).
+    #[arg(long)]
+    realtime: bool,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl WorkArgs {
+    fn options(&self) -> WorkOptions {
+        WorkOptions {
+            episodes: self.episodes,
+            concurrency: self.concurrency,
+            worker: self.worker.clone(),
+            seed: self.context_seed,
+            include_trajectory: !self.local_decode,
+            realtime: self.realtime,
+            progress: !self.quiet,
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Tasks => list_tasks(),
+        Command::Setup { task, server, demos, seed, token } => {
+            let client = Client::new(&server, token)?;
+            let model = tasks::from_spec(&task, seed)?;
+            let id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
+            println!("{id}");
+            Ok(())
+        }
+        Command::Work { server, run, token, work } => {
+            let client = Arc::new(Client::new(&server, token)?);
+            let stop = worker::ctrl_c_flag();
+            let summary = worker::work(client.clone(), run, work.options(), stop).await?;
+            print_summary(&client, run, &summary).await
+        }
+        Command::Experiment {
+            task,
+            optimizer,
+            latent,
+            settings,
+            demos,
+            seed,
+            eval,
+            bin,
+            out,
+            server,
+            token,
+            work,
+        } => {
+            let client = Arc::new(Client::new(&server, token)?);
+            let model = tasks::from_spec(&task, seed)?;
+            let settings: Option<serde_json::Value> = settings.as_deref().map(serde_json::from_str).transpose()?;
+            let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
+            eprintln!("task {task_id}: {} with {demos} demonstrations", model.spec());
+            let model_id = match &latent {
+                Some(spec) => Some(experiment::fit_model(&client, task_id, spec, !work.quiet).await?),
+                None => None,
+            };
+            let body = experiment::run_body(&optimizer, settings.as_ref(), model_id, seed)?;
+            let run = client.create_run(task_id, &body).await?;
+            eprintln!("run {run}: {}", body["optimizer"]);
+            let stop = worker::ctrl_c_flag();
+            let summary = worker::work(client.clone(), run, work.options(), stop).await?;
+            print_summary(&client, run, &summary).await?;
+            let evaluation = experiment::evaluate_policy(&client, run, model.as_ref(), eval, seed).await?;
+            let name = format!("{}_{}{}", model.spec().replace(':', "_"), optimizer, latent.as_ref().map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim)));
+            let title = format!("{} — {optimizer}, {} episodes, {demos} demos", model.spec(), summary.records.len());
+            let svg = experiment::write_outputs(&out, &name, &title, &summary.records, bin)?;
+            println!(
+                "greedy policy on {} held-out contexts: mean reward {:.4}{}",
+                evaluation.contexts,
+                evaluation.mean_reward,
+                evaluation.success_rate.map_or(String::new(), |s| format!(", success {:.1} %", 100.0 * s))
+            );
+            println!("learning curve: {}", svg.display());
+            Ok(())
+        }
+        Command::Bench { tasks, seconds } => bench(&tasks, seconds),
+    }
+}
+
+/// `apprentice-sim tasks`.
+fn list_tasks() -> anyhow::Result<()> {
+    println!("{:<12} {:>7} {:>6}  {:<8} description", "task", "context", "params", "encoding");
+    for (name, about) in tasks::TASKS {
+        let model = tasks::from_spec(name, 1)?;
+        let kind = match model.encoding() {
+            tasks::Encoding::Raw { .. } => "raw",
+            tasks::Encoding::Promp { .. } => "promp",
+            tasks::Encoding::Dmp { .. } => "dmp",
+        };
+        println!(
+            "{:<12} {:>7} {:>6}  {:<8} {about}",
+            model.spec(),
+            model.context().len(),
+            model.encoding().parameter_dim(),
+            kind
+        );
+    }
+    Ok(())
+}
+
+/// The summary after a work session: ours and the server's view of the run.
+async fn print_summary(client: &Client, run: i64, s: &WorkSummary) -> anyhow::Result<()> {
+    let best = s.records.iter().map(|r| r.reward).fold(f64::NEG_INFINITY, f64::max);
+    println!(
+        "run {run}: {} episodes told{} in {:.1} s ({:.1}/s), {} failed, {} retries",
+        s.records.len(),
+        if s.interrupted { " (interrupted)" } else { "" },
+        s.seconds,
+        s.records.len() as f64 / s.seconds.max(1e-9),
+        s.failed,
+        s.retries
+    );
+    if !s.records.is_empty() {
+        let rate = s.success_rate().map_or(String::new(), |r| format!(", success {:.1} %", 100.0 * r));
+        println!("  mean reward {:.4}, best {best:.4}{rate}", s.mean_reward());
+    }
+    let server = client.get(&format!("/v1/runs/{run}")).await?;
+    println!(
+        "  server: state {}, generation {}, trials {}, best reward {}, success rate {}",
+        server["state"], server["generation"], server["trials"], server["best_reward"], server["success_rate"]
+    );
+    Ok(())
+}
+
+/// `apprentice-sim bench`: episodes per second on one core per task model,
+/// replaying the encoded demonstrations with local decoding.
+fn bench(names: &[String], seconds: f64) -> anyhow::Result<()> {
+    let names: Vec<String> = match names.is_empty() {
+        true => tasks::TASKS.iter().map(|(n, _)| n.to_string()).collect(),
+        false => names.to_vec(),
+    };
+    println!("| task | params | episodes/s (1 core) | µs/episode |");
+    println!("|---|---:|---:|---:|");
+    for name in names {
+        let model: Box<dyn TaskModel> = tasks::from_spec(&name, 1)?;
+        let demos = model.demonstrations(4, &mut stream_rng(1, 0));
+        let enc = model.encoding();
+        let weights: Vec<Vec<f64>> = demos.iter().map(|d| enc.encode(&d.motion)).collect();
+        let start = Instant::now();
+        let mut n = 0usize;
+        let mut sink = 0.0;
+        while start.elapsed().as_secs_f64() < seconds {
+            let d = n % demos.len();
+            sink += model.episode(&weights[d], None, &demos[d].context, n as u64).reward;
+            n += 1;
+        }
+        let rate = n as f64 / start.elapsed().as_secs_f64();
+        assert!(sink.is_finite(), "{name}: non-finite reward");
+        println!("| {} | {} | {rate:.0} | {:.1} |", model.spec(), enc.parameter_dim(), 1e6 / rate);
+    }
+    Ok(())
 }

@@ -1,0 +1,8 @@
+//! `apprentice-sim`: simulated robot tasks for Apprentice and the worker that
+//! runs their episodes against the server over HTTP.
+
+pub mod client;
+pub mod experiment;
+pub mod sim;
+pub mod tasks;
+pub mod worker;

@@ -165,6 +165,7 @@ pub struct NewDemonstration {
 #[serde(deny_unknown_fields)]
 pub struct NewDemonstrations {
     /// The demonstrations; at least one.
+    #[schema(min_items = 1)]
     pub demonstrations: Vec<NewDemonstration>,
 }
 
@@ -204,11 +205,13 @@ pub struct Demonstration {
 #[serde(deny_unknown_fields)]
 pub struct NewModel {
     /// `pca`, `gplvm` or `cgplvm`.
+    #[schema(pattern = "^(pca|gplvm|cgplvm)$")]
     pub kind: String,
     /// Latent dimension Q.
     pub latent_dim: u32,
     /// `additive` or `product` (c-GPLVM only).
     #[serde(default)]
+    #[schema(pattern = "^(additive|product)$")]
     pub kernel: Option<String>,
     /// Iteration cap of the fit.
     #[serde(default)]
@@ -433,6 +436,7 @@ pub struct TellRequest {
 #[serde(deny_unknown_fields)]
 pub struct FailRequest {
     /// Why the episode could not be run.
+    #[schema(min_length = 1, max_length = 2000, pattern = "\\S")]
     pub reason: String,
 }
 

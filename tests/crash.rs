@@ -136,7 +136,7 @@ async fn acknowledged_tells_survive_repeated_sigkills() {
             panic!("trial {trial} was handed to worker {other} and worker {worker}");
         }
     }
-    let trials: Vec<(i64, i64, String, Option<String>, Option<f64>, i64)> =
+    let trials: Vec<TrialRow> =
         sqlx::query_as("SELECT id, run_id, state, worker, reward, late FROM trials ORDER BY id")
             .fetch_all(&pool)
             .await
@@ -275,6 +275,9 @@ async fn acknowledged_tells_survive_repeated_sigkills() {
         started.elapsed().as_secs_f64()
     );
 }
+
+/// A trial row as the checks read it: id, run, state, worker, reward, late.
+type TrialRow = (i64, i64, String, Option<String>, Option<f64>, i64);
 
 /// Writes the server's base URL for the workers, atomically.
 fn publish_base(dir: &Path, base: &str) {

@@ -175,12 +175,17 @@ fn start(settings: Value) -> OptimizerState {
         lower: vec![-5.0; 3],
         upper: vec![5.0; 3],
     };
+    let context_box = SearchBox {
+        lower: vec![-1.0],
+        upper: vec![1.0],
+    };
     OptimizerState::start(
         &settings,
         &StartData {
             parameter_dim: 3,
             context_dim: 1,
             bounds: Some(&bounds),
+            context_box: &context_box,
             demonstrations: &[],
             start_from: None,
             seed: 1,

@@ -37,7 +37,8 @@ use crate::api;
 pub struct ApiDoc;
 
 /// Adds the `bearer` security scheme and, on every `/v1` operation, the
-/// requirement and the 401, 403, 429 and 503 answers of the guard and limits.
+/// requirement and the 401, 403, 429 and 503 answers of the guard and limits,
+/// and the answers of the extractors (400, 413, 415, 422) where it takes input.
 struct BearerAuth;
 
 impl Modify for BearerAuth {
@@ -70,6 +71,7 @@ impl Modify for BearerAuth {
             ];
             for operation in operations.into_iter().flatten() {
                 guard_operation(operation);
+                input_answers(operation);
             }
         }
     }
@@ -102,7 +104,43 @@ fn guard_operation(operation: &mut Operation) {
             true,
         ),
     ];
-    for (status, description, retry_after) in answers {
+    add_answers(operation, &answers);
+}
+
+/// The extractors' answers: 400 and 422 on operations with parameters or a
+/// body (malformed or unusable input), 413 and 415 on those with a body.
+fn input_answers(operation: &mut Operation) {
+    let has_parameters = operation.parameters.as_ref().is_some_and(|p| !p.is_empty());
+    let has_body = operation.request_body.is_some();
+    if !(has_parameters || has_body) {
+        return;
+    }
+    add_answers(
+        operation,
+        &[
+            ("400", "Malformed JSON, path or query", false),
+            (
+                "422",
+                "Well-formed but unusable values (`errors` names the fields)",
+                false,
+            ),
+        ],
+    );
+    if has_body {
+        add_answers(
+            operation,
+            &[
+                ("413", "The body is over the route's limit", false),
+                ("415", "The body is not application/json", false),
+            ],
+        );
+    }
+}
+
+/// Adds problem+json answers (status, description, with Retry-After) that the
+/// operation does not document yet.
+fn add_answers(operation: &mut Operation, answers: &[(&str, &str, bool)]) {
+    for &(status, description, retry_after) in answers {
         let mut response = ResponseBuilder::new().description(description).content(
             "application/problem+json",
             ContentBuilder::new()

@@ -42,7 +42,11 @@ pub struct Feeding;
 fn style_via(style: usize, depth: f64) -> Vec<(f64, [f64; 3])> {
     match style {
         // Vertical dip.
-        0 => vec![(0.35, [0.0, 0.0, 0.12]), (0.50, [0.0, 0.0, -depth]), (0.65, [0.0, 0.0, 0.12])],
+        0 => vec![
+            (0.35, [0.0, 0.0, 0.12]),
+            (0.50, [0.0, 0.0, -depth]),
+            (0.65, [0.0, 0.0, 0.12]),
+        ],
         // Lateral scoop.
         _ => vec![
             (0.30, [-0.08, 0.0, 0.06]),
@@ -60,10 +64,26 @@ impl TaskModel for Feeding {
 
     fn context(&self) -> Vec<ContextDim> {
         vec![
-            ContextDim { name: "style", lower: 0.0, upper: 1.0 },
-            ContextDim { name: "bowl_x", lower: BOWL_X.0, upper: BOWL_X.1 },
-            ContextDim { name: "bowl_y", lower: BOWL_Y.0, upper: BOWL_Y.1 },
-            ContextDim { name: "bowl_z", lower: BOWL_Z.0, upper: BOWL_Z.1 },
+            ContextDim {
+                name: "style",
+                lower: 0.0,
+                upper: 1.0,
+            },
+            ContextDim {
+                name: "bowl_x",
+                lower: BOWL_X.0,
+                upper: BOWL_X.1,
+            },
+            ContextDim {
+                name: "bowl_y",
+                lower: BOWL_Y.0,
+                upper: BOWL_Y.1,
+            },
+            ContextDim {
+                name: "bowl_z",
+                lower: BOWL_Z.0,
+                upper: BOWL_Z.1,
+            },
         ]
     }
 
@@ -99,7 +119,9 @@ impl TaskModel for Feeding {
                     .map(|(t, off)| ViaPoint {
                         time: t + rng.random_range(-TIME_JITTER..=TIME_JITTER),
                         position: (0..3)
-                            .map(|d| context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER))
+                            .map(|d| {
+                                context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER)
+                            })
                             .collect(),
                     })
                     .collect();
@@ -117,8 +139,13 @@ impl TaskModel for Feeding {
         let Motion::Trajectory(path) = motion else {
             unreachable!("feeding is ProMP-encoded")
         };
-        let lowest = path.iter().min_by(|a, b| a[2].total_cmp(&b[2])).expect("non-empty path");
-        let reward = -(0..3).map(|d| (lowest[d] - context[1 + d]).powi(2)).sum::<f64>();
+        let lowest = path
+            .iter()
+            .min_by(|a, b| a[2].total_cmp(&b[2]))
+            .expect("non-empty path");
+        let reward = -(0..3)
+            .map(|d| (lowest[d] - context[1 + d]).powi(2))
+            .sum::<f64>();
         Outcome {
             reward,
             success: Some(-(-reward).log10() > SUCCESS_LOG),
@@ -144,9 +171,14 @@ mod tests {
         let successes = outcomes.iter().filter(|o| o.success == Some(true)).count();
         assert!(successes >= 50, "{successes}/100 sub-centimetre");
         // Both styles, and the approach stays ≥ 5 cm above the bowl until the dip.
-        assert_eq!(demos.iter().filter(|d| d.label == "lateral-scoop").count(), 50);
+        assert_eq!(
+            demos.iter().filter(|d| d.label == "lateral-scoop").count(),
+            50
+        );
         for d in &demos {
-            let Motion::Trajectory(path) = &d.motion else { unreachable!() };
+            let Motion::Trajectory(path) = &d.motion else {
+                unreachable!()
+            };
             assert!(path[..6].iter().all(|p| p[2] > d.context[3] + 0.05));
         }
     }
@@ -154,7 +186,11 @@ mod tests {
     #[test]
     fn a_path_above_the_bowl_fails() {
         let path = vec![vec![0.5, 0.0, 0.2]; STEPS];
-        let out = Feeding.simulate(&Motion::Trajectory(path), &[0.0, 0.5, 0.0, 0.02], &mut stream_rng(0, 0));
+        let out = Feeding.simulate(
+            &Motion::Trajectory(path),
+            &[0.0, 0.5, 0.0, 0.02],
+            &mut stream_rng(0, 0),
+        );
         assert!((out.reward + 0.18f64.powi(2)).abs() < 1e-12);
         assert_eq!(out.success, Some(false));
     }

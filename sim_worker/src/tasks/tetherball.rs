@@ -37,11 +37,16 @@ const RACKET_OFFSET: f64 = 0.06;
 /// Shoulder: distance from the pole (m), azimuth (deg), height (m).
 const SHOULDER: (f64, f64, f64) = (0.85, 285.0, 0.95);
 /// Joint limits.
-const LIMITS: [(f64, f64); 4] = [(-FRAC_PI_2, FRAC_PI_2), (-FRAC_PI_2, FRAC_PI_2), (-0.2, 2.6), (-1.6, 1.6)];
+const LIMITS: [(f64, f64); 4] = [
+    (-FRAC_PI_2, FRAC_PI_2),
+    (-FRAC_PI_2, FRAC_PI_2),
+    (-0.2, 2.6),
+    (-1.6, 1.6),
+];
 /// Start posture.
 const Q_START: [f64; 4] = [-0.8, -0.2, 0.6, 0.3];
 /// DMP goal (paper).
-const Q_GOAL: [f64; 4] = [0.5236, -0.6, 1.2, 0.5];
+const Q_GOAL: [f64; 4] = [std::f64::consts::FRAC_PI_6, -0.6, 1.2, 0.5];
 /// DMP: basis functions (paper), α, α_z (paper; β = α/4).
 const DMP_BASIS: usize = 5;
 /// Spring gain α.
@@ -130,7 +135,10 @@ impl Tetherball {
         // and positive pitch leans forward.
         let mut links = vec![
             DhLink::new(0.0, -FRAC_PI_2, 0.0, LIMITS[0].0, LIMITS[0].1),
-            DhLink { offset: -FRAC_PI_2, ..DhLink::new(LINKS[0], 0.0, 0.0, LIMITS[1].0, LIMITS[1].1) },
+            DhLink {
+                offset: -FRAC_PI_2,
+                ..DhLink::new(LINKS[0], 0.0, 0.0, LIMITS[1].0, LIMITS[1].1)
+            },
         ];
         links.push(DhLink::new(LINKS[1], 0.0, 0.0, LIMITS[2].0, LIMITS[2].1));
         links.push(DhLink::new(LINKS[2], 0.0, 0.0, LIMITS[3].0, LIMITS[3].1));
@@ -140,7 +148,11 @@ impl Tetherball {
             tool: Isometry3::translation(RACKET_OFFSET, 0.0, 0.0),
         };
         let lengths = [0.0, LINKS[0], LINKS[1], LINKS[2]];
-        let inertia = MASSES.iter().zip(lengths).map(|(m, a)| LinkInertia::rod(*m, a)).collect();
+        let inertia = MASSES
+            .iter()
+            .zip(lengths)
+            .map(|(m, a)| LinkInertia::rod(*m, a))
+            .collect();
         Self {
             arm,
             inertia,
@@ -150,7 +162,9 @@ impl Tetherball {
 
     /// Ball path in world coordinates, one position per motion step.
     pub fn ball_path(&self, context: &[f64]) -> Vec<Vector3<f64>> {
-        let start: BallState = self.pendulum.from_spherical(context[0], context[1], context[2], context[3]);
+        let start: BallState = self
+            .pendulum
+            .from_spherical(context[0], context[1], context[2], context[3]);
         let pivot = Vector3::from(PIVOT);
         self.pendulum
             .simulate(start, DT, STEPS - 1)
@@ -166,7 +180,11 @@ impl Tetherball {
         let first = (HIT_WINDOW.0 / DT).round() as usize;
         let last = (HIT_WINDOW.1 / DT).round() as usize;
         let k = (first..=last)
-            .min_by(|&a, &b| (ball[a] - shoulder).norm().total_cmp(&(ball[b] - shoulder).norm()))
+            .min_by(|&a, &b| {
+                (ball[a] - shoulder)
+                    .norm()
+                    .total_cmp(&(ball[b] - shoulder).norm())
+            })
             .expect("non-empty window");
         let target = ball[k];
         // Position IK with a null-space term holding the racket pitch.
@@ -205,8 +223,24 @@ impl Tetherball {
         let total = (STEPS - 1) as f64 * DT;
         let segments: Vec<(Quintic, Quintic)> = (0..4)
             .map(|j| {
-                let first = Quintic::new(Q_START[j], 0.0, 0.0, plan.q_hit[j], plan.qd_hit[j], 0.0, plan.time);
-                let second = Quintic::new(plan.q_hit[j], plan.qd_hit[j], 0.0, Q_GOAL[j], 0.0, 0.0, total - plan.time);
+                let first = Quintic::new(
+                    Q_START[j],
+                    0.0,
+                    0.0,
+                    plan.q_hit[j],
+                    plan.qd_hit[j],
+                    0.0,
+                    plan.time,
+                );
+                let second = Quintic::new(
+                    plan.q_hit[j],
+                    plan.qd_hit[j],
+                    0.0,
+                    Q_GOAL[j],
+                    0.0,
+                    0.0,
+                    total - plan.time,
+                );
                 (first, second)
             })
             .collect();
@@ -238,7 +272,9 @@ impl Tetherball {
         for k in 0..n {
             let (lo, hi) = (k.saturating_sub(1), (k + 1).min(n - 1));
             let span = (hi - lo) as f64 * DT;
-            let qd: Vec<f64> = (0..4).map(|j| (joints[hi][j] - joints[lo][j]) / span).collect();
+            let qd: Vec<f64> = (0..4)
+                .map(|j| (joints[hi][j] - joints[lo][j]) / span)
+                .collect();
             let qdd: Vec<f64> = match k == 0 || k == n - 1 {
                 true => vec![0.0; 4],
                 false => (0..4)
@@ -357,8 +393,16 @@ mod tests {
         let tip = task.arm.fk(&Q_GOAL).translation.vector - task.arm.base.translation.vector;
         let angles: [f64; 3] = [-0.6, 0.6, 1.1];
         let lengths = [LINKS[0], LINKS[1], LINKS[2] + RACKET_OFFSET];
-        let forward: f64 = angles.iter().zip(lengths).map(|(a, l): (&f64, f64)| l * a.sin()).sum();
-        let up: f64 = angles.iter().zip(lengths).map(|(a, l): (&f64, f64)| l * a.cos()).sum();
+        let forward: f64 = angles
+            .iter()
+            .zip(lengths)
+            .map(|(a, l): (&f64, f64)| l * a.sin())
+            .sum();
+        let up: f64 = angles
+            .iter()
+            .zip(lengths)
+            .map(|(a, l): (&f64, f64)| l * a.cos())
+            .sum();
         let facing = task.arm.base.rotation * Vector3::x();
         let side = Vector3::z().cross(&facing);
         let yaw = Q_GOAL[0];
@@ -390,7 +434,10 @@ mod tests {
     fn five_basis_dmp_fit_hits_most_of_the_time() {
         let task = Tetherball::new();
         let demos = task.demonstrations(40, &mut stream_rng(22, 0));
-        let hits = demo_outcomes(&task, &demos).iter().filter(|o| o.success == Some(true)).count();
+        let hits = demo_outcomes(&task, &demos)
+            .iter()
+            .filter(|o| o.success == Some(true))
+            .count();
         // The spec expects ~60–75 % for the imitation fit; allow a wider band.
         assert!((16..=36).contains(&hits), "{hits}/40 hits");
     }

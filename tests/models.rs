@@ -1,0 +1,256 @@
+//! Latent models over HTTP: background fits with status and progress, the
+//! fitted points and summary, decode, latent-space runs end to end, validation,
+//! and a restart during a fit.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{create_run, create_task, Server};
+use serde_json::{json, Value};
+
+/// A 3-dof ProMP task with 8 basis functions (D = 24) and two context values.
+fn reaching_task() -> Value {
+    json!({
+        "name": "reach-2d-context",
+        "context": [{"name": "goal_x", "lower": 0.0, "upper": 1.0},
+                    {"name": "goal_y", "lower": 0.0, "upper": 1.0}],
+        "trajectory": {"dof": 3, "steps": 30, "dt": 0.02},
+        "encoding": {"kind": "promp", "basis": 8}
+    })
+}
+
+/// `n` demonstrations: smooth reaches whose shape depends on the context and on
+/// a hidden style variable (so a latent dimension has something to find).
+fn demonstrations(n: usize) -> Vec<Value> {
+    (0..n)
+        .map(|i| {
+            let gx = (i % 7) as f64 / 6.0;
+            let gy = (i % 5) as f64 / 4.0;
+            let style = ((i * 37) % 11) as f64 / 10.0 - 0.5;
+            let trajectory: Vec<Vec<f64>> = (0..30)
+                .map(|t| {
+                    let u = t as f64 / 29.0;
+                    let bump = (std::f64::consts::PI * u).sin();
+                    vec![gx * u + 0.2 * style * bump, gy * u, 0.3 * bump * (1.0 + style)]
+                })
+                .collect();
+            json!({"context": [gx, gy], "trajectory": trajectory, "reward": -((gx - 0.5).powi(2) + style * style)})
+        })
+        .collect()
+}
+
+async fn upload(server: &Server, task: i64, n: usize) {
+    server
+        .post(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            json!({ "demonstrations": demonstrations(n) }),
+        )
+        .await
+        .expect(201);
+}
+
+/// Polls a model until it leaves `queued`/`fitting`.
+async fn wait_for(server: &Server, task: i64, model: i64) -> Value {
+    let started = Instant::now();
+    loop {
+        let model = server
+            .get_json(&format!("/v1/tasks/{task}/models/{model}"))
+            .await;
+        match model["status"].as_str().unwrap() {
+            "queued" | "fitting" => {}
+            _ => return model,
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "fit too slow: {model}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test]
+async fn models_fit_in_the_background_and_latent_runs_work_end_to_end() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 30).await;
+    for (kind, body) in [
+        ("pca", json!({"kind": "pca", "latent_dim": 2})),
+        (
+            "gplvm",
+            json!({"kind": "gplvm", "latent_dim": 2, "max_iters": 60}),
+        ),
+        (
+            "cgplvm",
+            json!({"kind": "cgplvm", "latent_dim": 2, "kernel": "product", "max_iters": 60}),
+        ),
+    ] {
+        let created = server
+            .post(&format!("/v1/tasks/{task}/models"), body)
+            .await
+            .expect(202)
+            .json;
+        assert!(
+            ["queued", "fitting"].contains(&created["status"].as_str().unwrap()),
+            "{created}"
+        );
+        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        assert_eq!(model["status"], "ready", "{kind}: {model}");
+        assert!(model["log_likelihood"].is_f64(), "{kind}: {model}");
+        let latent = model["latent"].as_array().expect("latent points");
+        assert_eq!(latent.len(), 30, "{kind}");
+        assert!(latent.iter().all(|p| p.as_array().unwrap().len() == 2));
+        let summary = &model["summary"];
+        assert_eq!(
+            summary["relevance"].as_array().unwrap().len(),
+            2,
+            "{kind}: {summary}"
+        );
+        assert!(
+            summary["weights_rmse"].as_f64().unwrap() < 0.5,
+            "{kind}: {summary}"
+        );
+        assert!(
+            summary["trajectory_rmse"].as_f64().unwrap() < 0.2,
+            "{kind}: {summary}"
+        );
+        let id = model["id"].as_i64().unwrap();
+
+        let decoded = server
+            .post(
+                &format!("/v1/tasks/{task}/models/{id}/decode"),
+                json!({"latent": latent[0], "context": [0.0, 0.0]}),
+            )
+            .await
+            .expect(200)
+            .json;
+        assert_eq!(decoded["weights"].as_array().unwrap().len(), 24, "{kind}");
+        assert_eq!(
+            decoded["trajectory"].as_array().unwrap().len(),
+            30,
+            "{kind}"
+        );
+        let fields = server
+            .post(
+                &format!("/v1/tasks/{task}/models/{id}/decode"),
+                json!({"latent": [0.0], "context": [0.0, 0.0]}),
+            )
+            .await
+            .expect_problem(422);
+        assert_eq!(fields, ["latent"], "{kind}");
+
+        for optimizer in ["bo-ucb", "ccmaes"] {
+            let run = create_run(
+                &server,
+                task,
+                json!({"optimizer": {"kind": optimizer}, "space": {"kind": "latent", "model_id": id}, "seed": 3}),
+            )
+            .await;
+            for i in 0..6 {
+                let trial = server
+                    .ask(
+                        run,
+                        json!({"context": [0.5, 0.1 * f64::from(i)], "include_trajectory": true}),
+                    )
+                    .await;
+                assert_eq!(
+                    trial["latent"].as_array().unwrap().len(),
+                    2,
+                    "{kind}/{optimizer}: {trial}"
+                );
+                assert_eq!(trial["weights"].as_array().unwrap().len(), 24);
+                let trajectory = trial["trajectory"].as_array().unwrap();
+                assert_eq!(trajectory.len(), 30);
+                assert_eq!(trajectory[0].as_array().unwrap().len(), 3);
+                server
+                    .tell(run, trial["id"].as_i64().unwrap(), -(i as f64))
+                    .await;
+            }
+            let policy = server
+                .get_json(&format!("/v1/runs/{run}/policy?context=0.5,0.5"))
+                .await;
+            assert_eq!(policy["latent"].as_array().unwrap().len(), 2, "{policy}");
+            assert_eq!(policy["weights"].as_array().unwrap().len(), 24);
+        }
+    }
+}
+
+#[tokio::test]
+async fn bad_model_requests_are_refused_and_change_nothing() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 4).await;
+    let before = server.row_counts().await;
+    for (body, field) in [
+        (json!({"kind": "tsne", "latent_dim": 2}), "kind"),
+        (json!({"kind": "pca", "latent_dim": 0}), "latent_dim"),
+        (json!({"kind": "pca", "latent_dim": 4}), "latent_dim"),
+        (
+            json!({"kind": "pca", "latent_dim": 2, "kernel": "product"}),
+            "kernel",
+        ),
+        (
+            json!({"kind": "cgplvm", "latent_dim": 2, "kernel": "sum"}),
+            "kernel",
+        ),
+        (
+            json!({"kind": "gplvm", "latent_dim": 2, "max_iters": 0}),
+            "max_iters",
+        ),
+        (
+            json!({"kind": "pca", "latent_dim": 2, "margin": -1}),
+            "margin",
+        ),
+    ] {
+        let fields = server
+            .post(&format!("/v1/tasks/{task}/models"), body.clone())
+            .await
+            .expect_problem(422);
+        assert!(fields.iter().any(|f| f == field), "{body}: {fields:?}");
+    }
+    assert_eq!(server.row_counts().await, before);
+    server
+        .post(
+            &format!("/v1/tasks/{task}/models/99/decode"),
+            json!({"latent": [0.0], "context": [0.0, 0.0]}),
+        )
+        .await
+        .expect_problem(404);
+}
+
+#[tokio::test]
+async fn a_restart_during_a_fit_fails_the_model_instead_of_leaving_it_fitting() {
+    let mut server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 120).await;
+    let created = server
+        .post(
+            &format!("/v1/tasks/{task}/models"),
+            json!({"kind": "cgplvm", "latent_dim": 3, "max_iters": 100000}),
+        )
+        .await
+        .expect(202)
+        .json;
+    let id = created["id"].as_i64().unwrap();
+    // A run on a model that is not ready is a conflict.
+    server
+        .post(
+            &format!("/v1/tasks/{task}/runs"),
+            json!({"optimizer": {"kind": "bo-ucb"}, "space": {"kind": "latent", "model_id": id}}),
+        )
+        .await
+        .expect_problem(409);
+    server.kill();
+    let server = Server::start_with(server.dir(), &[]);
+    let model = server
+        .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+        .await;
+    assert_eq!(model["status"], "failed", "{model}");
+    assert!(
+        model["error"]
+            .as_str()
+            .unwrap()
+            .contains("stopped during the fit"),
+        "{model}"
+    );
+}

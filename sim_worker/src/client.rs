@@ -29,7 +29,11 @@ pub struct HttpError {
 
 impl std::fmt::Display for HttpError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} answered {}: {}", self.request, self.status, self.body)
+        write!(
+            f,
+            "{} answered {}: {}",
+            self.request, self.status, self.body
+        )
     }
 }
 
@@ -71,7 +75,9 @@ impl Client {
     /// A client of the server at `base` (e.g. `http://127.0.0.1:8080`), with an
     /// optional bearer token.
     pub fn new(base: &str, token: Option<String>) -> anyhow::Result<Self> {
-        let http = reqwest::Client::builder().timeout(REQUEST_TIMEOUT).build()?;
+        let http = reqwest::Client::builder()
+            .timeout(REQUEST_TIMEOUT)
+            .build()?;
         Ok(Self {
             http,
             base: base.trim_end_matches('/').to_owned(),
@@ -143,7 +149,12 @@ impl Client {
     }
 
     /// A request that retries until it succeeds or the attempts run out.
-    async fn request(&self, method: reqwest::Method, path: &str, body: Option<&Value>) -> anyhow::Result<Value> {
+    async fn request(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<&Value>,
+    ) -> anyhow::Result<Value> {
         self.request_with(method, path, body, &|| false).await
     }
 
@@ -163,9 +174,15 @@ impl Client {
     }
 
     /// Uploads demonstrations (all or nothing); returns how many were stored.
-    pub async fn upload_demonstrations(&self, task: i64, demos: Vec<Value>) -> anyhow::Result<usize> {
+    pub async fn upload_demonstrations(
+        &self,
+        task: i64,
+        demos: Vec<Value>,
+    ) -> anyhow::Result<usize> {
         let body = json!({ "demonstrations": demos });
-        let answer = self.post(&format!("/v1/tasks/{task}/demonstrations"), &body).await?;
+        let answer = self
+            .post(&format!("/v1/tasks/{task}/demonstrations"), &body)
+            .await?;
         Ok(answer["ids"].as_array().map_or(0, Vec::len))
     }
 
@@ -184,31 +201,46 @@ impl Client {
         include_trajectory: bool,
         give_up: &(dyn Fn() -> bool + Sync),
     ) -> anyhow::Result<Trial> {
-        let body = json!({"context": context, "worker": worker, "include_trajectory": include_trajectory});
+        let body =
+            json!({"context": context, "worker": worker, "include_trajectory": include_trajectory});
         let path = format!("/v1/runs/{run}/ask");
-        let answer = self.request_with(reqwest::Method::POST, &path, Some(&body), give_up).await?;
+        let answer = self
+            .request_with(reqwest::Method::POST, &path, Some(&body), give_up)
+            .await?;
         Ok(serde_json::from_value(answer)?)
     }
 
     /// Tells a trial's reward; re-sending after a lost answer is safe (tells are
     /// idempotent on the server).
-    pub async fn tell(&self, run: i64, trial: i64, reward: f64, success: Option<bool>) -> anyhow::Result<Value> {
+    pub async fn tell(
+        &self,
+        run: i64,
+        trial: i64,
+        reward: f64,
+        success: Option<bool>,
+    ) -> anyhow::Result<Value> {
         let mut body = json!({ "reward": reward });
         if let Some(s) = success {
             body["success"] = json!(s);
         }
-        self.post(&format!("/v1/runs/{run}/trials/{trial}/tell"), &body).await
+        self.post(&format!("/v1/runs/{run}/trials/{trial}/tell"), &body)
+            .await
     }
 
     /// Fails a trial with a reason.
     pub async fn fail(&self, run: i64, trial: i64, reason: &str) -> anyhow::Result<Value> {
         let body = json!({ "reason": reason });
-        self.post(&format!("/v1/runs/{run}/trials/{trial}/fail"), &body).await
+        self.post(&format!("/v1/runs/{run}/trials/{trial}/fail"), &body)
+            .await
     }
 
     /// Extends a trial's lease.
     pub async fn heartbeat(&self, run: i64, trial: i64) -> anyhow::Result<Value> {
-        self.post(&format!("/v1/runs/{run}/trials/{trial}/heartbeat"), &json!({})).await
+        self.post(
+            &format!("/v1/runs/{run}/trials/{trial}/heartbeat"),
+            &json!({}),
+        )
+        .await
     }
 }
 

@@ -24,13 +24,25 @@ const FIT_TIMEOUT: Duration = Duration::from_secs(3600);
 
 /// Creates the task on the server and uploads `demos` demonstrations; returns
 /// the task id.
-pub async fn setup(client: &Client, task: &dyn TaskModel, demos: usize, seed: u64) -> anyhow::Result<i64> {
+pub async fn setup(
+    client: &Client,
+    task: &dyn TaskModel,
+    demos: usize,
+    seed: u64,
+) -> anyhow::Result<i64> {
     let id = client.create_task(&task.definition(seed)).await?;
     if demos > 0 {
         let mut rng = stream_rng(seed, DEMO_STREAM);
-        let bodies = task.demonstrations(demos, &mut rng).iter().map(|d| d.to_json()).collect();
+        let bodies = task
+            .demonstrations(demos, &mut rng)
+            .iter()
+            .map(|d| d.to_json())
+            .collect();
         let stored = client.upload_demonstrations(id, bodies).await?;
-        anyhow::ensure!(stored == demos, "server stored {stored} of {demos} demonstrations");
+        anyhow::ensure!(
+            stored == demos,
+            "server stored {stored} of {demos} demonstrations"
+        );
     }
     Ok(id)
 }
@@ -52,21 +64,36 @@ impl std::str::FromStr for LatentSpec {
         if !["pca", "gplvm", "cgplvm"].contains(&kind) {
             return Err(format!("unknown model kind {kind:?} (pca, gplvm, cgplvm)"));
         }
-        let dim = dim.parse().map_err(|e| format!("latent dimension {dim:?}: {e}"))?;
-        Ok(Self { kind: kind.to_owned(), dim })
+        let dim = dim
+            .parse()
+            .map_err(|e| format!("latent dimension {dim:?}: {e}"))?;
+        Ok(Self {
+            kind: kind.to_owned(),
+            dim,
+        })
     }
 }
 
 /// Starts a model fit and polls it until it is `ready`; returns the model id.
-pub async fn fit_model(client: &Client, task: i64, spec: &LatentSpec, progress: bool) -> anyhow::Result<i64> {
+pub async fn fit_model(
+    client: &Client,
+    task: i64,
+    spec: &LatentSpec,
+    progress: bool,
+) -> anyhow::Result<i64> {
     let body = json!({"kind": spec.kind, "latent_dim": spec.dim});
-    let model = client.post(&format!("/v1/tasks/{task}/models"), &body).await?;
+    let model = client
+        .post(&format!("/v1/tasks/{task}/models"), &body)
+        .await?;
     let id = id_of(&model)?;
     let spinner = match progress {
         true => ProgressBar::new_spinner(),
         false => ProgressBar::hidden(),
     };
-    spinner.set_style(ProgressStyle::with_template("{spinner} fitting {msg} [{elapsed}]").expect("valid template"));
+    spinner.set_style(
+        ProgressStyle::with_template("{spinner} fitting {msg} [{elapsed}]")
+            .expect("valid template"),
+    );
     let start = Instant::now();
     let mut status = model;
     loop {
@@ -78,7 +105,9 @@ pub async fn fit_model(client: &Client, task: i64, spec: &LatentSpec, progress: 
         match state {
             "ready" => break,
             "failed" => anyhow::bail!("model {id} failed: {}", status["error"]),
-            _ if start.elapsed() > FIT_TIMEOUT => anyhow::bail!("model {id} not ready after {FIT_TIMEOUT:?}"),
+            _ if start.elapsed() > FIT_TIMEOUT => {
+                anyhow::bail!("model {id} not ready after {FIT_TIMEOUT:?}")
+            }
             _ => {}
         }
         spinner.tick();
@@ -91,7 +120,12 @@ pub async fn fit_model(client: &Client, task: i64, spec: &LatentSpec, progress: 
 
 /// The body of `POST /v1/tasks/{id}/runs`: optimizer `kind` with extra
 /// `settings` (a JSON object), weight space or a model's latent space.
-pub fn run_body(kind: &str, settings: Option<&Value>, model: Option<i64>, seed: u64) -> anyhow::Result<Value> {
+pub fn run_body(
+    kind: &str,
+    settings: Option<&Value>,
+    model: Option<i64>,
+    seed: u64,
+) -> anyhow::Result<Value> {
     let mut optimizer = json!({ "kind": kind });
     if let Some(settings) = settings {
         let map = settings
@@ -121,14 +155,23 @@ pub struct Evaluation {
 
 /// Evaluates `GET /v1/runs/{run}/policy` on `n` contexts drawn from `seed`
 /// (simulated here, not told).
-pub async fn evaluate_policy(client: &Client, run: i64, task: &dyn TaskModel, n: usize, seed: u64) -> anyhow::Result<Evaluation> {
+pub async fn evaluate_policy(
+    client: &Client,
+    run: i64,
+    task: &dyn TaskModel,
+    n: usize,
+    seed: u64,
+) -> anyhow::Result<Evaluation> {
     let mut records = Vec::with_capacity(n);
     for i in 0..n {
         let context = task.sample_context(&mut stream_rng(seed, EVAL_STREAM + i as u64));
         let list: Vec<String> = context.iter().map(|c| format!("{c}")).collect();
-        let policy = client.get(&format!("/v1/runs/{run}/policy?context={}", list.join(","))).await?;
+        let policy = client
+            .get(&format!("/v1/runs/{run}/policy?context={}", list.join(",")))
+            .await?;
         let weights: Vec<f64> = serde_json::from_value(policy["weights"].clone())?;
-        let trajectory: Option<Vec<Vec<f64>>> = serde_json::from_value(policy["trajectory"].clone())?;
+        let trajectory: Option<Vec<Vec<f64>>> =
+            serde_json::from_value(policy["trajectory"].clone())?;
         let out = task.episode(&weights, trajectory, &context, i as u64);
         records.push(EpisodeRecord {
             number: i as i64,
@@ -171,13 +214,23 @@ pub fn learning_curve(records: &[EpisodeRecord], bin: usize) -> Vec<CurvePoint> 
 
 /// Writes `NAME_episodes.csv`, `NAME_curve.csv` and `NAME.svg` into `dir`;
 /// returns the SVG path.
-pub fn write_outputs(dir: &Path, name: &str, title: &str, records: &[EpisodeRecord], bin: usize) -> anyhow::Result<PathBuf> {
+pub fn write_outputs(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    records: &[EpisodeRecord],
+    bin: usize,
+) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(dir)?;
     let mut episodes = std::fs::File::create(dir.join(format!("{name}_episodes.csv")))?;
     writeln!(episodes, "number,generation,reward,success")?;
     for r in records {
         let success = r.success.map_or(String::new(), |s| u8::from(s).to_string());
-        writeln!(episodes, "{},{},{},{success}", r.number, r.generation, r.reward)?;
+        writeln!(
+            episodes,
+            "{},{},{},{success}",
+            r.number, r.generation, r.reward
+        )?;
     }
     let curve = learning_curve(records, bin);
     let mut file = std::fs::File::create(dir.join(format!("{name}_curve.csv")))?;
@@ -192,7 +245,12 @@ pub fn write_outputs(dir: &Path, name: &str, title: &str, records: &[EpisodeReco
 }
 
 /// Draws the mean reward (and the success rate, where there is one) per bin.
-fn plot(path: &Path, title: &str, curve: &[CurvePoint], bin: usize) -> Result<(), Box<dyn std::error::Error>> {
+fn plot(
+    path: &Path,
+    title: &str,
+    curve: &[CurvePoint],
+    bin: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
     let with_success = curve.iter().any(|p| p.success_rate.is_some());
     let height = if with_success { 640 } else { 400 };
     let root = SVGBackend::new(path, (760, height)).into_drawing_area();
@@ -204,7 +262,9 @@ fn plot(path: &Path, title: &str, curve: &[CurvePoint], bin: usize) -> Result<()
     let x_max = curve.last().map_or(1, |p| p.episodes) as f64;
     let (lo, hi) = curve
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.mean_reward), hi.max(p.mean_reward)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.mean_reward), hi.max(p.mean_reward))
+        });
     let pad = ((hi - lo) * 0.05).max(1e-9);
     let mut chart = ChartBuilder::on(&panels[0])
         .caption(title, ("sans-serif", 18))
@@ -218,7 +278,10 @@ fn plot(path: &Path, title: &str, curve: &[CurvePoint], bin: usize) -> Result<()
         .y_desc(format!("mean reward per {bin} episodes"))
         .x_label_formatter(&|x| format!("{x:.0}"))
         .draw()?;
-    chart.draw_series(LineSeries::new(curve.iter().map(|p| (p.episodes as f64, p.mean_reward)), &BLUE))?;
+    chart.draw_series(LineSeries::new(
+        curve.iter().map(|p| (p.episodes as f64, p.mean_reward)),
+        &BLUE,
+    ))?;
     if with_success {
         let mut chart = ChartBuilder::on(&panels[1])
             .margin(12)
@@ -245,22 +308,44 @@ mod tests {
     use super::*;
 
     fn record(number: i64, reward: f64, success: Option<bool>) -> EpisodeRecord {
-        EpisodeRecord { number, generation: 0, reward, success }
+        EpisodeRecord {
+            number,
+            generation: 0,
+            reward,
+            success,
+        }
     }
 
     #[test]
     fn curve_bins_consecutive_episodes() {
-        let records: Vec<EpisodeRecord> = (0..5).map(|i| record(i, i as f64, Some(i % 2 == 0))).collect();
+        let records: Vec<EpisodeRecord> = (0..5)
+            .map(|i| record(i, i as f64, Some(i % 2 == 0)))
+            .collect();
         let curve = learning_curve(&records, 2);
         assert_eq!(curve.len(), 3);
-        assert_eq!((curve[0].episodes, curve[0].mean_reward, curve[0].success_rate), (2, 0.5, Some(0.5)));
-        assert_eq!((curve[2].episodes, curve[2].mean_reward, curve[2].success_rate), (5, 4.0, Some(1.0)));
+        assert_eq!(
+            (
+                curve[0].episodes,
+                curve[0].mean_reward,
+                curve[0].success_rate
+            ),
+            (2, 0.5, Some(0.5))
+        );
+        assert_eq!(
+            (
+                curve[2].episodes,
+                curve[2].mean_reward,
+                curve[2].success_rate
+            ),
+            (5, 4.0, Some(1.0))
+        );
     }
 
     #[test]
     fn outputs_are_written() {
         let dir = tempfile::tempdir().unwrap();
-        let records: Vec<EpisodeRecord> = (0..30).map(|i| record(i, -(30 - i) as f64, None)).collect();
+        let records: Vec<EpisodeRecord> =
+            (0..30).map(|i| record(i, -(30 - i) as f64, None)).collect();
         let svg = write_outputs(dir.path(), "x", "test", &records, 5).unwrap();
         let text = std::fs::read_to_string(svg).unwrap();
         assert!(text.starts_with("<svg") && text.contains("polyline"));
@@ -271,7 +356,13 @@ mod tests {
     #[test]
     fn latent_specs_and_run_bodies() {
         let spec: LatentSpec = "cgplvm:2".parse().unwrap();
-        assert_eq!(spec, LatentSpec { kind: "cgplvm".into(), dim: 2 });
+        assert_eq!(
+            spec,
+            LatentSpec {
+                kind: "cgplvm".into(),
+                dim: 2
+            }
+        );
         assert!("vae:2".parse::<LatentSpec>().is_err());
         assert!("cgplvm".parse::<LatentSpec>().is_err());
         let body = run_body("creps", Some(&json!({"epsilon": 1.0})), Some(4), 3).unwrap();

@@ -147,14 +147,25 @@ impl WorkArgs {
 async fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Tasks => list_tasks(),
-        Command::Setup { task, server, demos, seed, token } => {
+        Command::Setup {
+            task,
+            server,
+            demos,
+            seed,
+            token,
+        } => {
             let client = Client::new(&server, token)?;
             let model = tasks::from_spec(&task, seed)?;
             let id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
             println!("{id}");
             Ok(())
         }
-        Command::Work { server, run, token, work } => {
+        Command::Work {
+            server,
+            run,
+            token,
+            work,
+        } => {
             let client = Arc::new(Client::new(&server, token)?);
             let stop = worker::ctrl_c_flag();
             let summary = worker::work(client.clone(), run, work.options(), stop).await?;
@@ -176,11 +187,17 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let client = Arc::new(Client::new(&server, token)?);
             let model = tasks::from_spec(&task, seed)?;
-            let settings: Option<serde_json::Value> = settings.as_deref().map(serde_json::from_str).transpose()?;
+            let settings: Option<serde_json::Value> =
+                settings.as_deref().map(serde_json::from_str).transpose()?;
             let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
-            eprintln!("task {task_id}: {} with {demos} demonstrations", model.spec());
+            eprintln!(
+                "task {task_id}: {} with {demos} demonstrations",
+                model.spec()
+            );
             let model_id = match &latent {
-                Some(spec) => Some(experiment::fit_model(&client, task_id, spec, !work.quiet).await?),
+                Some(spec) => {
+                    Some(experiment::fit_model(&client, task_id, spec, !work.quiet).await?)
+                }
                 None => None,
             };
             let body = experiment::run_body(&optimizer, settings.as_ref(), model_id, seed)?;
@@ -189,15 +206,29 @@ async fn main() -> anyhow::Result<()> {
             let stop = worker::ctrl_c_flag();
             let summary = worker::work(client.clone(), run, work.options(), stop).await?;
             print_summary(&client, run, &summary).await?;
-            let evaluation = experiment::evaluate_policy(&client, run, model.as_ref(), eval, seed).await?;
-            let name = format!("{}_{}{}", model.spec().replace(':', "_"), optimizer, latent.as_ref().map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim)));
-            let title = format!("{} — {optimizer}, {} episodes, {demos} demos", model.spec(), summary.records.len());
+            let evaluation =
+                experiment::evaluate_policy(&client, run, model.as_ref(), eval, seed).await?;
+            let name = format!(
+                "{}_{}{}",
+                model.spec().replace(':', "_"),
+                optimizer,
+                latent
+                    .as_ref()
+                    .map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim))
+            );
+            let title = format!(
+                "{} — {optimizer}, {} episodes, {demos} demos",
+                model.spec(),
+                summary.records.len()
+            );
             let svg = experiment::write_outputs(&out, &name, &title, &summary.records, bin)?;
             println!(
                 "greedy policy on {} held-out contexts: mean reward {:.4}{}",
                 evaluation.contexts,
                 evaluation.mean_reward,
-                evaluation.success_rate.map_or(String::new(), |s| format!(", success {:.1} %", 100.0 * s))
+                evaluation
+                    .success_rate
+                    .map_or(String::new(), |s| format!(", success {:.1} %", 100.0 * s))
             );
             println!("learning curve: {}", svg.display());
             Ok(())
@@ -208,7 +239,10 @@ async fn main() -> anyhow::Result<()> {
 
 /// `apprentice-sim tasks`.
 fn list_tasks() -> anyhow::Result<()> {
-    println!("{:<12} {:>7} {:>6}  {:<8} description", "task", "context", "params", "encoding");
+    println!(
+        "{:<12} {:>7} {:>6}  {:<8} description",
+        "task", "context", "params", "encoding"
+    );
     for (name, about) in tasks::TASKS {
         let model = tasks::from_spec(name, 1)?;
         let kind = match model.encoding() {
@@ -229,7 +263,11 @@ fn list_tasks() -> anyhow::Result<()> {
 
 /// The summary after a work session: ours and the server's view of the run.
 async fn print_summary(client: &Client, run: i64, s: &WorkSummary) -> anyhow::Result<()> {
-    let best = s.records.iter().map(|r| r.reward).fold(f64::NEG_INFINITY, f64::max);
+    let best = s
+        .records
+        .iter()
+        .map(|r| r.reward)
+        .fold(f64::NEG_INFINITY, f64::max);
     println!(
         "run {run}: {} episodes told{} in {:.1} s ({:.1}/s), {} failed, {} retries",
         s.records.len(),
@@ -240,13 +278,19 @@ async fn print_summary(client: &Client, run: i64, s: &WorkSummary) -> anyhow::Re
         s.retries
     );
     if !s.records.is_empty() {
-        let rate = s.success_rate().map_or(String::new(), |r| format!(", success {:.1} %", 100.0 * r));
+        let rate = s
+            .success_rate()
+            .map_or(String::new(), |r| format!(", success {:.1} %", 100.0 * r));
         println!("  mean reward {:.4}, best {best:.4}{rate}", s.mean_reward());
     }
     let server = client.get(&format!("/v1/runs/{run}")).await?;
     println!(
         "  server: state {}, generation {}, trials {}, best reward {}, success rate {}",
-        server["state"], server["generation"], server["trials"], server["best_reward"], server["success_rate"]
+        server["state"],
+        server["generation"],
+        server["trials"],
+        server["best_reward"],
+        server["success_rate"]
     );
     Ok(())
 }
@@ -270,12 +314,19 @@ fn bench(names: &[String], seconds: f64) -> anyhow::Result<()> {
         let mut sink = 0.0;
         while start.elapsed().as_secs_f64() < seconds {
             let d = n % demos.len();
-            sink += model.episode(&weights[d], None, &demos[d].context, n as u64).reward;
+            sink += model
+                .episode(&weights[d], None, &demos[d].context, n as u64)
+                .reward;
             n += 1;
         }
         let rate = n as f64 / start.elapsed().as_secs_f64();
         assert!(sink.is_finite(), "{name}: non-finite reward");
-        println!("| {} | {} | {rate:.0} | {:.1} |", model.spec(), enc.parameter_dim(), 1e6 / rate);
+        println!(
+            "| {} | {} | {rate:.0} | {:.1} |",
+            model.spec(),
+            enc.parameter_dim(),
+            1e6 / rate
+        );
     }
     Ok(())
 }

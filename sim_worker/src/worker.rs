@@ -106,11 +106,13 @@ pub fn ctrl_c_flag() -> Arc<AtomicBool> {
 /// run's seed and lease length.
 pub async fn run_task(client: &Client, run: i64) -> anyhow::Result<(Arc<dyn TaskModel>, u64, u64)> {
     let summary = client.get(&format!("/v1/runs/{run}")).await?;
-    let task_id = summary["task_id"].as_i64().ok_or_else(|| anyhow::anyhow!("run without task_id"))?;
+    let task_id = summary["task_id"]
+        .as_i64()
+        .ok_or_else(|| anyhow::anyhow!("run without task_id"))?;
     let task = client.get(&format!("/v1/tasks/{task_id}")).await?;
-    let spec = task["metadata"]["sim_task"]
-        .as_str()
-        .ok_or_else(|| anyhow::anyhow!("task {task_id} was not set up by apprentice-sim (no metadata.sim_task)"))?;
+    let spec = task["metadata"]["sim_task"].as_str().ok_or_else(|| {
+        anyhow::anyhow!("task {task_id} was not set up by apprentice-sim (no metadata.sim_task)")
+    })?;
     let seed = task["metadata"]["sim_seed"].as_u64().unwrap_or(0);
     let model: Arc<dyn TaskModel> = Arc::from(from_spec(spec, seed)?);
     let dim = task["parameter_dim"].as_u64().unwrap_or(0) as usize;
@@ -212,7 +214,13 @@ async fn episode_loop(shared: &Shared) -> anyhow::Result<()> {
         let give_up = move || stop.load(Ordering::SeqCst);
         let trial = match shared
             .client
-            .ask(shared.run, &context, &shared.opts.worker, shared.opts.include_trajectory, &give_up)
+            .ask(
+                shared.run,
+                &context,
+                &shared.opts.worker,
+                shared.opts.include_trajectory,
+                &give_up,
+            )
             .await
         {
             Ok(trial) => trial,
@@ -237,7 +245,9 @@ async fn episode_loop(shared: &Shared) -> anyhow::Result<()> {
             }
             Err(e) => {
                 shared.failed.fetch_add(1, Ordering::Relaxed);
-                shared.bar.println(format!("episode {number} failed: {e:#}"));
+                shared
+                    .bar
+                    .println(format!("episode {number} failed: {e:#}"));
             }
         }
     }
@@ -248,7 +258,11 @@ fn progress_message(records: &[EpisodeRecord]) -> String {
     let recent = &records[records.len().saturating_sub(WINDOW)..];
     let reward = mean(recent.iter().map(|r| r.reward));
     match success_rate(recent) {
-        Some(rate) => format!("reward {reward:.4} success {:.0}% (last {})", rate * 100.0, recent.len()),
+        Some(rate) => format!(
+            "reward {reward:.4} success {:.0}% (last {})",
+            rate * 100.0,
+            recent.len()
+        ),
         None => format!("reward {reward:.4} (last {})", recent.len()),
     }
 }
@@ -257,7 +271,8 @@ fn progress_message(records: &[EpisodeRecord]) -> String {
 /// simulation that breaks fails the trial instead.
 async fn run_episode(shared: &Shared, trial: Trial) -> anyhow::Result<Outcome> {
     let task = shared.task.clone();
-    let episode_seed = rand::RngCore::next_u64(&mut stream_rng(shared.run_seed, trial.number as u64));
+    let episode_seed =
+        rand::RngCore::next_u64(&mut stream_rng(shared.run_seed, trial.number as u64));
     let (id, context) = (trial.id, trial.context.clone());
     let pace = match shared.opts.realtime {
         true => Duration::from_secs_f64(task.duration()),
@@ -265,7 +280,12 @@ async fn run_episode(shared: &Shared, trial: Trial) -> anyhow::Result<Outcome> {
     };
     let started = Instant::now();
     let sim = tokio::task::spawn_blocking(move || {
-        let out = task.episode(&trial.weights, trial.trajectory, &trial.context, episode_seed);
+        let out = task.episode(
+            &trial.weights,
+            trial.trajectory,
+            &trial.context,
+            episode_seed,
+        );
         (out, started.elapsed())
     });
     let paced = async move {
@@ -288,7 +308,10 @@ async fn run_episode(shared: &Shared, trial: Trial) -> anyhow::Result<Outcome> {
     };
     match outcome {
         Ok(out) if out.reward.is_finite() => {
-            shared.client.tell(shared.run, id, out.reward, out.success).await?;
+            shared
+                .client
+                .tell(shared.run, id, out.reward, out.success)
+                .await?;
             Ok(out)
         }
         Ok(out) => {

@@ -12,7 +12,10 @@ use serde_json::{json, Value};
 /// The server binary, built by cargo beside this test binary.
 fn server_binary() -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
-    let profile_dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>");
     let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
     build.args(["build", "-q", "-p", "apprentice", "--bin", "apprentice"]);
     if profile_dir.ends_with("release") {
@@ -59,7 +62,9 @@ impl Server {
                 }
             }
         });
-        let base = rx.recv_timeout(Duration::from_secs(60)).expect("server did not start");
+        let base = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("server did not start");
         Server { child, base, dir }
     }
 
@@ -79,7 +84,12 @@ impl Server {
     fn post(&self, path: &str, body: Value) -> Value {
         let url = format!("{}{path}", self.base);
         block(async move {
-            let resp = reqwest::Client::new().post(url).json(&body).send().await.unwrap();
+            let resp = reqwest::Client::new()
+                .post(url)
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
             assert!(resp.status().is_success(), "{}", resp.status());
             resp.json().await.unwrap()
         })
@@ -94,7 +104,11 @@ impl Drop for Server {
 }
 
 fn block<F: std::future::Future>(f: F) -> F::Output {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap().block_on(f)
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(f)
 }
 
 /// The worker binary with arguments.
@@ -106,7 +120,11 @@ fn sim(args: &[&str]) -> Command {
 
 fn run_ok(mut cmd: Command) -> Output {
     let out = cmd.output().expect("run apprentice-sim");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 
@@ -116,7 +134,16 @@ fn stdout(out: &Output) -> String {
 
 /// `setup` prints the id of a task carrying its demonstrations.
 fn setup(server: &Server, task: &str, demos: usize) -> i64 {
-    let out = run_ok(sim(&["setup", task, "--server", &server.base, "--demos", &demos.to_string(), "--seed", "3"]));
+    let out = run_ok(sim(&[
+        "setup",
+        task,
+        "--server",
+        &server.base,
+        "--demos",
+        &demos.to_string(),
+        "--seed",
+        "3",
+    ]));
     stdout(&out).trim().parse().expect("task id on stdout")
 }
 
@@ -125,102 +152,217 @@ fn setup_and_work_a_tetherball_run_with_ccmaes() {
     let server = Server::start("127.0.0.1:0");
     let task = setup(&server, "tetherball", 4);
     let t = server.get(&format!("/v1/tasks/{task}"));
-    assert_eq!((t["demonstrations"].as_i64(), t["parameter_dim"].as_i64()), (Some(4), Some(20)));
-    let run = server.post(&format!("/v1/tasks/{task}/runs"), json!({"optimizer": {"kind": "ccmaes"}, "seed": 5}))["id"]
+    assert_eq!(
+        (t["demonstrations"].as_i64(), t["parameter_dim"].as_i64()),
+        (Some(4), Some(20))
+    );
+    let run = server.post(
+        &format!("/v1/tasks/{task}/runs"),
+        json!({"optimizer": {"kind": "ccmaes"}, "seed": 5}),
+    )["id"]
         .as_i64()
         .unwrap();
-    let out = run_ok(sim(&["work", "--server", &server.base, "--run", &run.to_string(), "--episodes", "12", "--concurrency", "2", "--quiet"]));
-    assert!(stdout(&out).contains("12 episodes told"), "{}", stdout(&out));
+    let out = run_ok(sim(&[
+        "work",
+        "--server",
+        &server.base,
+        "--run",
+        &run.to_string(),
+        "--episodes",
+        "12",
+        "--concurrency",
+        "2",
+        "--quiet",
+    ]));
+    assert!(
+        stdout(&out).contains("12 episodes told"),
+        "{}",
+        stdout(&out)
+    );
     let summary = server.get(&format!("/v1/runs/{run}"));
     assert_eq!(summary["trials"]["completed"], 12, "{summary}");
     assert_eq!(summary["trials"]["leased"], 0);
     // Every tell carried `success` (hit or miss).
     assert!(summary["success_rate"].is_number(), "{summary}");
     // The worker's local decoding agrees with the server's trajectory.
-    let trial = server.post(&format!("/v1/runs/{run}/ask"), json!({"context": [0.3, 1.8, 0.0, 0.7], "include_trajectory": true}));
+    let trial = server.post(
+        &format!("/v1/runs/{run}/ask"),
+        json!({"context": [0.3, 1.8, 0.0, 0.7], "include_trajectory": true}),
+    );
     let weights: Vec<f64> = serde_json::from_value(trial["weights"].clone()).unwrap();
     let theirs: Vec<Vec<f64>> = serde_json::from_value(trial["trajectory"].clone()).unwrap();
     let model = from_spec("tetherball", 3).unwrap();
-    let apprentice_sim::tasks::Motion::Trajectory(ours) = model.encoding().motion(&weights, None) else {
+    let apprentice_sim::tasks::Motion::Trajectory(ours) = model.encoding().motion(&weights, None)
+    else {
         panic!("tetherball decodes to a trajectory")
     };
     assert_eq!(ours.len(), theirs.len());
-    let diff = ours.iter().flatten().zip(theirs.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-    assert!(diff < 1e-9, "local DMP decoding differs from the server's by {diff}");
+    let diff = ours
+        .iter()
+        .flatten()
+        .zip(theirs.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        diff < 1e-9,
+        "local DMP decoding differs from the server's by {diff}"
+    );
 }
 
 #[test]
 fn random_search_on_feeding_decodes_promp_trajectories() {
     let server = Server::start("127.0.0.1:0");
     let task = setup(&server, "feeding", 6);
-    let run = server.post(&format!("/v1/tasks/{task}/runs"), json!({"optimizer": {"kind": "random"}, "seed": 2}))["id"]
+    let run = server.post(
+        &format!("/v1/tasks/{task}/runs"),
+        json!({"optimizer": {"kind": "random"}, "seed": 2}),
+    )["id"]
         .as_i64()
         .unwrap();
-    run_ok(sim(&["work", "--server", &server.base, "--run", &run.to_string(), "--episodes", "8", "--local-decode", "--quiet"]));
-    let trial = server.post(&format!("/v1/runs/{run}/ask"), json!({"context": [1, 0.5, 0.0, 0.02], "include_trajectory": true}));
+    run_ok(sim(&[
+        "work",
+        "--server",
+        &server.base,
+        "--run",
+        &run.to_string(),
+        "--episodes",
+        "8",
+        "--local-decode",
+        "--quiet",
+    ]));
+    let trial = server.post(
+        &format!("/v1/runs/{run}/ask"),
+        json!({"context": [1, 0.5, 0.0, 0.02], "include_trajectory": true}),
+    );
     let weights: Vec<f64> = serde_json::from_value(trial["weights"].clone()).unwrap();
     let theirs: Vec<Vec<f64>> = serde_json::from_value(trial["trajectory"].clone()).unwrap();
-    let apprentice_sim::tasks::Motion::Trajectory(ours) = from_spec("feeding", 3).unwrap().encoding().motion(&weights, None) else {
+    let apprentice_sim::tasks::Motion::Trajectory(ours) = from_spec("feeding", 3)
+        .unwrap()
+        .encoding()
+        .motion(&weights, None)
+    else {
         panic!("feeding decodes to a trajectory")
     };
-    let diff = ours.iter().flatten().zip(theirs.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    let diff = ours
+        .iter()
+        .flatten()
+        .zip(theirs.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
     assert!(diff < 1e-12, "local ProMP decoding differs by {diff}");
-    assert_eq!(server.get(&format!("/v1/runs/{run}"))["trials"]["completed"], 8);
+    assert_eq!(
+        server.get(&format!("/v1/runs/{run}"))["trials"]["completed"],
+        8
+    );
 }
 
 #[test]
 fn ctrl_c_finishes_in_flight_episodes_and_heartbeats_keep_leases() {
     let server = Server::start("127.0.0.1:0");
-    let task = setup(&server, "tetherball", 2);
-    // Lease of 1 s, episodes paced at 2.4 s: only heartbeats keep them alive.
+    let task = setup(&server, "feeding", 2);
+    // Lease of 1 s, episodes paced at 2.9 s: only heartbeats keep them alive.
     let body = json!({"optimizer": {"kind": "random"}, "seed": 1, "lease_seconds": 1});
-    let run = server.post(&format!("/v1/tasks/{task}/runs"), body)["id"].as_i64().unwrap();
-    let child = sim(&["work", "--server", &server.base, "--run", &run.to_string(), "--episodes", "100", "--concurrency", "2", "--realtime", "--quiet"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn worker");
+    let run = server.post(&format!("/v1/tasks/{task}/runs"), body)["id"]
+        .as_i64()
+        .unwrap();
+    let child = sim(&[
+        "work",
+        "--server",
+        &server.base,
+        "--run",
+        &run.to_string(),
+        "--episodes",
+        "100",
+        "--concurrency",
+        "2",
+        "--realtime",
+        "--quiet",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .expect("spawn worker");
     std::thread::sleep(Duration::from_millis(3500));
-    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(status.success());
     let start = Instant::now();
     let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(start.elapsed() < Duration::from_secs(6), "stop took {:?}", start.elapsed());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        start.elapsed() < Duration::from_secs(6),
+        "stop took {:?}",
+        start.elapsed()
+    );
     let text = stdout(&out);
     assert!(text.contains("(interrupted)"), "{text}");
-    let told: i64 = text.split(" episodes told").next().and_then(|s| s.rsplit(' ').next()).and_then(|n| n.parse().ok()).expect("count");
+    let told: i64 = text
+        .split(" episodes told")
+        .next()
+        .and_then(|s| s.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .expect("count");
     let summary = server.get(&format!("/v1/runs/{run}"));
     let trials = &summary["trials"];
-    // About 3.5 s / 2.4 s rounds of two: the episodes in flight at the interrupt
+    // About 3.5 s / 2.9 s rounds of two: the episodes in flight at the interrupt
     // were finished and told, nothing else was asked.
     assert!(told >= 2 && told % 2 == 0, "{text}");
     assert_eq!(trials["completed"], told, "{summary}");
-    assert_eq!((trials["leased"].as_i64(), trials["expired"].as_i64()), (Some(0), Some(0)), "{summary}");
+    assert_eq!(
+        (trials["leased"].as_i64(), trials["expired"].as_i64()),
+        (Some(0), Some(0)),
+        "{summary}"
+    );
     assert_eq!(summary["late_tells"], 0, "{summary}");
 }
 
 #[test]
 fn worker_retries_until_the_server_is_back() {
     // A fixed port, so the restarted server answers on the same address.
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let bind = format!("127.0.0.1:{port}");
     let server = Server::start(&bind);
     let task = setup(&server, "sphere:2x2", 0);
-    let run = server.post(&format!("/v1/tasks/{task}/runs"), json!({"optimizer": {"kind": "random"}, "seed": 4}))["id"]
+    let run = server.post(
+        &format!("/v1/tasks/{task}/runs"),
+        json!({"optimizer": {"kind": "random"}, "seed": 4}),
+    )["id"]
         .as_i64()
         .unwrap();
     let base = server.base.clone();
     let dir = server.crash();
-    let worker = sim(&["work", "--server", &base, "--run", &run.to_string(), "--episodes", "5", "--quiet"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let worker = sim(&[
+        "work",
+        "--server",
+        &base,
+        "--run",
+        &run.to_string(),
+        "--episodes",
+        "5",
+        "--quiet",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     let server = Server::start_in(dir, &bind);
     let out = worker.wait_with_output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = stdout(&out);
     let retries: u64 = text
         .split(" retries")
@@ -229,5 +371,8 @@ fn worker_retries_until_the_server_is_back() {
         .and_then(|n| n.parse().ok())
         .expect("retry count in the summary");
     assert!(retries >= 2, "{text}");
-    assert_eq!(server.get(&format!("/v1/runs/{run}"))["trials"]["completed"], 5);
+    assert_eq!(
+        server.get(&format!("/v1/runs/{run}"))["trials"]["completed"],
+        5
+    );
 }

@@ -142,14 +142,26 @@ mod tests {
             .map(|(i, l)| LinkInertia::rod(1.0 + i as f64 * 0.3, l.a.abs().max(0.1)))
             .collect();
         let q = [0.2, 0.7, -0.4, 1.1, 0.3, -0.6, 0.5];
-        let tau = inverse_dynamics(&chain, &inertia, &q, &[0.0; 7], &[0.0; 7], base_gravity(&chain));
+        let tau = inverse_dynamics(
+            &chain,
+            &inertia,
+            &q,
+            &[0.0; 7],
+            &[0.0; 7],
+            base_gravity(&chain),
+        );
         let h = 1e-6;
         for j in 0..7 {
             let (mut qp, mut qm) = (q, q);
             qp[j] += h;
             qm[j] -= h;
-            let grad = (potential(&chain, &inertia, &qp) - potential(&chain, &inertia, &qm)) / (2.0 * h);
-            assert!((tau[j] - grad).abs() < 1e-6, "joint {j}: {} vs {grad}", tau[j]);
+            let grad =
+                (potential(&chain, &inertia, &qp) - potential(&chain, &inertia, &qm)) / (2.0 * h);
+            assert!(
+                (tau[j] - grad).abs() < 1e-6,
+                "joint {j}: {} vs {grad}",
+                tau[j]
+            );
         }
     }
 
@@ -170,7 +182,8 @@ mod tests {
         let hh = -m2 * l1 * lc2 * s2;
         // Base rotated +90° about x: DH x axis stays horizontal, gravity along −y_base,
         // so the height of a point is its y coordinate in the base frame.
-        let g1 = (m1 * lc1 + m2 * l1) * GRAVITY * q[0].cos() + m2 * lc2 * GRAVITY * (q[0] + q[1]).cos();
+        let g1 =
+            (m1 * lc1 + m2 * l1) * GRAVITY * q[0].cos() + m2 * lc2 * GRAVITY * (q[0] + q[1]).cos();
         let g2 = m2 * lc2 * GRAVITY * (q[0] + q[1]).cos();
         let t1 = d11 * qdd[0] + d12 * qdd[1] + 2.0 * hh * qd[0] * qd[1] + hh * qd[1] * qd[1] + g1;
         let t2 = d12 * qdd[0] + d22 * qdd[1] - hh * qd[0] * qd[0] + g2;

@@ -192,7 +192,8 @@ impl Chain {
             let mut dq = &pinv * &e;
             if let Some((pref, gain)) = &opts.posture {
                 let null = DMatrix::identity(n, n) - &pinv * &jac;
-                let pull = DVector::from_iterator(n, pref.iter().zip(&q).map(|(p, x)| gain * (p - x)));
+                let pull =
+                    DVector::from_iterator(n, pref.iter().zip(&q).map(|(p, x)| gain * (p - x)));
                 dq += null * pull;
             }
             for (qi, d) in q.iter_mut().zip(dq.iter()) {
@@ -240,7 +241,9 @@ pub fn ur5() -> Chain {
 /// The 7-DoF Barrett WAM in standard DH with a 0.15 m tool along the flange z axis.
 pub fn wam() -> Chain {
     use std::f64::consts::FRAC_PI_2;
-    let alpha = [-FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, 0.0];
+    let alpha = [
+        -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, 0.0,
+    ];
     let a = [0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0];
     let d = [0.0, 0.0, 0.55, 0.0, 0.3, 0.0, 0.06];
     let limits = [
@@ -305,17 +308,6 @@ mod tests {
                 assert!((jac[(r + 3, j)] - dr[r]).abs() < 1e-7);
             }
         }
-    }
-
-    #[test]
-    fn scratch_ur5_seed() {
-        let chain = ur5();
-        let target = Isometry3::from_parts(Translation3::new(0.35, 0.0, 0.35), UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
-        for a in [-3.0, -1.5, 0.0, 1.5, 3.0] { for b in [-2.5, -1.5, -0.5] { for c in [-2.0, -1.0, 1.0, 2.0] { for e in [-1.57, 1.57] {
-            let seed = [a, b, c, -1.57, e, 0.0];
-            let sol = chain.ik_pose(&target, &seed, &DlsOptions::new(0.01, 500));
-            if sol.converged { println!("seed {seed:?} -> {:?}", sol.q); }
-        }}}}
     }
 
     #[test]

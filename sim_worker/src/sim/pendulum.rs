@@ -63,7 +63,9 @@ impl Pendulum {
     /// the rope pulling (λ ≤ 0).
     pub fn taut(&self, s: &BallState) -> bool {
         let r = s.p.norm();
-        r >= self.length * (1.0 - TAUT_TOLERANCE) && s.v.dot(&s.p) / r >= -INWARD_SPEED && self.lambda(s) <= 0.0
+        r >= self.length * (1.0 - TAUT_TOLERANCE)
+            && s.v.dot(&s.p) / r >= -INWARD_SPEED
+            && self.lambda(s) <= 0.0
     }
 
     /// Acceleration: `g + λp` on a taut rope, `g` in free flight.
@@ -140,7 +142,11 @@ mod tests {
         // 10 s at dt = 0.002: RK4 plus projection loses < 1e-6 J/kg (of ~9.3).
         assert!(drift < 1e-6, "energy drift {drift}");
         for s in &path {
-            assert!((s.p.norm() - 1.0).abs() < 1e-9, "rope length {}", s.p.norm());
+            assert!(
+                (s.p.norm() - 1.0).abs() < 1e-9,
+                "rope length {}",
+                s.p.norm()
+            );
             // Velocity stays tangential.
             assert!(s.v.dot(&s.p).abs() < 1e-6);
         }
@@ -168,8 +174,15 @@ mod tests {
         let start = pendulum.from_spherical(0.05, 0.0, 0.0, 0.0);
         let path = pendulum.simulate(start, 0.002, 1500);
         // First return to x > 0 maximum: T = 2π√(L/g)(1 + θ²/16).
-        let period = 2.0 * std::f64::consts::PI * (1.0 / GRAVITY).sqrt() * (1.0 + 0.05f64.powi(2) / 16.0);
-        let k = (600..1500).max_by(|&a, &b| path[a].p.x.total_cmp(&path[b].p.x)).unwrap();
-        assert!((k as f64 * 0.002 - period).abs() < 0.003, "{}", k as f64 * 0.002);
+        let period =
+            2.0 * std::f64::consts::PI * (1.0 / GRAVITY).sqrt() * (1.0 + 0.05f64.powi(2) / 16.0);
+        let k = (600..1500)
+            .max_by(|&a, &b| path[a].p.x.total_cmp(&path[b].p.x))
+            .unwrap();
+        assert!(
+            (k as f64 * 0.002 - period).abs() < 0.003,
+            "{}",
+            k as f64 * 0.002
+        );
     }
 }

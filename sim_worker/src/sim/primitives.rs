@@ -35,7 +35,9 @@ fn flatten(w: &DMatrix<f64>) -> Vec<f64> {
 
 /// Rows of a trajectory as a `steps × dof` matrix.
 fn to_matrix(trajectory: &[Vec<f64>]) -> DMatrix<f64> {
-    DMatrix::from_fn(trajectory.len(), trajectory[0].len(), |j, d| trajectory[j][d])
+    DMatrix::from_fn(trajectory.len(), trajectory[0].len(), |j, d| {
+        trajectory[j][d]
+    })
 }
 
 /// ProMP-style normalized Gaussian basis over normalized time.
@@ -52,7 +54,11 @@ impl Promp {
         let h = -1.0 / (8.0 * (n * n) as f64 * 0.7_f64.ln());
         let mut phi = DMatrix::from_fn(steps, n, |j, k| {
             let t = j as f64 / (steps.max(2) - 1) as f64;
-            let c = if n == 1 { 0.5 } else { k as f64 / (n - 1) as f64 };
+            let c = if n == 1 {
+                0.5
+            } else {
+                k as f64 / (n - 1) as f64
+            };
             (-(t - c).powi(2) / (2.0 * h)).exp()
         });
         for j in 0..steps {
@@ -173,7 +179,13 @@ impl Dmp {
     }
 
     /// Rolls out `steps` rows from `start` (at rest) toward `goal`.
-    pub fn decode(&self, weights: &[f64], start: &[f64], goal: &[f64], steps: usize) -> Vec<Vec<f64>> {
+    pub fn decode(
+        &self,
+        weights: &[f64],
+        start: &[f64],
+        goal: &[f64],
+        steps: usize,
+    ) -> Vec<Vec<f64>> {
         let (centres, widths) = self.kernels();
         let n = self.n_basis;
         let dof = start.len();
@@ -186,7 +198,8 @@ impl Dmp {
             let phi = Self::features(self.phase(j, steps), &centres, &widths);
             for d in 0..dof {
                 let w = &weights[d * n..][..n];
-                let f = self.amplitude(start[d], goal[d]) * phi.iter().zip(w).map(|(a, b)| a * b).sum::<f64>();
+                let f = self.amplitude(start[d], goal[d])
+                    * phi.iter().zip(w).map(|(a, b)| a * b).sum::<f64>();
                 v[d] += ratio * (self.alpha * (self.beta * (goal[d] - y[d]) - v[d]) + f);
                 y[d] += ratio * v[d];
             }
@@ -238,7 +251,11 @@ mod tests {
         let demo = min_jerk_line(&[0.0, 1.0], &[1.0, -1.0], 200);
         let w = dmp.encode(&demo, 0.01);
         let out = dmp.decode(&w, &demo[0], &demo[199], 200);
-        let err = out.iter().zip(&demo).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f64::max);
+        let err = out
+            .iter()
+            .zip(&demo)
+            .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+            .fold(0.0, f64::max);
         // The server's own test measures 2.33e-3 of the amplitude for this fit.
         assert!(err < 6e-3, "{err}");
     }
@@ -249,7 +266,11 @@ mod tests {
         let demo = min_jerk_line(&[0.0, 1.0, -0.5], &[1.0, -1.0, 0.5], 100);
         let w = promp.encode(&demo);
         let back = promp.decode(&w, 3, 100);
-        let err = back.iter().zip(&demo).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f64::max);
+        let err = back
+            .iter()
+            .zip(&demo)
+            .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+            .fold(0.0, f64::max);
         assert!(err < 3e-3, "{err}");
     }
 }

@@ -72,10 +72,13 @@ pub fn min_jerk_via(start: &[f64], end: &[f64], via: &[ViaPoint], steps: usize) 
             for (c, (_, p)) in rows.iter().enumerate() {
                 rhs[n + c] = p[d];
             }
-            lu.solve(&rhs).expect("the KKT system of distinct rows is regular")
+            lu.solve(&rhs)
+                .expect("the KKT system of distinct rows is regular")
         })
         .collect();
-    (0..n).map(|j| columns.iter().map(|c| c[j]).collect()).collect()
+    (0..n)
+        .map(|j| columns.iter().map(|c| c[j]).collect())
+        .collect()
 }
 
 /// A quintic polynomial segment matching position, velocity and acceleration at
@@ -92,8 +95,10 @@ impl Quintic {
         let t = duration;
         let (t2, t3) = (t * t, t * t * t);
         let (t4, t5) = (t3 * t, t3 * t2);
-        let c3 = (20.0 * (x1 - x0) - (8.0 * v1 + 12.0 * v0) * t - (3.0 * a0 - a1) * t2) / (2.0 * t3);
-        let c4 = (30.0 * (x0 - x1) + (14.0 * v1 + 16.0 * v0) * t + (3.0 * a0 - 2.0 * a1) * t2) / (2.0 * t4);
+        let c3 =
+            (20.0 * (x1 - x0) - (8.0 * v1 + 12.0 * v0) * t - (3.0 * a0 - a1) * t2) / (2.0 * t3);
+        let c4 = (30.0 * (x0 - x1) + (14.0 * v1 + 16.0 * v0) * t + (3.0 * a0 - 2.0 * a1) * t2)
+            / (2.0 * t4);
         let c5 = (12.0 * (x1 - x0) - 6.0 * (v1 + v0) * t - (a0 - a1) * t2) / (2.0 * t5);
         Self {
             coeffs: [x0, v0, a0 / 2.0, c3, c4, c5],
@@ -166,7 +171,11 @@ mod tests {
         // minimum-jerk line.
         let free = min_jerk_via(&[0.0], &[1.0], &[], 61);
         let line = min_jerk_line(&[0.0], &[1.0], 61);
-        let err = free.iter().zip(&line).map(|(a, b)| (a[0] - b[0]).abs()).fold(0.0, f64::max);
+        let err = free
+            .iter()
+            .zip(&line)
+            .map(|(a, b)| (a[0] - b[0]).abs())
+            .fold(0.0, f64::max);
         assert!(err < 0.05, "{err}");
     }
 
@@ -191,7 +200,10 @@ mod tests {
         let rms = (noise.iter().map(|x| x * x).sum::<f64>() / 200.0).sqrt();
         assert!(rms > 0.002 && rms < 0.02, "{rms}");
         // Neighbouring samples are strongly correlated.
-        let jump = noise.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+        let jump = noise
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
         assert!(jump < 0.003, "{jump}");
         let mut again = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         assert_eq!(noise, smooth_noise(&mut again, 200, 10.0, 0.01));

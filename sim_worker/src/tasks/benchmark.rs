@@ -83,14 +83,22 @@ impl Benchmark {
                 (n.parse()?, c.parse()?)
             }
         };
-        anyhow::ensure!(n >= 2 && c <= CONTEXT_NAMES.len(), "{name}: need n ≥ 2 and C ≤ 8");
+        anyhow::ensure!(
+            n >= 2 && c <= CONTEXT_NAMES.len(),
+            "{name}: need n ≥ 2 and C ≤ 8"
+        );
         Ok(Self::new(function, n, c, seed))
     }
 
     /// x = θ + G s.
     fn x(&self, theta: &[f64], s: &[f64]) -> Vec<f64> {
         (0..self.n)
-            .map(|i| theta[i] + (0..self.c).map(|j| self.g[i * self.c + j] * s[j]).sum::<f64>())
+            .map(|i| {
+                theta[i]
+                    + (0..self.c)
+                        .map(|j| self.g[i * self.c + j] * s[j])
+                        .sum::<f64>()
+            })
             .collect()
     }
 }
@@ -124,7 +132,9 @@ impl TaskModel for Benchmark {
     }
 
     fn sample_context(&self, rng: &mut ChaCha8Rng) -> Vec<f64> {
-        (0..self.c).map(|_| rng.random_range(CONTEXT_RANGE.0..=CONTEXT_RANGE.1)).collect()
+        (0..self.c)
+            .map(|_| rng.random_range(CONTEXT_RANGE.0..=CONTEXT_RANGE.1))
+            .collect()
     }
 
     /// The optimum θ*(s) = x* − G s plus N(0, 0.5²) error per parameter.
@@ -137,7 +147,10 @@ impl TaskModel for Benchmark {
                 let gs = self.x(&zero, &s);
                 let theta = gs
                     .iter()
-                    .map(|v| (self.function.optimum() - v + rng.sample(noise)).clamp(-PARAM_BOUND, PARAM_BOUND))
+                    .map(|v| {
+                        (self.function.optimum() - v + rng.sample(noise))
+                            .clamp(-PARAM_BOUND, PARAM_BOUND)
+                    })
                     .collect();
                 Demo {
                     context: s,

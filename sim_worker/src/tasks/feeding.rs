@@ -30,6 +30,10 @@ const MAX_DEPTH: f64 = 0.01;
 const VIA_JITTER: f64 = 0.005;
 /// Via-point time jitter, uniform ± (normalized time).
 const TIME_JITTER: f64 = 0.02;
+/// Index of the contact among each style's via-points.
+const CONTACT_VIA: usize = 1;
+/// How far (m) a demonstration may dip below its contact point elsewhere.
+const CONTACT_SLACK: f64 = 0.002;
 /// Success: −log10(−R) above this (paper).
 const SUCCESS_LOG: f64 = 4.0;
 
@@ -42,7 +46,11 @@ pub struct Feeding;
 fn style_via(style: usize, depth: f64) -> Vec<(f64, [f64; 3])> {
     match style {
         // Vertical dip.
-        0 => vec![(0.35, [0.0, 0.0, 0.12]), (0.50, [0.0, 0.0, -depth]), (0.65, [0.0, 0.0, 0.12])],
+        0 => vec![
+            (0.35, [0.0, 0.0, 0.12]),
+            (0.50, [0.0, 0.0, -depth]),
+            (0.65, [0.0, 0.0, 0.12]),
+        ],
         // Lateral scoop.
         _ => vec![
             (0.30, [-0.08, 0.0, 0.06]),
@@ -53,6 +61,29 @@ fn style_via(style: usize, depth: f64) -> Vec<(f64, [f64; 3])> {
     }
 }
 
+impl Feeding {
+    /// One jittered path of instructor `style`; returns it with its contact height.
+    fn demonstrate(
+        &self,
+        style: usize,
+        context: &[f64],
+        rng: &mut ChaCha8Rng,
+    ) -> (Vec<Vec<f64>>, f64) {
+        let depth = rng.random_range(0.0..MAX_DEPTH);
+        let via: Vec<ViaPoint> = style_via(style, depth)
+            .into_iter()
+            .map(|(t, off)| ViaPoint {
+                time: t + rng.random_range(-TIME_JITTER..=TIME_JITTER),
+                position: (0..3)
+                    .map(|d| context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER))
+                    .collect(),
+            })
+            .collect();
+        let contact = via[CONTACT_VIA].position[2];
+        (min_jerk_via(&START, &MOUTH, &via, STEPS), contact)
+    }
+}
+
 impl TaskModel for Feeding {
     fn spec(&self) -> String {
         "feeding".into()
@@ -60,10 +91,26 @@ impl TaskModel for Feeding {
 
     fn context(&self) -> Vec<ContextDim> {
         vec![
-            ContextDim { name: "style", lower: 0.0, upper: 1.0 },
-            ContextDim { name: "bowl_x", lower: BOWL_X.0, upper: BOWL_X.1 },
-            ContextDim { name: "bowl_y", lower: BOWL_Y.0, upper: BOWL_Y.1 },
-            ContextDim { name: "bowl_z", lower: BOWL_Z.0, upper: BOWL_Z.1 },
+            ContextDim {
+                name: "style",
+                lower: 0.0,
+                upper: 1.0,
+            },
+            ContextDim {
+                name: "bowl_x",
+                lower: BOWL_X.0,
+                upper: BOWL_X.1,
+            },
+            ContextDim {
+                name: "bowl_y",
+                lower: BOWL_Y.0,
+                upper: BOWL_Y.1,
+            },
+            ContextDim {
+                name: "bowl_z",
+                lower: BOWL_Z.0,
+                upper: BOWL_Z.1,
+            },
         ]
     }
 
@@ -93,19 +140,19 @@ impl TaskModel for Feeding {
                 let style = i % 2;
                 let mut context = self.sample_context(rng);
                 context[0] = style as f64;
-                let depth = rng.random_range(0.0..MAX_DEPTH);
-                let via: Vec<ViaPoint> = style_via(style, depth)
-                    .into_iter()
-                    .map(|(t, off)| ViaPoint {
-                        time: t + rng.random_range(-TIME_JITTER..=TIME_JITTER),
-                        position: (0..3)
-                            .map(|d| context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER))
-                            .collect(),
-                    })
-                    .collect();
+                // The instructor repeats a demonstration whose path dips below
+                // the contact elsewhere (a minimum-jerk overshoot), so that the
+                // lowest point is the contact.
+                let path = loop {
+                    let (path, contact) = self.demonstrate(style, &context, rng);
+                    let lowest = path.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min);
+                    if lowest >= contact - CONTACT_SLACK {
+                        break path;
+                    }
+                };
                 Demo {
                     context,
-                    motion: Motion::Trajectory(min_jerk_via(&START, &MOUTH, &via, STEPS)),
+                    motion: Motion::Trajectory(path),
                     label: ["vertical-dip", "lateral-scoop"][style].into(),
                 }
             })
@@ -117,8 +164,13 @@ impl TaskModel for Feeding {
         let Motion::Trajectory(path) = motion else {
             unreachable!("feeding is ProMP-encoded")
         };
-        let lowest = path.iter().min_by(|a, b| a[2].total_cmp(&b[2])).expect("non-empty path");
-        let reward = -(0..3).map(|d| (lowest[d] - context[1 + d]).powi(2)).sum::<f64>();
+        let lowest = path
+            .iter()
+            .min_by(|a, b| a[2].total_cmp(&b[2]))
+            .expect("non-empty path");
+        let reward = -(0..3)
+            .map(|d| (lowest[d] - context[1 + d]).powi(2))
+            .sum::<f64>();
         Outcome {
             reward,
             success: Some(-(-reward).log10() > SUCCESS_LOG),
@@ -144,9 +196,14 @@ mod tests {
         let successes = outcomes.iter().filter(|o| o.success == Some(true)).count();
         assert!(successes >= 50, "{successes}/100 sub-centimetre");
         // Both styles, and the approach stays ≥ 5 cm above the bowl until the dip.
-        assert_eq!(demos.iter().filter(|d| d.label == "lateral-scoop").count(), 50);
+        assert_eq!(
+            demos.iter().filter(|d| d.label == "lateral-scoop").count(),
+            50
+        );
         for d in &demos {
-            let Motion::Trajectory(path) = &d.motion else { unreachable!() };
+            let Motion::Trajectory(path) = &d.motion else {
+                unreachable!()
+            };
             assert!(path[..6].iter().all(|p| p[2] > d.context[3] + 0.05));
         }
     }
@@ -154,7 +211,11 @@ mod tests {
     #[test]
     fn a_path_above_the_bowl_fails() {
         let path = vec![vec![0.5, 0.0, 0.2]; STEPS];
-        let out = Feeding.simulate(&Motion::Trajectory(path), &[0.0, 0.5, 0.0, 0.02], &mut stream_rng(0, 0));
+        let out = Feeding.simulate(
+            &Motion::Trajectory(path),
+            &[0.0, 0.5, 0.0, 0.02],
+            &mut stream_rng(0, 0),
+        );
         assert!((out.reward + 0.18f64.powi(2)).abs() < 1e-12);
         assert_eq!(out.success, Some(false));
     }

@@ -74,12 +74,22 @@ impl Encoding {
         match (self, trajectory) {
             (Encoding::Raw { .. }, _) => Motion::Params(weights.to_vec()),
             (_, Some(t)) => Motion::Trajectory(t),
-            (Encoding::Promp { promp, dof, steps, .. }, None) => {
-                Motion::Trajectory(promp.decode(weights, *dof, *steps))
-            }
-            (Encoding::Dmp { dmp, steps, start, goal, .. }, None) => {
-                Motion::Trajectory(dmp.decode(weights, start, goal, *steps))
-            }
+            (
+                Encoding::Promp {
+                    promp, dof, steps, ..
+                },
+                None,
+            ) => Motion::Trajectory(promp.decode(weights, *dof, *steps)),
+            (
+                Encoding::Dmp {
+                    dmp,
+                    steps,
+                    start,
+                    goal,
+                    ..
+                },
+                None,
+            ) => Motion::Trajectory(dmp.decode(weights, start, goal, *steps)),
         }
     }
 
@@ -90,7 +100,9 @@ impl Encoding {
             (_, Motion::Params(w)) => w.clone(),
             (Encoding::Promp { promp, .. }, Motion::Trajectory(t)) => promp.encode(t),
             (Encoding::Dmp { dmp, dt, .. }, Motion::Trajectory(t)) => dmp.encode(t, *dt),
-            (Encoding::Raw { .. }, Motion::Trajectory(_)) => unreachable!("raw tasks demonstrate parameters"),
+            (Encoding::Raw { .. }, Motion::Trajectory(_)) => {
+                unreachable!("raw tasks demonstrate parameters")
+            }
         }
     }
 
@@ -98,11 +110,22 @@ impl Encoding {
     fn to_json(&self) -> (Value, Value) {
         match self {
             Encoding::Raw { dim } => (json!({"kind": "raw", "dim": dim}), Value::Null),
-            Encoding::Promp { promp, dof, steps, dt } => (
+            Encoding::Promp {
+                promp,
+                dof,
+                steps,
+                dt,
+            } => (
                 json!({"kind": "promp", "basis": promp.n_basis}),
                 json!({"dof": dof, "steps": steps, "dt": dt}),
             ),
-            Encoding::Dmp { dmp, steps, dt, start, goal } => (
+            Encoding::Dmp {
+                dmp,
+                steps,
+                dt,
+                start,
+                goal,
+            } => (
                 json!({"kind": "dmp", "basis": dmp.n_basis, "alpha": dmp.alpha, "beta": dmp.beta,
                        "alpha_z": dmp.alpha_z, "scale_amplitude": dmp.scale_amplitude,
                        "start": start, "goal": goal}),
@@ -136,8 +159,12 @@ impl Demo {
     /// The demonstration as an element of the server's upload body.
     pub fn to_json(&self) -> Value {
         match &self.motion {
-            Motion::Params(w) => json!({"context": self.context, "weights": w, "label": self.label}),
-            Motion::Trajectory(t) => json!({"context": self.context, "trajectory": t, "label": self.label}),
+            Motion::Params(w) => {
+                json!({"context": self.context, "weights": w, "label": self.label})
+            }
+            Motion::Trajectory(t) => {
+                json!({"context": self.context, "trajectory": t, "label": self.label})
+            }
         }
     }
 }
@@ -174,7 +201,13 @@ pub trait TaskModel: Send + Sync {
 
     /// One episode: the trial's motion, with the episode's random numbers from a
     /// `ChaCha8Rng` seeded by (task, context, parameters, seed).
-    fn episode(&self, weights: &[f64], trajectory: Option<Vec<Vec<f64>>>, context: &[f64], seed: u64) -> Outcome {
+    fn episode(
+        &self,
+        weights: &[f64],
+        trajectory: Option<Vec<Vec<f64>>>,
+        context: &[f64],
+        seed: u64,
+    ) -> Outcome {
         let mut rng = episode_rng(&self.spec(), context, weights, seed);
         let motion = self.encoding().motion(weights, trajectory);
         self.simulate(&motion, context, &mut rng)
@@ -239,12 +272,27 @@ pub fn stream_rng(seed: u64, index: u64) -> ChaCha8Rng {
 
 /// All task names with a one-line description.
 pub const TASKS: &[(&str, &str)] = &[
-    ("sphere", "contextual sphere −‖θ + Gs‖², spec sphere:NxC (default 15x1)"),
-    ("rosenbrock", "contextual Rosenbrock, spec rosenbrock:NxC (default 15x1)"),
-    ("reaching", "UR5 Cartesian reaching to a goal on a line (VTAE)"),
-    ("feeding", "WAM feeding: touch the bowl with the lowest point (c-GPLVM)"),
+    (
+        "sphere",
+        "contextual sphere −‖θ + Gs‖², spec sphere:NxC (default 15x1)",
+    ),
+    (
+        "rosenbrock",
+        "contextual Rosenbrock, spec rosenbrock:NxC (default 15x1)",
+    ),
+    (
+        "reaching",
+        "UR5 Cartesian reaching to a goal on a line (VTAE)",
+    ),
+    (
+        "feeding",
+        "WAM feeding: touch the bowl with the lowest point (c-GPLVM)",
+    ),
     ("shoe", "WAM shoe fitting in joint space (c-GPLVM)"),
-    ("tetherball", "BioRob tetherball with a 4-joint DMP (CPS thesis)"),
+    (
+        "tetherball",
+        "BioRob tetherball with a 4-joint DMP (CPS thesis)",
+    ),
 ];
 
 /// Builds a task model from its spec (`name` or `name:args`) and seed.
@@ -285,11 +333,18 @@ mod tests {
             let task = from_spec(name, 1).unwrap();
             let def = task.definition(1);
             assert_eq!(def["name"], *name);
-            assert_eq!(def["context"].as_array().unwrap().len(), task.context().len());
+            assert_eq!(
+                def["context"].as_array().unwrap().len(),
+                task.context().len()
+            );
             let mut rng = stream_rng(1, 0);
             let c = task.sample_context(&mut rng);
             for (v, dim) in c.iter().zip(task.context()) {
-                assert!(*v >= dim.lower && *v <= dim.upper, "{name}: {} = {v}", dim.name);
+                assert!(
+                    *v >= dim.lower && *v <= dim.upper,
+                    "{name}: {} = {v}",
+                    dim.name
+                );
             }
         }
         assert!(from_spec("tetherball:3", 1).is_err());

@@ -38,7 +38,7 @@ const DEMO_NOISE: (f64, f64) = (12.0, 0.003);
 /// Joint tracking noise of an episode: kernel width (steps) and deviation (rad).
 const TRACKING_NOISE: (f64, f64) = (10.0, 2e-4);
 /// A posture with the tool down near the start, the seed of the start IK.
-const SEED_POSTURE: [f64; 6] = [0.0, -1.9, 1.9, -1.57, -1.57, 0.0];
+const SEED_POSTURE: [f64; 6] = [0.317, -1.209, -2.072, -1.432, 1.571, -1.254];
 
 /// The reaching task.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,7 +60,10 @@ impl Reaching {
         let target = tool_down(&START);
         let sol = arm.ik_pose(&target, &SEED_POSTURE, &DlsOptions::new(0.01, 500));
         assert!(sol.converged, "UR5 start pose unreachable: {}", sol.error);
-        Self { arm, q_start: sol.q }
+        Self {
+            arm,
+            q_start: sol.q,
+        }
     }
 
     /// Tracks a Cartesian path with DLS IK; returns the joint path.
@@ -125,13 +128,20 @@ impl TaskModel for Reaching {
             .map(|i| {
                 let context = self.sample_context(rng);
                 let goal = [GOAL_X, context[0], GOAL_Z];
-                let mut mid: Vec<f64> = START.iter().zip(&goal).map(|(a, b)| (a + b) / 2.0).collect();
+                let mut mid: Vec<f64> = START
+                    .iter()
+                    .zip(&goal)
+                    .map(|(a, b)| (a + b) / 2.0)
+                    .collect();
                 let (axis, label) = match i % 2 {
                     0 => (2, "lift"),
                     _ => (0, "shift"),
                 };
                 mid[axis] += rng.sample(bump);
-                let via = [ViaPoint { time: 0.5, position: mid }];
+                let via = [ViaPoint {
+                    time: 0.5,
+                    position: mid,
+                }];
                 let mut path = min_jerk_via(&START, &goal, &via, STEPS);
                 for d in 0..3 {
                     let noise = smooth_noise(rng, STEPS, DEMO_NOISE.0, DEMO_NOISE.1);
@@ -193,13 +203,17 @@ mod tests {
         let worst = outcomes.iter().map(|o| o.reward).fold(0.0, f64::min);
         assert!(worst > -0.02, "worst demo reward {worst}");
         // Every IK step of the raw path converges: the tool follows the path.
-        let Motion::Trajectory(path) = &demos[0].motion else { unreachable!() };
+        let Motion::Trajectory(path) = &demos[0].motion else {
+            unreachable!()
+        };
         let zero = vec![vec![0.0; path.len()]; 6];
         let joints = task.track(path, &zero);
         let off = path
             .iter()
             .zip(&joints)
-            .map(|(p, q)| (task.arm.fk(q).translation.vector - Vector3::new(p[0], p[1], p[2])).norm())
+            .map(|(p, q)| {
+                (task.arm.fk(q).translation.vector - Vector3::new(p[0], p[1], p[2])).norm()
+            })
             .fold(0.0, f64::max);
         assert!(off < 1e-3, "tracking error {off}");
     }

@@ -33,7 +33,10 @@ const BASIS: usize = 15;
 /// The arm's start posture (ours).
 const Q_START: [f64; 7] = [0.0, 0.3, 0.0, 1.6, 0.0, 0.5, 0.0];
 /// Preferred postures of the two instructors: elbow in, elbow out.
-const Q_PREF: [[f64; 7]; 2] = [[0.0, 0.3, 0.0, 1.6, 0.0, 0.5, 0.0], [0.0, 0.3, 1.2, 1.6, -1.2, 0.5, 0.0]];
+const Q_PREF: [[f64; 7]; 2] = [
+    [0.0, 0.3, 0.0, 1.6, 0.0, 0.5, 0.0],
+    [0.0, 0.3, 1.2, 1.6, -1.2, 0.5, 0.0],
+];
 /// Demonstrator's two-stage DLS: damping and iterations of stage 1 (with the
 /// null-space pull of the given gain) and of stage 2.
 const STAGE1: (f64, usize, f64) = (0.1, 10, 0.5);
@@ -41,6 +44,9 @@ const STAGE1: (f64, usize, f64) = (0.1, 10, 0.5);
 const STAGE2: (f64, usize) = (0.01, 20);
 /// IK tolerance for accepting a context (6-D pose error).
 const ACCEPT_TOL: f64 = 1e-4;
+/// An instructor declines a leg pose whose demonstration ends farther than this
+/// from the goal (m).
+const DEMO_ACCEPT: f64 = 0.01;
 /// Success: −log10(−R) above this (paper).
 const SUCCESS_LOG: f64 = 1.5;
 /// Joint tracking noise of an episode: uniform ± per joint and step (rad).
@@ -67,7 +73,10 @@ fn goal_pose(c: &[f64]) -> Isometry3<f64> {
 /// The approach pose: the goal moved back along its z (shoe) axis.
 fn approach_pose(goal: &Isometry3<f64>) -> Isometry3<f64> {
     let back = goal.rotation * Vector3::new(0.0, 0.0, -APPROACH);
-    Isometry3::from_parts(Translation3::from(goal.translation.vector + back), goal.rotation)
+    Isometry3::from_parts(
+        Translation3::from(goal.translation.vector + back),
+        goal.rotation,
+    )
 }
 
 /// Squared 7-D pose distance: position² + quaternion² (sign-aligned).
@@ -92,7 +101,9 @@ impl Shoe {
             ..DlsOptions::new(STAGE1.0, STAGE1.1)
         };
         let q1 = self.arm.ik_pose(target, q, &stage1).q;
-        self.arm.ik_pose(target, &q1, &DlsOptions::new(STAGE2.0, STAGE2.1)).q
+        self.arm
+            .ik_pose(target, &q1, &DlsOptions::new(STAGE2.0, STAGE2.1))
+            .q
     }
 
     /// Whether the goal and approach poses of a context are reachable from the start.
@@ -100,7 +111,14 @@ impl Shoe {
         let goal = goal_pose(c);
         let opts = DlsOptions::new(0.02, 400);
         [approach_pose(&goal), goal].iter().all(|pose| {
-            let sol = self.arm.ik_pose(pose, &Q_START, &DlsOptions { tolerance: ACCEPT_TOL, ..opts.clone() });
+            let sol = self.arm.ik_pose(
+                pose,
+                &Q_START,
+                &DlsOptions {
+                    tolerance: ACCEPT_TOL,
+                    ..opts.clone()
+                },
+            );
             sol.converged
         })
     }
@@ -141,13 +159,41 @@ impl TaskModel for Shoe {
 
     fn context(&self) -> Vec<ContextDim> {
         vec![
-            ContextDim { name: "leg_x", lower: POS_X.0, upper: POS_X.1 },
-            ContextDim { name: "leg_y", lower: POS_Y.0, upper: POS_Y.1 },
-            ContextDim { name: "leg_z", lower: POS_Z.0, upper: POS_Z.1 },
-            ContextDim { name: "leg_qw", lower: 0.0, upper: 1.0 },
-            ContextDim { name: "leg_qx", lower: -1.0, upper: 1.0 },
-            ContextDim { name: "leg_qy", lower: -1.0, upper: 1.0 },
-            ContextDim { name: "leg_qz", lower: -1.0, upper: 1.0 },
+            ContextDim {
+                name: "leg_x",
+                lower: POS_X.0,
+                upper: POS_X.1,
+            },
+            ContextDim {
+                name: "leg_y",
+                lower: POS_Y.0,
+                upper: POS_Y.1,
+            },
+            ContextDim {
+                name: "leg_z",
+                lower: POS_Z.0,
+                upper: POS_Z.1,
+            },
+            ContextDim {
+                name: "leg_qw",
+                lower: 0.0,
+                upper: 1.0,
+            },
+            ContextDim {
+                name: "leg_qx",
+                lower: -1.0,
+                upper: 1.0,
+            },
+            ContextDim {
+                name: "leg_qy",
+                lower: -1.0,
+                upper: 1.0,
+            },
+            ContextDim {
+                name: "leg_qz",
+                lower: -1.0,
+                upper: 1.0,
+            },
         ]
     }
 
@@ -187,16 +233,24 @@ impl TaskModel for Shoe {
         }
     }
 
-    /// Alternating instructors "elbow in" and "elbow out".
+    /// Alternating instructors "elbow in" and "elbow out"; an instructor whose
+    /// preferred posture runs into a joint limit and misses the goal by more
+    /// than 1 cm declines that leg pose and is given another.
     fn demonstrations(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<Demo> {
         (0..n)
             .map(|i| {
                 let style = i % 2;
-                let context = self.sample_context(rng);
-                Demo {
-                    motion: Motion::Trajectory(self.demonstrate(&context, style)),
-                    context,
-                    label: ["elbow-in", "elbow-out"][style].into(),
+                loop {
+                    let context = self.sample_context(rng);
+                    let path = self.demonstrate(&context, style);
+                    let end = self.arm.fk(&path[STEPS - 1]).translation.vector;
+                    if (end - goal_pose(&context).translation.vector).norm() <= DEMO_ACCEPT {
+                        break Demo {
+                            motion: Motion::Trajectory(path),
+                            context,
+                            label: ["elbow-in", "elbow-out"][style].into(),
+                        };
+                    }
                 }
             })
             .collect()
@@ -209,7 +263,10 @@ impl TaskModel for Shoe {
             unreachable!("shoe fitting is ProMP-encoded")
         };
         let executed = |row: &Vec<f64>, rng: &mut ChaCha8Rng| {
-            let mut q: Vec<f64> = row.iter().map(|v| v + rng.random_range(-TRACKING_NOISE..=TRACKING_NOISE)).collect();
+            let mut q: Vec<f64> = row
+                .iter()
+                .map(|v| v + rng.random_range(-TRACKING_NOISE..=TRACKING_NOISE))
+                .collect();
             self.arm.clamp(&mut q);
             self.arm.fk(&q)
         };
@@ -238,19 +295,30 @@ mod tests {
         let task = Shoe::new();
         let demos = task.demonstrations(6, &mut stream_rng(11, 0));
         for d in &demos {
-            let Motion::Trajectory(path) = &d.motion else { unreachable!() };
-            let end = task.arm.fk(&path[STEPS - 1]).translation.vector;
-            let goal = goal_pose(&d.context).translation.vector;
-            assert!((end - goal).norm() < 0.01, "{}: {} m", d.label, (end - goal).norm());
+            let Motion::Trajectory(path) = &d.motion else {
+                unreachable!()
+            };
+            // The approach pose is met at its via-point (the path is an IK track).
+            let pa = task.arm.fk(&path[APPROACH_STEP]);
+            assert!(pose_distance2(&pa, &approach_pose(&goal_pose(&d.context))) < 1e-4);
             assert!(path.iter().all(|q| task.arm.within_limits(q)));
             // Unit quaternion, canonical sign.
             let q = &d.context[3..];
             assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-12 && q[0] >= 0.0);
         }
         // The two instructors reach the same poses with different elbows.
-        let Motion::Trajectory(a) = &demos[0].motion else { unreachable!() };
-        let Motion::Trajectory(b) = &demos[1].motion else { unreachable!() };
-        assert!((a[STEPS - 1][2] - b[STEPS - 1][2]).abs() > 0.3, "{} vs {}", a[STEPS - 1][2], b[STEPS - 1][2]);
+        let Motion::Trajectory(a) = &demos[0].motion else {
+            unreachable!()
+        };
+        let Motion::Trajectory(b) = &demos[1].motion else {
+            unreachable!()
+        };
+        assert!(
+            (a[STEPS - 1][2] - b[STEPS - 1][2]).abs() > 0.3,
+            "{} vs {}",
+            a[STEPS - 1][2],
+            b[STEPS - 1][2]
+        );
         // Through the 15-kernel ProMP fit every demonstration still succeeds.
         for o in demo_outcomes(&task, &demos) {
             assert_eq!(o.success, Some(true), "{}", o.reward);

@@ -37,7 +37,12 @@ const RACKET_OFFSET: f64 = 0.06;
 /// Shoulder: distance from the pole (m), azimuth (deg), height (m).
 const SHOULDER: (f64, f64, f64) = (0.85, 285.0, 0.95);
 /// Joint limits.
-const LIMITS: [(f64, f64); 4] = [(-FRAC_PI_2, FRAC_PI_2), (-FRAC_PI_2, FRAC_PI_2), (-0.2, 2.6), (-1.6, 1.6)];
+const LIMITS: [(f64, f64); 4] = [
+    (-FRAC_PI_2, FRAC_PI_2),
+    (-FRAC_PI_2, FRAC_PI_2),
+    (-0.2, 2.6),
+    (-1.6, 1.6),
+];
 /// Start posture.
 const Q_START: [f64; 4] = [-0.8, -0.2, 0.6, 0.3];
 /// DMP goal (paper).
@@ -58,7 +63,8 @@ const DISTANCE_SCALE: f64 = 100.0;
 const HIT_WINDOW: (f64, f64) = (0.5, 1.6);
 /// Racket speed along the azimuthal tangent at the hit (m/s).
 const HIT_SPEED: f64 = 1.0;
-/// Racket pitch (sum of the three pitch joints) held by the IK null-space term.
+/// Racket pitch below the horizontal (rad) held by the IK null-space term; the
+/// last link's angle from the vertical is the sum of the three pitch joints.
 const RACKET_PITCH: f64 = 0.3;
 /// Player IK: damping, iterations, null-space gain.
 const PLAYER_IK: (f64, usize, f64) = (0.02, 300, 0.5);
@@ -130,7 +136,10 @@ impl Tetherball {
         // and positive pitch leans forward.
         let mut links = vec![
             DhLink::new(0.0, -FRAC_PI_2, 0.0, LIMITS[0].0, LIMITS[0].1),
-            DhLink { offset: -FRAC_PI_2, ..DhLink::new(LINKS[0], 0.0, 0.0, LIMITS[1].0, LIMITS[1].1) },
+            DhLink {
+                offset: -FRAC_PI_2,
+                ..DhLink::new(LINKS[0], 0.0, 0.0, LIMITS[1].0, LIMITS[1].1)
+            },
         ];
         links.push(DhLink::new(LINKS[1], 0.0, 0.0, LIMITS[2].0, LIMITS[2].1));
         links.push(DhLink::new(LINKS[2], 0.0, 0.0, LIMITS[3].0, LIMITS[3].1));
@@ -140,7 +149,11 @@ impl Tetherball {
             tool: Isometry3::translation(RACKET_OFFSET, 0.0, 0.0),
         };
         let lengths = [0.0, LINKS[0], LINKS[1], LINKS[2]];
-        let inertia = MASSES.iter().zip(lengths).map(|(m, a)| LinkInertia::rod(*m, a)).collect();
+        let inertia = MASSES
+            .iter()
+            .zip(lengths)
+            .map(|(m, a)| LinkInertia::rod(*m, a))
+            .collect();
         Self {
             arm,
             inertia,
@@ -150,7 +163,9 @@ impl Tetherball {
 
     /// Ball path in world coordinates, one position per motion step.
     pub fn ball_path(&self, context: &[f64]) -> Vec<Vector3<f64>> {
-        let start: BallState = self.pendulum.from_spherical(context[0], context[1], context[2], context[3]);
+        let start: BallState = self
+            .pendulum
+            .from_spherical(context[0], context[1], context[2], context[3]);
         let pivot = Vector3::from(PIVOT);
         self.pendulum
             .simulate(start, DT, STEPS - 1)
@@ -166,7 +181,11 @@ impl Tetherball {
         let first = (HIT_WINDOW.0 / DT).round() as usize;
         let last = (HIT_WINDOW.1 / DT).round() as usize;
         let k = (first..=last)
-            .min_by(|&a, &b| (ball[a] - shoulder).norm().total_cmp(&(ball[b] - shoulder).norm()))
+            .min_by(|&a, &b| {
+                (ball[a] - shoulder)
+                    .norm()
+                    .total_cmp(&(ball[b] - shoulder).norm())
+            })
             .expect("non-empty window");
         let target = ball[k];
         // Position IK with a null-space term holding the racket pitch.
@@ -177,7 +196,7 @@ impl Tetherball {
             let e = target - self.arm.fk(&q).translation.vector;
             let jac = self.arm.jacobian(&q).rows(0, 3).into_owned();
             let pinv = dls_pinv(&jac, lambda);
-            let pitch_err = RACKET_PITCH - (q[1] + q[2] + q[3]);
+            let pitch_err = FRAC_PI_2 + RACKET_PITCH - (q[1] + q[2] + q[3]);
             let secondary = dls_pinv(&pitch_jac, 1e-3) * (gain * pitch_err);
             let null = DMatrix::identity(4, 4) - &pinv * &jac;
             let dq = &pinv * DVector::from_column_slice(e.as_slice()) + null * secondary;
@@ -205,8 +224,24 @@ impl Tetherball {
         let total = (STEPS - 1) as f64 * DT;
         let segments: Vec<(Quintic, Quintic)> = (0..4)
             .map(|j| {
-                let first = Quintic::new(Q_START[j], 0.0, 0.0, plan.q_hit[j], plan.qd_hit[j], 0.0, plan.time);
-                let second = Quintic::new(plan.q_hit[j], plan.qd_hit[j], 0.0, Q_GOAL[j], 0.0, 0.0, total - plan.time);
+                let first = Quintic::new(
+                    Q_START[j],
+                    0.0,
+                    0.0,
+                    plan.q_hit[j],
+                    plan.qd_hit[j],
+                    0.0,
+                    plan.time,
+                );
+                let second = Quintic::new(
+                    plan.q_hit[j],
+                    plan.qd_hit[j],
+                    0.0,
+                    Q_GOAL[j],
+                    0.0,
+                    0.0,
+                    total - plan.time,
+                );
                 (first, second)
             })
             .collect();
@@ -238,7 +273,9 @@ impl Tetherball {
         for k in 0..n {
             let (lo, hi) = (k.saturating_sub(1), (k + 1).min(n - 1));
             let span = (hi - lo) as f64 * DT;
-            let qd: Vec<f64> = (0..4).map(|j| (joints[hi][j] - joints[lo][j]) / span).collect();
+            let qd: Vec<f64> = (0..4)
+                .map(|j| (joints[hi][j] - joints[lo][j]) / span)
+                .collect();
             let qdd: Vec<f64> = match k == 0 || k == n - 1 {
                 true => vec![0.0; 4],
                 false => (0..4)
@@ -357,8 +394,16 @@ mod tests {
         let tip = task.arm.fk(&Q_GOAL).translation.vector - task.arm.base.translation.vector;
         let angles: [f64; 3] = [-0.6, 0.6, 1.1];
         let lengths = [LINKS[0], LINKS[1], LINKS[2] + RACKET_OFFSET];
-        let forward: f64 = angles.iter().zip(lengths).map(|(a, l): (&f64, f64)| l * a.sin()).sum();
-        let up: f64 = angles.iter().zip(lengths).map(|(a, l): (&f64, f64)| l * a.cos()).sum();
+        let forward: f64 = angles
+            .iter()
+            .zip(lengths)
+            .map(|(a, l): (&f64, f64)| l * a.sin())
+            .sum();
+        let up: f64 = angles
+            .iter()
+            .zip(lengths)
+            .map(|(a, l): (&f64, f64)| l * a.cos())
+            .sum();
         let facing = task.arm.base.rotation * Vector3::x();
         let side = Vector3::z().cross(&facing);
         let yaw = Q_GOAL[0];
@@ -390,7 +435,10 @@ mod tests {
     fn five_basis_dmp_fit_hits_most_of_the_time() {
         let task = Tetherball::new();
         let demos = task.demonstrations(40, &mut stream_rng(22, 0));
-        let hits = demo_outcomes(&task, &demos).iter().filter(|o| o.success == Some(true)).count();
+        let hits = demo_outcomes(&task, &demos)
+            .iter()
+            .filter(|o| o.success == Some(true))
+            .count();
         // The spec expects ~60–75 % for the imitation fit; allow a wider band.
         assert!((16..=36).contains(&hits), "{hits}/40 hits");
     }

@@ -246,6 +246,8 @@ pub fn wam() -> Chain {
     ];
     let a = [0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0];
     let d = [0.0, 0.0, 0.55, 0.0, 0.3, 0.0, 0.06];
+    // 3.14 is the published WAM limit, not π.
+    #[allow(clippy::approx_constant)]
     let limits = [
         (-2.6, 2.6),
         (-1.985, 1.985),

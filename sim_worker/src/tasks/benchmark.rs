@@ -190,7 +190,7 @@ mod tests {
             let theta: Vec<f64> = gs.iter().map(|v| function.optimum() - v).collect();
             let out = task.episode(&theta, None, &s, 0);
             assert!(out.reward.abs() < 1e-20, "{function:?}: {}", out.reward);
-            let worse = task.episode(&vec![0.0; 8], None, &s, 0);
+            let worse = task.episode(&[0.0; 8], None, &s, 0);
             assert!(worse.reward < -0.1);
         }
         assert_eq!(Function::Rosenbrock.value(&[0.0, 0.0]), 1.0);

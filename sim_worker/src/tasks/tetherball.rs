@@ -45,7 +45,8 @@ const LIMITS: [(f64, f64); 4] = [
 ];
 /// Start posture.
 const Q_START: [f64; 4] = [-0.8, -0.2, 0.6, 0.3];
-/// DMP goal (paper).
+/// DMP goal (paper; 0.5236 as published, not π/6).
+#[allow(clippy::approx_constant)]
 const Q_GOAL: [f64; 4] = [0.5236, -0.6, 1.2, 0.5];
 /// DMP: basis functions (paper), α, α_z (paper; β = α/4).
 const DMP_BASIS: usize = 5;

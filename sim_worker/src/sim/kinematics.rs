@@ -1,7 +1,7 @@
 //! Serial-chain kinematics in standard Denavit–Hartenberg form: forward
 //! kinematics, the geometric Jacobian and damped-least-squares inverse kinematics.
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 /// One revolute joint with its standard DH parameters:
 /// `T = Rz(θ + offset) · Tz(d) · Tx(a) · Rx(α)`.
@@ -38,9 +38,10 @@ impl DhLink {
     pub fn transform(&self, q: f64) -> Isometry3<f64> {
         let theta = q + self.offset;
         let (st, ct) = theta.sin_cos();
-        let (sa, ca) = self.alpha.sin_cos();
-        let rotation = Matrix3::new(ct, -st * ca, st * sa, st, ct * ca, -ct * sa, 0.0, sa, ca);
-        let rotation = UnitQuaternion::from_matrix(&rotation);
+        // Rz(θ)·Rx(α) as a product of half-angle quaternions.
+        let (sz, cz) = (theta / 2.0).sin_cos();
+        let (sx, cx) = (self.alpha / 2.0).sin_cos();
+        let rotation = UnitQuaternion::new_unchecked(Quaternion::new(cz * cx, cz * sx, sz * sx, sz * cx));
         let translation = Translation3::new(self.a * ct, self.a * st, self.d);
         Isometry3::from_parts(translation, rotation)
     }
@@ -290,6 +291,17 @@ mod tests {
         // Elbow at 90°: the forearm sticks out horizontally.
         let bent = wam().fk(&[0.0, 0.0, 0.0, std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0]);
         assert!((bent.translation.vector.z - (0.55 + 0.045)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn link_transform_is_rz_then_rx() {
+        let link = DhLink { offset: 0.2, ..DhLink::new(0.3, -0.7, 0.4, -3.0, 3.0) };
+        let t = link.transform(0.5);
+        let expected = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.7)
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), -0.7);
+        assert!((t.rotation.to_rotation_matrix().matrix() - expected.matrix()).norm() < 1e-15);
+        let p = t.translation.vector;
+        assert!((p - Vector3::new(0.3 * 0.7f64.cos(), 0.3 * 0.7f64.sin(), 0.4)).norm() < 1e-15);
     }
 
     #[test]

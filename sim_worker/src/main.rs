@@ -223,7 +223,7 @@ async fn main() -> anyhow::Result<()> {
             );
             let svg = experiment::write_outputs(&out, &name, &title, &summary.records, bin)?;
             println!(
-                "greedy policy on {} held-out contexts: mean reward {:.4}{}",
+                "greedy policy on {} held-out contexts: mean reward {:.6}{}",
                 evaluation.contexts,
                 evaluation.mean_reward,
                 evaluation

@@ -41,7 +41,8 @@ impl DhLink {
         // Rz(θ)·Rx(α) as a product of half-angle quaternions.
         let (sz, cz) = (theta / 2.0).sin_cos();
         let (sx, cx) = (self.alpha / 2.0).sin_cos();
-        let rotation = UnitQuaternion::new_unchecked(Quaternion::new(cz * cx, cz * sx, sz * sx, sz * cx));
+        let rotation =
+            UnitQuaternion::new_unchecked(Quaternion::new(cz * cx, cz * sx, sz * sx, sz * cx));
         let translation = Translation3::new(self.a * ct, self.a * st, self.d);
         Isometry3::from_parts(translation, rotation)
     }
@@ -295,7 +296,10 @@ mod tests {
 
     #[test]
     fn link_transform_is_rz_then_rx() {
-        let link = DhLink { offset: 0.2, ..DhLink::new(0.3, -0.7, 0.4, -3.0, 3.0) };
+        let link = DhLink {
+            offset: 0.2,
+            ..DhLink::new(0.3, -0.7, 0.4, -3.0, 3.0)
+        };
         let t = link.transform(0.5);
         let expected = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.7)
             * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), -0.7);

@@ -306,19 +306,16 @@ mod tests {
             let q = &d.context[3..];
             assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-12 && q[0] >= 0.0);
         }
-        // The two instructors reach the same poses with different elbows.
-        let Motion::Trajectory(a) = &demos[0].motion else {
-            unreachable!()
-        };
-        let Motion::Trajectory(b) = &demos[1].motion else {
-            unreachable!()
-        };
-        assert!(
-            (a[STEPS - 1][2] - b[STEPS - 1][2]).abs() > 0.3,
-            "{} vs {}",
-            a[STEPS - 1][2],
-            b[STEPS - 1][2]
-        );
+        // On the same leg pose the two instructors hold different elbows.
+        let c = &demos[0].context;
+        let (a, b) = (task.demonstrate(c, 0), task.demonstrate(c, 1));
+        let gap = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x[2] - y[2]).abs())
+            .sum::<f64>()
+            / STEPS as f64;
+        assert!(gap > 0.3, "mean |Δq3| {gap}");
         // Through the 15-kernel ProMP fit every demonstration still succeeds.
         for o in demo_outcomes(&task, &demos) {
             assert_eq!(o.success, Some(true), "{}", o.reward);

@@ -259,8 +259,8 @@ fn random_search_on_feeding_decodes_promp_trajectories() {
 #[test]
 fn ctrl_c_finishes_in_flight_episodes_and_heartbeats_keep_leases() {
     let server = Server::start("127.0.0.1:0");
-    let task = setup(&server, "tetherball", 2);
-    // Lease of 1 s, episodes paced at 2.4 s: only heartbeats keep them alive.
+    let task = setup(&server, "feeding", 2);
+    // Lease of 1 s, episodes paced at 2.9 s: only heartbeats keep them alive.
     let body = json!({"optimizer": {"kind": "random"}, "seed": 1, "lease_seconds": 1});
     let run = server.post(&format!("/v1/tasks/{task}/runs"), body)["id"]
         .as_i64()
@@ -310,7 +310,7 @@ fn ctrl_c_finishes_in_flight_episodes_and_heartbeats_keep_leases() {
         .expect("count");
     let summary = server.get(&format!("/v1/runs/{run}"));
     let trials = &summary["trials"];
-    // About 3.5 s / 2.4 s rounds of two: the episodes in flight at the interrupt
+    // About 3.5 s / 2.9 s rounds of two: the episodes in flight at the interrupt
     // were finished and told, nothing else was asked.
     assert!(told >= 2 && told % 2 == 0, "{text}");
     assert_eq!(trials["completed"], told, "{summary}");

@@ -1,7 +1,7 @@
 //! Serial-chain kinematics in standard Denavit–Hartenberg form: forward
 //! kinematics, the geometric Jacobian and damped-least-squares inverse kinematics.
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 /// One revolute joint with its standard DH parameters:
 /// `T = Rz(θ + offset) · Tz(d) · Tx(a) · Rx(α)`.
@@ -38,9 +38,11 @@ impl DhLink {
     pub fn transform(&self, q: f64) -> Isometry3<f64> {
         let theta = q + self.offset;
         let (st, ct) = theta.sin_cos();
-        let (sa, ca) = self.alpha.sin_cos();
-        let rotation = Matrix3::new(ct, -st * ca, st * sa, st, ct * ca, -ct * sa, 0.0, sa, ca);
-        let rotation = UnitQuaternion::from_matrix(&rotation);
+        // Rz(θ)·Rx(α) as a product of half-angle quaternions.
+        let (sz, cz) = (theta / 2.0).sin_cos();
+        let (sx, cx) = (self.alpha / 2.0).sin_cos();
+        let rotation =
+            UnitQuaternion::new_unchecked(Quaternion::new(cz * cx, cz * sx, sz * sx, sz * cx));
         let translation = Translation3::new(self.a * ct, self.a * st, self.d);
         Isometry3::from_parts(translation, rotation)
     }
@@ -246,11 +248,13 @@ pub fn wam() -> Chain {
     ];
     let a = [0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0];
     let d = [0.0, 0.0, 0.55, 0.0, 0.3, 0.0, 0.06];
+    // 3.14 is the published WAM limit, not π.
+    #[allow(clippy::approx_constant)]
     let limits = [
         (-2.6, 2.6),
         (-1.985, 1.985),
         (-2.8, 2.8),
-        (-0.9, std::f64::consts::PI),
+        (-0.9, 3.14),
         (-4.55, 1.25),
         (-1.571, 1.571),
         (-3.0, 3.0),
@@ -291,6 +295,20 @@ mod tests {
     }
 
     #[test]
+    fn link_transform_is_rz_then_rx() {
+        let link = DhLink {
+            offset: 0.2,
+            ..DhLink::new(0.3, -0.7, 0.4, -3.0, 3.0)
+        };
+        let t = link.transform(0.5);
+        let expected = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 0.7)
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), -0.7);
+        assert!((t.rotation.to_rotation_matrix().matrix() - expected.matrix()).norm() < 1e-15);
+        let p = t.translation.vector;
+        assert!((p - Vector3::new(0.3 * 0.7f64.cos(), 0.3 * 0.7f64.sin(), 0.4)).norm() < 1e-15);
+    }
+
+    #[test]
     fn jacobian_matches_finite_differences() {
         let chain = wam();
         let q = [0.3, -0.4, 0.5, 1.2, -0.7, 0.4, 0.9];
@@ -306,28 +324,6 @@ mod tests {
             for r in 0..3 {
                 assert!((jac[(r, j)] - dp[r]).abs() < 1e-7);
                 assert!((jac[(r + 3, j)] - dr[r]).abs() < 1e-7);
-            }
-        }
-    }
-
-    #[test]
-    fn scratch_ur5_seed() {
-        let chain = ur5();
-        let target = Isometry3::from_parts(
-            Translation3::new(0.35, 0.0, 0.35),
-            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-        );
-        for a in [-3.0, -1.5, 0.0, 1.5, 3.0] {
-            for b in [-2.5, -1.5, -0.5] {
-                for c in [-2.0, -1.0, 1.0, 2.0] {
-                    for e in [-1.57, 1.57] {
-                        let seed = [a, b, c, -1.57, e, 0.0];
-                        let sol = chain.ik_pose(&target, &seed, &DlsOptions::new(0.01, 500));
-                        if sol.converged {
-                            println!("seed {seed:?} -> {:?}", sol.q);
-                        }
-                    }
-                }
             }
         }
     }

@@ -30,6 +30,10 @@ const MAX_DEPTH: f64 = 0.01;
 const VIA_JITTER: f64 = 0.005;
 /// Via-point time jitter, uniform ± (normalized time).
 const TIME_JITTER: f64 = 0.02;
+/// Index of the contact among each style's via-points.
+const CONTACT_VIA: usize = 1;
+/// How far (m) a demonstration may dip below its contact point elsewhere.
+const CONTACT_SLACK: f64 = 0.002;
 /// Success: −log10(−R) above this (paper).
 const SUCCESS_LOG: f64 = 4.0;
 
@@ -54,6 +58,29 @@ fn style_via(style: usize, depth: f64) -> Vec<(f64, [f64; 3])> {
             (0.55, [0.05, 0.0, 0.015]),
             (0.70, [0.08, 0.0, 0.12]),
         ],
+    }
+}
+
+impl Feeding {
+    /// One jittered path of instructor `style`; returns it with its contact height.
+    fn demonstrate(
+        &self,
+        style: usize,
+        context: &[f64],
+        rng: &mut ChaCha8Rng,
+    ) -> (Vec<Vec<f64>>, f64) {
+        let depth = rng.random_range(0.0..MAX_DEPTH);
+        let via: Vec<ViaPoint> = style_via(style, depth)
+            .into_iter()
+            .map(|(t, off)| ViaPoint {
+                time: t + rng.random_range(-TIME_JITTER..=TIME_JITTER),
+                position: (0..3)
+                    .map(|d| context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER))
+                    .collect(),
+            })
+            .collect();
+        let contact = via[CONTACT_VIA].position[2];
+        (min_jerk_via(&START, &MOUTH, &via, STEPS), contact)
     }
 }
 
@@ -113,21 +140,19 @@ impl TaskModel for Feeding {
                 let style = i % 2;
                 let mut context = self.sample_context(rng);
                 context[0] = style as f64;
-                let depth = rng.random_range(0.0..MAX_DEPTH);
-                let via: Vec<ViaPoint> = style_via(style, depth)
-                    .into_iter()
-                    .map(|(t, off)| ViaPoint {
-                        time: t + rng.random_range(-TIME_JITTER..=TIME_JITTER),
-                        position: (0..3)
-                            .map(|d| {
-                                context[1 + d] + off[d] + rng.random_range(-VIA_JITTER..=VIA_JITTER)
-                            })
-                            .collect(),
-                    })
-                    .collect();
+                // The instructor repeats a demonstration whose path dips below
+                // the contact elsewhere (a minimum-jerk overshoot), so that the
+                // lowest point is the contact.
+                let path = loop {
+                    let (path, contact) = self.demonstrate(style, &context, rng);
+                    let lowest = path.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min);
+                    if lowest >= contact - CONTACT_SLACK {
+                        break path;
+                    }
+                };
                 Demo {
                     context,
-                    motion: Motion::Trajectory(min_jerk_via(&START, &MOUTH, &via, STEPS)),
+                    motion: Motion::Trajectory(path),
                     label: ["vertical-dip", "lateral-scoop"][style].into(),
                 }
             })

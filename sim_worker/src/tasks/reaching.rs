@@ -38,7 +38,7 @@ const DEMO_NOISE: (f64, f64) = (12.0, 0.003);
 /// Joint tracking noise of an episode: kernel width (steps) and deviation (rad).
 const TRACKING_NOISE: (f64, f64) = (10.0, 2e-4);
 /// A posture with the tool down near the start, the seed of the start IK.
-const SEED_POSTURE: [f64; 6] = [0.0, -1.9, 1.9, -1.57, -1.57, 0.0];
+const SEED_POSTURE: [f64; 6] = [0.317, -1.209, -2.072, -1.432, 1.571, -1.254];
 
 /// The reaching task.
 #[derive(Debug, Clone, PartialEq)]

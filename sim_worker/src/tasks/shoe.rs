@@ -44,6 +44,9 @@ const STAGE1: (f64, usize, f64) = (0.1, 10, 0.5);
 const STAGE2: (f64, usize) = (0.01, 20);
 /// IK tolerance for accepting a context (6-D pose error).
 const ACCEPT_TOL: f64 = 1e-4;
+/// An instructor declines a leg pose whose demonstration ends farther than this
+/// from the goal (m).
+const DEMO_ACCEPT: f64 = 0.01;
 /// Success: −log10(−R) above this (paper).
 const SUCCESS_LOG: f64 = 1.5;
 /// Joint tracking noise of an episode: uniform ± per joint and step (rad).
@@ -230,16 +233,24 @@ impl TaskModel for Shoe {
         }
     }
 
-    /// Alternating instructors "elbow in" and "elbow out".
+    /// Alternating instructors "elbow in" and "elbow out"; an instructor whose
+    /// preferred posture runs into a joint limit and misses the goal by more
+    /// than 1 cm declines that leg pose and is given another.
     fn demonstrations(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<Demo> {
         (0..n)
             .map(|i| {
                 let style = i % 2;
-                let context = self.sample_context(rng);
-                Demo {
-                    motion: Motion::Trajectory(self.demonstrate(&context, style)),
-                    context,
-                    label: ["elbow-in", "elbow-out"][style].into(),
+                loop {
+                    let context = self.sample_context(rng);
+                    let path = self.demonstrate(&context, style);
+                    let end = self.arm.fk(&path[STEPS - 1]).translation.vector;
+                    if (end - goal_pose(&context).translation.vector).norm() <= DEMO_ACCEPT {
+                        break Demo {
+                            motion: Motion::Trajectory(path),
+                            context,
+                            label: ["elbow-in", "elbow-out"][style].into(),
+                        };
+                    }
                 }
             })
             .collect()
@@ -287,32 +298,24 @@ mod tests {
             let Motion::Trajectory(path) = &d.motion else {
                 unreachable!()
             };
-            let end = task.arm.fk(&path[STEPS - 1]).translation.vector;
-            let goal = goal_pose(&d.context).translation.vector;
-            assert!(
-                (end - goal).norm() < 0.01,
-                "{}: {} m",
-                d.label,
-                (end - goal).norm()
-            );
+            // The approach pose is met at its via-point (the path is an IK track).
+            let pa = task.arm.fk(&path[APPROACH_STEP]);
+            assert!(pose_distance2(&pa, &approach_pose(&goal_pose(&d.context))) < 1e-4);
             assert!(path.iter().all(|q| task.arm.within_limits(q)));
             // Unit quaternion, canonical sign.
             let q = &d.context[3..];
             assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-12 && q[0] >= 0.0);
         }
-        // The two instructors reach the same poses with different elbows.
-        let Motion::Trajectory(a) = &demos[0].motion else {
-            unreachable!()
-        };
-        let Motion::Trajectory(b) = &demos[1].motion else {
-            unreachable!()
-        };
-        assert!(
-            (a[STEPS - 1][2] - b[STEPS - 1][2]).abs() > 0.3,
-            "{} vs {}",
-            a[STEPS - 1][2],
-            b[STEPS - 1][2]
-        );
+        // On the same leg pose the two instructors hold different elbows.
+        let c = &demos[0].context;
+        let (a, b) = (task.demonstrate(c, 0), task.demonstrate(c, 1));
+        let gap = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x[2] - y[2]).abs())
+            .sum::<f64>()
+            / STEPS as f64;
+        assert!(gap > 0.3, "mean |Δq3| {gap}");
         // Through the 15-kernel ProMP fit every demonstration still succeeds.
         for o in demo_outcomes(&task, &demos) {
             assert_eq!(o.success, Some(true), "{}", o.reward);

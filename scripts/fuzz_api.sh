@@ -8,6 +8,12 @@
 #   scripts/fuzz_api.sh                   # debug build, the CI settings
 #   FUZZ_PROFILE=release FUZZ_MAX_EXAMPLES=200 FUZZ_SEED=7 scripts/fuzz_api.sh
 #
+# positive_data_acceptance is left out: the document cannot express the rules that
+# depend on stored data or on other fields (a context has the task's dimension, a
+# promp/dmp task needs a trajectory, latent_dim must be below the number of
+# demonstrations, optimizer.kind inside a free-form object), so schema-valid
+# requests that break them are rightly refused with 422.
+#
 # schemathesis is installed from PyPI into .venv-fuzz/ (gitignored) at the
 # pinned version. The run is seeded and derandomized, so CI sees the same
 # requests every time.
@@ -45,6 +51,12 @@ cleanup() {
 }
 trap cleanup EXIT
 
+# With a token, so that the bearer requirement the document declares is real
+# (schemathesis checks that requests without it or with a bad one are refused).
+"$bin" migrate --db "$work/fuzz.db" >/dev/null 2>&1
+token=$("$bin" token create --role admin --name fuzz --db "$work/fuzz.db" 2>/dev/null | grep -o 'apt_[A-Za-z0-9_-]*' | head -1)
+[ -n "$token" ] || { echo "could not create a token" >&2; exit 1; }
+
 "$bin" serve --bind 127.0.0.1:0 --db "$work/fuzz.db" --reaper-interval-ms 200 \
     >"$work/stdout" 2>"$work/server.log" &
 pid=$!
@@ -59,7 +71,8 @@ done
 echo "== fuzz: server at $base"
 
 post() {
-    curl -sf -X POST "$base$1" -H 'content-type: application/json' -d "$2" >/dev/null
+    curl -sf -X POST "$base$1" -H 'content-type: application/json' \
+        -H "authorization: Bearer $token" -d "$2" >/dev/null
 }
 post /v1/tasks '{"name": "sphere", "context": [{"name": "s", "lower": 0, "upper": 1}],
     "encoding": {"kind": "raw", "dim": 2}, "bounds": {"lower": [-1, -1], "upper": [1, 1]}}'
@@ -73,6 +86,8 @@ schemathesis=$PWD/$venv/bin/schemathesis
 # From the temp dir, so that schemathesis' own .schemathesis/ cache lands there.
 (cd "$work" && "$schemathesis" run "$base/openapi.json" \
     --checks all \
+    --exclude-checks positive_data_acceptance \
+    --header "Authorization: Bearer $token" \
     --max-examples "$max_examples" \
     --seed "$seed" \
     --generation-deterministic \

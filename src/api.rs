@@ -539,8 +539,10 @@ pub struct Page<T> {
 #[serde(deny_unknown_fields)]
 pub struct PageQuery {
     /// Items per page (1..=1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Return items with ids greater than this.
+    #[param(minimum = 0)]
     pub after: Option<i64>,
 }
 
@@ -550,8 +552,10 @@ pub struct PageQuery {
 #[serde(deny_unknown_fields)]
 pub struct TrialListQuery {
     /// Items per page (1..=1000, default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Return items with ids greater than this.
+    #[param(minimum = 0)]
     pub after: Option<i64>,
     /// Only trials in this state.
     pub state: Option<String>,

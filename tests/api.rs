@@ -572,8 +572,8 @@ async fn bad_requests_are_problems_and_change_nothing() {
             "POST",
             format!("/v1/tasks/{task}/models"),
             r#"{"kind": "pca", "latent_dim": 2}"#,
-            501,
-            None,
+            422,
+            Some("latent_dim"),
         ),
         (
             "POST",

@@ -105,9 +105,6 @@ impl From<ServiceError> for Problem {
             ServiceError::Conflict(detail) => {
                 Problem::new(StatusCode::CONFLICT, "conflict", detail)
             }
-            ServiceError::NotImplemented(detail) => {
-                Problem::new(StatusCode::NOT_IMPLEMENTED, "not-implemented", detail)
-            }
             ServiceError::Internal(_) | ServiceError::Store(_) => {
                 tracing::error!(%error, "request failed");
                 Problem::for_status(StatusCode::INTERNAL_SERVER_ERROR)

@@ -106,7 +106,7 @@ pub async fn list_demonstrations(
     ))
 }
 
-/// Start fitting a latent model (reserved: answers 501 in this version after validation).
+/// Start fitting a latent model in the background (202; poll the model for its status).
 #[utoipa::path(post, path = "/v1/tasks/{task_id}/models", tag = "models",
     params(("task_id" = i64, Path, description = "Task id")),
     request_body = NewModel,

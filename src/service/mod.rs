@@ -92,9 +92,6 @@ pub enum ServiceError {
     /// The request conflicts with the stored state.
     #[error("{0}")]
     Conflict(String),
-    /// The operation is part of the API but not available in this version.
-    #[error("{0}")]
-    NotImplemented(String),
     /// An invariant of the stored data is broken (a bug, never the client's fault).
     #[error("internal error: {0}")]
     Internal(String),

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The whole test suite (the README's test command): the Rust unit and black-box
+# tests, the Python client's pytest suite against the real server binary, and
+# schemathesis against the served OpenAPI document. The Python parts create their
+# own venvs (clients/python/.venv, .venv-fuzz) on first use.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "== Rust tests (cargo test --workspace)"
+log=$(mktemp)
+cargo test --workspace --locked 2>&1 | tee "$log"
+# One closing line over every test binary (cargo's own last line is the doc-tests').
+awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+     END { printf "rust tests: %d passed, %d failed\n", p, f }' "$log"
+rm -f "$log"
+
+echo "== Python client tests (clients/python, against target/debug/apprentice)"
+APPRENTICE_BIN="$PWD/target/debug/apprentice" bash clients/python/run_tests.sh -q
+
+echo "== API fuzzing (schemathesis against /openapi.json)"
+bash scripts/fuzz_api.sh

@@ -1082,43 +1082,4 @@ mod tests {
         }
         assert!(failures.is_empty(), "{failures:?}");
     }
-
-    /// Fit times (run with `cargo test --release -- --ignored --nocapture bench_`).
-    #[test]
-    #[ignore]
-    fn bench_fit_times() {
-        let f = fixture();
-        for (name, kind, kernel) in [
-            ("product", LatentKind::Cgplvm, KernelStructure::Product),
-            ("additive", LatentKind::Cgplvm, KernelStructure::Additive),
-            ("gplvm", LatentKind::Gplvm, KernelStructure::Additive),
-        ] {
-            let start = std::time::Instant::now();
-            let m = fit_fixture(&f, kind, kernel);
-            let secs = start.elapsed().as_secs_f64();
-            let gpy = &f.gpy[name];
-            println!(
-                "fixture {name}: ours {secs:.3} s ({} iterations, LL {:.3}), GPy {:.3} s (LL {:.3}): {:.1}x",
-                m.iterations(),
-                m.log_likelihood(),
-                gpy.fit_seconds,
-                gpy.log_likelihood,
-                gpy.fit_seconds / secs
-            );
-        }
-        for n in [50, 100, 200, 400, 800] {
-            let (w, s) = synthetic(n, 99);
-            let mut settings = LatentSettings::new(LatentKind::Cgplvm, 2);
-            settings.kernel = KernelStructure::Product;
-            let mut rng = ChaCha8Rng::seed_from_u64(7);
-            let start = std::time::Instant::now();
-            let m = LatentModel::fit(&settings, &w, &s, &mut rng, &mut |_, _| true).unwrap();
-            let secs = start.elapsed().as_secs_f64();
-            println!(
-                "growth N = {n}: {secs:.3} s, {} iterations, {:.2} ms/iteration",
-                m.iterations(),
-                1e3 * secs / m.iterations().max(1) as f64
-            );
-        }
-    }
 }

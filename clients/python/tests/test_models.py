@@ -80,13 +80,16 @@ def test_demonstrations_model_latent_run_loop(client: Client, demonstrated: Task
     assert len(policy.weights) == demonstrated.parameter_dim
 
 
-def test_asking_a_run_whose_model_is_not_ready_conflicts(demonstrated: Task) -> None:
+def test_a_run_on_a_model_that_is_not_ready_conflicts(demonstrated: Task) -> None:
+    # The server refuses the run itself (409) while its model is queued or fitting,
+    # so no ask can ever meet a model that is not ready.
     model = demonstrated.create_model("cgplvm", 2, kernel="product", max_iters=100_000)
-    run = demonstrated.create_run("ccmaes", space=model)
-    if model.refresh().done:
-        pytest.skip("the fit finished before the ask")
-    with pytest.raises(Conflict):
-        run.ask([0.5])
+    try:
+        demonstrated.create_run("ccmaes", space=model)
+    except Conflict:
+        return
+    assert model.refresh().status == "ready", "a run was created on a model still fitting"
+    pytest.skip("the fit finished before the run was created")
 
 
 def test_unknown_models(client: Client, demonstrated: Task) -> None:

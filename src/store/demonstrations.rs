@@ -94,15 +94,7 @@ pub async fn all_points(
     .bind(task_id)
     .fetch_all(conn)
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok((
-                row.get("id"),
-                from_json("demonstrations.context_json", row.get("context_json"))?,
-                from_json("demonstrations.weights_json", row.get("weights_json"))?,
-            ))
-        })
-        .collect()
+    rows.iter().map(point_from_row).collect()
 }
 
 /// Id, context, weights and reward of every demonstration of a task that carries
@@ -120,14 +112,19 @@ pub async fn rewarded_points(
     .await?;
     rows.iter()
         .map(|row| {
-            Ok((
-                row.get("id"),
-                from_json("demonstrations.context_json", row.get("context_json"))?,
-                from_json("demonstrations.weights_json", row.get("weights_json"))?,
-                row.get("reward"),
-            ))
+            point_from_row(row)
+                .map(|(id, context, weights)| (id, context, weights, row.get("reward")))
         })
         .collect()
+}
+
+/// (id, context, weights) of a demonstration row.
+fn point_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
+    Ok((
+        row.get("id"),
+        from_json("demonstrations.context_json", row.get("context_json"))?,
+        from_json("demonstrations.weights_json", row.get("weights_json"))?,
+    ))
 }
 
 /// Mean DMP start and goal over a task's demonstrations that carry them.

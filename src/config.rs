@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 
 /// `--durability`: when a commit is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -72,6 +72,23 @@ pub struct ServeConfig {
     pub auth_cache_ms: u64,
 }
 
+impl ServeConfig {
+    /// The defaults (with any `APPRENTICE_*` environment overrides) listening
+    /// on `bind` with the database file `db`.
+    pub fn for_database(bind: &str, db: &std::path::Path) -> anyhow::Result<ServeConfig> {
+        /// `ServeConfig` as a whole command line, to apply clap's defaults.
+        #[derive(Parser)]
+        struct Serve {
+            #[command(flatten)]
+            config: ServeConfig,
+        }
+        let db = db
+            .to_str()
+            .ok_or_else(|| anyhow::anyhow!("database path {} is not UTF-8", db.display()))?;
+        Ok(Serve::try_parse_from(["serve", "--bind", bind, "--db", db])?.config)
+    }
+}
+
 fn positive_rate(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(rate) if rate.is_finite() && rate > 0.0 => Ok(rate),
@@ -120,4 +137,35 @@ pub enum TokenCommand {
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
         db: PathBuf,
     },
+}
+
+/// Settings of `apprentice demo`.
+#[derive(Debug, Clone, Args)]
+pub struct DemoConfig {
+    /// Simulated task (`apprentice-sim tasks` lists them).
+    #[arg(default_value = "feeding")]
+    pub task: String,
+    /// Optimizer kind (default: `bo-ucb` on a c-GPLVM for feeding, shoe and
+    /// reaching, `creps` for tetherball, `ccmaes` for the benchmark functions).
+    #[arg(long)]
+    pub optimizer: Option<String>,
+    /// Latent model to fit and search in, `KIND:Q` (`none` for weight space).
+    #[arg(long)]
+    pub latent: Option<String>,
+    /// Demonstrations to upload (default: per task).
+    #[arg(long)]
+    pub demos: Option<usize>,
+    /// Episodes to run (default: 60 for `bo-ucb`, 400 otherwise).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Seed of the task, demonstrations, run and contexts.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Directory for the new database and the plots (must not hold a
+    /// database yet; default: `apprentice-demo-TASK-UNIXTIME` here).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// The `apprentice-sim` binary (default: beside `apprentice`, else on PATH).
+    #[arg(long, env = "APPRENTICE_SIM")]
+    pub sim: Option<PathBuf>,
 }

@@ -7,6 +7,7 @@
 pub mod api;
 pub mod config;
 pub mod core;
+pub mod demo;
 pub mod http;
 pub mod server;
 pub mod service;

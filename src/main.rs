@@ -1,5 +1,6 @@
 //! The `apprentice` command: `serve` runs the service, `migrate` prepares a
-//! database, `token` manages bearer tokens.
+//! database, `token` manages bearer tokens, `demo` runs a simulated experiment
+//! on an embedded server.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -7,7 +8,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
-use apprentice::config::{RoleFlag, ServeConfig, TokenCommand};
+use apprentice::config::{DemoConfig, RoleFlag, ServeConfig, TokenCommand};
 use apprentice::service::auth::{self, Role};
 use apprentice::store::{Durability, Store};
 
@@ -32,13 +33,23 @@ enum Command {
     /// Create, list or revoke bearer tokens (with any active token, `/v1` needs one).
     #[command(subcommand)]
     Token(TokenCommand),
+    /// Start a server on a free port with a fresh database, run an
+    /// `apprentice-sim experiment` against it, and print where the database
+    /// and the learning curve are.
+    Demo(DemoConfig),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    // The demo's own output is the experiment's progress: only server warnings.
+    let default_level = match cli.command {
+        Command::Demo(_) => "warn",
+        _ => "info",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
-            EnvFilter::try_from_env("APPRENTICE_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
+            EnvFilter::try_from_env("APPRENTICE_LOG")
+                .unwrap_or_else(|_| EnvFilter::new(default_level)),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
@@ -55,6 +66,7 @@ fn main() -> anyhow::Result<()> {
                 Ok(())
             }
             Command::Token(command) => token(command).await,
+            Command::Demo(config) => apprentice::demo::demo(config).await,
         }
     })
 }

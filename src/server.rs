@@ -1,6 +1,7 @@
 //! `apprentice serve`: open the store, start the reaper, serve HTTP until a
 //! signal, then finish in-flight requests, checkpoint the WAL and exit.
 
+use std::future::Future;
 use std::io::Write;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -19,6 +20,24 @@ use crate::store::{Durability, Store};
 
 /// Runs the server with `config` until SIGINT or SIGTERM.
 pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
+    serve_until(config, shutdown_signal(), |address| {
+        // A machine-readable line for scripts and tests that bind port 0.
+        println!("apprentice listening on http://{address}");
+        std::io::stdout().flush()?;
+        Ok(())
+    })
+    .await
+}
+
+/// Runs the server with `config`, calls `on_listening` with the bound address
+/// once it accepts connections, and shuts down gracefully when `shutdown`
+/// resolves: in-flight requests finish, the lease reaper stops, the WAL is
+/// checkpointed.
+pub async fn serve_until(
+    config: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    on_listening: impl FnOnce(SocketAddr) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let durability = match config.durability {
         DurabilityFlag::Full => Durability::Full,
         DurabilityFlag::Normal => Durability::Normal,
@@ -36,9 +55,6 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     let listener = TcpListener::bind(&config.bind).await?;
     let address = listener.local_addr()?;
     tracing::info!(%address, db = %config.db.display(), "apprentice listening");
-    // A machine-readable line for scripts and tests that bind port 0.
-    println!("apprentice listening on http://{address}");
-    std::io::stdout().flush()?;
 
     let (stop_tx, stop_rx) = watch::channel(false);
     let reaper = tokio::spawn(reap_leases(
@@ -75,13 +91,14 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         },
         (config.request_timeout_ms > 0).then_some(Duration::from_millis(config.request_timeout_ms)),
     );
+    on_listening(address)?;
     // Graceful shutdown stops accepting, lets every in-flight request run to
     // its response (so its transaction commits), then returns.
     axum::serve(
         listener,
         router.into_make_service_with_connect_info::<SocketAddr>(),
     )
-    .with_graceful_shutdown(shutdown_signal())
+    .with_graceful_shutdown(shutdown)
     .await?;
     tracing::info!("shutting down: in-flight requests finished");
     stop_tx.send_replace(true);

@@ -1,0 +1,127 @@
+//! `apprentice demo` as a newcomer runs it: the real binary starts its embedded
+//! server, the real `apprentice-sim` works the experiment, and the database and
+//! plot it prints exist and hold the run.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// Builds `apprentice-sim` into this profile's directory (beside `apprentice`,
+/// where the demo looks first) and returns its path.
+fn sim_binary() -> PathBuf {
+    let server = PathBuf::from(env!("CARGO_BIN_EXE_apprentice"));
+    let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    build.args([
+        "build",
+        "-q",
+        "-p",
+        "apprentice-sim",
+        "--bin",
+        "apprentice-sim",
+    ]);
+    if server.parent().is_some_and(|p| p.ends_with("release")) {
+        build.arg("--release");
+    }
+    assert!(build.status().expect("run cargo build").success());
+    let sim = server.with_file_name("apprentice-sim");
+    assert!(sim.is_file(), "{} was not built", sim.display());
+    sim
+}
+
+/// Runs `apprentice demo ARGS...` in `cwd`.
+fn demo(cwd: &Path, args: &[&str]) -> Output {
+    sim_binary();
+    Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .arg("demo")
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("APPRENTICE_SIM")
+        .output()
+        .expect("run apprentice demo")
+}
+
+/// The value after `label` on the line that starts with it.
+fn line_value(stdout: &str, label: &str) -> PathBuf {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with(label))
+        .unwrap_or_else(|| panic!("no {label:?} line in:\n{stdout}"));
+    PathBuf::from(line[label.len()..].trim())
+}
+
+/// Rows of the `learning_curve` view and trials of run 1, read from the file.
+async fn stored(db: &Path) -> (i64, Vec<(String, Option<String>)>) {
+    let options = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .read_only(true);
+    let pool = sqlx::SqlitePool::connect_with(options).await.expect("open");
+    let curve: i64 = sqlx::query_scalar("SELECT count(*) FROM learning_curve")
+        .fetch_one(&pool)
+        .await
+        .expect("learning_curve");
+    let trials = sqlx::query_as("SELECT state, latent_json FROM trials ORDER BY id")
+        .fetch_all(&pool)
+        .await
+        .expect("trials");
+    pool.close().await;
+    (curve, trials)
+}
+
+#[tokio::test]
+async fn default_demo_runs_bo_ucb_on_a_cgplvm_of_feeding_demonstrations() {
+    let cwd = tempfile::tempdir().unwrap();
+    let out = demo(cwd.path(), &["--episodes", "12", "--demos", "20"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "demo failed:\n{stdout}\n{stderr}");
+    assert!(
+        stderr.contains("feeding with bo-ucb in a cgplvm:2 latent space"),
+        "{stderr}"
+    );
+
+    let db = line_value(&stdout, "database:");
+    assert!(db.starts_with(cwd.path().canonicalize().unwrap()));
+    let svg = line_value(&stdout, "learning curve:");
+    let plot = std::fs::read_to_string(&svg).expect("plot file");
+    assert!(plot.starts_with("<svg") && plot.contains("polyline"));
+    assert!(stdout.contains(&format!(
+        "sqlite3 {} 'select * from learning_curve'",
+        db.display()
+    )));
+
+    // The server shut down cleanly: the WAL was checkpointed into the file.
+    assert!(!db.with_extension("db-wal").exists());
+    let (curve, trials) = stored(&db).await;
+    assert_eq!(curve, 12);
+    assert_eq!(trials.len(), 12);
+    for (state, latent) in &trials {
+        assert_eq!(state, "completed");
+        let latent: Vec<f64> = serde_json::from_str(latent.as_deref().expect("latent trial"))
+            .expect("latent coordinates");
+        assert_eq!(latent.len(), 2);
+    }
+}
+
+#[tokio::test]
+async fn demo_refuses_a_directory_that_holds_a_database() {
+    let cwd = tempfile::tempdir().unwrap();
+    let args = [
+        "sphere:3x1",
+        "--optimizer",
+        "random",
+        "--episodes",
+        "5",
+        "--dir",
+        "here",
+    ];
+    let first = demo(cwd.path(), &args);
+    assert!(first.status.success(), "{first:?}");
+    let (curve, _) = stored(&cwd.path().join("here/apprentice.db")).await;
+    assert_eq!(curve, 5);
+
+    let again = demo(cwd.path(), &args);
+    assert!(!again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(stderr.contains("already holds a database"), "{stderr}");
+    let (curve, _) = stored(&cwd.path().join("here/apprentice.db")).await;
+    assert_eq!(curve, 5, "the refused demo changed the database");
+}

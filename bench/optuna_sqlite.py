@@ -1,10 +1,12 @@
 """Optuna ask/tell throughput on a SQLite file, the baseline of benches/http_roundtrip.rs.
 
-A study with RandomSampler(seed=1), 10 float params in [-1, 1], objective
--sum(x^2) (maximize); K in [1, 8, 32] threads each loop study.ask()/study.tell()
-on one shared RDBStorage for BENCH_SECONDS (default 5) after a 1 s warm-up.
-Rows: the default SQLite journal (rollback/DELETE) and WAL (set by a SQLAlchemy
-connect event). Prints a markdown table; writes JSON to argv[1] if given.
+One study per sampler, RandomSampler(seed=1) and CmaEsSampler(seed=1) (the
+peer of our `random` and `ccmaes` runs; BENCH_SAMPLERS, default "random,cmaes"),
+10 float params in [-1, 1], objective -sum(x^2) (maximize); K in [1, 8, 32]
+threads each loop study.ask()/study.tell() on one shared RDBStorage for
+BENCH_SECONDS (default 5) after a 1 s warm-up. Rows: the default SQLite journal
+(rollback/DELETE) and WAL (set by a SQLAlchemy connect event). Prints a markdown
+table; writes JSON to argv[1] if given.
 """
 
 import json
@@ -58,8 +60,14 @@ def run_level(study, k, seconds):
     return sum(counts), errors
 
 
-def bench(mode, seconds, directory):
-    path = os.path.join(directory, f"optuna_{mode}.db")
+SAMPLERS = {
+    "random": lambda: optuna.samplers.RandomSampler(seed=1),
+    "cmaes": lambda: optuna.samplers.CmaEsSampler(seed=1),
+}
+
+
+def bench(sampler, mode, seconds, directory):
+    path = os.path.join(directory, f"optuna_{sampler}_{mode}.db")
     if mode == "wal":
         WAL_FILES.add(os.path.realpath(path))
     storage = optuna.storages.RDBStorage(f"sqlite:///{path}")
@@ -67,14 +75,14 @@ def bench(mode, seconds, directory):
         study_name="bench",
         storage=storage,
         direction="maximize",
-        sampler=optuna.samplers.RandomSampler(seed=1),
+        sampler=SAMPLERS[sampler](),
     )
     with storage.engine.connect() as conn:
         journal = conn.exec_driver_sql("PRAGMA journal_mode").scalar()
     rows = []
     for k in LEVELS:
         trials, errors = run_level(study, k, seconds)
-        rows.append({"mode": mode, "journal_mode": journal, "threads": k, "trials": trials,
+        rows.append({"sampler": sampler, "mode": mode, "journal_mode": journal, "threads": k, "trials": trials,
                      "trials_per_s": trials / seconds, "errors": len(errors),
                      "first_errors": errors[:3]})
     storage.engine.dispose()
@@ -85,18 +93,22 @@ def main():
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     logging.getLogger("sqlalchemy").setLevel(logging.WARNING)
     seconds = float(os.environ.get("BENCH_SECONDS", "5"))
+    samplers = os.environ.get("BENCH_SAMPLERS", "random,cmaes").split(",")
+    rows = []
     with tempfile.TemporaryDirectory() as directory:
-        rows = bench("default", seconds, directory) + bench("wal", seconds, directory)
+        for sampler in samplers:
+            for mode in ("default", "wal"):
+                rows += bench(sampler.strip(), mode, seconds, directory)
     print(f"Optuna {optuna.__version__} ask+tell on SQLite (SQLAlchemy {sqlalchemy.__version__}), "
-          f"RandomSampler, D={DIM}, {seconds} s per level after 1 s warm-up\n")
-    print("| storage | journal_mode | threads | trials/s | errors |")
-    print("|---|---|---:|---:|---:|")
+          f"D={DIM}, {seconds} s per level after 1 s warm-up\n")
+    print("| sampler | storage | journal_mode | threads | trials/s | errors |")
+    print("|---|---|---|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['mode']} | {r['journal_mode']} | {r['threads']} | "
+        print(f"| {r['sampler']} | {r['mode']} | {r['journal_mode']} | {r['threads']} | "
               f"{r['trials_per_s']:.1f} | {r['errors']} |")
     for r in rows:
         for e in r["first_errors"]:
-            print(f"error ({r['mode']}, {r['threads']} threads): {e}")
+            print(f"error ({r['sampler']}, {r['mode']}, {r['threads']} threads): {e}")
     if len(sys.argv) > 1:
         with open(sys.argv[1], "w") as f:
             json.dump({"seconds": seconds, "dim": DIM, "optuna": optuna.__version__,

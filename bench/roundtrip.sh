@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Apprentice HTTP ask+tell (benches/http_roundtrip.rs) against Optuna ask/tell on
-# SQLite (bench/optuna_sqlite.py), side by side, with the ratio per concurrency.
+# SQLite (bench/optuna_sqlite.py), side by side, with the ratio per concurrency:
+# our `random` run against Optuna's RandomSampler, our `ccmaes` against CmaEsSampler.
 # BENCH_SECONDS (default 5) is the measured time per concurrency level.
 set -euo pipefail
 
@@ -14,6 +15,9 @@ if [[ ! -x "$venv/bin/python" ]]; then
     python3 -m venv "$venv"
     "$venv/bin/pip" install --quiet --disable-pip-version-check optuna
 fi
+# CmaEsSampler needs the cmaes package.
+"$venv/bin/python" -c "import cmaes" 2>/dev/null ||
+    "$venv/bin/pip" install --quiet --disable-pip-version-check cmaes
 
 echo "== Apprentice (cargo bench --bench http_roundtrip) =="
 BENCH_JSON="$apprentice_json" cargo bench --bench http_roundtrip
@@ -25,13 +29,18 @@ echo "== Combined =="
 "$venv/bin/python" - "$apprentice_json" "$optuna_json" <<'PY'
 import json, sys
 
-apprentice = {r["clients"]: r for r in json.load(open(sys.argv[1]))["results"]}
-optuna = {(r["mode"], r["threads"]): r["trials_per_s"] for r in json.load(open(sys.argv[2]))["results"]}
-print("| clients | Apprentice trials/s | Optuna SQLite trials/s | Optuna WAL trials/s "
-      "| Apprentice/Optuna(default) | Apprentice/Optuna(WAL) |")
-print("|---:|---:|---:|---:|---:|---:|")
+peer = {"random": "random", "ccmaes": "cmaes"}  # our optimizer -> Optuna sampler
+apprentice = json.load(open(sys.argv[1]))["results"]
+optuna = {(r["sampler"], r["mode"], r["threads"]): r["trials_per_s"]
+          for r in json.load(open(sys.argv[2]))["results"]}
+print("| optimizer / sampler | clients | Apprentice trials/s | ask p99 ms | Optuna SQLite trials/s "
+      "| Optuna WAL trials/s | ratio vs SQLite | ratio vs WAL |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|")
 ratio = lambda a, b: f"{a / b:.1f}x" if b else "n/a"
-for k, r in sorted(apprentice.items()):
-    a, d, w = r["trials_per_s"], optuna.get(("default", k), 0.0), optuna.get(("wal", k), 0.0)
-    print(f"| {k} | {a:.0f} | {d:.1f} | {w:.1f} | {ratio(a, d)} | {ratio(a, w)} |")
+for r in apprentice:
+    opt, k, a = r["optimizer"], r["clients"], r["trials_per_s"]
+    s = peer.get(opt, opt)
+    d, w = optuna.get((s, "default", k), 0.0), optuna.get((s, "wal", k), 0.0)
+    print(f"| {opt} / {s} | {k} | {a:.0f} | {r['ask_p99_ms']:.2f} | {d:.1f} | {w:.1f} "
+          f"| {ratio(a, d)} | {ratio(a, w)} |")
 PY

@@ -1,7 +1,8 @@
-//! Ask+tell round trips per second of the `random` optimiser over HTTP on
-//! loopback, against the real release server, with 1, 8 and 32 concurrent
-//! clients. `BENCH_SECONDS` (default 5) per level after a 1 s warm-up;
-//! `BENCH_JSON` names a file for the results; `APPRENTICE_BIN` a server binary.
+//! Ask+tell round trips per second over HTTP on loopback, against the real
+//! release server, with 1, 8 and 32 concurrent clients, for a `random` and a
+//! `ccmaes` run (`BENCH_OPTIMIZERS`, default `random,ccmaes`). `BENCH_SECONDS`
+//! (default 5) per level after a 1 s warm-up; `BENCH_JSON` names a file for the
+//! results; `APPRENTICE_BIN` a server binary.
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
@@ -158,50 +159,54 @@ async fn main() {
         .await
         .expect("create task");
     let runs_url = format!("{base}/v1/tasks/{}/runs", task["id"]);
-    let new_run = json!({"optimizer": {"kind": "random"}, "seed": 1});
-    let run = call(&http, &runs_url, new_run).await.expect("create run");
-    let run_id = run["id"].as_i64().expect("run id");
+    let optimizers = std::env::var("BENCH_OPTIMIZERS").unwrap_or_else(|_| "random,ccmaes".into());
 
-    println!("Apprentice ask+tell over HTTP, random optimiser, D={DIM}, {seconds} s per level after 1 s warm-up");
+    println!("Apprentice ask+tell over HTTP, D={DIM}, {seconds} s per level after 1 s warm-up");
     println!("server: {}\n", binary.display());
-    println!("| clients | trials/s | ask p50 ms | ask p99 ms | tell p50 ms | tell p99 ms | errors | server CPU % | bench CPU % |");
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| optimizer | clients | trials/s | ask p50 ms | ask p99 ms | tell p50 ms | tell p99 ms | errors | server CPU % | bench CPU % |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut results, mut errors) = (Vec::new(), Vec::new());
-    for k in LEVELS {
-        let from = Instant::now() + Duration::from_secs(1);
-        let end = from + Duration::from_secs_f64(seconds);
-        let handles: Vec<_> = (0..k)
-            .map(|_| tokio::spawn(client(http.clone(), base.clone(), run_id, from, end)))
-            .collect();
-        tokio::time::sleep_until(from.into()).await;
-        let (server0, self0, wall0) = (cpu_seconds(&pid), cpu_seconds("self"), Instant::now());
-        let mut total = Tally::default();
-        for handle in handles {
-            let t = handle.await.expect("client task");
-            total.trials += t.trials;
-            total.ask_ms.extend(t.ask_ms);
-            total.tell_ms.extend(t.tell_ms);
-            total.errors.extend(t.errors);
+    for optimizer in optimizers.split(',').map(str::trim) {
+        let new_run = json!({"optimizer": {"kind": optimizer}, "seed": 1});
+        let run = call(&http, &runs_url, new_run).await.expect("create run");
+        let run_id = run["id"].as_i64().expect("run id");
+        for k in LEVELS {
+            let from = Instant::now() + Duration::from_secs(1);
+            let end = from + Duration::from_secs_f64(seconds);
+            let handles: Vec<_> = (0..k)
+                .map(|_| tokio::spawn(client(http.clone(), base.clone(), run_id, from, end)))
+                .collect();
+            tokio::time::sleep_until(from.into()).await;
+            let (server0, self0, wall0) = (cpu_seconds(&pid), cpu_seconds("self"), Instant::now());
+            let mut total = Tally::default();
+            for handle in handles {
+                let t = handle.await.expect("client task");
+                total.trials += t.trials;
+                total.ask_ms.extend(t.ask_ms);
+                total.tell_ms.extend(t.tell_ms);
+                total.errors.extend(t.errors);
+            }
+            let wall = wall0.elapsed().as_secs_f64();
+            let server_cpu = 100.0 * (cpu_seconds(&pid) - server0) / wall;
+            let self_cpu = 100.0 * (cpu_seconds("self") - self0) / wall;
+            total.ask_ms.sort_by(f64::total_cmp);
+            total.tell_ms.sort_by(f64::total_cmp);
+            let rate = total.trials as f64 / seconds;
+            let (ask, tell) = (&total.ask_ms, &total.tell_ms);
+            let q =
+                [(ask, 0.5), (ask, 0.99), (tell, 0.5), (tell, 0.99)].map(|(v, p)| percentile(v, p));
+            println!(
+                "| {optimizer} | {k} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {server_cpu:.0} | {self_cpu:.0} |",
+                q[0], q[1], q[2], q[3], total.errors.len()
+            );
+            results.push(json!({
+                "optimizer": optimizer, "clients": k, "trials": total.trials, "trials_per_s": rate,
+                "ask_p50_ms": q[0], "ask_p99_ms": q[1], "ask_max_ms": ask.last(),
+                "tell_p50_ms": q[2], "tell_p99_ms": q[3], "tell_max_ms": tell.last(),
+                "errors": total.errors.len(), "server_cpu_percent": server_cpu, "bench_cpu_percent": self_cpu,
+            }));
+            errors.extend(total.errors);
         }
-        let wall = wall0.elapsed().as_secs_f64();
-        let server_cpu = 100.0 * (cpu_seconds(&pid) - server0) / wall;
-        let self_cpu = 100.0 * (cpu_seconds("self") - self0) / wall;
-        total.ask_ms.sort_by(f64::total_cmp);
-        total.tell_ms.sort_by(f64::total_cmp);
-        let rate = total.trials as f64 / seconds;
-        let (ask, tell) = (&total.ask_ms, &total.tell_ms);
-        let q = [(ask, 0.5), (ask, 0.99), (tell, 0.5), (tell, 0.99)].map(|(v, p)| percentile(v, p));
-        println!(
-            "| {k} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {} | {server_cpu:.0} | {self_cpu:.0} |",
-            q[0], q[1], q[2], q[3], total.errors.len()
-        );
-        results.push(json!({
-            "clients": k, "trials": total.trials, "trials_per_s": rate,
-            "ask_p50_ms": q[0], "ask_p99_ms": q[1], "ask_max_ms": ask.last(),
-            "tell_p50_ms": q[2], "tell_p99_ms": q[3], "tell_max_ms": tell.last(),
-            "errors": total.errors.len(), "server_cpu_percent": server_cpu, "bench_cpu_percent": self_cpu,
-        }));
-        errors.extend(total.errors);
     }
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("\n(CPU % = CPU seconds / wall seconds in the measured window, 100 = one core; {cores} cores)");
@@ -225,7 +230,7 @@ async fn main() {
     println!("server exit: {exit}");
 
     if let Ok(path) = std::env::var("BENCH_JSON") {
-        let doc = json!({"seconds": seconds, "dim": DIM, "optimizer": "random", "results": results,
+        let doc = json!({"seconds": seconds, "dim": DIM, "results": results,
                          "server_exit_ok": exit.success()});
         std::fs::write(&path, serde_json::to_string_pretty(&doc).expect("json"))
             .expect("write BENCH_JSON");

@@ -1,6 +1,7 @@
 //! `apprentice-sim`: simulated robot tasks for Apprentice and the worker that
 //! runs their episodes against the server over HTTP.
 
+pub mod adapt;
 pub mod client;
 pub mod experiment;
 pub mod sim;

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
+use apprentice_sim::adapt;
 use apprentice_sim::client::Client;
 use apprentice_sim::experiment::{self, LatentSpec};
 use apprentice_sim::tasks::{self, stream_rng, TaskModel};
@@ -92,6 +93,44 @@ enum Command {
         token: Option<String>,
         #[command(flatten)]
         work: WorkArgs,
+    },
+    /// Adaptation to new contexts (the c-GPLVM paper's protocol): set up a
+    /// task, optionally fit a latent model, then for each of K held-out
+    /// contexts run T sequential trials at that context in a fresh run; writes
+    /// every trial (CSV) and the median best −log10(−R) per trial (SVG).
+    Adapt {
+        /// Task spec.
+        task: String,
+        /// Optimizer kind (random, creps, creps-cma, cecer, ccmaes, cmore, bo-ucb).
+        #[arg(long)]
+        optimizer: String,
+        /// Latent model to fit and search in, `KIND:Q` (e.g. `cgplvm:2`).
+        #[arg(long)]
+        latent: Option<LatentSpec>,
+        /// Extra optimizer settings as a JSON object.
+        #[arg(long)]
+        settings: Option<String>,
+        /// Demonstrations to upload.
+        #[arg(long, default_value_t = 40)]
+        demos: usize,
+        /// Held-out contexts (one run each).
+        #[arg(long, default_value_t = 10)]
+        contexts: usize,
+        /// Trials per context.
+        #[arg(long, default_value_t = 12)]
+        trials: usize,
+        /// Seed of task, demonstrations, runs (seed + context index) and contexts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory.
+        #[arg(long, default_value = "experiments")]
+        out: PathBuf,
+        /// Server base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Bearer token.
+        #[arg(long)]
+        token: Option<String>,
     },
     /// Measure simulated episodes per second on one core, per task model.
     Bench {
@@ -231,6 +270,82 @@ async fn main() -> anyhow::Result<()> {
                     .map_or(String::new(), |s| format!(", success {:.1} %", 100.0 * s))
             );
             println!("learning curve: {}", svg.display());
+            Ok(())
+        }
+        Command::Adapt {
+            task,
+            optimizer,
+            latent,
+            settings,
+            demos,
+            contexts,
+            trials,
+            seed,
+            out,
+            server,
+            token,
+        } => {
+            let client = Client::new(&server, token)?;
+            let model = tasks::from_spec(&task, seed)?;
+            let settings: Option<serde_json::Value> =
+                settings.as_deref().map(serde_json::from_str).transpose()?;
+            let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
+            eprintln!(
+                "task {task_id}: {} with {demos} demonstrations",
+                model.spec()
+            );
+            let model_id = match &latent {
+                Some(spec) => Some(experiment::fit_model(&client, task_id, spec, true).await?),
+                None => None,
+            };
+            let mut adaptations = Vec::new();
+            for (i, context) in adapt::contexts(model.as_ref(), contexts, seed)
+                .iter()
+                .enumerate()
+            {
+                let a = adapt::adapt(
+                    &client,
+                    task_id,
+                    model.as_ref(),
+                    &optimizer,
+                    settings.as_ref(),
+                    model_id,
+                    context,
+                    trials,
+                    seed + i as u64,
+                )
+                .await?;
+                let best = a.best_so_far().last().copied().unwrap_or(f64::NAN);
+                eprintln!(
+                    "context {i} {context:?}: run {}, best reward {best:.3e} (−log10(−R) = {:.2})",
+                    a.run,
+                    adapt::precision(best)
+                );
+                adaptations.push(a);
+            }
+            let name = format!(
+                "{}_{}{}",
+                model.spec().replace(':', "_"),
+                optimizer,
+                latent
+                    .as_ref()
+                    .map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim))
+            );
+            let title = format!(
+                "{} — {optimizer}{}, {trials} trials at each of {contexts} new contexts",
+                model.spec(),
+                latent
+                    .as_ref()
+                    .map_or(String::new(), |l| format!(" on {}:{}", l.kind, l.dim))
+            );
+            let svg = adapt::write_outputs(&out, &name, &title, &adaptations)?;
+            println!("| trial | median best −log10(−R) | contexts with a success |");
+            println!("|---:|---:|---:|");
+            for (t, (median, reached)) in adapt::summary(&adaptations).iter().enumerate() {
+                let reached = reached.map_or("–".to_owned(), |r| format!("{:.0} %", 100.0 * r));
+                println!("| {} | {median:.2} | {reached} |", t + 1);
+            }
+            println!("plot: {}", svg.display());
             Ok(())
         }
         Command::Bench { tasks, seconds } => bench(&tasks, seconds),

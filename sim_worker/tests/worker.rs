@@ -376,3 +376,54 @@ fn worker_retries_until_the_server_is_back() {
         5
     );
 }
+
+#[test]
+fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
+    let server = Server::start("127.0.0.1:0");
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = run_ok(sim(&[
+        "adapt",
+        "feeding",
+        "--optimizer",
+        "bo-ucb",
+        "--latent",
+        "cgplvm:2",
+        "--demos",
+        "20",
+        "--contexts",
+        "2",
+        "--trials",
+        "4",
+        "--server",
+        &server.base,
+        "--out",
+        out_dir.path().to_str().unwrap(),
+    ]));
+    let table = stdout(&out);
+    assert!(table.contains("| 4 |"), "{table}");
+    let csv = std::fs::read_to_string(out_dir.path().join("feeding_bo-ucb_cgplvm2_adapt.csv"))
+        .expect("adapt CSV");
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 8);
+    // One run per context, each with four trials at that one context, all
+    // told in the model's latent space; the best reward never decreases.
+    for run in ["1", "2"] {
+        let trials = server.get(&format!("/v1/runs/{run}"));
+        assert_eq!(trials["trials"]["completed"], 4, "{trials}");
+        assert_eq!(trials["space"]["kind"], "latent", "{trials}");
+        let best: Vec<f64> = rows
+            .iter()
+            .filter(|r| r[1] == run)
+            .map(|r| r[4].parse().unwrap())
+            .collect();
+        assert!(best.windows(2).all(|w| w[1] >= w[0]), "{best:?}");
+    }
+    let listed = server.get("/v1/runs/1/trials?limit=10");
+    let contexts: Vec<&Value> = listed["items"]
+        .as_array()
+        .expect("trial list")
+        .iter()
+        .map(|t| &t["context"])
+        .collect();
+    assert!(contexts.windows(2).all(|w| w[0] == w[1]), "{contexts:?}");
+}

@@ -1,0 +1,261 @@
+//! Adaptation to new contexts, the protocol of the c-GPLVM paper: for each of K
+//! held-out contexts, a fresh run (on the same demonstrations and latent model)
+//! gets T sequential trials at that one context; the result is the best reward
+//! after each trial, summarized over contexts as a median.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use plotters::prelude::*;
+use serde_json::Value;
+
+use crate::client::Client;
+use crate::experiment::run_body;
+use crate::tasks::{stream_rng, TaskModel};
+
+/// Stream of the held-out contexts (apart from demonstrations and evaluation).
+const ADAPT_STREAM: u64 = 1 << 42;
+
+/// One context's adaptation: the reward of every trial, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adaptation {
+    /// The context all trials ran at.
+    pub context: Vec<f64>,
+    /// The run.
+    pub run: i64,
+    /// Reward of trial 1..=T.
+    pub rewards: Vec<f64>,
+    /// Success of trial 1..=T, where the task has a criterion.
+    pub successes: Vec<Option<bool>>,
+}
+
+impl Adaptation {
+    /// Best reward after each trial.
+    pub fn best_so_far(&self) -> Vec<f64> {
+        self.rewards
+            .iter()
+            .scan(f64::NEG_INFINITY, |best, r| {
+                *best = best.max(*r);
+                Some(*best)
+            })
+            .collect()
+    }
+}
+
+/// The K held-out contexts for `seed`.
+pub fn contexts(task: &dyn TaskModel, k: usize, seed: u64) -> Vec<Vec<f64>> {
+    (0..k)
+        .map(|i| task.sample_context(&mut stream_rng(seed, ADAPT_STREAM + i as u64)))
+        .collect()
+}
+
+/// Runs `trials` sequential trials of a new run at `context`; the run is
+/// created from `kind`, `settings` and the optional latent `model`.
+#[allow(clippy::too_many_arguments)]
+pub async fn adapt(
+    client: &Client,
+    task_id: i64,
+    task: &dyn TaskModel,
+    kind: &str,
+    settings: Option<&Value>,
+    model: Option<i64>,
+    context: &[f64],
+    trials: usize,
+    seed: u64,
+) -> anyhow::Result<Adaptation> {
+    let body = run_body(kind, settings, model, seed)?;
+    let run = client.create_run(task_id, &body).await?;
+    let mut rewards = Vec::with_capacity(trials);
+    let mut successes = Vec::with_capacity(trials);
+    for _ in 0..trials {
+        let trial = client
+            .ask(run, context, "apprentice-sim adapt", true, &|| false)
+            .await?;
+        let out = task.episode(
+            &trial.weights,
+            trial.trajectory,
+            context,
+            trial.number as u64,
+        );
+        client.tell(run, trial.id, out.reward, out.success).await?;
+        rewards.push(out.reward);
+        successes.push(out.success);
+    }
+    Ok(Adaptation {
+        context: context.to_vec(),
+        run,
+        rewards,
+        successes,
+    })
+}
+
+/// The median of `values` (NaN when empty).
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// The precision score of the c-GPLVM paper, −log10(−R), for rewards R < 0
+/// (capped at 12: a reward within 1e-12 of zero is exact).
+pub fn precision(reward: f64) -> f64 {
+    -(-reward).max(1e-12).log10()
+}
+
+/// Per trial t: the median over contexts of the best −log10(−R) so far, and
+/// the fraction of contexts with a success so far.
+pub fn summary(adaptations: &[Adaptation]) -> Vec<(f64, Option<f64>)> {
+    let trials = adaptations
+        .iter()
+        .map(|a| a.rewards.len())
+        .min()
+        .unwrap_or(0);
+    let best: Vec<Vec<f64>> = adaptations.iter().map(Adaptation::best_so_far).collect();
+    (0..trials)
+        .map(|t| {
+            let scores: Vec<f64> = best.iter().map(|b| precision(b[t])).collect();
+            let flagged = adaptations.iter().all(|a| a.successes[t].is_some());
+            let reached = adaptations
+                .iter()
+                .filter(|a| a.successes[..=t].contains(&Some(true)))
+                .count();
+            (
+                median(&scores),
+                flagged.then(|| reached as f64 / adaptations.len() as f64),
+            )
+        })
+        .collect()
+}
+
+/// Writes `NAME_adapt.csv` (every trial) and `NAME_adapt.svg` (the median
+/// best −log10(−R) per trial, with every context's curve behind it) into `dir`;
+/// returns the SVG path.
+pub fn write_outputs(
+    dir: &Path,
+    name: &str,
+    title: &str,
+    adaptations: &[Adaptation],
+) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(dir)?;
+    let mut csv = std::fs::File::create(dir.join(format!("{name}_adapt.csv")))?;
+    writeln!(
+        csv,
+        "context_index,run,trial,reward,best_reward,success,context"
+    )?;
+    for (i, a) in adaptations.iter().enumerate() {
+        for (t, (reward, best)) in a.rewards.iter().zip(a.best_so_far()).enumerate() {
+            let success = a.successes[t].map_or(String::new(), |s| u8::from(s).to_string());
+            let context: Vec<String> = a.context.iter().map(|c| format!("{c}")).collect();
+            writeln!(
+                csv,
+                "{i},{},{},{reward},{best},{success},\"{}\"",
+                a.run,
+                t + 1,
+                context.join(" ")
+            )?;
+        }
+    }
+    let svg = dir.join(format!("{name}_adapt.svg"));
+    plot(&svg, title, adaptations).map_err(|e| anyhow::anyhow!("plot {}: {e}", svg.display()))?;
+    Ok(svg)
+}
+
+/// Every context's best −log10(−R) (grey) and the median (blue) per trial.
+fn plot(
+    path: &Path,
+    title: &str,
+    adaptations: &[Adaptation],
+) -> Result<(), Box<dyn std::error::Error>> {
+    let curves: Vec<Vec<f64>> = adaptations
+        .iter()
+        .map(|a| a.best_so_far().into_iter().map(precision).collect())
+        .collect();
+    let medians: Vec<f64> = summary(adaptations).iter().map(|(m, _)| *m).collect();
+    let trials = medians.len().max(1) as f64;
+    let (lo, hi) = curves
+        .iter()
+        .flatten()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(*v), hi.max(*v))
+        });
+    let pad = ((hi - lo) * 0.05).max(1e-3);
+    let root = SVGBackend::new(path, (760, 440)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(1.0..trials, (lo - pad)..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("trials at the new context")
+        .y_desc("best −log10(−R) so far")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .draw()?;
+    for curve in &curves {
+        chart.draw_series(LineSeries::new(
+            curve.iter().enumerate().map(|(t, v)| ((t + 1) as f64, *v)),
+            RGBColor(190, 190, 190),
+        ))?;
+    }
+    chart.draw_series(LineSeries::new(
+        medians
+            .iter()
+            .enumerate()
+            .map(|(t, v)| ((t + 1) as f64, *v)),
+        BLUE.stroke_width(3),
+    ))?;
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn adaptation(rewards: &[f64], successes: &[bool]) -> Adaptation {
+        Adaptation {
+            context: vec![0.5],
+            run: 1,
+            rewards: rewards.to_vec(),
+            successes: successes.iter().map(|s| Some(*s)).collect(),
+        }
+    }
+
+    #[test]
+    fn medians_and_precision() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+        assert!((precision(-1e-4) - 4.0).abs() < 1e-12);
+        assert_eq!(precision(0.0), 12.0);
+    }
+
+    #[test]
+    fn summary_takes_the_best_so_far_per_context() {
+        let a = adaptation(&[-1e-2, -1e-5, -1e-3], &[false, true, false]);
+        let b = adaptation(&[-1e-1, -1e-1, -1e-3], &[false, false, false]);
+        let c = adaptation(&[-1e-3, -1e-2, -1e-6], &[false, false, true]);
+        assert_eq!(a.best_so_far(), vec![-1e-2, -1e-5, -1e-5]);
+        let s = summary(&[a.clone(), b, c]);
+        assert_eq!(s.len(), 3);
+        assert!((s[0].0 - 2.0).abs() < 1e-12);
+        assert!((s[1].0 - 3.0).abs() < 1e-12);
+        assert!((s[2].0 - 5.0).abs() < 1e-12);
+        assert_eq!(
+            s.iter().map(|(_, r)| r.unwrap()).collect::<Vec<_>>(),
+            vec![0.0, 1.0 / 3.0, 2.0 / 3.0]
+        );
+
+        let dir = tempfile::tempdir().unwrap();
+        let svg = write_outputs(dir.path(), "x", "t", &[a]).unwrap();
+        assert!(std::fs::read_to_string(svg).unwrap().contains("polyline"));
+        let csv = std::fs::read_to_string(dir.path().join("x_adapt.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 4);
+    }
+}

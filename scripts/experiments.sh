@@ -29,27 +29,31 @@ done
 url="$(sed -n 's/^apprentice listening on //p' "$tmp/stdout")"
 [ -n "$url" ] || { cat "$tmp/server.log"; exit 1; }
 
-# adapt TASK DEMOS CONTEXTS OPTIMIZER [--latent ...]: prints the per-trial table.
+# adapt DIR TASK DEMOS CONTEXTS OPTIMIZER [--latent ...]: prints the per-trial
+# table; the CSV and plot go to DIR.
 adapt() {
-    local task=$1 demos=$2 contexts=$3 optimizer=$4
-    shift 4
+    local dir=$1 task=$2 demos=$3 contexts=$4 optimizer=$5
+    shift 5
     echo "### $task: $optimizer $* ($demos demonstrations, $contexts new contexts)"
     "$sim" adapt "$task" --optimizer "$optimizer" "$@" --demos "$demos" \
-        --contexts "$contexts" --trials 12 --seed 1 --server "$url" --out "$out" 2>/dev/null
+        --contexts "$contexts" --trials 12 --seed 1 --server "$url" --out "$dir" 2>/dev/null
     echo
 }
 
 if [[ $what == feeding || $what == all ]]; then
-    adapt feeding 40 10 bo-ucb --latent cgplvm:2
+    adapt "$out" feeding 40 10 bo-ucb --latent cgplvm:2
     for optimizer in creps ccmaes bo-ucb random; do
-        adapt feeding 40 10 "$optimizer"
+        adapt "$out" feeding 40 10 "$optimizer"
     done
 fi
 
 if [[ $what == shoe || $what == all ]]; then
+    # The plots are of the 80-demonstration runs.
     for demos in 40 80; do
-        adapt shoe "$demos" 5 bo-ucb --latent cgplvm:2
-        adapt shoe "$demos" 5 creps
+        dir="$tmp/shoe$demos"
+        [ "$demos" = 80 ] && dir="$out"
+        adapt "$dir" shoe "$demos" 5 bo-ucb --latent cgplvm:2
+        adapt "$dir" shoe "$demos" 5 creps
     done
 fi
 
@@ -57,6 +61,7 @@ if [[ $what == reaching || $what == all ]]; then
     for optimizer in bo-ucb creps ccmaes; do
         for seed in $(seq "$seeds"); do
             dir="$tmp/reaching/$optimizer/$seed"
+            mkdir -p "$dir"
             "$sim" experiment reaching --optimizer "$optimizer" --latent cgplvm:2 \
                 --demos 20 --episodes 250 --bin 25 --eval 100 --seed "$seed" \
                 --context-seed "$seed" --server "$url" --out "$dir" --quiet \

@@ -16,16 +16,8 @@ if [[ ! -x "$venv/bin/python" ]]; then
 fi
 
 cargo build --release --locked --bin apprentice
-db=$(mktemp -d)/bo_ask.db
-log=$(mktemp)
-target/release/apprentice serve --bind 127.0.0.1:0 --db "$db" >"$log" 2>&1 &
-server=$!
-trap 'kill $server 2>/dev/null || true' EXIT
-for _ in $(seq 100); do
-    grep -q "listening on" "$log" && break
-    sleep 0.1
-done
-url=$(sed -n 's/.*listening on \(http:[^ ]*\).*/\1/p' "$log" | head -1)
+source scripts/lib/server.sh
+start_server "$(mktemp -d)/bo_ask.db"
 echo "server at $url; torch threads: $("$venv/bin/python" -c 'import torch; print(torch.get_num_threads())')"
 "$venv/bin/python" bench/bo_ask.py "$url" "$out"
 "$venv/bin/python" bench/plot_lines.py "$out" docs/bo_ask.svg

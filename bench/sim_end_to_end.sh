@@ -8,15 +8,8 @@ cd "$(dirname "$0")/.."
 cargo build --release --locked -q -p apprentice -p apprentice-sim
 sim=target/release/apprentice-sim
 tmp="$(mktemp -d)"
-target/release/apprentice serve --bind 127.0.0.1:0 --db "$tmp/bench.db" \
-    >"$tmp/stdout" 2>"$tmp/server.log" &
-server=$!
-trap 'kill $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$tmp"' EXIT
-for _ in $(seq 100); do
-    grep -q "listening on" "$tmp/stdout" && break
-    sleep 0.1
-done
-url="$(sed -n 's/^apprentice listening on //p' "$tmp/stdout")"
+source scripts/lib/server.sh
+start_server "$tmp/bench.db"
 
 echo "| task | episodes | 1 in flight (episodes/s) | 8 in flight (episodes/s) | simulation alone, 1 core (episodes/s) |"
 echo "|---|---:|---:|---:|---:|"

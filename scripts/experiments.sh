@@ -18,16 +18,8 @@ mkdir -p "$out"
 cargo build --release --locked -q -p apprentice -p apprentice-sim
 sim=target/release/apprentice-sim
 tmp="$(mktemp -d)"
-target/release/apprentice serve --durability normal --bind 127.0.0.1:0 \
-    --db "$tmp/experiments.db" >"$tmp/stdout" 2>"$tmp/server.log" &
-server=$!
-trap 'kill $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$tmp"' EXIT
-for _ in $(seq 100); do
-    grep -q "listening on" "$tmp/stdout" && break
-    sleep 0.1
-done
-url="$(sed -n 's/^apprentice listening on //p' "$tmp/stdout")"
-[ -n "$url" ] || { cat "$tmp/server.log"; exit 1; }
+source scripts/lib/server.sh
+start_server "$tmp/experiments.db" --durability normal
 
 # adapt DIR TASK DEMOS CONTEXTS OPTIMIZER [--latent ...]: prints the per-trial
 # table; the CSV and plot go to DIR.
@@ -64,7 +56,7 @@ if [[ $what == reaching || $what == all ]]; then
             mkdir -p "$dir"
             "$sim" experiment reaching --optimizer "$optimizer" --latent cgplvm:2 \
                 --demos 20 --episodes 250 --bin 25 --eval 100 --seed "$seed" \
-                --context-seed "$seed" --server "$url" --out "$dir" --quiet \
+                --context-seed "$seed" --concurrency 1 --server "$url" --out "$dir" --quiet \
                 >"$dir.txt" 2>/dev/null
         done
     done

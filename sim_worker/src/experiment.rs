@@ -74,6 +74,12 @@ impl std::str::FromStr for LatentSpec {
     }
 }
 
+/// The stem of an experiment's output files: `TASK_OPTIMIZER[_KINDQ]`.
+pub fn output_name(spec: &str, optimizer: &str, latent: Option<&LatentSpec>) -> String {
+    let latent = latent.map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim));
+    format!("{}_{optimizer}{latent}", spec.replace(':', "_"))
+}
+
 /// Starts a model fit and polls it until it is `ready`; returns the model id.
 pub async fn fit_model(
     client: &Client,
@@ -369,5 +375,10 @@ mod tests {
         assert_eq!(body["optimizer"], json!({"kind": "creps", "epsilon": 1.0}));
         assert_eq!(body["space"], json!({"kind": "latent", "model_id": 4}));
         assert!(run_body("creps", Some(&json!([1])), None, 3).is_err());
+        assert_eq!(
+            output_name("sphere:4x1", "bo-ucb", Some(&spec)),
+            "sphere_4x1_bo-ucb_cgplvm2"
+        );
+        assert_eq!(output_name("shoe", "creps", None), "shoe_creps");
     }
 }

@@ -247,14 +247,7 @@ async fn main() -> anyhow::Result<()> {
             print_summary(&client, run, &summary).await?;
             let evaluation =
                 experiment::evaluate_policy(&client, run, model.as_ref(), eval, seed).await?;
-            let name = format!(
-                "{}_{}{}",
-                model.spec().replace(':', "_"),
-                optimizer,
-                latent
-                    .as_ref()
-                    .map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim))
-            );
+            let name = experiment::output_name(&model.spec(), &optimizer, latent.as_ref());
             let title = format!(
                 "{} — {optimizer}, {} episodes, {demos} demos",
                 model.spec(),
@@ -323,14 +316,7 @@ async fn main() -> anyhow::Result<()> {
                 );
                 adaptations.push(a);
             }
-            let name = format!(
-                "{}_{}{}",
-                model.spec().replace(':', "_"),
-                optimizer,
-                latent
-                    .as_ref()
-                    .map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim))
-            );
+            let name = experiment::output_name(&model.spec(), &optimizer, latent.as_ref());
             let title = format!(
                 "{} — {optimizer}{}, {trials} trials at each of {contexts} new contexts",
                 model.spec(),

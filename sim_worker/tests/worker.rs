@@ -403,7 +403,11 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
     assert!(table.contains("| 4 |"), "{table}");
     let csv = std::fs::read_to_string(out_dir.path().join("feeding_bo-ucb_cgplvm2_adapt.csv"))
         .expect("adapt CSV");
-    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
     assert_eq!(rows.len(), 8);
     // One run per context, each with four trials at that one context, all
     // told in the model's latent space; the best reward never decreases.

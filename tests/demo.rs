@@ -5,24 +5,27 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// Builds `apprentice-sim` into this profile's directory (beside `apprentice`,
-/// where the demo looks first) and returns its path.
+/// `apprentice-sim` beside `apprentice`, where the demo looks first.
+/// `cargo test --workspace` (the test command) has just built it with the same
+/// features as everything else; run alone, this test builds it when missing.
 fn sim_binary() -> PathBuf {
     let server = PathBuf::from(env!("CARGO_BIN_EXE_apprentice"));
-    let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    build.args([
-        "build",
-        "-q",
-        "-p",
-        "apprentice-sim",
-        "--bin",
-        "apprentice-sim",
-    ]);
-    if server.parent().is_some_and(|p| p.ends_with("release")) {
-        build.arg("--release");
-    }
-    assert!(build.status().expect("run cargo build").success());
     let sim = server.with_file_name("apprentice-sim");
+    if !sim.is_file() {
+        let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+        build.args([
+            "build",
+            "-q",
+            "-p",
+            "apprentice-sim",
+            "--bin",
+            "apprentice-sim",
+        ]);
+        if server.parent().is_some_and(|p| p.ends_with("release")) {
+            build.arg("--release");
+        }
+        assert!(build.status().expect("run cargo build").success());
+    }
     assert!(sim.is_file(), "{} was not built", sim.display());
     sim
 }

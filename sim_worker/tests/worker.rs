@@ -9,21 +9,26 @@ use std::time::{Duration, Instant};
 use apprentice_sim::tasks::from_spec;
 use serde_json::{json, Value};
 
-/// The server binary, built by cargo beside this test binary.
+/// The server binary in this profile's directory. `cargo test --workspace`
+/// (the test command) has just built it with the same features as everything
+/// else; run alone, this crate's tests build it when it is missing.
 fn server_binary() -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
     let profile_dir = exe
         .parent()
         .and_then(Path::parent)
         .expect("target/<profile>");
-    let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    build.args(["build", "-q", "-p", "apprentice", "--bin", "apprentice"]);
-    if profile_dir.ends_with("release") {
-        build.arg("--release");
+    let server = profile_dir.join("apprentice");
+    if !server.is_file() {
+        let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+        build.args(["build", "-q", "-p", "apprentice", "--bin", "apprentice"]);
+        if profile_dir.ends_with("release") {
+            build.arg("--release");
+        }
+        let status = build.status().expect("run cargo build");
+        assert!(status.success(), "cargo build -p apprentice failed");
     }
-    let status = build.status().expect("run cargo build");
-    assert!(status.success(), "cargo build -p apprentice failed");
-    profile_dir.join("apprentice")
+    server
 }
 
 /// A running server.

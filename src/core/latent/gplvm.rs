@@ -15,18 +15,27 @@
 //! Choices made here:
 //! * noise σ² = floor + exp(t), t optimized: the floor (a setting) keeps the
 //!   model from interpolating the noise;
-//! * the latent points are initialized by PCA of the standardized weights,
-//!   whitened per dimension (GPy's init); for the c-GPLVM the PCA is of the
-//!   residuals of a linear regression of the weights on the contexts, so that
-//!   x starts on what the contexts do not explain;
+//! * the latent points are initialized by PCA: for the c-GPLVM of the
+//!   residuals of a linear regression of the weights on the contexts, whitened
+//!   per dimension (GPy's init), so that x starts on what the contexts do not
+//!   explain; for the plain GPLVM of the weights, keeping the components'
+//!   relative spread, from several rotations of the PCA plane (the best fit
+//!   wins): its latent space also has to absorb the contexts' variation and
+//!   its likelihood has more local optima (on the fixture a single start
+//!   ends below GPy's optimum);
+//! * every start first fits the kernel and noise with the latent points fixed
+//!   (a warm phase), then everything jointly: from the PCA start a joint fit
+//!   moves the latent points before the length-scales and noise have adapted
+//!   and ends at a worse optimum (on the fixture −1743 instead of −1375 for the
+//!   additive c-GPLVM);
 //! * kernels (SE-ARD leaves of the GP module, length-scales 1 on standardized
 //!   inputs): GPLVM σ² k_x; c-GPLVM additive σ²_x k_x + σ²_s k_s; product σ² k_xs
 //!   (one SE-ARD over (x, s): a product of SE-ARDs with one variance);
 //! * an optional N(0, I) prior on x adds −½‖x‖² to the objective;
-//! * known gap: against GPy on the fixture (bench/cgplvm_fixture.py) the
-//!   product c-GPLVM reaches a clearly higher likelihood than GPy, but the
-//!   additive c-GPLVM and the plain GPLVM stop at lower local optima than GPy's
-//!   L-BFGS-B from the same start (restarting L-BFGS there gains nothing);
+//! * against GPy on the fixture (bench/cgplvm_fixture.py, same kernels, noise,
+//!   exact likelihood, no prior) all three models reach a higher
+//!   log-likelihood than GPy's L-BFGS-B; the additive c-GPLVM and the plain
+//!   GPLVM at a slightly higher training RMSE;
 //! * categorical context columns (e.g. an instructor style 0/1) go through the
 //!   same SE-ARD: with two levels, exp(−1/(2ℓ²)) spans every correlation in (0, 1).
 
@@ -48,6 +57,10 @@ use crate::core::linalg::{
 
 /// Initial noise variance of the standardized weights (above the floor).
 const INITIAL_NOISE: f64 = 0.1;
+/// Starts of the plain GPLVM fit (rotations of the PCA plane by k·90°/starts).
+const GPLVM_STARTS: usize = 4;
+/// L-BFGS iterations of the warm phase (kernel and noise, latent points fixed).
+const WARM_ITERS: usize = 100;
 /// L-BFGS iterations of an encoding.
 const ENCODE_MAX_ITERS: usize = 200;
 /// Encoding starts from the best of this many nearest training demonstrations.
@@ -199,19 +212,26 @@ impl<K: Covariance> Objective<'_, K> {
 }
 
 /// Maximizes the objective from `p0`; returns (best p, its log-likelihood,
-/// iterations, stopped by the callback).
+/// iterations, stopped by the callback). With `fix_latent` the latent
+/// coordinates' gradient is zeroed, so they stay at `p0`'s and only the
+/// kernel and noise move.
 pub(super) fn maximize<K: Covariance>(
     objective: &Objective<'_, K>,
     p0: Vec<f64>,
     max_iters: usize,
+    fix_latent: bool,
     progress: &mut dyn FnMut(usize, f64) -> bool,
 ) -> Result<(Vec<f64>, f64, usize, bool), LatentError> {
+    let nq = objective.y.nrows() * objective.q;
     // Minimize −objective / (N·D): O(1) values and small first steps (L-BFGS's
     // first step is the raw gradient, and its line search starts at step 1).
     let scale = 1.0 / (objective.y.nrows() * objective.y.ncols()) as f64;
     let f = |p: &[f64], g: &mut [f64]| {
         let e = objective.evaluate(p, Some(g)).ok()?;
         g.iter_mut().for_each(|v| *v *= -scale);
+        if fix_latent {
+            g[..nq].iter_mut().for_each(|v| *v = 0.0);
+        }
         Some((-e.objective * scale, e.log_likelihood))
     };
     let m = minimize(f, p0, &Budget { max_iters }, progress).ok_or_else(|| {
@@ -290,13 +310,16 @@ fn build_kernel(q: usize, c: usize, structure: KernelStructure) -> Kernel {
     }
 }
 
-/// Whitened PCA coordinates (N×Q) of the rows of `y`, after regressing out the
-/// columns of `s` (with an intercept) when there are any. Directions the data
-/// leaves empty are filled with N(0, 1) draws from `rng`.
+/// PCA coordinates (N×Q) of the rows of `y`, after regressing out the columns
+/// of `s` (with an intercept) when there are any, centred. `whiten`: each
+/// dimension scaled to unit sd (GPy's init); otherwise all are divided by the
+/// first one's sd, keeping the principal components' relative spread.
+/// Directions the data leaves empty are filled with N(0, 1) draws from `rng`.
 fn initial_latent<R: Rng + ?Sized>(
     y: MatRef<'_, f64>,
     s: MatRef<'_, f64>,
     q: usize,
+    whiten: bool,
     rng: &mut R,
 ) -> Result<Mat<f64>, LatentError> {
     let (n, d, c) = (y.nrows(), y.ncols(), s.ncols());
@@ -313,6 +336,7 @@ fn initial_latent<R: Rng + ?Sized>(
     let (values, axes) = principal_axes(&rows)?;
     let top = values[0].max(f64::MIN_POSITIVE);
     let mut x = Mat::zeros(n, q);
+    let mut first_sd = None;
     for k in 0..q {
         let mut col: Vec<f64> = if values[k] > EMPTY_DIRECTION * top {
             rows.iter()
@@ -322,14 +346,73 @@ fn initial_latent<R: Rng + ?Sized>(
             (0..n).map(|_| rng.sample(StandardNormal)).collect()
         };
         let mean = col.iter().sum::<f64>() / n as f64;
-        let sd = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
-        col.iter_mut()
-            .for_each(|v| *v = (*v - mean) / sd.max(f64::MIN_POSITIVE));
+        let sd = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64)
+            .sqrt()
+            .max(f64::MIN_POSITIVE);
+        let divisor = if whiten {
+            sd
+        } else {
+            *first_sd.get_or_insert(sd)
+        };
+        col.iter_mut().for_each(|v| *v = (*v - mean) / divisor);
         for i in 0..n {
             x[(i, k)] = col[i];
         }
     }
     Ok(x)
+}
+
+/// `x` with its first two columns rotated by `angle` radians (unchanged for Q = 1).
+fn rotate_plane(x: MatRef<'_, f64>, angle: f64) -> Mat<f64> {
+    let (sin, cos) = angle.sin_cos();
+    Mat::from_fn(x.nrows(), x.ncols(), |i, k| match k {
+        0 if x.ncols() > 1 => cos * x[(i, 0)] - sin * x[(i, 1)],
+        1 => sin * x[(i, 0)] + cos * x[(i, 1)],
+        _ => x[(i, k)],
+    })
+}
+
+/// Runs the fit schedule: for each start, a warm phase (kernel and noise with
+/// the latent points fixed) then the joint fit from the warm phase's best
+/// point. Returns the best start's p (by the objective) and log-likelihood,
+/// and the iterations and stop flag over all phases. `progress` sees the
+/// iterations counted across phases, and the log-likelihood at the current
+/// start's best point or the best finished start's if higher.
+fn run_schedule<K: Covariance>(
+    objective: &Objective<'_, K>,
+    starts: Vec<Vec<f64>>,
+    warm_iters: usize,
+    max_iters: usize,
+    progress: &mut dyn FnMut(usize, f64) -> bool,
+) -> Result<(Vec<f64>, f64, usize, bool), LatentError> {
+    let mut best: Option<(f64, Vec<f64>, f64)> = None;
+    let mut iterations = 0;
+    for p0 in starts {
+        let finished = best.as_ref().map_or(f64::NEG_INFINITY, |b| b.2);
+        let mut stopped = false;
+        let mut p = p0;
+        for (budget, fix_latent) in [(warm_iters, true), (max_iters, false)] {
+            let base = iterations;
+            let mut watch = |i: usize, ll: f64| progress(base + i, ll.max(finished));
+            let (next, _, its, stop) = maximize(objective, p, budget, fix_latent, &mut watch)?;
+            p = next;
+            iterations += its;
+            if stop {
+                stopped = true;
+                break;
+            }
+        }
+        let e = objective.evaluate(&p, None)?;
+        if best.as_ref().is_none_or(|b| e.objective > b.0) {
+            best = Some((e.objective, p, e.log_likelihood));
+        }
+        if stopped {
+            let (_, p, ll) = best.expect("set above");
+            return Ok((p, ll, iterations, true));
+        }
+    }
+    let (_, p, ll) = best.ok_or_else(|| LatentError::FitFailed("no start".into()))?;
+    Ok((p, ll, iterations, false))
 }
 
 impl GpLatent {
@@ -348,7 +431,14 @@ impl GpLatent {
         let s_rows: Vec<Vec<f64>> = contexts.iter().map(|r| context_scaler.apply(r)).collect();
         let s = Mat::from_fn(n, c, |i, j| s_rows[i][j]);
         let ym = to_mat(&y, d);
-        let x0 = initial_latent(ym.as_ref(), s.as_ref(), q, rng)?;
+        // The plain GPLVM starts from the (unwhitened) PCA plane at several
+        // rotations; the c-GPLVM from the whitened PCA of the context residuals.
+        let (whiten, n_starts) = if c == 0 {
+            (false, GPLVM_STARTS)
+        } else {
+            (true, 1)
+        };
+        let x0 = initial_latent(ym.as_ref(), s.as_ref(), q, whiten, rng)?;
         let kernel = build_kernel(q, c, settings.kernel);
         let objective = Objective {
             cov: kernel,
@@ -359,9 +449,15 @@ impl GpLatent {
             prior: settings.latent_prior,
         };
         let initial_noise = INITIAL_NOISE.max(2.0 * settings.noise_floor);
-        let p0 = objective.pack(x0.as_ref(), &objective.cov, initial_noise);
+        let starts = (0..n_starts)
+            .map(|k| {
+                let angle = std::f64::consts::FRAC_PI_2 * k as f64 / n_starts as f64;
+                let x = rotate_plane(x0.as_ref(), angle);
+                objective.pack(x.as_ref(), &objective.cov, initial_noise)
+            })
+            .collect();
         let (p, log_likelihood, iterations, stopped_early) =
-            maximize(&objective, p0, settings.max_iters, progress)?;
+            run_schedule(&objective, starts, WARM_ITERS, settings.max_iters, progress)?;
         let (x, kernel, noise_variance) = objective.unpack(&p)?;
         let inputs = (0..n)
             .map(|i| (0..q + c).map(|j| x[(i, j)]).collect())
@@ -783,7 +879,7 @@ mod tests {
         };
         let x0 = random_mat(n, q, &mut rng);
         let p0 = objective.pack(x0.as_ref(), &objective.cov, 0.5);
-        let (p, _, _, _) = maximize(&objective, p0, 2000, &mut |_, _| true).unwrap();
+        let (p, _, _, _) = maximize(&objective, p0, 2000, false, &mut |_, _| true).unwrap();
         let x = Mat::from_fn(n, q, |i, c| p[i * q + c]);
         let yyt = &y * y.transpose();
         let eig = yyt.self_adjoint_eigen(Side::Lower).unwrap();
@@ -1064,13 +1160,14 @@ mod tests {
                 m.iterations(),
                 m.noise_variance(),
             );
-            // Asserted for the product kernel (the required comparison); the
-            // additive and plain GPLVM fits reach other local optima than GPy's
-            // from the same start and are reported only (see the module doc).
+            // The log-likelihood is asserted for all three models. The RMSE
+            // only for the product kernel: the additive c-GPLVM and the plain
+            // GPLVM reach higher likelihoods than GPy at slightly higher
+            // training RMSE (a smoother fit), reported above.
+            if m.log_likelihood() < gpy.log_likelihood - 1e-6 * gpy.log_likelihood.abs() {
+                failures.push(format!("{name}: log-likelihood below GPy's"));
+            }
             if name == "product" {
-                if m.log_likelihood() < gpy.log_likelihood - 1e-6 * gpy.log_likelihood.abs() {
-                    failures.push(format!("{name}: log-likelihood below GPy's"));
-                }
                 if m.reconstruction_rmse() > gpy.rmse_train * (1.0 + 1e-6) {
                     failures.push(format!("{name}: RMSE above GPy's"));
                 }

@@ -75,7 +75,8 @@ pub struct LatentSettings {
     /// Kernel structure of the c-GPLVM (default additive; unused by the other kinds).
     #[serde(default)]
     pub kernel: KernelStructure,
-    /// L-BFGS iterations of the GPLVM fits (default 500; unused by PCA).
+    /// L-BFGS iterations of the joint fit of each start of the GPLVM fits
+    /// (default 500; after a warm phase of at most 100; unused by PCA).
     #[serde(default = "default_max_iters")]
     pub max_iters: usize,
     /// A N(0, I) prior on the latent points of the GPLVM fits (default on). It
@@ -449,7 +450,7 @@ impl LatentModel {
         self.log_likelihood
     }
 
-    /// L-BFGS iterations of the fit (0 for PCA).
+    /// L-BFGS iterations of the fit over all starts and phases (0 for PCA).
     pub fn iterations(&self) -> usize {
         self.iterations
     }

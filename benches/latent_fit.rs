@@ -1,0 +1,82 @@
+//! Fit time of the c-GPLVM (Q = 2, product and additive kernels) and the plain
+//! GPLVM on the data sets written by `bench/latent_fit.py data` (the generator
+//! of the GPy fixture at several N). Settings as in the GPy comparison: no
+//! latent prior, default iterations. Reads the data from env `LATENT_DATA`,
+//! prints a markdown table and, with env `BENCH_JSON` set, writes
+//! `{"variant/N": {"seconds", "log_likelihood", "iterations"}}` to that file.
+//! Run: `bench/latent_fit.sh` (generates the data and runs GPy on it too).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use apprentice::core::latent::{KernelStructure, LatentKind, LatentModel, LatentSettings};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+use serde_json::json;
+
+/// One data set of the generator.
+#[derive(Deserialize)]
+struct DataSet {
+    weights: Vec<Vec<f64>>,
+    contexts: Vec<Vec<f64>>,
+}
+
+fn main() {
+    let path = std::env::var("LATENT_DATA").expect("LATENT_DATA: data file of bench/latent_fit.py");
+    let text = std::fs::read_to_string(&path).expect("readable data file");
+    let data: BTreeMap<String, DataSet> = serde_json::from_str(&text).expect("data JSON");
+    let mut sets: Vec<(usize, &DataSet)> = data
+        .iter()
+        .map(|(n, d)| (n.parse().expect("N keys"), d))
+        .collect();
+    sets.sort_by_key(|s| s.0);
+    let variants = [
+        ("product", LatentKind::Cgplvm, KernelStructure::Product),
+        ("additive", LatentKind::Cgplvm, KernelStructure::Additive),
+        ("gplvm", LatentKind::Gplvm, KernelStructure::Additive),
+    ];
+    let only = std::env::var("LATENT_VARIANTS").unwrap_or_else(|_| "product,additive,gplvm".into());
+    let mut out = serde_json::Map::new();
+    println!("| variant | N | seconds | log-likelihood | iterations |");
+    println!("|---|---:|---:|---:|---:|");
+    for (name, kind, kernel) in variants {
+        if !only.split(',').any(|v| v == name) {
+            continue;
+        }
+        for &(n, set) in &sets {
+            let mut settings = LatentSettings::new(kind, 2);
+            settings.kernel = kernel;
+            settings.latent_prior = false;
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let start = Instant::now();
+            let m = LatentModel::fit(
+                &settings,
+                &set.weights,
+                &set.contexts,
+                &mut rng,
+                &mut |_, _| true,
+            )
+            .expect("fit");
+            let seconds = start.elapsed().as_secs_f64();
+            println!(
+                "| {name} | {n} | {seconds:.3} | {:.2} | {} |",
+                m.log_likelihood(),
+                m.iterations()
+            );
+            out.insert(
+                format!("{name}/{n}"),
+                json!({
+                    "seconds": seconds,
+                    "log_likelihood": m.log_likelihood(),
+                    "rmse": m.reconstruction_rmse(),
+                    "iterations": m.iterations(),
+                }),
+            );
+        }
+    }
+    if let Ok(file) = std::env::var("BENCH_JSON") {
+        std::fs::write(file, serde_json::Value::Object(out).to_string())
+            .expect("writable BENCH_JSON");
+    }
+}

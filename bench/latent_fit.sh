@@ -30,16 +30,22 @@ ours = json.load(open("/tmp/apprentice_latent_fit.json"))
 peer = json.load(open("/tmp/gpy_latent_fit.json"))
 print()
 print(f"GPy {GPy.__version__}, both single-threaded")
-print("| model | N | Apprentice s | Apprentice LL | GPy s (CPU s) | GPy LL | speed-up |")
-print("|---|---:|---:|---:|---:|---:|---:|")
+def reached(trace, target):
+    """Seconds until our best log-likelihood first reached target (None: never)."""
+    return next((t for t, ll in trace if ll >= target), None)
+
+print("| model | N | Apprentice s | Apprentice LL | GPy s (CPU s) | GPy LL | speed-up | Apprentice s to GPy's LL | speed-up at equal LL |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 for v in sys.argv[2].split(","):
     for n in sys.argv[1].split():
         a = ours[f"{v}/{n}"]
         p = peer.get(f"{v}/{n}")
         if p is None:
-            print(f"| {v} | {n} | {a['seconds']:.3f} | {a['log_likelihood']:.1f} | – | – | – |")
+            print(f"| {v} | {n} | {a['seconds']:.3f} | {a['log_likelihood']:.1f} | – | – | – | – | – |")
         else:
+            t = reached(a["trace"], p["log_likelihood"])
+            at = f"{t:.3f} | {p['seconds'] / t:.0f}x" if t else "never | –"
             print(f"| {v} | {n} | {a['seconds']:.3f} | {a['log_likelihood']:.1f} | "
                   f"{p['seconds']:.2f} ({p['cpu_seconds']:.2f}) | {p['log_likelihood']:.1f} | "
-                  f"{p['seconds'] / a['seconds']:.1f}x |")
+                  f"{p['seconds'] / a['seconds']:.1f}x | {at} |")
 PY

@@ -3,7 +3,9 @@
 //! of the GPy fixture at several N). Settings as in the GPy comparison: no
 //! latent prior, default iterations. Reads the data from env `LATENT_DATA`,
 //! prints a markdown table and, with env `BENCH_JSON` set, writes
-//! `{"variant/N": {"seconds", "log_likelihood", "iterations"}}` to that file.
+//! `{"variant/N": {"seconds", "log_likelihood", "iterations", "trace"}}` to that
+//! file, where `trace` holds (seconds, best log-likelihood so far) at every
+//! iteration, so the script can tell when we reached the peer's final value.
 //! Run: `bench/latent_fit.sh` (generates the data and runs GPy on it too).
 
 use std::collections::BTreeMap;
@@ -49,13 +51,18 @@ fn main() {
             settings.kernel = kernel;
             settings.latent_prior = false;
             let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut trace: Vec<(f64, f64)> = Vec::new();
             let start = Instant::now();
             let m = LatentModel::fit(
                 &settings,
                 &set.weights,
                 &set.contexts,
                 &mut rng,
-                &mut |_, _| true,
+                &mut |_, ll| {
+                    let best = trace.last().map_or(ll, |&(_, b)| b.max(ll));
+                    trace.push((start.elapsed().as_secs_f64(), best));
+                    true
+                },
             )
             .expect("fit");
             let seconds = start.elapsed().as_secs_f64();
@@ -71,6 +78,7 @@ fn main() {
                     "log_likelihood": m.log_likelihood(),
                     "rmse": m.reconstruction_rmse(),
                     "iterations": m.iterations(),
+                    "trace": trace,
                 }),
             );
         }

@@ -50,6 +50,7 @@ use serde::{Deserialize, Serialize};
 use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
 use super::{KernelStructure, LatentError, LatentSettings, Scaler};
+use crate::core::gp::dense::inverse_from_cholesky;
 use crate::core::gp::kernel::{Ard, Kernel};
 use crate::core::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
@@ -173,7 +174,10 @@ impl<K: Covariance> Objective<'_, K> {
             k[(i, i)] += noise;
         }
         let (l, _) = jittered_cholesky(k.as_ref())?;
-        let kinv = cholesky_solve(l.as_ref(), Mat::<f64>::identity(n, n).as_ref())?;
+        // K⁻¹ by the triangular inverse (a third of the flops of solving
+        // against the identity); the gradient needs all of it.
+        let kinv = inverse_from_cholesky(l.as_ref());
+        let kinv = Mat::from_fn(n, n, |i, j| kinv[i + j * n]);
         let alpha = &kinv * self.y;
         let mut quad = 0.0;
         for j in 0..d {

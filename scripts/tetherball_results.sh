@@ -13,7 +13,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-docs/sim}"
 seeds="${SEEDS:-5}"
-server_bin="${APPRENTICE_BIN:-target/release/apprentice}"
 optimizers=("$@")
 [ ${#optimizers[@]} -gt 0 ] || optimizers=(creps creps-cma cmore ccmaes)
 mkdir -p "$out"
@@ -23,16 +22,8 @@ if [ -z "${SIM_BIN:-}" ]; then
     SIM_BIN=target/release/apprentice-sim
 fi
 tmp="$(mktemp -d)"
-"$server_bin" serve --durability normal --bind 127.0.0.1:0 \
-    --db "$tmp/tetherball.db" >"$tmp/stdout" 2>"$tmp/server.log" &
-server=$!
-trap 'kill $server 2>/dev/null; wait $server 2>/dev/null; rm -rf "$tmp"' EXIT
-for _ in $(seq 100); do
-    grep -q "listening on" "$tmp/stdout" && break
-    sleep 0.1
-done
-url="$(sed -n 's/^apprentice listening on //p' "$tmp/stdout")"
-[ -n "$url" ] || { cat "$tmp/server.log"; exit 1; }
+source scripts/lib/server.sh
+start_server "$tmp/tetherball.db" --durability normal
 
 for optimizer in "${optimizers[@]}"; do
     settings=()

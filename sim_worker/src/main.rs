@@ -61,15 +61,8 @@ enum Command {
     Experiment {
         /// Task spec.
         task: String,
-        /// Optimizer kind (random, creps, creps-cma, cecer, ccmaes, cmore, bo-ucb).
-        #[arg(long)]
-        optimizer: String,
-        /// Latent model to fit and search in, `KIND:Q` (e.g. `cgplvm:2`).
-        #[arg(long)]
-        latent: Option<LatentSpec>,
-        /// Extra optimizer settings as a JSON object.
-        #[arg(long)]
-        settings: Option<String>,
+        #[command(flatten)]
+        run: RunArgs,
         /// Demonstrations to upload.
         #[arg(long, default_value_t = 10)]
         demos: usize,
@@ -101,15 +94,8 @@ enum Command {
     Adapt {
         /// Task spec.
         task: String,
-        /// Optimizer kind (random, creps, creps-cma, cecer, ccmaes, cmore, bo-ucb).
-        #[arg(long)]
-        optimizer: String,
-        /// Latent model to fit and search in, `KIND:Q` (e.g. `cgplvm:2`).
-        #[arg(long)]
-        latent: Option<LatentSpec>,
-        /// Extra optimizer settings as a JSON object.
-        #[arg(long)]
-        settings: Option<String>,
+        #[command(flatten)]
+        run: RunArgs,
         /// Demonstrations to upload.
         #[arg(long, default_value_t = 40)]
         demos: usize,
@@ -140,6 +126,31 @@ enum Command {
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
     },
+}
+
+/// The run an `experiment` or `adapt` creates.
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Optimizer kind (random, creps, creps-cma, cecer, ccmaes, cmore, bo-ucb).
+    #[arg(long)]
+    optimizer: String,
+    /// Latent model to fit and search in, `KIND:Q` (e.g. `cgplvm:2`).
+    #[arg(long)]
+    latent: Option<LatentSpec>,
+    /// Extra optimizer settings as a JSON object.
+    #[arg(long)]
+    settings: Option<String>,
+}
+
+impl RunArgs {
+    /// The settings, parsed.
+    fn settings(&self) -> anyhow::Result<Option<serde_json::Value>> {
+        Ok(self
+            .settings
+            .as_deref()
+            .map(serde_json::from_str)
+            .transpose()?)
+    }
 }
 
 /// Options shared by `work` and `experiment`.
@@ -212,9 +223,7 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Experiment {
             task,
-            optimizer,
-            latent,
-            settings,
+            run: run_args,
             demos,
             seed,
             eval,
@@ -226,8 +235,10 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let client = Arc::new(Client::new(&server, token)?);
             let model = tasks::from_spec(&task, seed)?;
-            let settings: Option<serde_json::Value> =
-                settings.as_deref().map(serde_json::from_str).transpose()?;
+            let settings = run_args.settings()?;
+            let RunArgs {
+                optimizer, latent, ..
+            } = run_args;
             let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
             eprintln!(
                 "task {task_id}: {} with {demos} demonstrations",
@@ -267,9 +278,7 @@ async fn main() -> anyhow::Result<()> {
         }
         Command::Adapt {
             task,
-            optimizer,
-            latent,
-            settings,
+            run: run_args,
             demos,
             contexts,
             trials,
@@ -280,8 +289,10 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let client = Client::new(&server, token)?;
             let model = tasks::from_spec(&task, seed)?;
-            let settings: Option<serde_json::Value> =
-                settings.as_deref().map(serde_json::from_str).transpose()?;
+            let settings = run_args.settings()?;
+            let RunArgs {
+                optimizer, latent, ..
+            } = run_args;
             let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
             eprintln!(
                 "task {task_id}: {} with {demos} demonstrations",

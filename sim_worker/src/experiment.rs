@@ -74,6 +74,28 @@ impl std::str::FromStr for LatentSpec {
     }
 }
 
+/// [`setup`], then the fit of the `latent` model if one is asked for; returns
+/// the task id and the model id.
+pub async fn setup_with_model(
+    client: &Client,
+    task: &dyn TaskModel,
+    demos: usize,
+    seed: u64,
+    latent: Option<&LatentSpec>,
+    progress: bool,
+) -> anyhow::Result<(i64, Option<i64>)> {
+    let task_id = setup(client, task, demos, seed).await?;
+    eprintln!(
+        "task {task_id}: {} with {demos} demonstrations",
+        task.spec()
+    );
+    let model_id = match latent {
+        Some(spec) => Some(fit_model(client, task_id, spec, progress).await?),
+        None => None,
+    };
+    Ok((task_id, model_id))
+}
+
 /// The stem of an experiment's output files: `TASK_OPTIMIZER[_KINDQ]`.
 pub fn output_name(spec: &str, optimizer: &str, latent: Option<&LatentSpec>) -> String {
     let latent = latent.map_or(String::new(), |l| format!("_{}{}", l.kind, l.dim));

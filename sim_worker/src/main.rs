@@ -239,17 +239,15 @@ async fn main() -> anyhow::Result<()> {
             let RunArgs {
                 optimizer, latent, ..
             } = run_args;
-            let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
-            eprintln!(
-                "task {task_id}: {} with {demos} demonstrations",
-                model.spec()
-            );
-            let model_id = match &latent {
-                Some(spec) => {
-                    Some(experiment::fit_model(&client, task_id, spec, !work.quiet).await?)
-                }
-                None => None,
-            };
+            let (task_id, model_id) = experiment::setup_with_model(
+                &client,
+                model.as_ref(),
+                demos,
+                seed,
+                latent.as_ref(),
+                !work.quiet,
+            )
+            .await?;
             let body = experiment::run_body(&optimizer, settings.as_ref(), model_id, seed)?;
             let run = client.create_run(task_id, &body).await?;
             eprintln!("run {run}: {}", body["optimizer"]);
@@ -293,15 +291,15 @@ async fn main() -> anyhow::Result<()> {
             let RunArgs {
                 optimizer, latent, ..
             } = run_args;
-            let task_id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
-            eprintln!(
-                "task {task_id}: {} with {demos} demonstrations",
-                model.spec()
-            );
-            let model_id = match &latent {
-                Some(spec) => Some(experiment::fit_model(&client, task_id, spec, true).await?),
-                None => None,
-            };
+            let (task_id, model_id) = experiment::setup_with_model(
+                &client,
+                model.as_ref(),
+                demos,
+                seed,
+                latent.as_ref(),
+                true,
+            )
+            .await?;
             let mut adaptations = Vec::new();
             for (i, context) in adapt::contexts(model.as_ref(), contexts, seed)
                 .iter()

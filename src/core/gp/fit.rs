@@ -167,7 +167,7 @@ fn lml_and_gradient(
     let mut kernel = kernel.clone();
     kernel.set_log_params(log_params).ok()?;
     let n = x.n;
-    let k = kernel.matrix_raw(x);
+    let (k, leaves) = kernel.matrix_with_leaves(x);
     let (chol, _) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n)).ok()?;
     let l = dense::col_major(chol.as_ref());
     let mut alpha = yt.to_vec();
@@ -176,7 +176,7 @@ fn lml_and_gradient(
     let lml = lml_value(yt, &alpha, chol.as_ref());
     let g = lml_dk(chol.as_ref(), &alpha);
     let mut dtheta = Vec::with_capacity(kernel.n_params());
-    kernel.backprop_raw(x, &g, 1.0, &mut dtheta, None);
+    kernel.backprop_raw(x, &g, 1.0, &mut dtheta, None, Some(&mut leaves.iter()));
     Some((lml, dtheta))
 }
 

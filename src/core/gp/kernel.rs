@@ -138,6 +138,21 @@ impl Shape {
             }
         }
     }
+
+    /// As [`Shape::eval`] given k(u) already: dk/du without a second exponential.
+    fn slope_at(self, u: f64, k: f64) -> (f64, f64) {
+        match self {
+            Shape::Se => (k, -0.5 * k),
+            Shape::Matern32 => {
+                let s = SQRT3 * u.sqrt();
+                (k, -1.5 * k / (1.0 + s))
+            }
+            Shape::Matern52 => {
+                let s = SQRT5 * u.sqrt();
+                (k, -5.0 / 6.0 * (1.0 + s) * k / (1.0 + s + s * s / 3.0))
+            }
+        }
+    }
 }
 
 /// Squared distance of two scaled rows.
@@ -391,6 +406,7 @@ impl Kernel {
             1.0,
             &mut dtheta,
             Some(&mut dx),
+            None,
         );
         (dtheta, dense::mat_from_row_major(&dx, n, d))
     }
@@ -400,21 +416,31 @@ impl Kernel {
         let (data, n, d) = rows_of(x);
         let g = dense::col_major(g);
         let mut dtheta = Vec::with_capacity(self.n_params());
-        self.backprop_raw(Rows { data: &data, n, d }, &g, 1.0, &mut dtheta, None);
+        self.backprop_raw(Rows { data: &data, n, d }, &g, 1.0, &mut dtheta, None, None);
         dtheta
     }
 
     /// K(X, X) as an n×n column-major buffer (white noise on the diagonal).
     pub(crate) fn matrix_raw(&self, x: Rows<'_>) -> Vec<f64> {
         let mut out = vec![0.0; x.n * x.n];
-        self.eval_into(x, x, true, 1.0, &mut out);
+        self.eval_into(x, x, true, 1.0, &mut out, None);
         out
+    }
+
+    /// K(X, X) as [`Kernel::matrix_raw`], and each stationary leaf's unscaled
+    /// k(X, X) in tree order: [`Kernel::backprop_raw`] reads its values from
+    /// there instead of evaluating the exponentials again.
+    pub(crate) fn matrix_with_leaves(&self, x: Rows<'_>) -> (Vec<f64>, Vec<Vec<f64>>) {
+        let mut out = vec![0.0; x.n * x.n];
+        let mut leaves = Vec::new();
+        self.eval_into(x, x, true, 1.0, &mut out, Some(&mut leaves));
+        (out, leaves)
     }
 
     /// K(A, B) as an na×nb column-major buffer (no white noise).
     pub(crate) fn cross_raw(&self, a: Rows<'_>, b: Rows<'_>) -> Vec<f64> {
         let mut out = vec![0.0; a.n * b.n];
-        self.eval_into(a, b, false, 1.0, &mut out);
+        self.eval_into(a, b, false, 1.0, &mut out, None);
         out
     }
 
@@ -427,13 +453,38 @@ impl Kernel {
     }
 
     /// Adds `scale`·K(A, B) to `out` (na×nb column-major). `train`: `a` and `b` are
-    /// the same training points (symmetric, white noise on the diagonal).
-    fn eval_into(&self, a: Rows<'_>, b: Rows<'_>, train: bool, scale: f64, out: &mut [f64]) {
+    /// the same training points (symmetric, white noise on the diagonal). With
+    /// `leaves` (training matrix only), every stationary leaf appends its
+    /// unscaled matrix.
+    fn eval_into(
+        &self,
+        a: Rows<'_>,
+        b: Rows<'_>,
+        train: bool,
+        scale: f64,
+        out: &mut [f64],
+        mut leaves: Option<&mut Vec<Vec<f64>>>,
+    ) {
         let (na, nb) = (a.n, b.n);
         if let Some((ard, shape)) = self.leaf() {
             let p = ard.columns.len();
             let za = ard.scaled(a);
-            if train {
+            if let Some(leaves) = leaves.filter(|_| train) {
+                let mut values = vec![0.0; na * na];
+                for j in 0..na {
+                    let zj = &za[j * p..(j + 1) * p];
+                    values[j + j * na] = 1.0;
+                    for i in j + 1..na {
+                        let k = shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
+                        values[i + j * na] = k;
+                        values[j + i * na] = k;
+                    }
+                }
+                out.iter_mut()
+                    .zip(&values)
+                    .for_each(|(o, v)| *o += scale * v);
+                leaves.push(values);
+            } else if train {
                 for j in 0..na {
                     let zj = &za[j * p..(j + 1) * p];
                     out[j + j * na] += scale;
@@ -464,7 +515,7 @@ impl Kernel {
             Kernel::Constant { variance } => out.iter_mut().for_each(|o| *o += scale * variance),
             Kernel::Sum { terms } => {
                 for t in terms {
-                    t.eval_into(a, b, train, scale, out);
+                    t.eval_into(a, b, train, scale, out, leaves.as_deref_mut());
                 }
             }
             Kernel::Product { factors } => {
@@ -473,12 +524,12 @@ impl Kernel {
                     factors.iter().filter(|f| f.constant().is_none()).collect();
                 match full.as_slice() {
                     [] => out.iter_mut().for_each(|o| *o += scale),
-                    [only] => only.eval_into(a, b, train, scale, out),
+                    [only] => only.eval_into(a, b, train, scale, out, leaves),
                     _ => {
                         let mut prod = vec![1.0; na * nb];
                         for f in full {
                             let mut part = vec![0.0; na * nb];
-                            f.eval_into(a, b, train, 1.0, &mut part);
+                            f.eval_into(a, b, train, 1.0, &mut part, leaves.as_deref_mut());
                             prod.iter_mut().zip(&part).for_each(|(o, v)| *o *= v);
                         }
                         out.iter_mut().zip(&prod).for_each(|(o, v)| *o += scale * v);
@@ -562,6 +613,8 @@ impl Kernel {
     /// For L = `scale`·Σ_ij G_ij K_ij with `g` = G an n×n column-major buffer:
     /// appends dL/d(log θ) to `dtheta`, adds dL/dX (row-major n×d) to `dx` if
     /// given, and returns L itself (what a constant factor's gradient is).
+    /// `leaves`: the leaf matrices of [`Kernel::matrix_with_leaves`] at the
+    /// same `x`, read in tree order instead of evaluating k again.
     pub(crate) fn backprop_raw(
         &self,
         x: Rows<'_>,
@@ -569,33 +622,56 @@ impl Kernel {
         scale: f64,
         dtheta: &mut Vec<f64>,
         mut dx: Option<&mut [f64]>,
+        mut leaves: Option<&mut std::slice::Iter<'_, Vec<f64>>>,
     ) -> f64 {
         let n = x.n;
         if let Some((ard, shape)) = self.leaf() {
             let p = ard.columns.len();
             let z = ard.scaled(x);
+            let values = leaves.and_then(Iterator::next);
+            // du/dx_ic = 2 Δ_c / ℓ_c = −du/dx_jc.
+            let two_over: Vec<f64> = ard.lengthscales.iter().map(|l| 2.0 / l).collect();
             let mut dlog = vec![0.0; p];
+            let mut dx_j = vec![0.0; p];
             // The diagonal: k(0) = 1, no gradient.
             let mut contraction = scale * (0..n).map(|i| g[i + i * n]).sum::<f64>();
             for j in 0..n {
                 let zj = &z[j * p..(j + 1) * p];
+                dx_j.iter_mut().for_each(|v| *v = 0.0);
                 for i in j + 1..n {
                     let zi = &z[i * p..(i + 1) * p];
                     // K_ij and K_ji: the same value, both depending on x_i and x_j.
                     let gs = scale * (g[i + j * n] + g[j + i * n]);
-                    let (k, dk) = shape.eval(sq_dist(zi, zj));
+                    let u = sq_dist(zi, zj);
+                    let (k, dk) = match values {
+                        Some(v) => shape.slope_at(u, v[i + j * n]),
+                        None => shape.eval(u),
+                    };
                     contraction += gs * k;
                     let sym = gs * dk;
-                    for c in 0..p {
-                        let diff = zi[c] - zj[c];
-                        // du/d log ℓ_c = −2 (Δ_c/ℓ_c)².
-                        dlog[c] -= 2.0 * sym * diff * diff;
-                        if let Some(dx) = dx.as_deref_mut() {
-                            // du/dx_ic = 2 Δ_c / ℓ_c = −du/dx_jc.
-                            let step = sym * 2.0 * diff / ard.lengthscales[c];
-                            dx[i * x.d + ard.columns[c]] += step;
-                            dx[j * x.d + ard.columns[c]] -= step;
+                    match dx.as_deref_mut() {
+                        Some(dx) => {
+                            let row = &mut dx[i * x.d..(i + 1) * x.d];
+                            for c in 0..p {
+                                let diff = zi[c] - zj[c];
+                                // du/d log ℓ_c = −2 (Δ_c/ℓ_c)².
+                                dlog[c] -= 2.0 * sym * diff * diff;
+                                let step = sym * two_over[c] * diff;
+                                row[ard.columns[c]] += step;
+                                dx_j[c] -= step;
+                            }
                         }
+                        None => {
+                            for c in 0..p {
+                                let diff = zi[c] - zj[c];
+                                dlog[c] -= 2.0 * sym * diff * diff;
+                            }
+                        }
+                    }
+                }
+                if let Some(dx) = dx.as_deref_mut() {
+                    for c in 0..p {
+                        dx[j * x.d + ard.columns[c]] += dx_j[c];
                     }
                 }
             }
@@ -615,7 +691,16 @@ impl Kernel {
             }
             Kernel::Sum { terms } => terms
                 .iter()
-                .map(|t| t.backprop_raw(x, g, scale, dtheta, dx.as_deref_mut()))
+                .map(|t| {
+                    t.backprop_raw(
+                        x,
+                        g,
+                        scale,
+                        dtheta,
+                        dx.as_deref_mut(),
+                        leaves.as_deref_mut(),
+                    )
+                })
                 .sum(),
             Kernel::Product { factors } => {
                 let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
@@ -637,11 +722,25 @@ impl Kernel {
                         continue;
                     }
                     let c = if parts.is_empty() {
-                        f.backprop_raw(x, g, scale, dtheta, dx.as_deref_mut())
+                        f.backprop_raw(
+                            x,
+                            g,
+                            scale,
+                            dtheta,
+                            dx.as_deref_mut(),
+                            leaves.as_deref_mut(),
+                        )
                     } else {
                         let mut gi = product_except(&parts, index, n * n);
                         gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
-                        f.backprop_raw(x, &gi, scale, dtheta, dx.as_deref_mut())
+                        f.backprop_raw(
+                            x,
+                            &gi,
+                            scale,
+                            dtheta,
+                            dx.as_deref_mut(),
+                            leaves.as_deref_mut(),
+                        )
                     };
                     index += 1;
                     contraction = Some(c);
@@ -735,6 +834,34 @@ mod tests {
             }
         }
         s
+    }
+
+    #[test]
+    fn cached_leaves_give_the_same_matrix_and_gradients() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for kernel in zoo() {
+            let x = random_mat(9, 4, &mut rng);
+            let g = dense::col_major(random_mat(9, 9, &mut rng).as_ref());
+            let data = dense::row_major(x.as_ref());
+            let rows = Rows {
+                data: &data,
+                n: 9,
+                d: 4,
+            };
+            let (k, leaves) = kernel.matrix_with_leaves(rows);
+            assert_eq!(k, kernel.matrix_raw(rows), "{kernel:?}");
+            let backprop = |leaves: Option<&mut std::slice::Iter<'_, Vec<f64>>>| {
+                let (mut dtheta, mut dx) = (Vec::new(), vec![0.0; 36]);
+                let c = kernel.backprop_raw(rows, &g, 1.0, &mut dtheta, Some(&mut dx), leaves);
+                dtheta.push(c);
+                dtheta.extend(dx);
+                dtheta
+            };
+            let mut iter = leaves.iter();
+            let (cached, plain) = (backprop(Some(&mut iter)), backprop(None));
+            assert!(iter.next().is_none(), "{kernel:?}: every leaf read");
+            assert!(rel_err(&cached, &plain) < 1e-13, "{kernel:?}");
+        }
     }
 
     #[test]

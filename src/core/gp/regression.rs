@@ -373,7 +373,7 @@ impl GaussianProcess {
         let g = lml_dk(self.cholesky(), &self.alpha);
         let mut dtheta = Vec::with_capacity(self.kernel.n_params());
         self.kernel
-            .backprop_raw(self.rows(), &g, 1.0, &mut dtheta, None);
+            .backprop_raw(self.rows(), &g, 1.0, &mut dtheta, None, None);
         dtheta
     }
 

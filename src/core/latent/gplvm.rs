@@ -41,8 +41,9 @@
 
 use std::sync::OnceLock;
 
+use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
-use faer::{Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
@@ -50,7 +51,7 @@ use serde::{Deserialize, Serialize};
 use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
 use super::{KernelStructure, LatentError, LatentSettings, Scaler};
-use crate::core::gp::dense::inverse_from_cholesky;
+use crate::core::gp::dense::{inverse_from_cholesky, Rows};
 use crate::core::gp::kernel::{Ard, Kernel};
 use crate::core::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
@@ -74,7 +75,8 @@ const EMPTY_DIRECTION: f64 = 1e-10;
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 
 /// What the objective needs of a covariance function (the GP kernel; the tests
-/// add a linear kernel).
+/// add a linear kernel). Buffers as in the GP module: inputs row-major, n×n
+/// matrices column-major.
 pub(super) trait Covariance: Clone {
     /// Number of hyperparameters.
     fn n_params(&self) -> usize;
@@ -82,10 +84,18 @@ pub(super) trait Covariance: Clone {
     fn log_params(&self) -> Vec<f64>;
     /// Sets the hyperparameters from their logarithms.
     fn set_log_params(&mut self, log_params: &[f64]) -> Result<(), LatentError>;
+    /// What [`Covariance::matrix`] keeps for [`Covariance::gradients`] at the same X.
+    type Cache;
     /// k(X, X).
-    fn matrix(&self, x: MatRef<'_, f64>) -> Mat<f64>;
-    /// dL/d log θ and dL/dX given G = dL/dK.
-    fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>);
+    fn matrix(&self, x: Rows<'_>) -> (Vec<f64>, Self::Cache);
+    /// dL/d log θ given G = dL/dK; adds dL/dX (row-major, like `x`) to `dx` when given.
+    fn gradients(
+        &self,
+        x: Rows<'_>,
+        cache: &Self::Cache,
+        g: &[f64],
+        dx: Option<&mut [f64]>,
+    ) -> Vec<f64>;
 }
 
 impl Covariance for Kernel {
@@ -98,11 +108,21 @@ impl Covariance for Kernel {
     fn set_log_params(&mut self, log_params: &[f64]) -> Result<(), LatentError> {
         Ok(Kernel::set_log_params(self, log_params)?)
     }
-    fn matrix(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-        Kernel::matrix(self, x)
+    /// The leaf matrices: the backward pass then needs no exponentials.
+    type Cache = Vec<Vec<f64>>;
+    fn matrix(&self, x: Rows<'_>) -> (Vec<f64>, Self::Cache) {
+        self.matrix_with_leaves(x)
     }
-    fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
-        Kernel::gradients(self, x, g)
+    fn gradients(
+        &self,
+        x: Rows<'_>,
+        cache: &Self::Cache,
+        g: &[f64],
+        dx: Option<&mut [f64]>,
+    ) -> Vec<f64> {
+        let mut dtheta = Vec::with_capacity(self.n_params());
+        self.backprop_raw(x, g, 1.0, &mut dtheta, dx, Some(&mut cache.iter()));
+        dtheta
     }
 }
 
@@ -165,20 +185,51 @@ impl<K: Covariance> Objective<'_, K> {
         Ok((x, cov, noise))
     }
 
-    /// Value at `p`, and its gradient into `grad` when given.
-    pub fn evaluate(&self, p: &[f64], grad: Option<&mut [f64]>) -> Result<Evaluation, LatentError> {
-        let (n, d, q) = (self.y.nrows(), self.y.ncols(), self.q);
-        let (x, cov, noise) = self.unpack(p)?;
-        let mut k = cov.matrix(x.as_ref());
+    /// Inputs [x, fixed] at `p`, row-major N×(Q+C).
+    fn inputs(&self, p: &[f64]) -> Vec<f64> {
+        let (n, q, c) = (self.y.nrows(), self.q, self.fixed.ncols());
+        let mut out = Vec::with_capacity(n * (q + c));
         for i in 0..n {
-            k[(i, i)] += noise;
+            out.extend_from_slice(&p[i * q..(i + 1) * q]);
+            out.extend((0..c).map(|j| self.fixed[(i, j)]));
         }
-        let (l, _) = jittered_cholesky(k.as_ref())?;
+        out
+    }
+
+    /// Value at `p`, and its full gradient into `grad` when given.
+    pub fn evaluate(&self, p: &[f64], grad: Option<&mut [f64]>) -> Result<Evaluation, LatentError> {
+        self.evaluate_with(p, grad, true)
+    }
+
+    /// As [`Objective::evaluate`]; without `latent_gradient` the latent points'
+    /// entries of `grad` are set to zero and their (costly) gradient is skipped.
+    pub fn evaluate_with(
+        &self,
+        p: &[f64],
+        grad: Option<&mut [f64]>,
+        latent_gradient: bool,
+    ) -> Result<Evaluation, LatentError> {
+        let (n, d, q) = (self.y.nrows(), self.y.ncols(), self.q);
+        let width = q + self.fixed.ncols();
+        let mut cov = self.cov.clone();
+        let np = cov.n_params();
+        cov.set_log_params(&p[n * q..n * q + np])?;
+        let noise = self.noise_floor + p[n * q + np].exp();
+        let inputs = self.inputs(p);
+        let x = Rows {
+            data: &inputs,
+            n,
+            d: width,
+        };
+        let (mut k, cache) = cov.matrix(x);
+        for i in 0..n {
+            k[i + i * n] += noise;
+        }
+        let (l, _) = jittered_cholesky(MatRef::from_column_major_slice(&k, n, n))?;
         // K⁻¹ by the triangular inverse (a third of the flops of solving
         // against the identity); the gradient needs all of it.
-        let kinv = inverse_from_cholesky(l.as_ref());
-        let kinv = Mat::from_fn(n, n, |i, j| kinv[i + j * n]);
-        let alpha = &kinv * self.y;
+        let mut kinv = inverse_from_cholesky(l.as_ref());
+        let alpha = MatRef::from_column_major_slice(&kinv, n, n) * self.y;
         let mut quad = 0.0;
         for j in 0..d {
             for i in 0..n {
@@ -194,18 +245,30 @@ impl<K: Covariance> Objective<'_, K> {
             log_likelihood
         };
         if let Some(grad) = grad {
-            let aat = &alpha * alpha.transpose();
-            let g = Mat::from_fn(n, n, |i, j| 0.5 * (aat[(i, j)] - d as f64 * kinv[(i, j)]));
-            let (dtheta, dx) = cov.gradients(x.as_ref(), g.as_ref());
+            // G = dL/dK = ½(ααᵀ − D K⁻¹), built in K⁻¹'s buffer.
+            kinv.iter_mut().for_each(|v| *v *= -0.5 * d as f64);
+            matmul(
+                MatMut::from_column_major_slice_mut(&mut kinv, n, n),
+                Accum::Add,
+                alpha.as_ref(),
+                alpha.transpose(),
+                0.5,
+                Par::Seq,
+            );
+            let g = kinv;
+            let trace: f64 = (0..n).map(|i| g[i + i * n]).sum();
+            let mut dx = latent_gradient.then(|| vec![0.0; n * width]);
+            let dtheta = cov.gradients(x, &cache, &g, dx.as_deref_mut());
             for i in 0..n {
                 for c in 0..q {
-                    let prior = if self.prior { p[i * q + c] } else { 0.0 };
-                    grad[i * q + c] = dx[(i, c)] - prior;
+                    grad[i * q + c] = match &dx {
+                        Some(dx) if self.prior => dx[i * width + c] - p[i * q + c],
+                        Some(dx) => dx[i * width + c],
+                        None => 0.0,
+                    };
                 }
             }
-            let np = dtheta.len();
             grad[n * q..n * q + np].copy_from_slice(&dtheta);
-            let trace: f64 = (0..n).map(|i| g[(i, i)]).sum();
             grad[n * q + np] = trace * (noise - self.noise_floor);
         }
         Ok(Evaluation {
@@ -226,16 +289,12 @@ pub(super) fn maximize<K: Covariance>(
     fix_latent: bool,
     progress: &mut dyn FnMut(usize, f64) -> bool,
 ) -> Result<(Vec<f64>, f64, usize, bool), LatentError> {
-    let nq = objective.y.nrows() * objective.q;
     // Minimize −objective / (N·D): O(1) values and small first steps (L-BFGS's
     // first step is the raw gradient, and its line search starts at step 1).
     let scale = 1.0 / (objective.y.nrows() * objective.y.ncols()) as f64;
     let f = |p: &[f64], g: &mut [f64]| {
-        let e = objective.evaluate(p, Some(g)).ok()?;
+        let e = objective.evaluate_with(p, Some(g), !fix_latent).ok()?;
         g.iter_mut().for_each(|v| *v *= -scale);
-        if fix_latent {
-            g[..nq].iter_mut().for_each(|v| *v = 0.0);
-        }
         Some((-e.objective * scale, e.log_likelihood))
     };
     let m = minimize(f, p0, &Budget { max_iters }, progress).ok_or_else(|| {
@@ -707,19 +766,32 @@ mod tests {
             self.variance = p[0].exp();
             Ok(())
         }
-        fn matrix(&self, x: MatRef<'_, f64>) -> Mat<f64> {
-            (x * x.transpose()) * faer::Scale(self.variance)
+        type Cache = ();
+        fn matrix(&self, x: Rows<'_>) -> (Vec<f64>, ()) {
+            let (n, dot) = (x.n, |i: usize, j: usize| -> f64 {
+                x.row(i).iter().zip(x.row(j)).map(|(a, b)| a * b).sum()
+            });
+            let k = (0..n * n)
+                .map(|e| self.variance * dot(e % n, e / n))
+                .collect();
+            (k, ())
         }
-        fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
-            let k = x * x.transpose();
-            let mut dlog = 0.0;
-            for j in 0..k.ncols() {
-                for i in 0..k.nrows() {
-                    dlog += g[(i, j)] * k[(i, j)] * self.variance;
+        fn gradients(&self, x: Rows<'_>, _: &(), g: &[f64], dx: Option<&mut [f64]>) -> Vec<f64> {
+            let k = self.matrix(x).0;
+            let dlog: f64 = g.iter().zip(&k).map(|(g, k)| g * k).sum();
+            if let Some(dx) = dx {
+                // dL/dx_i = v Σ_j (G_ij + G_ji) x_j.
+                let n = x.n;
+                for i in 0..n {
+                    for j in 0..n {
+                        let gs = self.variance * (g[i + j * n] + g[j + i * n]);
+                        for (o, v) in dx[i * x.d..(i + 1) * x.d].iter_mut().zip(x.row(j)) {
+                            *o += gs * v;
+                        }
+                    }
                 }
             }
-            let gs = Mat::from_fn(g.nrows(), g.ncols(), |i, j| g[(i, j)] + g[(j, i)]);
-            (vec![dlog], (&gs * x) * faer::Scale(self.variance))
+            vec![dlog]
         }
     }
 

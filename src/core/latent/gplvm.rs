@@ -5,7 +5,8 @@
 //! K = k(X, X) + σ²I, maximized jointly over the latent columns x of the inputs
 //! and the log kernel parameters by L-BFGS with analytic gradients through
 //! dL/dK = ½(K⁻¹YYᵀK⁻¹ − D K⁻¹) (one Cholesky and one explicit K⁻¹ per
-//! evaluation, then the kernel's O(N² d) backward pass). The context columns s
+//! evaluation, then the kernel's O(N² d) backward pass, which reads the
+//! kernel values of the forward pass instead of evaluating them again). The context columns s
 //! (c-GPLVM only, standardized per column) are fixed to the demonstrations'
 //! contexts and never optimized. This is the exact likelihood: no variational
 //! bound, so there is no 1/σ factor to lose when σ² ≠ 1 (a public c-GPLVM code
@@ -28,6 +29,9 @@
 //!   moves the latent points before the length-scales and noise have adapted
 //!   and ends at a worse optimum (on the fixture −1743 instead of −1375 for the
 //!   additive c-GPLVM);
+//! * each phase stops when its log-likelihood gained less than 10⁻³ nats over
+//!   10 iterations (or at its iteration cap): the last few hundredths of a nat
+//!   took a third of the iterations;
 //! * kernels (SE-ARD leaves of the GP module, length-scales 1 on standardized
 //!   inputs): GPLVM σ² k_x; c-GPLVM additive σ²_x k_x + σ²_s k_s; product σ² k_xs
 //!   (one SE-ARD over (x, s): a product of SE-ARDs with one variance);
@@ -63,6 +67,9 @@ const INITIAL_NOISE: f64 = 0.1;
 const GPLVM_STARTS: usize = 4;
 /// L-BFGS iterations of the warm phase (kernel and noise, latent points fixed).
 const WARM_ITERS: usize = 100;
+/// A fit phase stops when its log-likelihood gained less than this (nats) over
+/// the last `optim::STALL_WINDOW` iterations.
+const STALL_LOG_LIKELIHOOD: f64 = 1e-3;
 /// L-BFGS iterations of an encoding.
 const ENCODE_MAX_ITERS: usize = 200;
 /// Encoding starts from the best of this many nearest training demonstrations.
@@ -297,7 +304,11 @@ pub(super) fn maximize<K: Covariance>(
         g.iter_mut().for_each(|v| *v *= -scale);
         Some((-e.objective * scale, e.log_likelihood))
     };
-    let m = minimize(f, p0, &Budget { max_iters }, progress).ok_or_else(|| {
+    let budget = Budget {
+        max_iters,
+        stall_tolerance: STALL_LOG_LIKELIHOOD * scale,
+    };
+    let m = minimize(f, p0, &budget, progress).ok_or_else(|| {
         LatentError::FitFailed("the likelihood could not be evaluated at the start".into())
     })?;
     Ok((m.x, m.report, m.iterations, m.stopped))
@@ -674,6 +685,7 @@ impl GpLatent {
         let cost = |x: &[f64], g: &mut [f64]| self.encode_cost(f, y, &s, x, g).map(|c| (c, c));
         let budget = Budget {
             max_iters: ENCODE_MAX_ITERS,
+            stall_tolerance: 0.0,
         };
         let m = minimize(cost, start, &budget, &mut |_, _| true)
             .ok_or_else(|| LatentError::FitFailed("encoding failed".into()))?;

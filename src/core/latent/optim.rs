@@ -28,7 +28,14 @@ const EVALUATIONS_PER_ITER: usize = 20;
 pub(super) struct Budget {
     /// L-BFGS iterations.
     pub max_iters: usize,
+    /// Stop once the best value has improved by less than this over the last
+    /// [`STALL_WINDOW`] iterations (0: only the iteration cap and L-BFGS's own
+    /// tolerances stop).
+    pub stall_tolerance: f64,
 }
+
+/// Iterations over which [`Budget::stall_tolerance`] is judged.
+pub(super) const STALL_WINDOW: usize = 10;
 
 /// The best point seen.
 pub(super) struct Minimum {
@@ -122,7 +129,7 @@ where
             best: None,
         }),
     };
-    let (iterations, stopped) = run(&wrapped, x0, budget.max_iters, progress);
+    let (iterations, stopped) = run(&wrapped, x0, budget, progress);
     let work = wrapped.work.into_inner();
     work.best.map(|(_, report, x)| Minimum {
         x,
@@ -140,7 +147,7 @@ type Lbfgs = LBFGS<MoreThuenteLineSearch<Vec<f64>, Vec<f64>, f64>, Vec<f64>, Vec
 fn run<F: Fn(&[f64], &mut [f64]) -> Option<(f64, f64)>>(
     wrapped: &Wrapped<F>,
     x0: Vec<f64>,
-    max_iters: usize,
+    budget: &Budget,
     progress: &mut dyn FnMut(usize, f64) -> bool,
 ) -> (usize, bool) {
     let mut problem = Problem::new(wrapped);
@@ -154,12 +161,15 @@ fn run<F: Fn(&[f64], &mut [f64]) -> Option<(f64, f64)>>(
     else {
         return (0, false);
     };
-    let state = Iter::new().param(x0).max_iters(max_iters as u64);
+    let state = Iter::new().param(x0).max_iters(budget.max_iters as u64);
     let Ok((mut state, _)) = solver.init(&mut problem, state) else {
         return (0, false);
     };
     state.update();
     let mut iterations = 0;
+    // The best value after each iteration, the last STALL_WINDOW + 1 of them.
+    let mut recent = std::collections::VecDeque::with_capacity(STALL_WINDOW + 1);
+    recent.push_back(first);
     loop {
         if !state.terminated() {
             let status =
@@ -178,14 +188,21 @@ fn run<F: Fn(&[f64], &mut [f64]) -> Option<(f64, f64)>>(
         state.update();
         state.increment_iter();
         iterations += 1;
-        let report = wrapped
+        let (best, report) = wrapped
             .work
             .borrow()
             .best
             .as_ref()
-            .map_or(f64::NAN, |b| b.1);
+            .map_or((f64::NAN, f64::NAN), |b| (b.0, b.1));
         if !progress(iterations, report) {
             return (iterations, true);
+        }
+        recent.push_back(best);
+        if recent.len() > STALL_WINDOW {
+            let old = recent.pop_front().expect("non-empty");
+            if old - best < budget.stall_tolerance {
+                return (iterations, false);
+            }
         }
     }
 }
@@ -208,7 +225,10 @@ mod tests {
         let m = minimize(
             rosenbrock,
             vec![-1.2, 1.0],
-            &Budget { max_iters: 500 },
+            &Budget {
+                max_iters: 500,
+                stall_tolerance: 0.0,
+            },
             &mut |i, r| {
                 seen.push((i, r));
                 true
@@ -234,13 +254,43 @@ mod tests {
         let m = minimize(
             rosenbrock,
             vec![-1.2, 1.0],
-            &Budget { max_iters: 500 },
+            &Budget {
+                max_iters: 500,
+                stall_tolerance: 0.0,
+            },
             &mut |i, _| i < 3,
         )
         .unwrap();
         assert!(m.stopped);
         assert_eq!(m.iterations, 3);
         let fail = |_: &[f64], _: &mut [f64]| None;
-        assert!(minimize(fail, vec![0.0], &Budget { max_iters: 5 }, &mut |_, _| true).is_none());
+        assert!(minimize(
+            fail,
+            vec![0.0],
+            &Budget {
+                max_iters: 5,
+                stall_tolerance: 0.0
+            },
+            &mut |_, _| true
+        )
+        .is_none());
+    }
+
+    #[test]
+    fn a_stalled_run_stops_after_the_window() {
+        // f(x0) = 24.2, so no window can gain 100: that tolerance stops after
+        // exactly one window; a tiny one runs on to the minimum.
+        let run = |stall_tolerance: f64| {
+            let budget = Budget {
+                max_iters: 500,
+                stall_tolerance,
+            };
+            minimize(rosenbrock, vec![-1.2, 1.0], &budget, &mut |_, _| true).unwrap()
+        };
+        let stalled = run(100.0);
+        assert_eq!(stalled.iterations, STALL_WINDOW);
+        assert!(!stalled.stopped);
+        let full = run(1e-30);
+        assert!(full.iterations > STALL_WINDOW && (full.x[0] - 1.0).abs() < 1e-5);
     }
 }

@@ -390,36 +390,6 @@ impl Kernel {
         (k, dense::mat_from_row_major(&jac, n, x.len()))
     }
 
-    /// For a scalar L(K) with `g` = dL/dK (n×n, any shape of symmetry) and
-    /// K = [`Kernel::matrix`]`(x)`: returns dL/d(log θ) (order of
-    /// [`Kernel::log_params`]) and dL/dX (n × input columns).
-    ///
-    /// This is what a GPLVM needs to optimize the inputs jointly with the kernel.
-    pub fn gradients(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> (Vec<f64>, Mat<f64>) {
-        let (data, n, d) = rows_of(x);
-        let g = dense::col_major(g);
-        let mut dtheta = Vec::with_capacity(self.n_params());
-        let mut dx = vec![0.0; n * d];
-        self.backprop_raw(
-            Rows { data: &data, n, d },
-            &g,
-            1.0,
-            &mut dtheta,
-            Some(&mut dx),
-            None,
-        );
-        (dtheta, dense::mat_from_row_major(&dx, n, d))
-    }
-
-    /// dL/d(log θ) alone (as [`Kernel::gradients`], without the input gradient).
-    pub fn log_param_gradient(&self, x: MatRef<'_, f64>, g: MatRef<'_, f64>) -> Vec<f64> {
-        let (data, n, d) = rows_of(x);
-        let g = dense::col_major(g);
-        let mut dtheta = Vec::with_capacity(self.n_params());
-        self.backprop_raw(Rows { data: &data, n, d }, &g, 1.0, &mut dtheta, None, None);
-        dtheta
-    }
-
     /// K(X, X) as an n×n column-major buffer (white noise on the diagonal).
     pub(crate) fn matrix_raw(&self, x: Rows<'_>) -> Vec<f64> {
         let mut out = vec![0.0; x.n * x.n];
@@ -864,6 +834,22 @@ mod tests {
         }
     }
 
+    /// dL/d(log θ) and (with `inputs`) dL/dX of L = Σ G_ij K_ij(X).
+    fn gradients(
+        kernel: &Kernel,
+        x: MatRef<'_, f64>,
+        g: MatRef<'_, f64>,
+        inputs: bool,
+    ) -> (Vec<f64>, Mat<f64>) {
+        let (data, n, d) = rows_of(x);
+        let g = dense::col_major(g);
+        let (mut dtheta, mut dx) = (Vec::new(), vec![0.0; n * d]);
+        let rows = Rows { data: &data, n, d };
+        let dx_out = inputs.then_some(dx.as_mut_slice());
+        kernel.backprop_raw(rows, &g, 1.0, &mut dtheta, dx_out, None);
+        (dtheta, dense::mat_from_row_major(&dx, n, d))
+    }
+
     #[test]
     fn matrix_gradients_match_finite_differences() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -872,8 +858,8 @@ mod tests {
             kernel.validate(4).unwrap();
             let x = random_mat(7, 4, &mut rng);
             let g = random_mat(7, 7, &mut rng);
-            let (dtheta, dx) = kernel.gradients(x.as_ref(), g.as_ref());
-            assert_eq!(dtheta, kernel.log_param_gradient(x.as_ref(), g.as_ref()));
+            let (dtheta, dx) = gradients(&kernel, x.as_ref(), g.as_ref(), true);
+            assert_eq!(dtheta, gradients(&kernel, x.as_ref(), g.as_ref(), false).0);
             let theta = kernel.log_params();
             let numeric: Vec<f64> = (0..theta.len())
                 .map(|p| {

@@ -439,7 +439,9 @@ impl Kernel {
         if let Some((ard, shape)) = self.leaf() {
             let p = ard.columns.len();
             let za = ard.scaled(a);
-            if let Some(leaves) = leaves.filter(|_| train) {
+            if train {
+                // The leaf's own matrix (diagonal k(0) = 1), kept for the
+                // backward pass when asked.
                 let mut values = vec![0.0; na * na];
                 for j in 0..na {
                     let zj = &za[j * p..(j + 1) * p];
@@ -453,16 +455,8 @@ impl Kernel {
                 out.iter_mut()
                     .zip(&values)
                     .for_each(|(o, v)| *o += scale * v);
-                leaves.push(values);
-            } else if train {
-                for j in 0..na {
-                    let zj = &za[j * p..(j + 1) * p];
-                    out[j + j * na] += scale;
-                    for i in j + 1..na {
-                        let k = scale * shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
-                        out[i + j * na] += k;
-                        out[j + i * na] += k;
-                    }
+                if let Some(leaves) = leaves {
+                    leaves.push(values);
                 }
             } else {
                 let zb = ard.scaled(b);

@@ -6,12 +6,13 @@
 //! and the log kernel parameters by L-BFGS with analytic gradients through
 //! dL/dK = ½(K⁻¹YYᵀK⁻¹ − D K⁻¹) (one Cholesky and one explicit K⁻¹ per
 //! evaluation, then the kernel's O(N² d) backward pass, which reads the
-//! kernel values of the forward pass instead of evaluating them again). The context columns s
-//! (c-GPLVM only, standardized per column) are fixed to the demonstrations'
-//! contexts and never optimized. This is the exact likelihood: no variational
-//! bound, so there is no 1/σ factor to lose when σ² ≠ 1 (a public c-GPLVM code
-//! drops one in its bound; the test `likelihood_is_the_exact_gaussian_density`
-//! checks the value against a direct evaluation with σ² ≠ 1).
+//! kernel values of the forward pass instead of evaluating them again). The
+//! context columns s (c-GPLVM only, standardized per column) are fixed to the
+//! demonstrations' contexts and never optimized. This is the exact
+//! likelihood: no variational bound, so there is no 1/σ factor to lose when
+//! σ² ≠ 1 (a public c-GPLVM code drops one in its bound; the test
+//! `likelihood_is_the_exact_gaussian_density` checks the value against a
+//! direct evaluation with σ² ≠ 1).
 //!
 //! Choices made here:
 //! * noise σ² = floor + exp(t), t optimized: the floor (a setting) keeps the
@@ -55,7 +56,7 @@ use serde::{Deserialize, Serialize};
 use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
 use super::{KernelStructure, LatentError, LatentSettings, Scaler};
-use crate::core::gp::dense::{inverse_from_cholesky, Rows};
+use crate::core::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::core::gp::kernel::{Ard, Kernel};
 use crate::core::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
@@ -177,19 +178,19 @@ impl<K: Covariance> Objective<'_, K> {
 
     /// Inputs [x, fixed] (N×(Q+C)), covariance and noise variance at `p`.
     pub fn unpack(&self, p: &[f64]) -> Result<(Mat<f64>, K, f64), LatentError> {
-        let (n, q, c) = (self.y.nrows(), self.q, self.fixed.ncols());
-        let x = Mat::from_fn(n, q + c, |i, j| {
-            if j < q {
-                p[i * q + j]
-            } else {
-                self.fixed[(i, j - q)]
-            }
-        });
+        let (n, width) = (self.y.nrows(), self.q + self.fixed.ncols());
+        let x = mat_from_row_major(&self.inputs(p), n, width);
+        let (cov, noise) = self.hyperparameters(p)?;
+        Ok((x, cov, noise))
+    }
+
+    /// The covariance and the noise variance at `p`.
+    fn hyperparameters(&self, p: &[f64]) -> Result<(K, f64), LatentError> {
+        let nq = self.y.nrows() * self.q;
         let mut cov = self.cov.clone();
         let np = cov.n_params();
-        cov.set_log_params(&p[n * q..n * q + np])?;
-        let noise = self.noise_floor + p[n * q + np].exp();
-        Ok((x, cov, noise))
+        cov.set_log_params(&p[nq..nq + np])?;
+        Ok((cov, self.noise_floor + p[nq + np].exp()))
     }
 
     /// Inputs [x, fixed] at `p`, row-major N×(Q+C).
@@ -218,10 +219,8 @@ impl<K: Covariance> Objective<'_, K> {
     ) -> Result<Evaluation, LatentError> {
         let (n, d, q) = (self.y.nrows(), self.y.ncols(), self.q);
         let width = q + self.fixed.ncols();
-        let mut cov = self.cov.clone();
+        let (cov, noise) = self.hyperparameters(p)?;
         let np = cov.n_params();
-        cov.set_log_params(&p[n * q..n * q + np])?;
-        let noise = self.noise_floor + p[n * q + np].exp();
         let inputs = self.inputs(p);
         let x = Rows {
             data: &inputs,

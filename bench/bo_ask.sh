@@ -9,11 +9,9 @@ cd "$(dirname "$0")/.."
 venv=bench/.venv-gp
 out=/tmp/bo_ask.json
 
-if [[ ! -x "$venv/bin/python" ]]; then
-    python3 -m venv "$venv"
-    # GPSampler needs torch (and scipy); without greenlet it runs 2-3x slower.
-    "$venv/bin/pip" install --quiet --disable-pip-version-check optuna torch scipy greenlet
-fi
+source scripts/lib/venv.sh
+# GPSampler needs torch (and scipy); without greenlet it runs 2-3x slower.
+ensure_venv "$venv" optuna torch scipy greenlet
 
 cargo build --release --locked --bin apprentice
 source scripts/lib/server.sh

@@ -6,9 +6,7 @@
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 venv="$here/.venv-gpy"
-if [ ! -x "$venv/bin/python" ]; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install --quiet GPy numpy
-fi
+source "$here/../scripts/lib/venv.sh"
+ensure_venv "$venv" GPy numpy
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 "$venv/bin/python" "$here/cgplvm_fixture.py" "$here/../tests/fixtures/cgplvm_gpy.json"

@@ -4,10 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=bench/.venv-cma
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet cma numpy
-fi
+source scripts/lib/venv.sh
+ensure_venv "$venv" cma numpy
 BENCH_JSON=/tmp/apprentice_es_update.json cargo bench --quiet --bench es_update
 "$venv/bin/python" bench/pycma_update.py /tmp/pycma_update.json > /dev/null
 "$venv/bin/python" - <<'PY'

@@ -4,8 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=bench/.venv-sklearn
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet scikit-learn numpy
-fi
+source scripts/lib/venv.sh
+ensure_venv "$venv" scikit-learn numpy
 "$venv/bin/python" bench/gp_sklearn_fixture.py

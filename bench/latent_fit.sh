@@ -9,10 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=bench/.venv-gpy
-if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet GPy numpy
-fi
+source scripts/lib/venv.sh
+ensure_venv "$venv" GPy numpy
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 sizes="${LATENT_N:-50 100 200 400 800}"
 variants="${LATENT_VARIANTS:-product,additive,gplvm}"

@@ -11,10 +11,8 @@ venv=bench/.venv
 apprentice_json=/tmp/apprentice_bench.json
 optuna_json=/tmp/optuna_bench.json
 
-if [[ ! -x "$venv/bin/python" ]]; then
-    python3 -m venv "$venv"
-    "$venv/bin/pip" install --quiet --disable-pip-version-check optuna
-fi
+source scripts/lib/venv.sh
+ensure_venv "$venv" optuna
 # CmaEsSampler needs the cmaes package.
 "$venv/bin/python" -c "import cmaes" 2>/dev/null ||
     "$venv/bin/pip" install --quiet --disable-pip-version-check cmaes

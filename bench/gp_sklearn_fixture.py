@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""scikit-learn reference values for the exact GP in ``src/core/gp``.
+"""scikit-learn reference values for the exact GP in ``crates/apprentice-core/src/gp``.
 
 Usage (from the repository root): ``bench/gp_sklearn_fixture.sh``, which creates
 ``bench/.venv-sklearn`` (scikit-learn, numpy) if missing and runs this script.
 
 For a few seeded data sets (1-D, 3-D, 6-D inputs) and kernels of the form
 ``ConstantKernel * base + WhiteKernel`` (base = RBF with ARD length-scales,
-Matern nu=1.5 or nu=2.5 with ARD), it records in ``tests/fixtures/gp_sklearn.json``:
+Matern nu=1.5 or nu=2.5 with ARD), it records in ``crates/apprentice-core/tests/fixtures/gp_sklearn.json``:
 
 * the inputs, targets, hyperparameters and test points;
 * ``GaussianProcessRegressor(kernel, optimizer=None, normalize_y=True, alpha=0)``:
@@ -30,7 +30,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-OUT = os.path.join(ROOT, "tests", "fixtures", "gp_sklearn.json")
+OUT = os.path.join(ROOT, "crates", "apprentice-core", "tests", "fixtures", "gp_sklearn.json")
 RESTARTS = 5
 
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerates tests/fixtures/gp_sklearn.json (scikit-learn GP reference values).
+# Regenerates crates/apprentice-core/tests/fixtures/gp_sklearn.json (scikit-learn GP reference values).
 # Usage: bench/gp_sklearn_fixture.sh   (creates bench/.venv-sklearn on first use)
 set -euo pipefail
 cd "$(dirname "$0")/.."

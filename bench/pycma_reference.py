@@ -12,8 +12,8 @@ x0 = 3·1, sigma0 = 1, ftarget = 1e-8 and otherwise default options, seeds 1..=2
 on the sphere (n = 2, 8, 15) and on Rosenbrock (n = 2, 8), and writes the median and
 quartiles of the number of evaluations until f < 1e-8 (over the runs that
 reached it; the per-seed counts and successes are recorded too) to
-``tests/fixtures/pycma_sphere.json`` (with the pycma and numpy versions).
-``src/core/es/ccmaes.rs`` includes that file in its tests.
+``crates/apprentice-core/tests/fixtures/pycma_sphere.json`` (with the pycma and numpy versions).
+``crates/apprentice-core/src/es/ccmaes.rs`` includes that file in its tests.
 """
 
 import json
@@ -24,7 +24,7 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VENV = os.path.join(ROOT, "bench", ".venv-cma")
 VENV_PYTHON = os.path.join(VENV, "bin", "python")
-OUT = os.path.join(ROOT, "tests", "fixtures", "pycma_sphere.json")
+OUT = os.path.join(ROOT, "crates", "apprentice-core", "tests", "fixtures", "pycma_sphere.json")
 SEEDS = range(1, 22)
 FTARGET = 1e-8
 

@@ -6,9 +6,12 @@
 
 pub mod api;
 pub mod config;
-pub mod core;
 pub mod demo;
 pub mod http;
 pub mod server;
 pub mod service;
 pub mod store;
+
+/// The pure numerics, in their own crate (`crates/apprentice-core`) so that no
+/// I/O dependency can reach them.
+pub use apprentice_core as core;

@@ -170,7 +170,7 @@ impl App {
     /// once per request. Only states read from the database enter the cache.
     async fn optimizer_state(
         &self,
-        conn: &mut sqlx::SqliteConnection,
+        conn: &mut store::Connection,
         run_id: i64,
     ) -> ServiceResult<Arc<OptimizerState>> {
         Ok(self.optimizer_snapshot(conn, run_id).await?.1)
@@ -179,7 +179,7 @@ impl App {
     /// [`App::optimizer_state`] with the id of its snapshot.
     async fn optimizer_snapshot(
         &self,
-        conn: &mut sqlx::SqliteConnection,
+        conn: &mut store::Connection,
         run_id: i64,
     ) -> ServiceResult<(i64, Arc<OptimizerState>)> {
         let id = store::optimizer_states::latest_id(conn, run_id)

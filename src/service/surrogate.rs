@@ -46,7 +46,7 @@ impl App {
     /// them) in id order, then completed trials in tell order.
     async fn observations(
         &self,
-        conn: &mut sqlx::SqliteConnection,
+        conn: &mut store::Connection,
         run_id: i64,
         run: &RunSpec,
         state: &BoUcbState,
@@ -138,7 +138,7 @@ impl App {
     /// write transaction (`conn`) for trial `number`.
     pub(super) async fn suggest(
         &self,
-        conn: &mut sqlx::SqliteConnection,
+        conn: &mut store::Connection,
         run_id: i64,
         run: &RunSpec,
         state: &Arc<OptimizerState>,
@@ -189,7 +189,7 @@ impl App {
     /// How many observations a `bo-ucb` run's surrogate has.
     pub(super) async fn bo_observation_count(
         &self,
-        conn: &mut sqlx::SqliteConnection,
+        conn: &mut store::Connection,
         run_id: i64,
         run: &RunSpec,
         state: &BoUcbState,

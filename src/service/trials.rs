@@ -291,7 +291,7 @@ impl App {
 
     async fn trial_in(
         &self,
-        tx: &mut sqlx::SqliteConnection,
+        tx: &mut store::Connection,
         run_id: i64,
         trial_id: i64,
     ) -> ServiceResult<Trial> {
@@ -322,7 +322,7 @@ pub(super) fn finite_snapshot(state: &OptimizerState) -> Option<String> {
 /// update cannot lose or double-count one.
 async fn update_if_due(
     app: &App,
-    tx: &mut sqlx::SqliteConnection,
+    tx: &mut store::Connection,
     run_id: i64,
     now: Timestamp,
 ) -> ServiceResult<()> {

@@ -51,6 +51,14 @@ pub enum StoreError {
 /// Result of a store operation.
 pub type StoreResult<T> = Result<T, StoreError>;
 
+/// A connection of this backend as the repository functions take it; a write
+/// transaction dereferences to one.
+pub type Connection = sqlx::SqliteConnection;
+
+/// A write transaction on the writer connection; `commit().await` ends it, and
+/// dropping it rolls back.
+pub type WriteTransaction = Transaction<'static, Sqlite>;
+
 /// An open database: the writer connection and the read pool.
 #[derive(Clone, Debug)]
 pub struct Store {
@@ -121,7 +129,7 @@ impl Store {
     }
 
     /// Starts a write transaction with `BEGIN IMMEDIATE` on the single writer connection.
-    pub async fn begin_write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
+    pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
         Ok(self.writer.begin_with("BEGIN IMMEDIATE").await?)
     }
 

@@ -1,8 +1,7 @@
 //! Hand-written, deterministic simulation on nalgebra: kinematics, dynamics, the
-//! tetherball pendulum, trajectory generation and the server's movement primitives.
+//! tetherball pendulum and trajectory generation (movement primitives come from `apprentice-core`, the server's own).
 
 pub mod dynamics;
 pub mod kinematics;
 pub mod pendulum;
-pub mod primitives;
 pub mod trajectory;

@@ -5,8 +5,8 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{ContextDim, Demo, Encoding, Motion, Outcome, TaskModel};
-use crate::sim::primitives::Promp;
 use crate::sim::trajectory::{min_jerk_via, ViaPoint};
+use apprentice_core::primitives::Promp;
 
 /// Bowl position ranges (ours, around the WAM's workspace in front).
 const BOWL_X: (f64, f64) = (0.45, 0.65);

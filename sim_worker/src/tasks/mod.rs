@@ -11,7 +11,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
 
-use crate::sim::primitives::{Dmp, Promp};
+use apprentice_core::primitives::{Dmp, Promp};
 
 /// One named context dimension with its bounds.
 #[derive(Debug, Clone, PartialEq)]
@@ -24,7 +24,7 @@ pub struct ContextDim {
     pub upper: f64,
 }
 
-/// How a task's parameters turn into a motion (mirrors the server's encodings).
+/// How a task's parameters turn into a motion (the server's encodings, from `apprentice-core`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Encoding {
     /// The parameters are the policy itself.
@@ -69,7 +69,7 @@ impl Encoding {
     }
 
     /// The motion of a trial: its trajectory when the server sent one, otherwise
-    /// the weights decoded here exactly as the server decodes them.
+    /// the weights decoded here with the server's own primitives.
     pub fn motion(&self, weights: &[f64], trajectory: Option<Vec<Vec<f64>>>) -> Motion {
         match (self, trajectory) {
             (Encoding::Raw { .. }, _) => Motion::Params(weights.to_vec()),
@@ -79,17 +79,24 @@ impl Encoding {
                     promp, dof, steps, ..
                 },
                 None,
-            ) => Motion::Trajectory(promp.decode(weights, *dof, *steps)),
+            ) => Motion::Trajectory(
+                promp
+                    .decode(weights, *dof, *steps)
+                    .unwrap_or_else(|e| panic!("weights that do not fit the ProMP: {e}")),
+            ),
             (
                 Encoding::Dmp {
                     dmp,
                     steps,
+                    dt,
                     start,
                     goal,
-                    ..
                 },
                 None,
-            ) => Motion::Trajectory(dmp.decode(weights, start, goal, *steps)),
+            ) => Motion::Trajectory(
+                dmp.decode(weights, start, goal, *steps, *dt)
+                    .unwrap_or_else(|e| panic!("weights that do not fit the DMP: {e}")),
+            ),
         }
     }
 
@@ -98,8 +105,18 @@ impl Encoding {
     pub fn encode(&self, motion: &Motion) -> Vec<f64> {
         match (self, motion) {
             (_, Motion::Params(w)) => w.clone(),
-            (Encoding::Promp { promp, .. }, Motion::Trajectory(t)) => promp.encode(t),
-            (Encoding::Dmp { dmp, dt, .. }, Motion::Trajectory(t)) => dmp.encode(t, *dt),
+            (Encoding::Promp { promp, .. }, Motion::Trajectory(t)) => {
+                promp.encode(t).unwrap_or_else(|e| {
+                    panic!("a demonstrator's trajectory the ProMP cannot fit: {e}")
+                })
+            }
+            (Encoding::Dmp { dmp, dt, .. }, Motion::Trajectory(t)) => {
+                dmp.encode(t, *dt)
+                    .unwrap_or_else(|e| {
+                        panic!("a demonstrator's trajectory the DMP cannot fit: {e}")
+                    })
+                    .weights
+            }
             (Encoding::Raw { .. }, Motion::Trajectory(_)) => {
                 unreachable!("raw tasks demonstrate parameters")
             }

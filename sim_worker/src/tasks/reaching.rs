@@ -8,8 +8,8 @@ use rand_distr::Normal;
 
 use super::{ContextDim, Demo, Encoding, Motion, Outcome, TaskModel};
 use crate::sim::kinematics::{ur5, Chain, DlsOptions};
-use crate::sim::primitives::Promp;
 use crate::sim::trajectory::{min_jerk_via, smooth_noise, ViaPoint};
+use apprentice_core::primitives::Promp;
 
 /// Goal y range (paper).
 const GOAL_Y: (f64, f64) = (-0.4, -0.15);

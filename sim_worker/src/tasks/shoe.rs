@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{ContextDim, Demo, Encoding, Motion, Outcome, TaskModel};
 use crate::sim::kinematics::{wam, Chain, DlsOptions};
-use crate::sim::primitives::Promp;
 use crate::sim::trajectory::min_jerk_blend;
+use apprentice_core::primitives::Promp;
 
 /// Leg position ranges (ours).
 const POS_X: (f64, f64) = (0.55, 0.75);

@@ -30,8 +30,8 @@ use super::{ContextDim, Demo, Encoding, Motion, Outcome, TaskModel};
 use crate::sim::dynamics::{inverse_dynamics, LinkInertia, GRAVITY};
 use crate::sim::kinematics::{dls_pinv, Chain, DhLink};
 use crate::sim::pendulum::{BallState, Pendulum};
-use crate::sim::primitives::Dmp;
 use crate::sim::trajectory::{smooth_noise, Quintic};
+use apprentice_core::primitives::Dmp;
 
 /// Context centres and half ranges (paper): θ₀, φ₀, θ̇₀, φ̇₀.
 const CONTEXT: [(&str, f64, f64); 4] = [

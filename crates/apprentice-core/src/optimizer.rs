@@ -12,16 +12,16 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use crate::core::bo_ucb::{BoUcbSettings, BoUcbState};
-use crate::core::es::ccmaes::{CcmaesSettings, CcmaesState};
-use crate::core::es::cmore::{MoreSettings, MoreState};
-use crate::core::es::creps::{CovarianceUpdate, RepsSettings, RepsState};
-use crate::core::es::features::{FeatureMap, FeatureSpec};
-use crate::core::es::policy::LinearGaussianPolicy;
-use crate::core::es::{Sample, SamplePool, Telemetry};
-use crate::core::linalg::LinalgError;
-use crate::core::settings::from_value_strict;
-pub use crate::core::settings::SettingError;
+use crate::bo_ucb::{BoUcbSettings, BoUcbState};
+use crate::es::ccmaes::{CcmaesSettings, CcmaesState};
+use crate::es::cmore::{MoreSettings, MoreState};
+use crate::es::creps::{CovarianceUpdate, RepsSettings, RepsState};
+use crate::es::features::{FeatureMap, FeatureSpec};
+use crate::es::policy::LinearGaussianPolicy;
+use crate::es::{Sample, SamplePool, Telemetry};
+use crate::linalg::LinalgError;
+use crate::settings::from_value_strict;
+pub use crate::settings::SettingError;
 
 /// Version of the serialized [`OptimizerState`] format, stored with every snapshot.
 pub const STATE_FORMAT_VERSION: i64 = 1;

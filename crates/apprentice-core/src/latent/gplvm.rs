@@ -56,9 +56,9 @@ use serde::{Deserialize, Serialize};
 use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
 use super::{KernelStructure, LatentError, LatentSettings, Scaler};
-use crate::core::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
-use crate::core::gp::kernel::{Ard, Kernel};
-use crate::core::linalg::{
+use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
+use crate::gp::kernel::{Ard, Kernel};
+use crate::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
 };
 

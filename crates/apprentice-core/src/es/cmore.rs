@@ -46,7 +46,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
 use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
-use crate::core::linalg::{self, LinalgError};
+use crate::linalg::{self, LinalgError};
 
 /// Smallest η the dual solver returns (the KL bound is then inactive).
 const ETA_MIN: f64 = 1e-10;

@@ -16,10 +16,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use crate::core::bo::{self, AcquisitionSettings, BoError, Kappa, Suggestion};
-use crate::core::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardization};
-use crate::core::optimizer::{best_at_nearest_context, SearchBox};
-use crate::core::settings::{from_value_strict, SettingError};
+use crate::bo::{self, AcquisitionSettings, BoError, Kappa, Suggestion};
+use crate::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardization};
+use crate::optimizer::{best_at_nearest_context, SearchBox};
+use crate::settings::{from_value_strict, SettingError};
 
 /// Salt of the refit RNG streams, so refits never share a stream with asks.
 const REFIT_SEED_SALT: u64 = 0x9E37_79B9_7F4A_7C15;

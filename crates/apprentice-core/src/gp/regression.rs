@@ -9,7 +9,7 @@ use thiserror::Error;
 
 use super::dense::{self, Rows};
 use super::kernel::{Kernel, KernelError};
-use crate::core::linalg::{self, LinalgError};
+use crate::linalg::{self, LinalgError};
 
 /// Targets whose std is at most this, relative to 1 + |mean|, are constant: they
 /// get scale 1 (scikit-learn's `normalize_y` does the same for a zero std).
@@ -471,7 +471,7 @@ pub(super) fn lml_dk(chol: MatRef<'_, f64>, alpha: &[f64]) -> Vec<f64> {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::core::gp::kernel::{Ard, Kernel};
+    use crate::gp::kernel::{Ard, Kernel};
     use faer::Mat;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

@@ -61,7 +61,7 @@ pub struct Telemetry {
 }
 
 /// A setting that cannot be used, with the field it concerns (relative to the optimizer object).
-pub type EsSettingError = crate::core::settings::SettingError;
+pub type EsSettingError = crate::settings::SettingError;
 
 /// Condition number of a symmetric positive-definite matrix (largest / smallest eigenvalue).
 pub fn condition_number(matrix: faer::MatRef<'_, f64>) -> Option<f64> {

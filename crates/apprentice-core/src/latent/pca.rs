@@ -227,12 +227,12 @@ mod tests {
             }
             v
         });
-        let (l, _) = crate::core::linalg::jittered_cholesky(c.as_ref()).unwrap();
-        let logdet = crate::core::linalg::log_det_from_cholesky(l.as_ref());
+        let (l, _) = crate::linalg::jittered_cholesky(c.as_ref()).unwrap();
+        let logdet = crate::linalg::log_det_from_cholesky(l.as_ref());
         let mut ll = 0.0;
         for row in &w {
             let y = faer::Mat::from_fn(d, 1, |i, _| m.weights_scaler.apply(row)[i]);
-            let sol = crate::core::linalg::cholesky_solve(l.as_ref(), y.as_ref()).unwrap();
+            let sol = crate::linalg::cholesky_solve(l.as_ref(), y.as_ref()).unwrap();
             let quad: f64 = (0..d).map(|i| y[(i, 0)] * sol[(i, 0)]).sum();
             ll += -0.5 * (d as f64 * (2.0 * std::f64::consts::PI).ln() + logdet + quad);
         }

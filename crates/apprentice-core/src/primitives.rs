@@ -8,7 +8,7 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::core::linalg::{ridge_least_squares, LinalgError};
+use crate::linalg::{ridge_least_squares, LinalgError};
 
 /// Relative ridge strength used to fit primitive weights.
 const RIDGE_LAMBDA: f64 = 1e-8;

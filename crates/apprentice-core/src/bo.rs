@@ -17,9 +17,9 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::core::gp::dense::Rows;
-use crate::core::gp::optim::{minimize_in_box, Budget};
-use crate::core::gp::GaussianProcess;
+use crate::gp::dense::Rows;
+use crate::gp::optim::{minimize_in_box, Budget};
+use crate::gp::GaussianProcess;
 
 /// σ below this counts as zero for the gradient of the UCB (dσ = dvar / 2σ).
 const SIGMA_FLOOR: f64 = 1e-12;
@@ -400,7 +400,7 @@ pub fn maximize<R: Rng>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::gp::{FitSettings, Kernel};
+    use crate::gp::{FitSettings, Kernel};
     use faer::Mat;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;

@@ -6,8 +6,8 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
-use crate::core::linalg::{self, LinalgError};
-use crate::core::settings::SettingError;
+use crate::linalg::{self, LinalgError};
+use crate::settings::SettingError;
 
 /// A linear-Gaussian upper-level policy. Matrices are stored row-major so the
 /// state serializes as plain JSON.

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
 use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
-use crate::core::linalg::{self, LinalgError};
+use crate::linalg::{self, LinalgError};
 
 /// Lower bound of the temperature η, in units of the pool's reward standard deviation.
 const ETA_MIN: f64 = 1e-6;

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
 use super::{EsSettingError, Sample, SamplePool, Telemetry};
-use crate::core::linalg;
+use crate::linalg;
 
 /// Relative ridge of the baseline regression V(s) (see [`linalg::ridge_least_squares`]).
 const BASELINE_RIDGE: f64 = 1e-6;
@@ -624,7 +624,7 @@ mod tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    const PYCMA: &str = include_str!("../../../tests/fixtures/pycma_sphere.json");
+    const PYCMA: &str = include_str!("../../tests/fixtures/pycma_sphere.json");
 
     fn plain(settings: &CcmaesSettings, x0: &[f64], sigma0: f64) -> CcmaesState {
         let features = FeatureMap::new(FeatureSpec::Linear, 0, 0).unwrap();
@@ -954,8 +954,7 @@ mod tests {
             telemetry = state.update(&settings, &samples);
         }
         let exact =
-            crate::core::es::condition_number(MatRef::from_row_major_slice(&state.cov, 6, 6))
-                .unwrap();
+            crate::es::condition_number(MatRef::from_row_major_slice(&state.cov, 6, 6)).unwrap();
         let estimate = telemetry.condition_number.unwrap();
         eprintln!(
             "condition estimate {estimate:.4e}, exact {exact:.4e}, {:?}",

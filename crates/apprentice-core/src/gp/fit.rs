@@ -13,7 +13,7 @@ use super::dense::{self, Rows};
 use super::kernel::{Kernel, ParamKind};
 use super::optim::{minimize_in_box, Budget};
 use super::regression::{lml_dk, lml_value, GaussianProcess, GpError, Standardization};
-use crate::core::linalg;
+use crate::linalg;
 
 /// L-BFGS stops at this gradient norm of the LML (in the box coordinates)...
 const FIT_TOL_GRAD: f64 = 1e-6;
@@ -258,8 +258,8 @@ impl GaussianProcess {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::gp::kernel::Ard;
-    use crate::core::gp::regression::tests::data;
+    use crate::gp::kernel::Ard;
+    use crate::gp::regression::tests::data;
     use faer::Mat;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;

@@ -20,8 +20,8 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::core::gp::kernel::KernelError;
-use crate::core::linalg::LinalgError;
+use crate::gp::kernel::KernelError;
+use crate::linalg::LinalgError;
 
 use gplvm::GpLatent;
 use pca::PcaLatent;

@@ -18,8 +18,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::gp::dense::Rows;
-use crate::gp::optim::{minimize_in_box, Budget};
 use crate::gp::GaussianProcess;
+use crate::lbfgs::{minimize_in_box, CostTolerance, Lbfgs};
 
 /// σ below this counts as zero for the gradient of the UCB (dσ = dvar / 2σ).
 const SIGMA_FLOOR: f64 = 1e-12;
@@ -367,12 +367,14 @@ pub fn maximize<R: Rng>(
             .for_each(|(g, v)| *g = -v / scale);
         Some(-value / scale)
     };
-    let budget = Budget {
+    let budget = Lbfgs {
+        memory: crate::gp::fit::BOX_MEMORY,
         max_iters: settings.max_iters,
         max_evaluations: 3 * settings.max_iters as usize + 10,
         deadline: Some(deadline),
         tol_grad: ACQ_TOL_GRAD,
-        tol_cost: ACQ_TOL_COST,
+        tol_cost: CostTolerance::Absolute(ACQ_TOL_COST),
+        stall: None,
     };
     for &i in order.iter().take(settings.refine) {
         if Instant::now() > deadline {

@@ -6,6 +6,7 @@ pub mod bo_ucb;
 pub mod es;
 pub mod gp;
 pub mod latent;
+mod lbfgs;
 pub mod linalg;
 pub mod optimizer;
 pub mod primitives;

@@ -1,7 +1,9 @@
-//! Thin dense linear-algebra helpers over `faer`: jittered Cholesky, solves by
-//! triangular substitution, log-determinants and ridge least squares.
+//! Dense linear-algebra helpers: jittered Cholesky, solves by triangular
+//! substitution (over `faer` matrices, and in place on plain column-major buffers
+//! for the hot loops), log-determinants, the Gaussian entropy and ridge least
+//! squares.
 //!
-//! All functions take inputs by shared reference and return fresh matrices.
+//! The `faer` functions take inputs by shared reference and return fresh matrices.
 
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
@@ -128,6 +130,65 @@ pub fn cholesky_solve(l: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Result<Mat<f64>
     solve_lower_triangular_in_place(l, x.as_mut(), Par::Seq);
     solve_upper_triangular_in_place(l.transpose(), x.as_mut(), Par::Seq);
     Ok(x)
+}
+
+/// Solves `L X = B` for a square lower-triangular `l` (its upper triangle is
+/// ignored); `b` has as many rows as `l`.
+pub fn solve_lower(l: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let mut x = b.to_owned();
+    solve_lower_triangular_in_place(l, x.as_mut(), Par::Seq);
+    x
+}
+
+/// Solves `L x = b` in place; `l` is an n×n column-major lower-triangular factor
+/// as a plain buffer (the hot loops keep their factors in `Vec<f64>`).
+pub(crate) fn forward_solve(l: &[f64], b: &mut [f64]) {
+    let n = b.len();
+    for j in 0..n {
+        let col = &l[j * n..(j + 1) * n];
+        b[j] /= col[j];
+        let bj = b[j];
+        for (bi, lij) in b[j + 1..].iter_mut().zip(&col[j + 1..]) {
+            *bi -= lij * bj;
+        }
+    }
+}
+
+/// Solves `Lᵀ x = b` in place; `l` is an n×n column-major lower-triangular factor.
+pub(crate) fn backward_solve(l: &[f64], b: &mut [f64]) {
+    let n = b.len();
+    for j in (0..n).rev() {
+        let col = &l[j * n..(j + 1) * n];
+        b[j] = (b[j] - dot(&b[j + 1..], &col[j + 1..])) / col[j];
+    }
+}
+
+/// Dot product (four partial sums, so that the loop vectorizes).
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// Differential entropy ½(D ln 2πe + ln det Σ) of a D-dimensional Gaussian, from
+/// the Cholesky factor of Σ.
+pub fn gaussian_entropy(chol: MatRef<'_, f64>) -> f64 {
+    let d = chol.nrows() as f64;
+    0.5 * (d * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
+        + log_det_from_cholesky(chol))
 }
 
 /// `ln det(L Lᵀ) = 2 Σ ln L_ii`, read from the diagonal of a Cholesky factor.
@@ -278,6 +339,38 @@ mod tests {
         let l = spd(3);
         assert!(cholesky_solve(l.as_ref(), Mat::<f64>::zeros(2, 1).as_ref()).is_err());
         assert!(cholesky_solve(rect.as_ref(), Mat::<f64>::zeros(2, 1).as_ref()).is_err());
+    }
+
+    #[test]
+    fn buffer_solves_and_dot() {
+        // L = [[2, 0], [1, 3]] column-major: L x = (4, 11) → x = (2, 3); Lᵀ y = (7, 9) → y = (2, 3).
+        let l = [2.0, 1.0, 0.0, 3.0];
+        let mut b = [4.0, 11.0];
+        forward_solve(&l, &mut b);
+        assert_eq!(b, [2.0, 3.0]);
+        let mut b = [7.0, 9.0];
+        backward_solve(&l, &mut b);
+        assert_eq!(b, [2.0, 3.0]);
+        assert_eq!(dot(&[1.0, 2.0], &[3.0, 4.0]), 11.0);
+        let long: Vec<f64> = (0..11).map(|i| i as f64).collect();
+        assert_eq!(dot(&long, &long), 385.0);
+        // Against the faer solve on a larger factor.
+        let (chol, _) = jittered_cholesky(spd(6).as_ref()).unwrap();
+        let rhs = Mat::from_fn(6, 1, |i, _| i as f64 - 2.5);
+        let expected = solve_lower(chol.as_ref(), rhs.as_ref());
+        let buffer: Vec<f64> = (0..36).map(|k| chol[(k % 6, k / 6)]).collect();
+        let mut x: Vec<f64> = (0..6).map(|i| rhs[(i, 0)]).collect();
+        forward_solve(&buffer, &mut x);
+        assert!((0..6).all(|i| (x[i] - expected[(i, 0)]).abs() < 1e-12));
+    }
+
+    #[test]
+    fn gaussian_entropy_matches_the_closed_form() {
+        // Σ = diag(4, 9): ½(2 ln 2πe + ln 36).
+        let chol = Mat::from_fn(2, 2, |i, j| if i == j { [2.0, 3.0][i] } else { 0.0 });
+        let two_pi_e = 2.0 * std::f64::consts::PI * std::f64::consts::E;
+        let expected = 0.5 * (2.0 * two_pi_e.ln() + 36f64.ln());
+        assert!((gaussian_entropy(chol.as_ref()) - expected).abs() < 1e-12);
     }
 
     #[test]

@@ -210,31 +210,6 @@ pub struct CcmaesState {
     last: Option<Telemetry>,
 }
 
-/// Solves A x = b in place, A lower triangular and column-major.
-fn forward_solve(a: &[f64], n: usize, x: &mut [f64]) {
-    for j in 0..n {
-        let col = &a[j * n..(j + 1) * n];
-        x[j] /= col[j];
-        let xj = x[j];
-        for (v, l) in x[j + 1..].iter_mut().zip(&col[j + 1..]) {
-            *v -= l * xj;
-        }
-    }
-}
-
-/// Solves Aᵀ x = b in place, A lower triangular and column-major.
-fn backward_solve(a: &[f64], n: usize, x: &mut [f64]) {
-    for i in (0..n).rev() {
-        let col = &a[i * n..(i + 1) * n];
-        let s: f64 = col[i + 1..]
-            .iter()
-            .zip(&x[i + 1..])
-            .map(|(l, v)| l * v)
-            .sum();
-        x[i] = (x[i] - s) / col[i];
-    }
-}
-
 fn normalize(v: &mut [f64]) -> f64 {
     let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
     v.iter_mut().for_each(|x| *x /= norm);
@@ -491,7 +466,7 @@ impl CcmaesState {
 
         // Evolution paths; h_σ without a square root on the threshold side.
         let mut whitened = shift.clone();
-        forward_solve(&self.chol, n, &mut whitened);
+        linalg::forward_solve(&self.chol, &mut whitened);
         let cs = (st.c_sigma * (2.0 - st.c_sigma) * st.mu_eff).sqrt();
         for (p, z) in self.path_sigma.iter_mut().zip(&whitened) {
             *p = (1.0 - st.c_sigma) * *p + cs * z;
@@ -608,9 +583,9 @@ impl CcmaesState {
         let mut bottom_inv = 0.0;
         for _ in 0..CONDITION_ITERATIONS {
             buf.copy_from_slice(&self.bottom_eigvec);
-            forward_solve(&self.chol, n, buf);
+            linalg::forward_solve(&self.chol, buf);
             bottom_inv = buf.iter().map(|x| x * x).sum();
-            backward_solve(&self.chol, n, buf);
+            linalg::backward_solve(&self.chol, buf);
             self.bottom_eigvec.copy_from_slice(buf);
             normalize(&mut self.bottom_eigvec);
         }

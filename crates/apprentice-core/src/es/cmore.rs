@@ -44,7 +44,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
-use super::policy::LinearGaussianPolicy;
+use super::policy::{KlReference, LinearGaussianPolicy};
 use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
 use crate::linalg::{self, LinalgError};
 
@@ -550,23 +550,10 @@ fn kl_and_entropy(
     old_chol: MatRef<'_, f64>,
     phi2: MatRef<'_, f64>,
 ) -> Result<(f64, f64), LinalgError> {
-    let d = new.dim as f64;
     let (new_chol, _) = linalg::jittered_cholesky(new.covariance_mat().as_ref())?;
-    let mut ratio = new_chol.clone();
-    solve_lower_triangular_in_place(old_chol, ratio.as_mut(), Par::Seq);
-    let mut delta = new.gain_mat() - old.gain_mat();
-    solve_lower_triangular_in_place(old_chol, delta.as_mut(), Par::Seq);
-    let moment = delta.transpose() * &delta;
-    let f = phi2.nrows();
-    let mahalanobis: f64 = (0..f)
-        .flat_map(|i| (0..f).map(move |j| (i, j)))
-        .map(|(i, j)| moment[(i, j)] * phi2[(i, j)])
-        .sum();
-    let log_det = linalg::log_det_from_cholesky(new_chol.as_ref());
-    let log_ratio = linalg::log_det_from_cholesky(old_chol) - log_det;
-    let kl = 0.5 * (ratio.squared_norm_l2() + mahalanobis - d + log_ratio);
-    let two_pi_e = 2.0 * std::f64::consts::PI * std::f64::consts::E;
-    Ok((kl, 0.5 * (d * two_pi_e.ln() + log_det)))
+    let reference = KlReference::new(old, old_chol.to_owned(), phi2.to_owned());
+    let kl = reference.kl(new.gain_mat().as_ref(), new_chol.as_ref());
+    Ok((kl, linalg::gaussian_entropy(new_chol.as_ref())))
 }
 
 /// The closed-form policy for (η, ω): K = K_q + L F̃ W̃, Σ = (η+ω) L F̃ Lᵀ.

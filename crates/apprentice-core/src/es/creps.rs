@@ -7,21 +7,18 @@
 //! blends so that the entropy drops by at most ΔH = α·φ_eff. Every update then
 //! checks the achieved mean KL against 1.1 ε (see [`RepsState::update`]).
 
-use std::cell::{Cell, RefCell};
+use std::cell::RefCell;
 use std::sync::OnceLock;
 
-use argmin::core::{CostFunction, Error as ArgminError, Executor, Gradient};
-use argmin::solver::linesearch::MoreThuenteLineSearch;
-use argmin::solver::quasinewton::LBFGS;
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
-use faer::{Mat, MatRef, Par, Side};
+use faer::{Mat, MatRef, Side};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
-use super::policy::LinearGaussianPolicy;
+use super::policy::{KlReference, LinearGaussianPolicy};
 use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
+use crate::lbfgs::{self, CostTolerance, Lbfgs};
 use crate::linalg::{self, LinalgError};
 
 /// Lower bound of the temperature η, in units of the pool's reward standard deviation.
@@ -195,35 +192,18 @@ struct Dual<'a> {
     rewards: &'a [f64],
     phi_bar: &'a [f64],
     epsilon: f64,
-    /// Evaluations so far, and reused buffers (no allocation per evaluation).
-    evaluations: Cell<usize>,
-    work: RefCell<Work>,
-}
-
-/// Scratch of the dual: advantages, the best (value, x) seen, the last x evaluated
-/// and its gradient (argmin asks for cost and gradient at the same x in turn).
-struct Work {
-    advantages: Vec<f64>,
-    best: (f64, Vec<f64>),
-    last_x: Vec<f64>,
-    last_grad: Vec<f64>,
+    /// Scratch of the advantages R_i − νᵀφ_i (no allocation per evaluation).
+    advantages: RefCell<Vec<f64>>,
 }
 
 impl<'a> Dual<'a> {
     fn new(phi: &'a [f64], rewards: &'a [f64], phi_bar: &'a [f64], epsilon: f64) -> Self {
-        let p = phi_bar.len() + 1;
         Dual {
             phi,
             rewards,
             phi_bar,
             epsilon,
-            evaluations: Cell::new(0),
-            work: RefCell::new(Work {
-                advantages: vec![0.0; rewards.len()],
-                best: (f64::INFINITY, vec![0.0; p]),
-                last_x: vec![f64::NAN; p],
-                last_grad: vec![0.0; p],
-            }),
+            advantages: RefCell::new(vec![0.0; rewards.len()]),
         }
     }
 
@@ -266,54 +246,37 @@ impl<'a> Dual<'a> {
         a.into_iter().map(|w| w / sum).collect()
     }
 
-    /// Evaluates at x = (t, ν): stores the gradient for [`Gradient`] and tracks the best.
-    fn visit(&self, x: &[f64]) -> Result<f64, ArgminError> {
-        let count = self.evaluations.get() + 1;
-        self.evaluations.set(count);
-        if count > DUAL_MAX_EVALUATIONS || x.iter().any(|v| !v.is_finite()) {
-            return Err(ArgminError::msg(
-                "dual evaluation budget spent or non-finite step",
-            ));
-        }
+    /// g at x = (t, ν), writing its gradient in (t, ν) into `grad`.
+    fn value_at(&self, x: &[f64], grad: &mut [f64]) -> f64 {
         let (eta, deta) = eta_of(x[0]);
-        let work = &mut *self.work.borrow_mut();
-        let (value, d_eta) =
-            self.eval_into(eta, &x[1..], &mut work.last_grad[1..], &mut work.advantages);
-        work.last_grad[0] = d_eta * deta;
-        work.last_x.copy_from_slice(x);
-        if value < work.best.0 {
-            work.best.0 = value;
-            work.best.1.copy_from_slice(x);
-        }
-        Ok(value)
+        let advantages = &mut *self.advantages.borrow_mut();
+        let (value, d_eta) = self.eval_into(eta, &x[1..], &mut grad[1..], advantages);
+        grad[0] = d_eta * deta;
+        value
     }
 
     /// Minimizes g by L-BFGS over x = (t, ν) with η = ETA_MIN + exp(t), from (η0, ν0),
     /// and returns (η, ν, weights). The best point any evaluation saw is taken (also
     /// when argmin stops with an error, e.g. its line search stalling at machine
-    /// precision) if it is finite and its weights keep KL(d ‖ uniform) ≤ 1.1 ε.
+    /// precision) if its weights keep KL(d ‖ uniform) ≤ 1.1 ε.
     fn solve(&self, eta0: f64, nu0: &[f64]) -> Result<(f64, Vec<f64>, Vec<f64>), String> {
         let t0 = (eta0.clamp(WARM_ETA.0, WARM_ETA.1) - ETA_MIN).ln();
         let x0: Vec<f64> = std::iter::once(t0).chain(nu0.iter().copied()).collect();
-        let solver = LBFGS::new(MoreThuenteLineSearch::new(), LBFGS_MEMORY)
-            .with_tolerance_grad(DUAL_TOL_GRAD)
-            .and_then(|s| s.with_tolerance_cost(DUAL_TOL_COST))
-            .map_err(|e| e.to_string())?;
-        let outcome = Executor::new(self, solver)
-            .configure(|s| s.param(x0).max_iters(DUAL_MAX_ITERS))
-            .timer(false)
-            .run();
-        let (value, x) = self.work.borrow().best.clone();
-        let why = || {
-            outcome
-                .as_ref()
-                .err()
-                .map_or(String::new(), |e| format!(" ({e})"))
+        let settings = Lbfgs {
+            memory: LBFGS_MEMORY,
+            max_iters: DUAL_MAX_ITERS,
+            max_evaluations: DUAL_MAX_EVALUATIONS,
+            deadline: None,
+            tol_grad: DUAL_TOL_GRAD,
+            tol_cost: CostTolerance::Absolute(DUAL_TOL_COST),
+            stall: None,
         };
-        if !value.is_finite() {
-            return Err(format!("dual solve failed{}", why()));
-        }
-        let (eta, nu) = (eta_of(x[0]).0, x[1..].to_vec());
+        let objective = |x: &[f64], grad: &mut [f64]| Some((self.value_at(x, grad), ()));
+        let found = lbfgs::minimize(objective, x0, &settings, &mut |_, _| true);
+        let why =
+            |error: &Option<String>| error.as_ref().map_or(String::new(), |e| format!(" ({e})"));
+        let found = found.ok_or_else(|| "dual solve failed (no finite evaluation)".to_owned())?;
+        let (eta, nu) = (eta_of(found.x[0]).0, found.x[1..].to_vec());
         let weights = self.weights(eta, &nu);
         let n = weights.len() as f64;
         let kl: f64 = weights
@@ -322,7 +285,10 @@ impl<'a> Dual<'a> {
             .map(|w| w * (w * n).ln())
             .sum();
         if kl > KL_SLACK * self.epsilon {
-            return Err(format!("dual solve failed: weight KL {kl:.4}{}", why()));
+            return Err(format!(
+                "dual solve failed: weight KL {kl:.4}{}",
+                why(&found.error)
+            ));
         }
         Ok((eta, nu, weights))
     }
@@ -337,67 +303,18 @@ fn eta_of(t: f64) -> (f64, f64) {
     }
 }
 
-impl CostFunction for &Dual<'_> {
-    type Param = Vec<f64>;
-    type Output = f64;
-    fn cost(&self, x: &Vec<f64>) -> Result<f64, ArgminError> {
-        self.visit(x)
-    }
-}
-
-impl Gradient for &Dual<'_> {
-    type Param = Vec<f64>;
-    type Gradient = Vec<f64>;
-    fn gradient(&self, x: &Vec<f64>) -> Result<Vec<f64>, ArgminError> {
-        if self.work.borrow().last_x != *x {
-            self.visit(x)?;
-        }
-        Ok(self.work.borrow().last_grad.clone())
-    }
-}
-
 /// The old policy's pieces every candidate is compared with.
 struct Reference {
-    chol: Mat<f64>,
-    log_det: f64,
-    gain: Mat<f64>,
+    /// Its Cholesky factor, gain and the pool's feature moment, for the mean KL.
+    old: KlReference,
     covariance: Mat<f64>,
-    /// (1/N) Σ φ(s_i)φ(s_i)ᵀ over the pool's contexts (policy features).
-    moment: Mat<f64>,
-}
-
-fn lower_solve(l: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
-    let mut x = b.to_owned();
-    solve_lower_triangular_in_place(l, x.as_mut(), Par::Seq);
-    x
 }
 
 impl Reference {
-    /// (1/N) Σ_i (ΔKφ_i)ᵀ Σ_old⁻¹ (ΔKφ_i) = tr(WᵀW M) with W = L_old⁻¹ΔK.
-    fn mahalanobis(&self, gain: MatRef<'_, f64>) -> f64 {
-        let w = lower_solve(self.chol.as_ref(), (gain - &self.gain).as_ref());
-        let wtw = w.transpose() * &w;
-        let f = wtw.nrows();
-        (0..f)
-            .flat_map(|a| (0..f).map(move |b| (a, b)))
-            .map(|(a, b)| wtw[(a, b)] * self.moment[(a, b)])
-            .sum()
-    }
-
-    /// Mean KL(new ‖ old) over the pool's contexts; equals `mean_kl_from` without
-    /// its per-context solves.
-    fn kl(&self, gain: MatRef<'_, f64>, chol: MatRef<'_, f64>) -> f64 {
-        let w = lower_solve(self.chol.as_ref(), chol);
-        let trace = w.squared_norm_l2();
-        let d = chol.nrows() as f64;
-        0.5 * (trace + self.mahalanobis(gain) - d + self.log_det
-            - linalg::log_det_from_cholesky(chol))
-    }
-
     /// Eigenvalues of L_old⁻¹ Σ L_old⁻ᵀ (Σ relative to the old covariance).
     fn relative_eigenvalues(&self, sigma: MatRef<'_, f64>) -> Result<Vec<f64>, String> {
-        let half = lower_solve(self.chol.as_ref(), sigma);
-        let whitened = lower_solve(self.chol.as_ref(), half.transpose());
+        let half = linalg::solve_lower(self.old.chol.as_ref(), sigma);
+        let whitened = linalg::solve_lower(self.old.chol.as_ref(), half.transpose());
         whitened
             .self_adjoint_eigenvalues(Side::Lower)
             .map_err(|e| format!("eigenvalues failed: {e:?}"))
@@ -434,13 +351,6 @@ fn cecer_lambda(mu: &[f64], max_drop: f64) -> f64 {
             .sum::<f64>()
     };
     bisect(|l| change(l) >= -max_drop)
-}
-
-/// ½(D ln 2πe + ln det Σ) from the Cholesky factor.
-fn entropy_of(chol: MatRef<'_, f64>) -> f64 {
-    let d = chol.nrows() as f64;
-    0.5 * (d * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
-        + linalg::log_det_from_cholesky(chol))
 }
 
 fn floored(mut sigma: Mat<f64>, floor: f64) -> Mat<f64> {
@@ -536,7 +446,7 @@ impl RepsState {
             Telemetry {
                 generation: self.generation,
                 kl: Some(0.0),
-                entropy: chol.map(|l| entropy_of(l.as_ref())),
+                entropy: chol.map(|l| linalg::gaussian_entropy(l.as_ref())),
                 eta: Some(self.eta),
                 condition_number: condition_number(self.policy.covariance_mat().as_ref()),
                 kept_old_policy: Some(reason),
@@ -619,11 +529,12 @@ impl RepsState {
         );
         let old_chol = self.chol().map_err(|e| e.to_string())?.clone();
         let reference = Reference {
-            log_det: linalg::log_det_from_cholesky(old_chol.as_ref()),
-            chol: old_chol,
-            gain: self.policy.gain_mat(),
+            old: KlReference::new(
+                &self.policy,
+                old_chol,
+                phi_p.transpose() * &phi_p * (1.0 / n as f64),
+            ),
             covariance: self.policy.covariance_mat(),
-            moment: phi_p.transpose() * &phi_p * (1.0 / n as f64),
         };
         let phi_eff = 1.0 / sum_sq;
         let old = &reference.covariance;
@@ -642,14 +553,14 @@ impl RepsState {
         let mut sigma = floored(sigma, settings.variance_floor);
         let mut gain = gain_t.transpose().to_owned();
         let mut chol = cholesky(sigma.as_ref())?;
-        let mut kl = reference.kl(gain.as_ref(), chol.as_ref());
+        let mut kl = reference.old.kl(gain.as_ref(), chol.as_ref());
         let mut note = None;
         if !kl.is_finite() {
             return Err(format!("the new policy's KL is {kl}"));
         }
         if kl > KL_SLACK * settings.epsilon {
             let mu = reference.relative_eigenvalues(sigma.as_ref())?;
-            let m0 = reference.mahalanobis(gain.as_ref());
+            let m0 = reference.old.mahalanobis(gain.as_ref());
             let kl_at = |tau: f64| {
                 0.5 * (tau * tau * m0
                     + mu.iter()
@@ -661,17 +572,17 @@ impl RepsState {
             };
             // Largest τ with KL(τ) ≤ ε = 1 − smallest (1 − τ) with it.
             let tau = 1.0 - bisect(|u| kl_at(1.0 - u) <= settings.epsilon);
-            gain = &reference.gain * (1.0 - tau) + &gain * tau;
+            gain = &reference.old.gain * (1.0 - tau) + &gain * tau;
             sigma = old * (1.0 - tau) + &sigma * tau;
             chol = cholesky(sigma.as_ref())?;
             note = Some(format!(
                 "kl {kl:.4} > 1.1·epsilon: moved {tau:.4} of the way from the old policy"
             ));
-            kl = reference.kl(gain.as_ref(), chol.as_ref());
+            kl = reference.old.kl(gain.as_ref(), chol.as_ref());
         }
         self.policy =
             LinearGaussianPolicy::new(self.policy.features.clone(), gain.as_ref(), sigma.as_ref());
-        let entropy = entropy_of(chol.as_ref());
+        let entropy = linalg::gaussian_entropy(chol.as_ref());
         self.cholesky = CholeskyCache(OnceLock::from(Ok(chol)));
         self.eta = eta;
         self.nu = nu;

@@ -126,14 +126,64 @@ impl LinearGaussianPolicy {
     /// Differential entropy ½ ln det(2πe Σ).
     pub fn entropy(&self) -> Result<f64, LinalgError> {
         let (chol, _) = linalg::jittered_cholesky(self.covariance_mat().as_ref())?;
-        let d = self.dim as f64;
-        Ok(0.5
-            * (d * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln()
-                + linalg::log_det_from_cholesky(chol.as_ref())))
+        Ok(linalg::gaussian_entropy(chol.as_ref()))
+    }
+}
+
+/// An old policy that candidates' mean KL(new ‖ old) over a set of contexts is
+/// measured against: its Cholesky factor and gain, with the contexts summarized by
+/// their feature second moment (the KL of every ES/REPS update).
+pub(crate) struct KlReference {
+    /// Cholesky factor L of the old covariance.
+    pub chol: Mat<f64>,
+    /// ln det of the old covariance.
+    pub log_det: f64,
+    /// The old gain K (D × F).
+    pub gain: Mat<f64>,
+    /// (1/N) Σ φ(s_i)φ(s_i)ᵀ over the contexts.
+    pub moment: Mat<f64>,
+}
+
+impl KlReference {
+    /// The reference of `old`, whose covariance has the Cholesky factor `chol`,
+    /// over contexts with feature second moment `moment`.
+    pub fn new(old: &LinearGaussianPolicy, chol: Mat<f64>, moment: Mat<f64>) -> Self {
+        KlReference {
+            log_det: linalg::log_det_from_cholesky(chol.as_ref()),
+            chol,
+            gain: old.gain_mat(),
+            moment,
+        }
     }
 
+    /// (1/N) Σ_i (ΔKφ_i)ᵀ Σ_old⁻¹ (ΔKφ_i) = tr(WᵀW M) with W = L_old⁻¹ΔK.
+    pub fn mahalanobis(&self, gain: MatRef<'_, f64>) -> f64 {
+        let w = linalg::solve_lower(self.chol.as_ref(), (gain - &self.gain).as_ref());
+        let wtw = w.transpose() * &w;
+        let f = wtw.nrows();
+        (0..f)
+            .flat_map(|a| (0..f).map(move |b| (a, b)))
+            .map(|(a, b)| wtw[(a, b)] * self.moment[(a, b)])
+            .sum()
+    }
+
+    /// Mean KL(new ‖ old) of the policy with gain `gain` and covariance factor `chol`:
+    /// ½(tr(Σ_old⁻¹Σ) + mahalanobis − D + ln det Σ_old − ln det Σ).
+    pub fn kl(&self, gain: MatRef<'_, f64>, chol: MatRef<'_, f64>) -> f64 {
+        let w = linalg::solve_lower(self.chol.as_ref(), chol);
+        let trace = w.squared_norm_l2();
+        let d = chol.nrows() as f64;
+        0.5 * (trace + self.mahalanobis(gain) - d + self.log_det
+            - linalg::log_det_from_cholesky(chol))
+    }
+}
+
+/// The reference computation of the mean KL for the tests: per-context means and
+/// full solves, independent of [`KlReference`].
+#[cfg(test)]
+impl LinearGaussianPolicy {
     /// Mean over `contexts` of KL(self(·|s) ‖ old(·|s)).
-    pub fn mean_kl_from(
+    pub(crate) fn mean_kl_from(
         &self,
         old: &LinearGaussianPolicy,
         contexts: &[Vec<f64>],

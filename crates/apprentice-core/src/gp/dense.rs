@@ -2,7 +2,8 @@
 //!
 //! Kernel matrices, inputs and Cholesky factors live in `Vec<f64>` inside the GP
 //! code: element access through `faer` indexing is slow in unoptimized (test)
-//! builds, and single right-hand-side triangular solves are faster hand-rolled.
+//! builds, and single right-hand-side triangular solves are faster hand-rolled
+//! (those solves and the dot product are in [`crate::linalg`]).
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::inverse as llt_inverse;
@@ -72,28 +73,6 @@ pub(crate) fn mat_from_row_major(v: &[f64], rows: usize, cols: usize) -> Mat<f64
     mat_from_col_major(&cm, rows, cols)
 }
 
-/// Solves L x = b in place; `l` is an n×n column-major lower factor.
-pub(crate) fn forward_solve(l: &[f64], b: &mut [f64]) {
-    let n = b.len();
-    for j in 0..n {
-        let col = &l[j * n..(j + 1) * n];
-        b[j] /= col[j];
-        let bj = b[j];
-        for (bi, lij) in b[j + 1..].iter_mut().zip(&col[j + 1..]) {
-            *bi -= lij * bj;
-        }
-    }
-}
-
-/// Solves Lᵀ x = b in place; `l` is an n×n column-major lower factor.
-pub(crate) fn backward_solve(l: &[f64], b: &mut [f64]) {
-    let n = b.len();
-    for j in (0..n).rev() {
-        let col = &l[j * n..(j + 1) * n];
-        b[j] = (b[j] - dot(&b[j + 1..], &col[j + 1..])) / col[j];
-    }
-}
-
 /// K⁻¹ (full, column-major n×n) from the lower Cholesky factor `l` of K, by
 /// faer's triangular inverse and triangular product (about a third of the flops
 /// of solving against the identity).
@@ -112,26 +91,6 @@ pub(crate) fn inverse_from_cholesky(l: MatRef<'_, f64>) -> Vec<f64> {
     out
 }
 
-/// Dot product (four partial sums, so that the loop vectorizes).
-pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0; 4];
-    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
-    let tail: f64 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..4 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -145,18 +104,8 @@ mod tests {
         assert_eq!(mat_from_row_major(&row_major(m.as_ref()), 3, 2), m);
         // A transposed view is not column-major: the fallback path.
         assert_eq!(col_major(m.transpose()), row_major(m.as_ref()));
-        // L = [[2, 0], [1, 3]]: L x = (4, 11) → x = (2, 3); Lᵀ y = (7, 9) → y = (2, 3).
-        let l = [2.0, 1.0, 0.0, 3.0];
-        let mut b = [4.0, 11.0];
-        forward_solve(&l, &mut b);
-        assert_eq!(b, [2.0, 3.0]);
-        let mut b = [7.0, 9.0];
-        backward_solve(&l, &mut b);
-        assert_eq!(b, [2.0, 3.0]);
-        assert_eq!(dot(&[1.0, 2.0], &[3.0, 4.0]), 11.0);
-        let long: Vec<f64> = (0..11).map(|i| i as f64).collect();
-        assert_eq!(dot(&long, &long), 385.0);
         // K = L Lᵀ = [[4, 2], [2, 10]]: K⁻¹ = [[10, −2], [−2, 4]] / 36.
+        let l = [2.0, 1.0, 0.0, 3.0];
         let inv = inverse_from_cholesky(mat_from_col_major(&l, 2, 2).as_ref());
         let expected = [10.0 / 36.0, -2.0 / 36.0, -2.0 / 36.0, 4.0 / 36.0];
         assert!(inv

@@ -11,10 +11,13 @@ use serde::{Deserialize, Serialize};
 
 use super::dense::{self, Rows};
 use super::kernel::{Kernel, ParamKind};
-use super::optim::{minimize_in_box, Budget};
 use super::regression::{lml_dk, lml_value, GaussianProcess, GpError, Standardization};
+use crate::lbfgs::{minimize_in_box, CostTolerance, Lbfgs};
 use crate::linalg;
 
+/// L-BFGS memory of the box-bounded minimizations (hyperparameter fits and the
+/// acquisition refinements of [`crate::bo`]).
+pub(crate) const BOX_MEMORY: usize = 7;
 /// L-BFGS stops at this gradient norm of the LML (in the box coordinates)...
 const FIT_TOL_GRAD: f64 = 1e-6;
 /// ...or when the LML changes by less than this in an iteration.
@@ -171,8 +174,8 @@ fn lml_and_gradient(
     let (chol, _) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n)).ok()?;
     let l = dense::col_major(chol.as_ref());
     let mut alpha = yt.to_vec();
-    dense::forward_solve(&l, &mut alpha);
-    dense::backward_solve(&l, &mut alpha);
+    linalg::forward_solve(&l, &mut alpha);
+    linalg::backward_solve(&l, &mut alpha);
     let lml = lml_value(yt, &alpha, chol.as_ref());
     let g = lml_dk(chol.as_ref(), &alpha);
     let mut dtheta = Vec::with_capacity(kernel.n_params());
@@ -210,12 +213,14 @@ impl GaussianProcess {
         };
         let initial =
             lml_and_gradient(&self.kernel, rows, &yt, &warm).map_or(f64::NEG_INFINITY, |(v, _)| v);
-        let budget = Budget {
+        let budget = Lbfgs {
+            memory: BOX_MEMORY,
             max_iters: settings.max_iters,
             max_evaluations: 3 * settings.max_iters as usize + 20,
             deadline: None,
             tol_grad: FIT_TOL_GRAD,
-            tol_cost: FIT_TOL_COST,
+            tol_cost: CostTolerance::Absolute(FIT_TOL_COST),
+            stall: None,
         };
         let (start_lo, start_hi) = restart_box(&self.kernel, rows, &lower, &upper);
         let mut best: Option<(f64, Vec<f64>, usize)> = None;

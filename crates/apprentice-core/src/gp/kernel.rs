@@ -183,38 +183,6 @@ fn positive(what: &str, v: f64) -> Result<(), KernelError> {
 }
 
 impl Kernel {
-    /// The default BO surrogate: constant · SE-ARD over all `dim` columns + white
-    /// (constant 1, length-scales 1, noise 1e-2, for standardized targets).
-    pub fn default_se(dim: usize) -> Kernel {
-        Kernel::Sum {
-            terms: vec![
-                Kernel::Product {
-                    factors: vec![
-                        Kernel::Constant { variance: 1.0 },
-                        Kernel::SeArd(Ard::all(dim, 1.0)),
-                    ],
-                },
-                Kernel::White { variance: 1e-2 },
-            ],
-        }
-    }
-
-    /// The `bo-cps` preset (Metzen/Fabisch): Matérn 3/2 ARD · constant + white over
-    /// all `dim` columns (length-scales 1, constant 1, noise 1e-2).
-    pub fn bo_cps(dim: usize) -> Kernel {
-        Kernel::Sum {
-            terms: vec![
-                Kernel::Product {
-                    factors: vec![
-                        Kernel::Matern32Ard(Ard::all(dim, 1.0)),
-                        Kernel::Constant { variance: 1.0 },
-                    ],
-                },
-                Kernel::White { variance: 1e-2 },
-            ],
-        }
-    }
-
     /// Checks the kernel for inputs with `input_dim` columns: leaves' columns
     /// non-empty, distinct and in range, one length-scale each, every
     /// hyperparameter positive and finite, sums and products non-empty.
@@ -714,6 +682,42 @@ impl Kernel {
                 c
             }
             _ => unreachable!("leaves handled above"),
+        }
+    }
+}
+
+/// Kernels the tests of the GP, BO and latent modules share.
+#[cfg(test)]
+impl Kernel {
+    /// The default BO surrogate: constant · SE-ARD over all `dim` columns + white
+    /// (constant 1, length-scales 1, noise 1e-2, for standardized targets).
+    pub fn default_se(dim: usize) -> Kernel {
+        Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Constant { variance: 1.0 },
+                        Kernel::SeArd(Ard::all(dim, 1.0)),
+                    ],
+                },
+                Kernel::White { variance: 1e-2 },
+            ],
+        }
+    }
+
+    /// The `bo-cps` preset (Metzen/Fabisch): Matérn 3/2 ARD · constant + white over
+    /// all `dim` columns (length-scales 1, constant 1, noise 1e-2).
+    pub fn bo_cps(dim: usize) -> Kernel {
+        Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Matern32Ard(Ard::all(dim, 1.0)),
+                        Kernel::Constant { variance: 1.0 },
+                    ],
+                },
+                Kernel::White { variance: 1e-2 },
+            ],
         }
     }
 }

@@ -5,7 +5,6 @@
 pub(crate) mod dense;
 pub mod fit;
 pub mod kernel;
-pub(crate) mod optim;
 pub mod regression;
 
 pub use fit::{FitReport, FitSettings};

@@ -185,8 +185,8 @@ impl GaussianProcess {
 
     fn solve_alpha(&mut self) {
         let mut alpha = self.standardized_targets();
-        dense::forward_solve(&self.chol, &mut alpha);
-        dense::backward_solve(&self.chol, &mut alpha);
+        linalg::forward_solve(&self.chol, &mut alpha);
+        linalg::backward_solve(&self.chol, &mut alpha);
         self.alpha = alpha;
     }
 
@@ -268,43 +268,24 @@ impl GaussianProcess {
                 d: self.d,
             },
         );
-        let mean = s.mean + s.scale * dense::dot(&v, &self.alpha);
-        dense::forward_solve(&self.chol, &mut v);
-        let latent = self.kernel.prior_variance(false) - dense::dot(&v, &v);
+        let mean = s.mean + s.scale * linalg::dot(&v, &self.alpha);
+        linalg::forward_solve(&self.chol, &mut v);
+        let latent = self.kernel.prior_variance(false) - linalg::dot(&v, &v);
         Prediction {
             mean,
             variance: s.scale * s.scale * latent.max(0.0),
         }
     }
 
-    /// Posterior at the rows of `xs` (m × d), with one triangular solve for all
-    /// m right-hand sides: (means, latent variances).
-    ///
-    /// # Panics
-    /// If `xs` does not have [`GaussianProcess::dim`] columns.
-    pub fn predict_batch(&self, xs: MatRef<'_, f64>) -> (Vec<f64>, Vec<f64>) {
-        assert_eq!(
-            xs.ncols(),
-            self.dim(),
-            "query points have the wrong dimension"
-        );
-        let query = dense::row_major(xs);
-        let m = xs.nrows();
-        self.predict_rows(Rows {
-            data: &query,
-            n: m,
-            d: self.d,
-        })
-    }
-
-    /// [`GaussianProcess::predict_batch`] on row-major points.
+    /// Posterior at the row-major points `xs`, with one triangular solve for all
+    /// of them: (means, latent variances).
     pub(crate) fn predict_rows(&self, xs: Rows<'_>) -> (Vec<f64>, Vec<f64>) {
         let (n, m) = (self.n_points(), xs.n);
         let s = self.standardization;
         // N × m, column j = k(X, x_j).
         let mut v = self.kernel.cross_raw(self.rows(), xs);
         let means = (0..m)
-            .map(|j| s.mean + s.scale * dense::dot(&v[j * n..(j + 1) * n], &self.alpha))
+            .map(|j| s.mean + s.scale * linalg::dot(&v[j * n..(j + 1) * n], &self.alpha))
             .collect();
         solve_lower_triangular_in_place(
             self.cholesky(),
@@ -315,7 +296,7 @@ impl GaussianProcess {
         let variances = (0..m)
             .map(|j| {
                 let col = &v[j * n..(j + 1) * n];
-                s.scale * s.scale * (prior - dense::dot(col, col)).max(0.0)
+                s.scale * s.scale * (prior - linalg::dot(col, col)).max(0.0)
             })
             .collect();
         (means, variances)
@@ -330,7 +311,7 @@ impl GaussianProcess {
         let s = self.standardization;
         let (k, jac) = self.kernel.cross_point_grad_raw(x, self.rows());
         let d = x.len();
-        let mean = s.mean + s.scale * dense::dot(&k, &self.alpha);
+        let mean = s.mean + s.scale * linalg::dot(&k, &self.alpha);
         // Jacobian-transpose products: Σ_i jac[i, c] · w_i.
         let jt = |w: &[f64]| -> Vec<f64> {
             let mut out = vec![0.0; d];
@@ -343,12 +324,12 @@ impl GaussianProcess {
         };
         let mean_grad = jt(&self.alpha).into_iter().map(|g| s.scale * g).collect();
         let mut w = k;
-        dense::forward_solve(&self.chol, &mut w);
-        let latent = self.kernel.prior_variance(false) - dense::dot(&w, &w);
+        linalg::forward_solve(&self.chol, &mut w);
+        let latent = self.kernel.prior_variance(false) - linalg::dot(&w, &w);
         let s2 = s.scale * s.scale;
         let variance_grad = if latent > 0.0 {
             // w ← K⁻¹k; dvar/dx = −2 Jᵀ K⁻¹ k (k(x, x) is constant).
-            dense::backward_solve(&self.chol, &mut w);
+            linalg::backward_solve(&self.chol, &mut w);
             jt(&w).into_iter().map(|g| -2.0 * s2 * g).collect()
         } else {
             vec![0.0; d]
@@ -366,15 +347,6 @@ impl GaussianProcess {
     /// `log_marginal_likelihood_value_` with `normalize_y=True`).
     pub fn log_marginal_likelihood(&self) -> f64 {
         lml_value(&self.standardized_targets(), &self.alpha, self.cholesky())
-    }
-
-    /// dLML/d(log θ) = ½ tr((ααᵀ − K⁻¹) dK/d log θ), order of [`Kernel::log_params`].
-    pub fn log_marginal_likelihood_gradient(&self) -> Vec<f64> {
-        let g = lml_dk(self.cholesky(), &self.alpha);
-        let mut dtheta = Vec::with_capacity(self.kernel.n_params());
-        self.kernel
-            .backprop_raw(self.rows(), &g, 1.0, &mut dtheta, None, None);
-        dtheta
     }
 
     /// Adds the observation (`x`, `y`) keeping the standardization and the
@@ -402,9 +374,9 @@ impl GaussianProcess {
                 d: self.d,
             },
         );
-        dense::forward_solve(&self.chol, &mut l);
+        linalg::forward_solve(&self.chol, &mut l);
         let diag = self.kernel.prior_variance(true) + self.jitter;
-        let pivot2 = diag - dense::dot(&l, &l);
+        let pivot2 = diag - linalg::dot(&l, &l);
         self.x.extend_from_slice(x);
         self.y.push(y);
         if pivot2 > PIVOT_FLOOR * diag {
@@ -450,7 +422,7 @@ impl GaussianProcess {
 
 /// −½ ỹᵀα − ½ ln|K| − (n/2) ln 2π.
 pub(super) fn lml_value(yt: &[f64], alpha: &[f64], chol: MatRef<'_, f64>) -> f64 {
-    -0.5 * dense::dot(yt, alpha)
+    -0.5 * linalg::dot(yt, alpha)
         - 0.5 * linalg::log_det_from_cholesky(chol)
         - 0.5 * yt.len() as f64 * (2.0 * std::f64::consts::PI).ln()
 }
@@ -466,6 +438,40 @@ pub(super) fn lml_dk(chol: MatRef<'_, f64>, alpha: &[f64]) -> Vec<f64> {
         }
     }
     g
+}
+
+/// Queries only the tests use: batched prediction on a `faer` matrix and the
+/// LML gradient (the fits read it through their own objective).
+#[cfg(test)]
+impl GaussianProcess {
+    /// Posterior at the rows of `xs` (m × d), with one triangular solve for all
+    /// m right-hand sides: (means, latent variances).
+    ///
+    /// # Panics
+    /// If `xs` does not have [`GaussianProcess::dim`] columns.
+    pub fn predict_batch(&self, xs: MatRef<'_, f64>) -> (Vec<f64>, Vec<f64>) {
+        assert_eq!(
+            xs.ncols(),
+            self.dim(),
+            "query points have the wrong dimension"
+        );
+        let query = dense::row_major(xs);
+        let m = xs.nrows();
+        self.predict_rows(Rows {
+            data: &query,
+            n: m,
+            d: self.d,
+        })
+    }
+
+    /// dLML/d(log θ) = ½ tr((ααᵀ − K⁻¹) dK/d log θ), order of [`Kernel::log_params`].
+    pub fn log_marginal_likelihood_gradient(&self) -> Vec<f64> {
+        let g = lml_dk(self.cholesky(), &self.alpha);
+        let mut dtheta = Vec::with_capacity(self.kernel.n_params());
+        self.kernel
+            .backprop_raw(self.rows(), &g, 1.0, &mut dtheta, None, None);
+        dtheta
+    }
 }
 
 #[cfg(test)]

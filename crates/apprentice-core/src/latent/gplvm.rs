@@ -53,11 +53,11 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
 use super::{KernelStructure, LatentError, LatentSettings, Scaler};
 use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::gp::kernel::{Ard, Kernel};
+use crate::lbfgs::{minimize, CostTolerance, Lbfgs, Stall};
 use crate::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
 };
@@ -69,8 +69,18 @@ const GPLVM_STARTS: usize = 4;
 /// L-BFGS iterations of the warm phase (kernel and noise, latent points fixed).
 const WARM_ITERS: usize = 100;
 /// A fit phase stops when its log-likelihood gained less than this (nats) over
-/// the last `optim::STALL_WINDOW` iterations.
+/// the last [`STALL_WINDOW`] iterations.
 const STALL_LOG_LIKELIHOOD: f64 = 1e-3;
+/// Iterations over which a stalled fit phase is judged.
+const STALL_WINDOW: usize = 10;
+/// L-BFGS memory of the fits and encodings.
+const LBFGS_MEMORY: usize = 10;
+/// Gradient-norm tolerance of L-BFGS.
+const LBFGS_TOL_GRAD: f64 = 1e-8;
+/// An iteration changing the cost by less than this, relative to max(1, |f(x0)|), stops.
+const LBFGS_REL_TOL_COST: f64 = 1e-11;
+/// Evaluations allowed per L-BFGS iteration (the line search has no limit of its own).
+const EVALUATIONS_PER_ITER: usize = 20;
 /// L-BFGS iterations of an encoding.
 const ENCODE_MAX_ITERS: usize = 200;
 /// Encoding starts from the best of this many nearest training demonstrations.
@@ -303,10 +313,7 @@ pub(super) fn maximize<K: Covariance>(
         g.iter_mut().for_each(|v| *v *= -scale);
         Some((-e.objective * scale, e.log_likelihood))
     };
-    let budget = Budget {
-        max_iters,
-        stall_tolerance: STALL_LOG_LIKELIHOOD * scale,
-    };
+    let budget = lbfgs_settings(max_iters, STALL_LOG_LIKELIHOOD * scale);
     let m = minimize(f, p0, &budget, progress).ok_or_else(|| {
         LatentError::FitFailed("the likelihood could not be evaluated at the start".into())
     })?;
@@ -356,6 +363,23 @@ pub(super) struct GpFit {
     pub iterations: usize,
     /// Whether the callback stopped the fit.
     pub stopped_early: bool,
+}
+
+/// L-BFGS settings of a fit phase or an encoding: `max_iters` iterations, and a
+/// stop once the best value gained less than `stall_tolerance` over [`STALL_WINDOW`].
+fn lbfgs_settings(max_iters: usize, stall_tolerance: f64) -> Lbfgs {
+    Lbfgs {
+        memory: LBFGS_MEMORY,
+        max_iters: max_iters as u64,
+        max_evaluations: EVALUATIONS_PER_ITER * max_iters + 10,
+        deadline: None,
+        tol_grad: LBFGS_TOL_GRAD,
+        tol_cost: CostTolerance::RelativeToStart(LBFGS_REL_TOL_COST),
+        stall: Some(Stall {
+            window: STALL_WINDOW,
+            tolerance: stall_tolerance,
+        }),
+    }
 }
 
 fn to_mat(rows: &[Vec<f64>], cols: usize) -> Mat<f64> {
@@ -682,10 +706,7 @@ impl GpLatent {
             .map(|(_, x)| x)
             .ok_or_else(|| LatentError::FitFailed("encoding could not start".into()))?;
         let cost = |x: &[f64], g: &mut [f64]| self.encode_cost(f, y, &s, x, g).map(|c| (c, c));
-        let budget = Budget {
-            max_iters: ENCODE_MAX_ITERS,
-            stall_tolerance: 0.0,
-        };
+        let budget = lbfgs_settings(ENCODE_MAX_ITERS, 0.0);
         let m = minimize(cost, start, &budget, &mut |_, _| true)
             .ok_or_else(|| LatentError::FitFailed("encoding failed".into()))?;
         Ok(m.x)

@@ -13,7 +13,6 @@
 //! same numbers after a restart); the GP factor is rebuilt lazily on first use.
 
 mod gplvm;
-mod optim;
 mod pca;
 
 use rand::Rng;

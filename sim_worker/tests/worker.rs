@@ -100,6 +100,47 @@ impl Server {
     }
 }
 
+/// The trial counts of a run summary.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct TrialCounts {
+    leased: i64,
+    completed: i64,
+    failed: i64,
+    expired: i64,
+}
+
+impl TrialCounts {
+    fn of(summary: &Value) -> TrialCounts {
+        let count = |state: &str| summary["trials"][state].as_i64().expect("trial count");
+        TrialCounts {
+            leased: count("leased"),
+            completed: count("completed"),
+            failed: count("failed"),
+            expired: count("expired"),
+        }
+    }
+}
+
+impl Server {
+    /// Polls run `run` until its trial counts satisfy `done`, for at most a minute;
+    /// returns the counts that did.
+    fn wait_for_trials(&self, run: i64, done: impl Fn(&TrialCounts) -> bool) -> TrialCounts {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            let summary = self.get(&format!("/v1/runs/{run}"));
+            let counts = TrialCounts::of(&summary);
+            if done(&counts) {
+                return counts;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "run {run} never got there: {summary}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -243,7 +284,9 @@ fn ctrl_c_finishes_in_flight_episodes_and_heartbeats_keep_leases() {
     .stderr(Stdio::piped())
     .spawn()
     .expect("spawn worker");
-    std::thread::sleep(Duration::from_millis(3500));
+    // Interrupt once the first two episodes were told (each outlived its 1 s lease
+    // on heartbeats alone) and the next two are in flight.
+    let at_signal = server.wait_for_trials(run, |t| t.completed >= 2 && t.leased == 2);
     let status = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
@@ -270,14 +313,19 @@ fn ctrl_c_finishes_in_flight_episodes_and_heartbeats_keep_leases() {
         .and_then(|n| n.parse().ok())
         .expect("count");
     let summary = server.get(&format!("/v1/runs/{run}"));
-    let trials = &summary["trials"];
-    // About 3.5 s / 2.9 s rounds of two: the episodes in flight at the interrupt
-    // were finished and told, nothing else was asked.
-    assert!(told >= 2 && told % 2 == 0, "{text}");
-    assert_eq!(trials["completed"], told, "{summary}");
+    let trials = TrialCounts::of(&summary);
+    // The episodes in flight at the interrupt were finished and told, and nothing
+    // else was asked: every trial of the run is completed, none late.
+    assert!(
+        told >= at_signal.completed + at_signal.leased,
+        "{text} after {at_signal:?}"
+    );
     assert_eq!(
-        (trials["leased"].as_i64(), trials["expired"].as_i64()),
-        (Some(0), Some(0)),
+        trials,
+        TrialCounts {
+            completed: told,
+            ..TrialCounts::default()
+        },
         "{summary}"
     );
     assert_eq!(summary["late_tells"], 0, "{summary}");
@@ -302,6 +350,9 @@ fn worker_retries_until_the_server_is_back() {
         .unwrap();
     let base = server.base.clone();
     let dir = server.crash();
+    // While the server is down, a stand-in on its port answers 503 twice; then the
+    // port is closed (refused connections) until the server is back.
+    let stand_in = std::net::TcpListener::bind(&bind).expect("bind the stand-in");
     let worker = sim(&[
         "work",
         "--server",
@@ -316,7 +367,11 @@ fn worker_retries_until_the_server_is_back() {
     .stderr(Stdio::piped())
     .spawn()
     .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    for _ in 0..2 {
+        let (connection, _) = stand_in.accept().expect("the worker connects");
+        answer_unavailable(connection);
+    }
+    drop(stand_in);
     let server = Server::start_in(dir, &bind);
     let out = worker.wait_with_output().unwrap();
     assert!(
@@ -331,11 +386,39 @@ fn worker_retries_until_the_server_is_back() {
         .and_then(|s| s.rsplit(' ').next())
         .and_then(|n| n.parse().ok())
         .expect("retry count in the summary");
+    // The two 503s, at least, were retried.
     assert!(retries >= 2, "{text}");
     assert_eq!(
         server.get(&format!("/v1/runs/{run}"))["trials"]["completed"],
         5
     );
+}
+
+/// Reads one HTTP request from `connection` and answers 503 (retried by the worker).
+fn answer_unavailable(connection: std::net::TcpStream) {
+    use std::io::{Read, Write};
+    let mut reader = BufReader::new(connection);
+    let mut content_length = 0;
+    loop {
+        let mut line = String::new();
+        reader.read_line(&mut line).expect("request line");
+        if line.trim().is_empty() {
+            break;
+        }
+        if let Some((name, value)) = line.split_once(':') {
+            if name.eq_ignore_ascii_case("content-length") {
+                content_length = value.trim().parse().expect("content length");
+            }
+        }
+    }
+    let mut body = vec![0; content_length];
+    reader.read_exact(&mut body).expect("request body");
+    reader
+        .get_mut()
+        .write_all(
+            b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+        )
+        .expect("answer");
 }
 
 #[test]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import subprocess
@@ -29,10 +30,12 @@ def server_binary() -> Path:
     return REPO_ROOT / "target" / "release" / "apprentice"
 
 
-@pytest.fixture(scope="session")
-def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """Base URL of a server started for the test session (its log is in the temp dir)."""
-    directory = tmp_path_factory.mktemp("apprentice")
+@contextlib.contextmanager
+def running_server(directory: Path, graceful: bool = True) -> Iterator[str]:
+    """Runs a server on a fresh database in ``directory``; yields its base URL.
+
+    On exit the server is terminated (``graceful``) or killed at once.
+    """
     log = (directory / "server.log").open("wb")
     process = subprocess.Popen(
         [
@@ -72,6 +75,8 @@ def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
                 break
         yield line[len(LISTENING) :].strip()
     finally:
+        if not graceful:
+            process.kill()
         process.terminate()
         try:
             process.wait(timeout=10)
@@ -79,6 +84,13 @@ def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
             process.kill()
             process.wait()
         log.close()
+
+
+@pytest.fixture(scope="session")
+def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """Base URL of a server started for the test session (its log is in the temp dir)."""
+    with running_server(tmp_path_factory.mktemp("apprentice")) as url:
+        yield url
 
 
 @pytest.fixture
@@ -128,6 +140,11 @@ def reach_demonstrations(count: int, steps: int = 20) -> list[NewDemonstration]:
 @pytest.fixture
 def promp_task(client: Client) -> Task:
     """A 2-dof ProMP task (5 basis functions, 20 steps) with a context goal_y in [0, 1]."""
+    return create_promp_task(client)
+
+
+def create_promp_task(client: Client) -> Task:
+    """Creates the task of :func:`promp_task` on ``client``'s server."""
     return client.create_task(
         "reach",
         encoding={"kind": "promp", "basis": 5},

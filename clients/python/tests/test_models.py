@@ -1,12 +1,14 @@
-"""Latent models, written against API.md's contract (the server answers 501 for now).
+"""Latent models against the real server (docs/API.md): fit, list, decode, search.
 
-Deselect with ``-m "not models"`` until the server fits models.
+Deselect with ``-m "not models"`` to skip the fits.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
-from conftest import reach_demonstrations
+from conftest import create_promp_task, reach_demonstrations, running_server
 
 from apprentice_client import Client, Conflict, Model, NotFound, Task
 
@@ -80,16 +82,20 @@ def test_demonstrations_model_latent_run_loop(client: Client, demonstrated: Task
     assert len(policy.weights) == demonstrated.parameter_dim
 
 
-def test_a_run_on_a_model_that_is_not_ready_conflicts(demonstrated: Task) -> None:
+def test_a_run_on_a_model_that_is_not_ready_conflicts(tmp_path: Path) -> None:
     # The server refuses the run itself (409) while its model is queued or fitting,
-    # so no ask can ever meet a model that is not ready.
-    model = demonstrated.create_model("cgplvm", 2, kernel="product", max_iters=100_000)
-    try:
-        demonstrated.create_run("ccmaes", space=model)
-    except Conflict:
-        return
-    assert model.refresh().status == "ready", "a run was created on a model still fitting"
-    pytest.skip("the fit finished before the run was created")
+    # so no ask can ever meet a model that is not ready. The model is fitted on a
+    # server of its own that is killed afterwards: a c-GPLVM of 300 demonstrations
+    # with an iteration cap of 100 000 is still fitting when the run is asked for
+    # (its first iterations alone take far longer than one request).
+    with running_server(tmp_path, graceful=False) as url, Client(url, timeout=10.0) as client:
+        task = create_promp_task(client)
+        task.add_demonstrations(reach_demonstrations(300))
+        model = task.create_model("cgplvm", 3, kernel="product", max_iters=100_000)
+        with pytest.raises(Conflict, match="not ready"):
+            task.create_run("ccmaes", space=model)
+        assert model.refresh().status in ("queued", "fitting")
+        assert task.list_runs().items == []
 
 
 def test_unknown_models(client: Client, demonstrated: Task) -> None:

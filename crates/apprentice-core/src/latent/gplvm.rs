@@ -1201,7 +1201,6 @@ mod tests {
         log_likelihood: f64,
         rmse_train: f64,
         rmse_clean: f64,
-        fit_seconds: f64,
     }
 
     #[derive(Deserialize)]
@@ -1283,7 +1282,6 @@ mod tests {
                     failures.push(format!("{name}: clean RMSE above GPy's"));
                 }
             }
-            assert!(gpy.fit_seconds > 0.0);
         }
         assert!(failures.is_empty(), "{failures:?}");
     }

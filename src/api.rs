@@ -1,4 +1,4 @@
-//! The JSON types of the HTTP API v1 (the contract of `shared/spec/API.md`).
+//! The JSON types of the HTTP API v1 (the contract of `docs/API.md`).
 //!
 //! Plain serde data shared by `http` (bodies, OpenAPI schemas) and `service`
 //! (use-case inputs and outputs). No logic lives here beyond serde defaults.

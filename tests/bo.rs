@@ -20,7 +20,7 @@ fn reward(theta: &[f64], s: f64) -> f64 {
         .sum::<f64>()
 }
 
-/// The 2-D quadratic contextual sphere with a 1-D context in [1, 2] (SIM_TASKS.md).
+/// The 2-D quadratic contextual sphere with a 1-D context in [1, 2] (docs/SIM_TASKS.md).
 fn sphere_task() -> Value {
     json!({
         "name": "contextual-sphere-2d",

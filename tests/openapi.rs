@@ -6,7 +6,7 @@ mod common;
 use common::Server;
 use serde_json::Value;
 
-/// The operations of `shared/spec/API.md`, which clients rely on.
+/// The operations of the contract in `docs/API.md`, which clients rely on.
 const CONTRACT: &[(&str, &str)] = &[
     ("get", "/livez"),
     ("get", "/readyz"),

@@ -1,7 +1,7 @@
 //! Tetherball (the CPS benchmark thesis): a 4-joint BioRob arm, driven by a DMP,
 //! hits a ball swinging on a rope around a pole.
 //!
-//! The demonstrations come from the programmed player of SIM_TASKS.md §5, which
+//! The demonstrations come from the programmed player of docs/SIM_TASKS.md, which
 //! predicts the ball path from a *noisy* estimate of the context (the spec's
 //! "optionally noisy" prediction), as a robot's ball tracker would. The noise,
 //! [`PREDICTION_NOISE`], is an isotropic Gaussian error of the ball's initial

@@ -7,6 +7,99 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::{IntoParams, ToSchema};
 
+/// Declares a closed set of values spelled as text, with one spelling per variant
+/// shared by serde (JSON), the OpenAPI enum, `as_str`/`Display` and `FromStr`
+/// (query strings, the database).
+macro_rules! text_enum {
+    ($(#[$meta:meta])* $name:ident { $($(#[$variant_meta:meta])* $variant:ident = $text:tt,)+ }) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+        pub enum $name {
+            $($(#[$variant_meta])* #[serde(rename = $text)] $variant,)+
+        }
+
+        impl $name {
+            /// Every value, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$variant,)+];
+
+            /// The text form.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text,)+
+                }
+            }
+
+            /// The text forms joined by `, `, for messages that list the choices.
+            pub fn choices() -> String {
+                $name::ALL.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", ")
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = UnknownValue;
+            fn from_str(text: &str) -> Result<$name, UnknownValue> {
+                $name::ALL
+                    .iter()
+                    .copied()
+                    .find(|v| v.as_str() == text)
+                    .ok_or_else(|| UnknownValue(format!("must be one of {}", $name::choices())))
+            }
+        }
+    };
+}
+
+/// A text that names no value of a closed set; the message lists the choices.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct UnknownValue(pub String);
+
+text_enum! {
+    /// Where a trial is in its lifecycle: `leased` → `completed` | `failed` |
+    /// `expired`, and `expired` → `completed` (a late tell) | `failed`.
+    TrialState {
+        /// Leased to a worker, not yet told.
+        Leased = "leased",
+        /// Told its reward.
+        Completed = "completed",
+        /// Failed by the worker.
+        Failed = "failed",
+        /// Its lease lapsed without a tell.
+        Expired = "expired",
+    }
+}
+
+text_enum! {
+    /// Where a run is: `active` until its optimiser converges.
+    RunState {
+        /// The optimiser is searching.
+        Active = "active",
+        /// The optimiser reported convergence.
+        Converged = "converged",
+        /// Stopped (reserved; no use case sets it yet).
+        Stopped = "stopped",
+    }
+}
+
+text_enum! {
+    /// Where a latent model's fit is: `queued` → `fitting` → `ready` | `failed`.
+    ModelStatus {
+        /// Waiting for a fit slot.
+        Queued = "queued",
+        /// Being fitted.
+        Fitting = "fitting",
+        /// Fitted; usable as a search space.
+        Ready = "ready",
+        /// The fit failed (see `error`).
+        Failed = "failed",
+    }
+}
+
 /// One named context dimension with its bounds (`lower < upper`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -236,8 +329,8 @@ pub struct Model {
     pub kind: String,
     /// Latent dimension Q.
     pub latent_dim: u32,
-    /// `queued`, `fitting`, `ready` or `failed`.
-    pub status: String,
+    /// Where the fit is.
+    pub status: ModelStatus,
     /// Log-likelihood of the fit so far.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub log_likelihood: Option<f64>,
@@ -377,8 +470,8 @@ pub struct Run {
     pub seed: u64,
     /// Lease length in seconds.
     pub lease_seconds: u32,
-    /// `active`, `converged` or `stopped`.
-    pub state: String,
+    /// Where the run is.
+    pub state: RunState,
     /// Current generation of the optimiser.
     pub generation: i64,
     /// Trials per state.
@@ -456,8 +549,8 @@ pub struct Trial {
     pub run_id: i64,
     /// 1-based ask number within the run.
     pub number: i64,
-    /// `leased`, `completed`, `failed` or `expired`.
-    pub state: String,
+    /// Where the trial is in its lifecycle.
+    pub state: TrialState,
     /// Context the trial was asked for.
     pub context: Vec<f64>,
     /// Latent point, for runs in a latent space.
@@ -558,6 +651,7 @@ pub struct TrialListQuery {
     #[param(minimum = 0)]
     pub after: Option<i64>,
     /// Only trials in this state.
+    #[param(value_type = Option<TrialState>)]
     pub state: Option<String>,
 }
 
@@ -603,4 +697,39 @@ pub struct ProblemDetails {
     /// Offending fields, for validation errors.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub errors: Vec<FieldError>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{ModelStatus, RunState, TrialState};
+    use serde::Serialize;
+
+    fn spelled_alike<T>(values: &[T])
+    where
+        T: Copy + PartialEq + std::fmt::Debug + Serialize + std::str::FromStr + std::fmt::Display,
+        T::Err: std::fmt::Debug,
+    {
+        for &value in values {
+            let json = serde_json::to_value(value).unwrap();
+            assert_eq!(json, serde_json::Value::String(value.to_string()));
+            assert_eq!(value.to_string().parse::<T>().unwrap(), value);
+        }
+    }
+
+    #[test]
+    fn states_have_one_spelling_in_json_text_and_parsing() {
+        spelled_alike(TrialState::ALL);
+        spelled_alike(RunState::ALL);
+        spelled_alike(ModelStatus::ALL);
+        assert_eq!(TrialState::Expired.as_str(), "expired");
+        assert_eq!(RunState::Converged.as_str(), "converged");
+        assert_eq!(ModelStatus::Fitting.as_str(), "fitting");
+        assert_eq!(
+            "done".parse::<TrialState>().unwrap_err().to_string(),
+            "must be one of leased, completed, failed, expired"
+        );
+        let parsed: TrialState = serde_json::from_str(r#""leased""#).unwrap();
+        assert_eq!(parsed, TrialState::Leased);
+        assert!(serde_json::from_str::<TrialState>(r#""Leased""#).is_err());
+    }
 }

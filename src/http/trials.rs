@@ -8,7 +8,7 @@ use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
     AskRequest, FailRequest, Lease, Page, ProblemDetails, TellRequest, Trial, TrialListQuery,
-    TrialQuery,
+    TrialQuery, TrialState,
 };
 use crate::service::App;
 
@@ -105,8 +105,14 @@ pub async fn list_trials(
     PathIds(run_id): PathIds<i64>,
     QueryParams(query): QueryParams<TrialListQuery>,
 ) -> Result<Json<Page<Trial>>, Problem> {
+    let state = query
+        .state
+        .as_deref()
+        .map(str::parse::<TrialState>)
+        .transpose()
+        .map_err(|e| Problem::invalid_field("state", e.to_string()))?;
     Ok(Json(
-        app.list_trials(run_id, query.state.as_deref(), query.limit, query.after)
+        app.list_trials(run_id, state, query.limit, query.after)
             .await?,
     ))
 }

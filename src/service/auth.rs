@@ -183,7 +183,7 @@ impl Authenticator {
 
     async fn load(&self) -> ServiceResult<Snapshot> {
         let loaded_at = Instant::now();
-        let rows = tokens::active(self.store.reader()).await?;
+        let rows = tokens::active(&mut *self.store.read().await?).await?;
         let entries = rows
             .into_iter()
             .map(|row| {
@@ -239,7 +239,7 @@ pub async fn create_token(
     let hash = hex(&hash(&token));
     let mut tx = store.begin_write().await?;
     if let Some(run_id) = run_id {
-        if runs::get(&mut *tx, run_id).await?.is_none() {
+        if runs::get(&mut tx, run_id).await?.is_none() {
             return Err(ServiceError::NotFound(format!("no run {run_id}")));
         }
     }
@@ -256,7 +256,7 @@ pub async fn create_token(
 
 /// Every token, revoked ones included (without hashes).
 pub async fn list_tokens(store: &Store) -> ServiceResult<Vec<TokenRecord>> {
-    Ok(tokens::list(store.reader()).await?)
+    Ok(tokens::list(&mut *store.read().await?).await?)
 }
 
 /// Revokes token `id`; false when it was revoked already (404 when there is none).

@@ -100,12 +100,6 @@ pub enum ServiceError {
     Store(#[from] StoreError),
 }
 
-impl From<sqlx::Error> for ServiceError {
-    fn from(error: sqlx::Error) -> Self {
-        ServiceError::Store(StoreError::Database(error))
-    }
-}
-
 /// Result of a use case.
 pub type ServiceResult<T> = Result<T, ServiceError>;
 

@@ -14,6 +14,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
+use crate::api::ModelStatus;
 use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -266,7 +267,8 @@ impl App {
     ) -> ServiceResult<Page<Model>> {
         let (after, limit) = page_bounds(limit, after)?;
         self.task(task_id).await?;
-        let records = store::models::list(self.store.reader(), task_id, after, limit + 1).await?;
+        let records =
+            store::models::list(&mut *self.store.read().await?, task_id, after, limit + 1).await?;
         let mut items = Vec::with_capacity(records.len());
         for record in records {
             items.push(self.complete_model(record).await?);
@@ -277,7 +279,7 @@ impl App {
     /// The latent model `model_id` of task `task_id`, with its progress or fit.
     pub async fn model(&self, task_id: i64, model_id: i64) -> ServiceResult<Model> {
         self.task(task_id).await?;
-        let record = store::models::get(self.store.reader(), task_id, model_id)
+        let record = store::models::get(&mut *self.store.read().await?, task_id, model_id)
             .await?
             .ok_or_else(|| {
                 ServiceError::NotFound(format!("no model {model_id} of task {task_id}"))
@@ -287,8 +289,8 @@ impl App {
 
     /// Adds the in-memory progress of a fit in flight, or the fitted points and summary.
     async fn complete_model(&self, mut model: Model) -> ServiceResult<Model> {
-        match model.status.as_str() {
-            "queued" | "fitting" => {
+        match model.status {
+            ModelStatus::Queued | ModelStatus::Fitting => {
                 let progress = self
                     .model_progress
                     .read()
@@ -300,12 +302,12 @@ impl App {
                     model.log_likelihood = progress.log_likelihood;
                 }
             }
-            "ready" => {
+            ModelStatus::Ready => {
                 let stored = self.stored_model(model.id).await?;
                 model.latent = Some(stored.model.latent_points().to_vec());
                 model.summary = Some(stored.summary.clone());
             }
-            _ => {}
+            ModelStatus::Failed => {}
         }
         Ok(model)
     }
@@ -321,7 +323,7 @@ impl App {
         if let Some(model) = cached {
             return Ok(model);
         }
-        let json = store::models::state_json(self.store.reader(), model_id)
+        let json = store::models::state_json(&mut *self.store.read().await?, model_id)
             .await?
             .ok_or_else(|| ServiceError::Conflict(format!("model {model_id} is not ready")))?;
         let stored: Arc<StoredModel> = Arc::new(store::from_json("models.state_json", &json)?);
@@ -340,7 +342,7 @@ impl App {
         request: DecodeRequest,
     ) -> ServiceResult<Decoded> {
         let model = self.model(task_id, model_id).await?;
-        if model.status != "ready" {
+        if model.status != ModelStatus::Ready {
             return Err(ServiceError::Conflict(format!(
                 "model {model_id} is {}, not ready",
                 model.status

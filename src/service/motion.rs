@@ -86,7 +86,8 @@ impl App {
             encoding @ Encoding::Dmp { start, goal, .. } => {
                 let dmp = dmp_of(encoding).expect("a dmp encoding has a DMP");
                 let demonstrated = if start.is_none() || goal.is_none() {
-                    store::demonstrations::mean_start_goal(self.store.reader(), task.id).await?
+                    store::demonstrations::mean_start_goal(&mut *self.store.read().await?, task.id)
+                        .await?
                 } else {
                     None
                 };

@@ -3,6 +3,7 @@
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
+use crate::api::ModelStatus;
 use crate::api::{Init, NewRun, Page, Policy, Run, Space};
 use crate::core::optimizer::{
     self, OptimizerSettings, OptimizerState, SearchBox, SettingError, StartData, StartFrom,
@@ -50,12 +51,12 @@ impl App {
         let space = request.space.unwrap_or(Space::Weights);
         let mut latent_model = None;
         if let Space::Latent { model_id } = space {
-            match store::models::get(self.store.reader(), task_id, model_id).await? {
+            match store::models::get(&mut *self.store.read().await?, task_id, model_id).await? {
                 None => errors.push(
                     "space.model_id",
                     format!("no model {model_id} of task {task_id}"),
                 ),
-                Some(model) if model.status != "ready" => {
+                Some(model) if model.status != ModelStatus::Ready => {
                     return Err(ServiceError::Conflict(format!(
                         "model {model_id} is {}, not ready",
                         model.status
@@ -164,7 +165,7 @@ impl App {
 
     /// The stored run record, or 404.
     pub(super) async fn run_record(&self, run_id: i64) -> ServiceResult<RunRecord> {
-        store::runs::get(self.store.reader(), run_id)
+        store::runs::get(&mut *self.store.read().await?, run_id)
             .await?
             .ok_or_else(|| ServiceError::NotFound(format!("no run {run_id}")))
     }
@@ -176,8 +177,8 @@ impl App {
     }
 
     async fn summarize(&self, record: RunRecord) -> ServiceResult<Run> {
-        let stats = store::runs::stats(self.store.reader(), record.id).await?;
-        let mut conn = self.store.reader().acquire().await?;
+        let stats = store::runs::stats(&mut *self.store.read().await?, record.id).await?;
+        let mut conn = self.store.read().await?;
         let state = self.optimizer_state(&mut conn, record.id).await?;
         let serialize = |value: Result<serde_json::Value, serde_json::Error>| {
             value.map_err(|e| ServiceError::Internal(format!("telemetry does not serialize: {e}")))
@@ -229,7 +230,8 @@ impl App {
     ) -> ServiceResult<Page<Run>> {
         let (after, limit) = page_bounds(limit, after)?;
         self.task(task_id).await?;
-        let records = store::runs::list(self.store.reader(), task_id, after, limit + 1).await?;
+        let records =
+            store::runs::list(&mut *self.store.read().await?, task_id, after, limit + 1).await?;
         let mut runs = Vec::with_capacity(records.len());
         for record in records {
             runs.push(self.summarize(record).await?);
@@ -246,7 +248,7 @@ impl App {
         let mut errors = FieldErrors::default();
         errors.context("context", &context, &task.context);
         errors.into_result()?;
-        let mut conn = self.store.reader().acquire().await?;
+        let mut conn = self.store.read().await?;
         let state = self.optimizer_state(&mut conn, run_id).await?;
         drop(conn);
         if run.model_based {
@@ -278,7 +280,8 @@ impl App {
                 observed_reward: None,
             });
         }
-        let points = store::trials::completed_points(self.store.reader(), run_id).await?;
+        let points =
+            store::trials::completed_points(&mut *self.store.read().await?, run_id).await?;
         let scale: Vec<f64> = task.context.iter().map(|c| c.upper - c.lower).collect();
         let candidates: Vec<(&[f64], f64)> = points
             .iter()

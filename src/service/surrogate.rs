@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::models::RunSpace;
 use super::{App, RunSpec, ServiceError, ServiceResult};
+use crate::api::RunState;
 use crate::core::bo_ucb::{AskReport, BoUcbState, Greedy, Observation, Pending};
 use crate::core::gp::GaussianProcess;
 use crate::core::optimizer::{self, OptimizerState};
@@ -223,7 +224,7 @@ impl App {
                 "run {run_id} is not bo-ucb"
             )));
         };
-        let mut conn = self.store.reader().acquire().await?;
+        let mut conn = self.store.read().await?;
         let data = self.observations(&mut conn, run_id, run, bo).await?;
         drop(conn);
         let gp = self.surrogate(run_id, state, bo, &data)?;
@@ -241,7 +242,7 @@ impl App {
     pub(super) async fn refit_if_due(&self, run_id: i64) -> ServiceResult<()> {
         let run = self.run_spec(run_id).await?;
         let _serial = self.refit_lock.lock().await;
-        let mut conn = self.store.reader().acquire().await?;
+        let mut conn = self.store.read().await?;
         let (snapshot, state) = self.optimizer_snapshot(&mut conn, run_id).await?;
         let OptimizerState::BoUcb(bo) = state.as_ref() else {
             return Ok(());
@@ -288,7 +289,7 @@ impl App {
             now,
         )
         .await?;
-        store::runs::set_progress(&mut tx, run_id, generation, "active").await?;
+        store::runs::set_progress(&mut tx, run_id, generation, RunState::Active).await?;
         tx.commit().await?;
         tracing::info!(run_id, generation, "bo-ucb kernel refitted");
         Ok(())

@@ -175,7 +175,7 @@ impl App {
 
     /// The task with this id.
     pub async fn task(&self, task_id: i64) -> ServiceResult<Task> {
-        store::tasks::get(self.store.reader(), task_id)
+        store::tasks::get(&mut *self.store.read().await?, task_id)
             .await?
             .ok_or_else(|| ServiceError::NotFound(format!("no task {task_id}")))
     }
@@ -187,7 +187,7 @@ impl App {
         after: Option<i64>,
     ) -> ServiceResult<Page<Task>> {
         let (after, limit) = page_bounds(limit, after)?;
-        let items = store::tasks::list(self.store.reader(), after, limit + 1).await?;
+        let items = store::tasks::list(&mut *self.store.read().await?, after, limit + 1).await?;
         Ok(page(items, limit, |t| t.id))
     }
 
@@ -293,7 +293,8 @@ impl App {
         let (after, limit) = page_bounds(limit, after)?;
         self.task(task_id).await?;
         let items =
-            store::demonstrations::list(self.store.reader(), task_id, after, limit + 1).await?;
+            store::demonstrations::list(&mut *self.store.read().await?, task_id, after, limit + 1)
+                .await?;
         Ok(page(items, limit, |d| d.id))
     }
 }

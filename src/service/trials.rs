@@ -7,6 +7,7 @@
 use super::metrics::TrialEvent;
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{AskRequest, FailRequest, Lease, Page, TellRequest, Trial};
+use crate::api::{RunState, TrialState};
 use crate::core::es::{Sample, SamplePool};
 use crate::core::optimizer::{self, OptimizerState};
 use crate::store::trials::SampleSelection;
@@ -16,8 +17,6 @@ use crate::store::{self, trials::Outcome, Timestamp};
 pub const MAX_WORKER_CHARS: usize = 200;
 /// Longest fail reason.
 pub const MAX_REASON_CHARS: usize = 2000;
-/// The trial states a list may be filtered by.
-pub const TRIAL_STATES: [&str; 4] = ["leased", "completed", "failed", "expired"];
 
 impl App {
     /// Leases a new trial of a run for a context.
@@ -71,7 +70,7 @@ impl App {
             id: trial_id,
             run_id,
             number,
-            state: "leased".into(),
+            state: TrialState::Leased,
             context: record.context,
             latent: record.latent,
             weights: record.weights,
@@ -112,8 +111,8 @@ impl App {
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
-        match trial.state.as_str() {
-            "completed" => {
+        match trial.state {
+            TrialState::Completed => {
                 let same = trial.reward == Some(request.reward)
                     && trial.success == request.success
                     && trial.metadata == request.metadata;
@@ -125,21 +124,21 @@ impl App {
                     )))
                 };
             }
-            "failed" => {
+            TrialState::Failed => {
                 return Err(ServiceError::Conflict(format!(
                     "trial {trial_id} was failed and cannot be told"
                 )))
             }
-            _ => {}
+            TrialState::Leased | TrialState::Expired => {}
         }
-        let late = trial.state == "expired" || lease_lapsed(&trial, now);
+        let late = trial.state == TrialState::Expired || lease_lapsed(&trial, now);
         let outcome = Outcome::Completed {
             reward: request.reward,
             success: request.success,
             metadata: request.metadata.as_ref(),
             late,
         };
-        store::trials::transition(&mut tx, trial_id, &trial.state, &outcome, now).await?;
+        store::trials::transition(&mut tx, trial_id, trial.state, &outcome, now).await?;
         update_if_due(self, &mut tx, run_id, now).await?;
         tx.commit().await?;
         if run.model_based {
@@ -148,7 +147,7 @@ impl App {
             }
         }
         let told = Trial {
-            state: "completed".into(),
+            state: TrialState::Completed,
             reward: Some(request.reward),
             success: request.success,
             metadata: request.metadata,
@@ -191,22 +190,22 @@ impl App {
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
-        match trial.state.as_str() {
-            "failed" if trial.fail_reason.as_deref() == Some(request.reason.as_str()) => {
+        match trial.state {
+            TrialState::Failed if trial.fail_reason.as_deref() == Some(request.reason.as_str()) => {
                 return Ok(trial)
             }
-            "failed" | "completed" => {
+            TrialState::Failed | TrialState::Completed => {
                 return Err(ServiceError::Conflict(format!(
                     "trial {trial_id} is already {}",
                     trial.state
                 )))
             }
-            _ => {}
+            TrialState::Leased | TrialState::Expired => {}
         }
         let outcome = Outcome::Failed {
             reason: &request.reason,
         };
-        store::trials::transition(&mut tx, trial_id, &trial.state, &outcome, now).await?;
+        store::trials::transition(&mut tx, trial_id, trial.state, &outcome, now).await?;
         let failed = self.trial_in(&mut tx, run_id, trial_id).await?;
         tx.commit().await?;
         self.metrics.record_trials(TrialEvent::Failed, 1);
@@ -219,10 +218,10 @@ impl App {
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
-        if trial.state != "leased" || lease_lapsed(&trial, now) {
+        if trial.state != TrialState::Leased || lease_lapsed(&trial, now) {
             return Err(ServiceError::Conflict(format!(
                 "trial {trial_id} holds no live lease (it is {}); a tell is still accepted and flagged late",
-                if trial.state == "leased" { "expired" } else { trial.state.as_str() }
+                if trial.state == TrialState::Leased { TrialState::Expired } else { trial.state }
             )));
         }
         let until = now.plus_seconds(i64::from(run.lease_seconds));
@@ -241,7 +240,7 @@ impl App {
         include_trajectory: bool,
     ) -> ServiceResult<Trial> {
         let run = self.run_spec(run_id).await?;
-        let mut trial = store::trials::get(self.store.reader(), run_id, trial_id)
+        let mut trial = store::trials::get(&mut *self.store.read().await?, run_id, trial_id)
             .await?
             .ok_or_else(|| {
                 ServiceError::NotFound(format!("no trial {trial_id} in run {run_id}"))
@@ -256,24 +255,20 @@ impl App {
     pub async fn list_trials(
         &self,
         run_id: i64,
-        state: Option<&str>,
+        state: Option<TrialState>,
         limit: Option<i64>,
         after: Option<i64>,
     ) -> ServiceResult<Page<Trial>> {
         let (after, limit) = page_bounds(limit, after)?;
-        if let Some(state) = state {
-            if !TRIAL_STATES.contains(&state) {
-                let mut errors = FieldErrors::default();
-                errors.push(
-                    "state",
-                    format!("must be one of {}", TRIAL_STATES.join(", ")),
-                );
-                errors.into_result()?;
-            }
-        }
         self.run_spec(run_id).await?;
-        let items =
-            store::trials::list(self.store.reader(), run_id, state, after, limit + 1).await?;
+        let items = store::trials::list(
+            &mut *self.store.read().await?,
+            run_id,
+            state,
+            after,
+            limit + 1,
+        )
+        .await?;
         Ok(page(items, limit, |t| t.id))
     }
 
@@ -365,9 +360,9 @@ async fn update_if_due(
         return Ok(());
     };
     let run_state = if telemetry.converged.is_some() {
-        "converged"
+        RunState::Converged
     } else {
-        "active"
+        RunState::Active
     };
     store::optimizer_states::insert(
         tx,

@@ -1,38 +1,37 @@
-//! Persistence: sqlx over one SQLite file.
+//! Persistence: the store interface the service uses, and its backends.
 //!
-//! One writer connection (every read-modify-write runs in `BEGIN IMMEDIATE` on it)
-//! and a small pool of read connections, all in WAL mode with `busy_timeout`,
-//! foreign keys on and, by default, `synchronous = FULL`, so an acknowledged
-//! commit survives a crash of the process or the machine (see [`Durability`]). Repositories are plain async functions per
-//! aggregate taking an executor; they know nothing of HTTP or numerics.
+//! This module is the interface: [`Store`] (open, read, begin a write, close),
+//! the [`ReadConnection`] and [`WriteTransaction`] handles, the [`Connection`]
+//! every repository function takes, [`StoreError`], [`Timestamp`] and the JSON
+//! column helpers. The repositories themselves (`tasks`, `trials`, …: plain async
+//! functions per aggregate, knowing nothing of HTTP or numerics) and the
+//! connection handling live in one backend module, today [`sqlite`]: one SQLite
+//! file with one writer connection (every read-modify-write runs in
+//! `BEGIN IMMEDIATE` on it) and a small pool of read connections. A second
+//! backend is a sibling module with the same items (see docs/ARCHITECTURE.md,
+//! "Storage"); the contract suite in `contract.rs` runs against each one.
+//! Nothing outside `store` names a sqlx type.
 
-pub mod demonstrations;
-pub mod models;
-pub mod optimizer_states;
-pub mod runs;
-pub mod tasks;
-pub mod tokens;
-pub mod trials;
+#[cfg(test)]
+pub(crate) mod contract;
+pub mod sqlite;
 
+use sqlite as backend;
+
+pub use backend::{demonstrations, models, optimizer_states, runs, tasks, tokens, trials};
+
+use std::ops::{Deref, DerefMut};
 use std::path::Path;
 use std::str::FromStr;
-use std::time::Duration;
 
-use sqlx::migrate::Migrator;
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
-use sqlx::{Sqlite, Transaction};
 use time::format_description::well_known::Rfc3339;
 use time::OffsetDateTime;
-
-/// The schema migrations, embedded from `migrations/` at compile time.
-pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
 
 /// Errors of the persistence layer.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
-    /// The database refused or failed a statement.
+    /// The database refused or failed a statement, or a column was missing or of
+    /// the wrong type.
     #[error("database error: {0}")]
     Database(#[from] sqlx::Error),
     /// Applying the migrations failed.
@@ -46,128 +45,121 @@ pub enum StoreError {
         /// The decoding error.
         source: serde_json::Error,
     },
+    /// A stored state column holds a value no enum variant spells.
+    #[error("unknown value {value:?} stored in {column}")]
+    UnknownValue {
+        /// The column that held it.
+        column: &'static str,
+        /// The stored text.
+        value: String,
+    },
 }
 
 /// Result of a store operation.
 pub type StoreResult<T> = Result<T, StoreError>;
 
-/// A connection of this backend as the repository functions take it; a write
-/// transaction dereferences to one.
-pub type Connection = sqlx::SqliteConnection;
+/// A connection of the backend, as every repository function takes it; a
+/// [`ReadConnection`] and a [`WriteTransaction`] dereference to one.
+pub type Connection = backend::Connection;
 
-/// A write transaction on the writer connection; `commit().await` ends it, and
-/// dropping it rolls back.
-pub type WriteTransaction = Transaction<'static, Sqlite>;
-
-/// An open database: the writer connection and the read pool.
+/// An open database.
 #[derive(Clone, Debug)]
-pub struct Store {
-    writer: SqlitePool,
-    reader: SqlitePool,
-}
+pub struct Store(backend::Database);
+
+/// A connection for reads outside a write transaction; dropping it returns it.
+#[derive(Debug)]
+pub struct ReadConnection(backend::ReadConnection);
+
+/// A write transaction; [`WriteTransaction::commit`] ends it, and dropping it rolls back.
+#[derive(Debug)]
+pub struct WriteTransaction(backend::WriteTransaction);
 
 /// When a commit reaches the disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Durability {
-    /// `synchronous = FULL`: every commit is fsynced before it is acknowledged;
-    /// survives a crash of the process, the OS or the machine.
+    /// Every commit is on disk before it is acknowledged; survives a crash of
+    /// the process, the OS or the machine (SQLite: `synchronous = FULL`).
     #[default]
     Full,
-    /// `synchronous = NORMAL`: commits survive a crash of the process (the WAL is
-    /// in the OS cache) but the last ones may be lost on power loss or an OS crash.
+    /// Commits survive a crash of the process but the last ones may be lost on
+    /// power loss or an OS crash (SQLite: `synchronous = NORMAL`).
     Normal,
 }
 
-fn connect_options(path: &Path, durability: Durability) -> SqliteConnectOptions {
-    SqliteConnectOptions::new()
-        .filename(path)
-        .create_if_missing(true)
-        .journal_mode(SqliteJournalMode::Wal)
-        .synchronous(match durability {
-            Durability::Full => SqliteSynchronous::Full,
-            Durability::Normal => SqliteSynchronous::Normal,
-        })
-        .busy_timeout(Duration::from_secs(10))
-        .foreign_keys(true)
-}
-
 impl Store {
-    /// Opens (creating if missing) the database at `path` and applies pending migrations.
+    /// Opens (creating if missing) the database at `path` with up to
+    /// `read_connections` read connections, and applies pending migrations.
     pub async fn open(
         path: &Path,
         read_connections: u32,
         durability: Durability,
     ) -> StoreResult<Store> {
-        let writer = SqlitePoolOptions::new()
-            .max_connections(1)
-            .min_connections(1)
-            // No ping round trip to the connection thread on every acquire: a
-            // broken connection surfaces as an error of the statement instead.
-            .test_before_acquire(false)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(connect_options(path, durability))
-            .await?;
-        MIGRATOR.run(&writer).await?;
-        let reader = SqlitePoolOptions::new()
-            .max_connections(read_connections.max(1))
-            .test_before_acquire(false)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(connect_options(path, durability).read_only(true))
-            .await?;
-        Ok(Store { writer, reader })
+        Ok(Store(
+            backend::Database::open(path, read_connections, durability).await?,
+        ))
     }
 
-    /// Applies pending migrations to the database at `path` and closes it.
+    /// Applies pending migrations to the database at `path` and closes it;
+    /// returns how many migrations the database has applied.
     pub async fn migrate(path: &Path) -> StoreResult<usize> {
         let store = Store::open(path, 1, Durability::Full).await?;
-        let applied: i64 =
-            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success")
-                .fetch_one(&store.reader)
-                .await?;
+        let applied = store.0.applied_migrations().await;
         store.close().await;
-        Ok(applied as usize)
+        applied
     }
 
-    /// Starts a write transaction with `BEGIN IMMEDIATE` on the single writer connection.
+    /// Starts a write transaction; writes are serialised, one transaction at a time.
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
-        Ok(self.writer.begin_with("BEGIN IMMEDIATE").await?)
+        Ok(WriteTransaction(self.0.begin_write().await?))
     }
 
-    /// The read pool, for queries outside write transactions.
-    pub fn reader(&self) -> &SqlitePool {
-        &self.reader
+    /// A read connection, for queries outside write transactions.
+    pub async fn read(&self) -> StoreResult<ReadConnection> {
+        Ok(ReadConnection(self.0.read().await?))
     }
 
     /// True when the database answers and every embedded migration is applied.
     pub async fn is_ready(&self) -> bool {
-        let applied: Result<i64, _> =
-            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success")
-                .fetch_one(&self.reader)
-                .await;
-        matches!(applied, Ok(n) if n as usize == MIGRATOR.iter().count())
+        self.0.is_ready().await
     }
 
-    /// Closes the read pool, checkpoints the WAL into the main file
-    /// (`PRAGMA wal_checkpoint(TRUNCATE)`, which also empties the `-wal` file),
-    /// logs the outcome and closes the writer.
+    /// Flushes what the backend buffers (SQLite: checkpoints the WAL), logs the
+    /// outcome and closes every connection.
     pub async fn close(&self) {
-        self.reader.close().await;
-        let checkpoint: Result<(i64, i64, i64), _> =
-            sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
-                .fetch_one(&self.writer)
-                .await;
-        match checkpoint {
-            Ok((0, frames, checkpointed)) => {
-                tracing::info!(frames, checkpointed, "WAL checkpointed and truncated")
-            }
-            Ok((_, frames, checkpointed)) => tracing::warn!(
-                frames,
-                checkpointed,
-                "WAL checkpoint incomplete: another connection is reading"
-            ),
-            Err(error) => tracing::warn!(%error, "WAL checkpoint on close failed"),
-        }
-        self.writer.close().await;
+        self.0.close().await
+    }
+}
+
+impl WriteTransaction {
+    /// Commits the transaction.
+    pub async fn commit(self) -> StoreResult<()> {
+        Ok(self.0.commit().await?)
+    }
+}
+
+impl Deref for ReadConnection {
+    type Target = Connection;
+    fn deref(&self) -> &Connection {
+        &self.0
+    }
+}
+
+impl DerefMut for ReadConnection {
+    fn deref_mut(&mut self) -> &mut Connection {
+        &mut self.0
+    }
+}
+
+impl Deref for WriteTransaction {
+    type Target = Connection;
+    fn deref(&self) -> &Connection {
+        &self.0
+    }
+}
+
+impl DerefMut for WriteTransaction {
+    fn deref_mut(&mut self) -> &mut Connection {
+        &mut self.0
     }
 }
 
@@ -241,12 +233,21 @@ pub fn from_json_opt<T: serde::de::DeserializeOwned>(
     text.map(|t| from_json(column, t)).transpose()
 }
 
+/// Parses a stored state column into its enum; a text no variant spells is a
+/// [`StoreError::UnknownValue`] naming `column`.
+pub fn parse_stored<T: FromStr>(column: &'static str, text: &str) -> StoreResult<T> {
+    text.parse().map_err(|_| StoreError::UnknownValue {
+        column,
+        value: text.to_owned(),
+    })
+}
+
 #[cfg(test)]
 pub(crate) mod test_support {
-    use super::{tasks, Store, Timestamp};
+    use super::{tasks, Connection, Durability, Store, Timestamp};
 
     /// Inserts a context-free raw task with `dim` parameters; returns its id.
-    pub async fn insert_raw_task(conn: &mut sqlx::SqliteConnection, dim: i64) -> i64 {
+    pub async fn insert_raw_task(conn: &mut Connection, dim: i64) -> i64 {
         let record = tasks::NewTaskRecord {
             name: "t".into(),
             context_json: "[]".into(),
@@ -266,7 +267,7 @@ pub(crate) mod test_support {
     /// A fresh database in a temporary directory (kept alive by the returned guard).
     pub async fn fresh_store() -> (Store, tempfile::TempDir) {
         let dir = tempfile::tempdir().expect("temp dir");
-        let store = Store::open(&dir.path().join("test.db"), 2, super::Durability::Full)
+        let store = Store::open(&dir.path().join("test.db"), 2, Durability::Full)
             .await
             .expect("open store");
         (store, dir)
@@ -276,6 +277,7 @@ pub(crate) mod test_support {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::api::TrialState;
 
     #[test]
     fn timestamps_round_trip_and_sort() {
@@ -286,37 +288,20 @@ mod tests {
         assert_eq!(a.to_text().len(), "2026-12-13T14:00:00.000Z".len());
     }
 
+    #[test]
+    fn unknown_stored_states_are_errors_naming_the_column() {
+        let state: TrialState = parse_stored("trials.state", "expired").unwrap();
+        assert_eq!(state, TrialState::Expired);
+        let error = parse_stored::<TrialState>("trials.state", "done").unwrap_err();
+        assert!(
+            matches!(&error, StoreError::UnknownValue { column: "trials.state", value } if value == "done"),
+            "{error}"
+        );
+    }
+
     #[tokio::test]
     async fn open_applies_migrations_and_is_ready() {
         let (store, _dir) = test_support::fresh_store().await;
         assert!(store.is_ready().await);
-        let views: Vec<String> =
-            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'view' ORDER BY name")
-                .fetch_all(store.reader())
-                .await
-                .unwrap();
-        assert_eq!(views, vec!["learning_curve", "trial_summary"]);
-        let journal: String = sqlx::query_scalar("PRAGMA journal_mode")
-            .fetch_one(store.reader())
-            .await
-            .unwrap();
-        assert_eq!(journal, "wal");
-    }
-
-    #[tokio::test]
-    async fn infinite_reals_are_refused_by_the_schema() {
-        let (store, _dir) = test_support::fresh_store().await;
-        let mut tx = store.begin_write().await.unwrap();
-        let task_id = test_support::insert_raw_task(&mut tx, 1).await;
-        let result = sqlx::query(
-            "INSERT INTO demonstrations (task_id, context_json, weights_json, reward, created_at)
-             VALUES (?, '[]', '[0]', ?, 'now')",
-        )
-        .bind(task_id)
-        .bind(f64::INFINITY)
-        .execute(&mut *tx)
-        .await;
-        let error = result.expect_err("an infinite reward must violate the CHECK");
-        assert!(error.to_string().contains("CHECK"), "{error}");
     }
 }

@@ -1,9 +1,10 @@
 //! Demonstrations repository.
 
-use sqlx::{Row, SqliteConnection, SqlitePool};
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
 
-use super::{from_json, from_json_opt, to_json, StoreResult, Timestamp};
 use crate::api::Demonstration;
+use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
 /// A validated, encoded demonstration ready to insert.
 #[derive(Debug, Clone)]
@@ -26,7 +27,7 @@ pub struct NewDemonstrationRecord {
 
 /// Inserts one demonstration of `task_id` and returns its id.
 pub async fn insert(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     task_id: i64,
     demo: &NewDemonstrationRecord,
     now: Timestamp,
@@ -51,22 +52,25 @@ pub async fn insert(
     Ok(id)
 }
 
-fn demonstration_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<Demonstration> {
+fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
     Ok(Demonstration {
-        id: row.get("id"),
-        task_id: row.get("task_id"),
-        context: from_json("demonstrations.context_json", row.get("context_json"))?,
-        weights: from_json("demonstrations.weights_json", row.get("weights_json"))?,
-        trajectory: from_json_opt("demonstrations.trajectory_json", row.get("trajectory_json"))?,
-        reward: row.get("reward"),
-        label: row.get("label"),
-        created_at: row.get("created_at"),
+        id: row.try_get("id")?,
+        task_id: row.try_get("task_id")?,
+        context: from_json("demonstrations.context_json", row.try_get("context_json")?)?,
+        weights: from_json("demonstrations.weights_json", row.try_get("weights_json")?)?,
+        trajectory: from_json_opt(
+            "demonstrations.trajectory_json",
+            row.try_get("trajectory_json")?,
+        )?,
+        reward: row.try_get("reward")?,
+        label: row.try_get("label")?,
+        created_at: row.try_get("created_at")?,
     })
 }
 
 /// Up to `limit` demonstrations of a task with ids greater than `after`.
 pub async fn list(
-    pool: &SqlitePool,
+    conn: &mut Connection,
     task_id: i64,
     after: i64,
     limit: i64,
@@ -78,14 +82,14 @@ pub async fn list(
     .bind(task_id)
     .bind(after)
     .bind(limit)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(demonstration_from_row).collect()
 }
 
 /// Id, context and weights of every demonstration of a task, in id order.
 pub async fn all_points(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>)>> {
     let rows = sqlx::query(
@@ -100,7 +104,7 @@ pub async fn all_points(
 /// Id, context, weights and reward of every demonstration of a task that carries
 /// a reward, in id order.
 pub async fn rewarded_points(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>, f64)>> {
     let rows = sqlx::query(
@@ -112,24 +116,24 @@ pub async fn rewarded_points(
     .await?;
     rows.iter()
         .map(|row| {
-            point_from_row(row)
-                .map(|(id, context, weights)| (id, context, weights, row.get("reward")))
+            let (id, context, weights) = point_from_row(row)?;
+            Ok((id, context, weights, row.try_get("reward")?))
         })
         .collect()
 }
 
 /// (id, context, weights) of a demonstration row.
-fn point_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
+fn point_from_row(row: &SqliteRow) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
     Ok((
-        row.get("id"),
-        from_json("demonstrations.context_json", row.get("context_json"))?,
-        from_json("demonstrations.weights_json", row.get("weights_json"))?,
+        row.try_get("id")?,
+        from_json("demonstrations.context_json", row.try_get("context_json")?)?,
+        from_json("demonstrations.weights_json", row.try_get("weights_json")?)?,
     ))
 }
 
 /// Mean DMP start and goal over a task's demonstrations that carry them.
 pub async fn mean_start_goal(
-    pool: &SqlitePool,
+    conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Option<(Vec<f64>, Vec<f64>)>> {
     let rows = sqlx::query(
@@ -137,12 +141,12 @@ pub async fn mean_start_goal(
          WHERE task_id = ? AND start_json IS NOT NULL AND goal_json IS NOT NULL",
     )
     .bind(task_id)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     let mut sums: Option<(Vec<f64>, Vec<f64>)> = None;
     for row in &rows {
-        let start: Vec<f64> = from_json("demonstrations.start_json", row.get("start_json"))?;
-        let goal: Vec<f64> = from_json("demonstrations.goal_json", row.get("goal_json"))?;
+        let start: Vec<f64> = from_json("demonstrations.start_json", row.try_get("start_json")?)?;
+        let goal: Vec<f64> = from_json("demonstrations.goal_json", row.try_get("goal_json")?)?;
         match sums.as_mut() {
             None => sums = Some((start, goal)),
             Some((s, g)) => {

@@ -1,9 +1,11 @@
 //! Runs repository.
 
-use sqlx::{Row, SqliteConnection, SqlitePool};
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
 
-use super::{from_json, StoreResult, Timestamp};
-use crate::api::{Space, TrialCounts};
+use super::text_enum;
+use crate::api::{RunState, Space, TrialCounts, TrialState};
+use crate::store::{from_json, Connection, StoreResult, Timestamp};
 
 /// A run ready to insert.
 #[derive(Debug, Clone)]
@@ -41,8 +43,8 @@ pub struct RunRecord {
     pub seed: u64,
     /// Lease length in seconds.
     pub lease_seconds: u32,
-    /// `active`, `converged` or `stopped`.
-    pub state: String,
+    /// Where the run is.
+    pub state: RunState,
     /// Current optimiser generation.
     pub generation: i64,
     /// Creation time.
@@ -50,11 +52,7 @@ pub struct RunRecord {
 }
 
 /// Inserts a run and returns its id.
-pub async fn insert(
-    conn: &mut SqliteConnection,
-    run: &NewRunRecord,
-    now: Timestamp,
-) -> StoreResult<i64> {
+pub async fn insert(conn: &mut Connection, run: &NewRunRecord, now: Timestamp) -> StoreResult<i64> {
     let id = sqlx::query(
         "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
                            lease_seconds, created_at)
@@ -78,36 +76,33 @@ pub async fn insert(
 const SELECT_RUN: &str = "SELECT id, task_id, optimizer_kind, settings_json, space_json, seed,
         lease_seconds, state, generation, created_at FROM runs";
 
-fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<RunRecord> {
+fn run_from_row(row: &SqliteRow) -> StoreResult<RunRecord> {
     Ok(RunRecord {
-        id: row.get("id"),
-        task_id: row.get("task_id"),
-        optimizer_kind: row.get("optimizer_kind"),
-        settings: from_json("runs.settings_json", row.get("settings_json"))?,
-        space: from_json("runs.space_json", row.get("space_json"))?,
-        seed: row.get::<i64, _>("seed") as u64,
-        lease_seconds: row.get::<i64, _>("lease_seconds") as u32,
-        state: row.get("state"),
-        generation: row.get("generation"),
-        created_at: row.get("created_at"),
+        id: row.try_get("id")?,
+        task_id: row.try_get("task_id")?,
+        optimizer_kind: row.try_get("optimizer_kind")?,
+        settings: from_json("runs.settings_json", row.try_get("settings_json")?)?,
+        space: from_json("runs.space_json", row.try_get("space_json")?)?,
+        seed: row.try_get::<i64, _>("seed")? as u64,
+        lease_seconds: row.try_get::<i64, _>("lease_seconds")? as u32,
+        state: text_enum(row, "state", "runs.state")?,
+        generation: row.try_get("generation")?,
+        created_at: row.try_get("created_at")?,
     })
 }
 
 /// The run with this id.
-pub async fn get<'e, E>(executor: E, id: i64) -> StoreResult<Option<RunRecord>>
-where
-    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
-{
+pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<RunRecord>> {
     let row = sqlx::query(&format!("{SELECT_RUN} WHERE id = ?"))
         .bind(id)
-        .fetch_optional(executor)
+        .fetch_optional(conn)
         .await?;
     row.as_ref().map(run_from_row).transpose()
 }
 
 /// Up to `limit` runs of a task with ids greater than `after`.
 pub async fn list(
-    pool: &SqlitePool,
+    conn: &mut Connection,
     task_id: i64,
     after: i64,
     limit: i64,
@@ -118,7 +113,7 @@ pub async fn list(
     .bind(task_id)
     .bind(after)
     .bind(limit)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(run_from_row).collect()
 }
@@ -137,51 +132,52 @@ pub struct RunStats {
 }
 
 /// Counts, best reward and success rate of a run's trials.
-pub async fn stats(pool: &SqlitePool, run_id: i64) -> StoreResult<RunStats> {
+pub async fn stats(conn: &mut Connection, run_id: i64) -> StoreResult<RunStats> {
     let mut stats = RunStats::default();
     let rows =
         sqlx::query("SELECT state, count(*) AS n FROM trials WHERE run_id = ? GROUP BY state")
             .bind(run_id)
-            .fetch_all(pool)
+            .fetch_all(&mut *conn)
             .await?;
     for row in rows {
-        let n: i64 = row.get("n");
-        match row.get::<&str, _>("state") {
-            "leased" => stats.counts.leased = n,
-            "completed" => stats.counts.completed = n,
-            "failed" => stats.counts.failed = n,
-            _ => stats.counts.expired = n,
-        }
+        let n: i64 = row.try_get("n")?;
+        let count = match text_enum(&row, "state", "trials.state")? {
+            TrialState::Leased => &mut stats.counts.leased,
+            TrialState::Completed => &mut stats.counts.completed,
+            TrialState::Failed => &mut stats.counts.failed,
+            TrialState::Expired => &mut stats.counts.expired,
+        };
+        *count = n;
     }
     let row = sqlx::query(
         "SELECT sum(late) AS late, avg(success) AS success_rate FROM trials
          WHERE run_id = ? AND state = 'completed'",
     )
     .bind(run_id)
-    .fetch_one(pool)
+    .fetch_one(&mut *conn)
     .await?;
-    stats.late_tells = row.get::<Option<i64>, _>("late").unwrap_or(0);
-    stats.success_rate = row.get("success_rate");
+    stats.late_tells = row.try_get::<Option<i64>, _>("late")?.unwrap_or(0);
+    stats.success_rate = row.try_get("success_rate")?;
     stats.best = sqlx::query_as(
         "SELECT id, reward FROM trials WHERE run_id = ? AND state = 'completed'
          ORDER BY reward DESC, id LIMIT 1",
     )
     .bind(run_id)
-    .fetch_optional(pool)
+    .fetch_optional(&mut *conn)
     .await?;
     Ok(stats)
 }
 
 /// Records a run's generation and state after an optimiser update.
 pub async fn set_progress(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     run_id: i64,
     generation: i64,
-    state: &str,
+    state: RunState,
 ) -> StoreResult<()> {
     sqlx::query("UPDATE runs SET generation = ?, state = ? WHERE id = ?")
         .bind(generation)
-        .bind(state)
+        .bind(state.as_str())
         .bind(run_id)
         .execute(conn)
         .await?;

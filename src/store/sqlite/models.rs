@@ -1,10 +1,12 @@
 //! Latent models repository: a model row goes `queued` → `fitting` → `ready`
 //! (with its fitted state) or `failed` (with the reason).
 
-use sqlx::{Row, SqliteConnection, SqlitePool};
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
 
-use super::{StoreResult, Timestamp};
-use crate::api::Model;
+use super::text_enum;
+use crate::api::{Model, ModelStatus};
+use crate::store::{Connection, StoreResult, Timestamp};
 
 const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error, log_likelihood,
         iterations, fit_ms, created_at FROM models";
@@ -12,26 +14,26 @@ const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error,
 /// Why unfinished fits are failed when the server starts.
 pub const INTERRUPTED: &str = "the server stopped during the fit; create the model again";
 
-fn model_from_row(row: &sqlx::sqlite::SqliteRow) -> Model {
-    Model {
-        id: row.get("id"),
-        task_id: row.get("task_id"),
-        kind: row.get("kind"),
-        latent_dim: row.get::<i64, _>("latent_dim") as u32,
-        status: row.get("status"),
-        log_likelihood: row.get("log_likelihood"),
-        iterations: row.get("iterations"),
-        fit_ms: row.get("fit_ms"),
-        error: row.get("error"),
-        created_at: row.get("created_at"),
+fn model_from_row(row: &SqliteRow) -> StoreResult<Model> {
+    Ok(Model {
+        id: row.try_get("id")?,
+        task_id: row.try_get("task_id")?,
+        kind: row.try_get("kind")?,
+        latent_dim: row.try_get::<i64, _>("latent_dim")? as u32,
+        status: text_enum(row, "status", "models.status")?,
+        log_likelihood: row.try_get("log_likelihood")?,
+        iterations: row.try_get("iterations")?,
+        fit_ms: row.try_get("fit_ms")?,
+        error: row.try_get("error")?,
+        created_at: row.try_get("created_at")?,
         latent: None,
         summary: None,
-    }
+    })
 }
 
 /// Inserts a `queued` model of `task_id` and returns its id.
 pub async fn insert(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     task_id: i64,
     kind: &str,
     latent_dim: u32,
@@ -40,12 +42,13 @@ pub async fn insert(
 ) -> StoreResult<i64> {
     let id = sqlx::query(
         "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, created_at, updated_at)
-         VALUES (?, ?, ?, ?, 'queued', ?, ?)",
+         VALUES (?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(task_id)
     .bind(kind)
     .bind(i64::from(latent_dim))
     .bind(settings_json)
+    .bind(ModelStatus::Queued.as_str())
     .bind(now.to_text())
     .bind(now.to_text())
     .execute(conn)
@@ -55,14 +58,14 @@ pub async fn insert(
 }
 
 /// Marks a queued model as fitting.
-pub async fn set_fitting(conn: &mut SqliteConnection, id: i64, now: Timestamp) -> StoreResult<()> {
-    sqlx::query(
-        "UPDATE models SET status = 'fitting', updated_at = ? WHERE id = ? AND status = 'queued'",
-    )
-    .bind(now.to_text())
-    .bind(id)
-    .execute(conn)
-    .await?;
+pub async fn set_fitting(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<()> {
+    sqlx::query("UPDATE models SET status = ?, updated_at = ? WHERE id = ? AND status = ?")
+        .bind(ModelStatus::Fitting.as_str())
+        .bind(now.to_text())
+        .bind(id)
+        .bind(ModelStatus::Queued.as_str())
+        .execute(conn)
+        .await?;
     Ok(())
 }
 
@@ -81,16 +84,17 @@ pub struct FittedModel<'a> {
 
 /// Stores a finished fit and marks the model ready.
 pub async fn set_ready(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     id: i64,
     fitted: &FittedModel<'_>,
     now: Timestamp,
 ) -> StoreResult<()> {
     sqlx::query(
-        "UPDATE models SET status = 'ready', log_likelihood = ?, iterations = ?, fit_ms = ?,
+        "UPDATE models SET status = ?, log_likelihood = ?, iterations = ?, fit_ms = ?,
                 state_json = ?, error = NULL, updated_at = ?
          WHERE id = ?",
     )
+    .bind(ModelStatus::Ready.as_str())
     .bind(fitted.log_likelihood)
     .bind(fitted.iterations)
     .bind(fitted.fit_ms)
@@ -104,12 +108,13 @@ pub async fn set_ready(
 
 /// Marks a model failed with the reason.
 pub async fn set_failed(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     id: i64,
     error: &str,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query("UPDATE models SET status = 'failed', error = ?, updated_at = ? WHERE id = ?")
+    sqlx::query("UPDATE models SET status = ?, error = ?, updated_at = ? WHERE id = ?")
+        .bind(ModelStatus::Failed.as_str())
         .bind(error)
         .bind(now.to_text())
         .bind(id)
@@ -120,42 +125,45 @@ pub async fn set_failed(
 
 /// Fails every model left `queued` or `fitting` (by a server that stopped mid-fit);
 /// returns how many.
-pub async fn fail_unfinished(conn: &mut SqliteConnection, now: Timestamp) -> StoreResult<u64> {
+pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
     let done = sqlx::query(
-        "UPDATE models SET status = 'failed', error = ?, updated_at = ?
-         WHERE status IN ('queued', 'fitting')",
+        "UPDATE models SET status = ?, error = ?, updated_at = ? WHERE status IN (?, ?)",
     )
+    .bind(ModelStatus::Failed.as_str())
     .bind(INTERRUPTED)
     .bind(now.to_text())
+    .bind(ModelStatus::Queued.as_str())
+    .bind(ModelStatus::Fitting.as_str())
     .execute(conn)
     .await?;
     Ok(done.rows_affected())
 }
 
 /// The fitted state (JSON) of a ready model.
-pub async fn state_json(pool: &SqlitePool, model_id: i64) -> StoreResult<Option<String>> {
+pub async fn state_json(conn: &mut Connection, model_id: i64) -> StoreResult<Option<String>> {
     Ok(
-        sqlx::query_scalar("SELECT state_json FROM models WHERE id = ? AND status = 'ready'")
+        sqlx::query_scalar("SELECT state_json FROM models WHERE id = ? AND status = ?")
             .bind(model_id)
-            .fetch_optional(pool)
+            .bind(ModelStatus::Ready.as_str())
+            .fetch_optional(&mut *conn)
             .await?
             .flatten(),
     )
 }
 
 /// The model `model_id` of task `task_id`.
-pub async fn get(pool: &SqlitePool, task_id: i64, model_id: i64) -> StoreResult<Option<Model>> {
+pub async fn get(conn: &mut Connection, task_id: i64, model_id: i64) -> StoreResult<Option<Model>> {
     let row = sqlx::query(&format!("{SELECT_MODEL} WHERE id = ? AND task_id = ?"))
         .bind(model_id)
         .bind(task_id)
-        .fetch_optional(pool)
+        .fetch_optional(&mut *conn)
         .await?;
-    Ok(row.as_ref().map(model_from_row))
+    row.as_ref().map(model_from_row).transpose()
 }
 
 /// Up to `limit` models of a task with ids greater than `after`.
 pub async fn list(
-    pool: &SqlitePool,
+    conn: &mut Connection,
     task_id: i64,
     after: i64,
     limit: i64,
@@ -166,7 +174,7 @@ pub async fn list(
     .bind(task_id)
     .bind(after)
     .bind(limit)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
-    Ok(rows.iter().map(model_from_row).collect())
+    rows.iter().map(model_from_row).collect()
 }

@@ -2,11 +2,16 @@
 //!
 //! Every state transition goes through [`transition`] or [`insert_leased`], which
 //! write the trial row and exactly one `trial_events` row in the caller's transaction.
+//! States are written from [`TrialState`]; filters spell them as SQL literals
+//! (`state = 'completed'`), because SQLite uses a partial index only for a query
+//! whose WHERE clause names the index's literal.
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
 
-use super::{from_json, from_json_opt, to_json, StoreResult, Timestamp};
-use crate::api::Trial;
+use super::text_enum;
+use crate::api::{Trial, TrialState};
+use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
 /// A freshly asked trial.
 #[derive(Debug, Clone)]
@@ -33,31 +38,31 @@ const SELECT_TRIAL: &str = "SELECT id, run_id, number, state, context_json, late
         weights_json, generation, worker, lease_expires_at, reward, success, late,
         metadata_json, fail_reason, created_at, completed_at FROM trials";
 
-fn trial_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<Trial> {
+fn trial_from_row(row: &SqliteRow) -> StoreResult<Trial> {
     Ok(Trial {
-        id: row.get("id"),
-        run_id: row.get("run_id"),
-        number: row.get("number"),
-        state: row.get("state"),
-        context: from_json("trials.context_json", row.get("context_json"))?,
-        latent: from_json_opt("trials.latent_json", row.get("latent_json"))?,
-        weights: from_json("trials.weights_json", row.get("weights_json"))?,
+        id: row.try_get("id")?,
+        run_id: row.try_get("run_id")?,
+        number: row.try_get("number")?,
+        state: text_enum(row, "state", "trials.state")?,
+        context: from_json("trials.context_json", row.try_get("context_json")?)?,
+        latent: from_json_opt("trials.latent_json", row.try_get("latent_json")?)?,
+        weights: from_json("trials.weights_json", row.try_get("weights_json")?)?,
         trajectory: None,
-        generation: row.get("generation"),
-        worker: row.get("worker"),
-        lease_expires_at: row.get("lease_expires_at"),
-        reward: row.get("reward"),
-        success: row.get::<Option<i64>, _>("success").map(|s| s == 1),
-        metadata: from_json_opt("trials.metadata_json", row.get("metadata_json"))?,
-        late: row.get::<i64, _>("late") == 1,
-        fail_reason: row.get("fail_reason"),
-        created_at: row.get("created_at"),
-        completed_at: row.get("completed_at"),
+        generation: row.try_get("generation")?,
+        worker: row.try_get("worker")?,
+        lease_expires_at: row.try_get("lease_expires_at")?,
+        reward: row.try_get("reward")?,
+        success: row.try_get::<Option<i64>, _>("success")?.map(|s| s == 1),
+        metadata: from_json_opt("trials.metadata_json", row.try_get("metadata_json")?)?,
+        late: row.try_get::<i64, _>("late")? == 1,
+        fail_reason: row.try_get("fail_reason")?,
+        created_at: row.try_get("created_at")?,
+        completed_at: row.try_get("completed_at")?,
     })
 }
 
 /// The next ask number of a run (1 for the first trial).
-pub async fn next_number(conn: &mut SqliteConnection, run_id: i64) -> StoreResult<i64> {
+pub async fn next_number(conn: &mut Connection, run_id: i64) -> StoreResult<i64> {
     Ok(
         sqlx::query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = ?")
             .bind(run_id)
@@ -68,17 +73,18 @@ pub async fn next_number(conn: &mut SqliteConnection, run_id: i64) -> StoreResul
 
 /// Inserts a leased trial and its creation event; returns the trial id.
 pub async fn insert_leased(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     trial: &NewTrialRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
     let id = sqlx::query(
         "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
                              generation, worker, lease_expires_at, created_at)
-         VALUES (?, ?, 'leased', ?, ?, ?, ?, ?, ?, ?)",
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(trial.run_id)
     .bind(trial.number)
+    .bind(TrialState::Leased.as_str())
     .bind(to_json(&trial.context))
     .bind(trial.latent.as_ref().map(to_json))
     .bind(to_json(&trial.weights))
@@ -89,16 +95,25 @@ pub async fn insert_leased(
     .execute(&mut *conn)
     .await?
     .last_insert_rowid();
-    insert_event(conn, id, None, "leased", now, trial.worker.as_deref(), None).await?;
+    insert_event(
+        conn,
+        id,
+        None,
+        TrialState::Leased,
+        now,
+        trial.worker.as_deref(),
+        None,
+    )
+    .await?;
     Ok(id)
 }
 
 /// Appends one row to the event log.
 async fn insert_event(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     trial_id: i64,
-    from_state: Option<&str>,
-    to_state: &str,
+    from_state: Option<TrialState>,
+    to_state: TrialState,
     at: Timestamp,
     worker: Option<&str>,
     detail: Option<&str>,
@@ -108,8 +123,8 @@ async fn insert_event(
          VALUES (?, ?, ?, ?, ?, ?)",
     )
     .bind(trial_id)
-    .bind(from_state)
-    .bind(to_state)
+    .bind(from_state.map(TrialState::as_str))
+    .bind(to_state.as_str())
     .bind(at.to_text())
     .bind(worker)
     .bind(detail)
@@ -119,23 +134,20 @@ async fn insert_event(
 }
 
 /// The trial `trial_id` of run `run_id`.
-pub async fn get<'e, E>(executor: E, run_id: i64, trial_id: i64) -> StoreResult<Option<Trial>>
-where
-    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
-{
+pub async fn get(conn: &mut Connection, run_id: i64, trial_id: i64) -> StoreResult<Option<Trial>> {
     let row = sqlx::query(&format!("{SELECT_TRIAL} WHERE id = ? AND run_id = ?"))
         .bind(trial_id)
         .bind(run_id)
-        .fetch_optional(executor)
+        .fetch_optional(conn)
         .await?;
     row.as_ref().map(trial_from_row).transpose()
 }
 
 /// Up to `limit` trials of a run with ids greater than `after`, optionally of one state.
 pub async fn list(
-    pool: &sqlx::SqlitePool,
+    conn: &mut Connection,
     run_id: i64,
-    state: Option<&str>,
+    state: Option<TrialState>,
     after: i64,
     limit: i64,
 ) -> StoreResult<Vec<Trial>> {
@@ -144,10 +156,10 @@ pub async fn list(
          ORDER BY id LIMIT ?4"
     ))
     .bind(run_id)
-    .bind(state)
+    .bind(state.map(TrialState::as_str))
     .bind(after)
     .bind(limit)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(trial_from_row).collect()
 }
@@ -175,9 +187,9 @@ pub enum Outcome<'a> {
 
 /// Moves a trial from `from_state` to completed or failed, with its event row.
 pub async fn transition(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     trial_id: i64,
-    from_state: &str,
+    from_state: TrialState,
     outcome: &Outcome<'_>,
     now: Timestamp,
 ) -> StoreResult<()> {
@@ -189,9 +201,10 @@ pub async fn transition(
             late,
         } => {
             sqlx::query(
-                "UPDATE trials SET state = 'completed', reward = ?, success = ?, metadata_json = ?,
+                "UPDATE trials SET state = ?, reward = ?, success = ?, metadata_json = ?,
                         late = ?, completed_at = ? WHERE id = ?",
             )
+            .bind(TrialState::Completed.as_str())
             .bind(reward)
             .bind(success.map(i64::from))
             .bind(metadata.map(to_json))
@@ -200,18 +213,19 @@ pub async fn transition(
             .bind(trial_id)
             .execute(&mut *conn)
             .await?;
-            "completed"
+            TrialState::Completed
         }
         Outcome::Failed { reason } => {
             sqlx::query(
-                "UPDATE trials SET state = 'failed', fail_reason = ?, completed_at = ? WHERE id = ?",
+                "UPDATE trials SET state = ?, fail_reason = ?, completed_at = ? WHERE id = ?",
             )
+            .bind(TrialState::Failed.as_str())
             .bind(reason)
             .bind(now.to_text())
             .bind(trial_id)
             .execute(&mut *conn)
             .await?;
-            "failed"
+            TrialState::Failed
         }
     };
     let detail = match outcome {
@@ -233,7 +247,7 @@ pub async fn transition(
 
 /// Extends the lease of a leased trial.
 pub async fn extend_lease(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     trial_id: i64,
     until: Timestamp,
 ) -> StoreResult<()> {
@@ -246,7 +260,7 @@ pub async fn extend_lease(
 }
 
 /// Marks every leased trial whose lease ended before `now` as expired; returns how many.
-pub async fn expire_lapsed(conn: &mut SqliteConnection, now: Timestamp) -> StoreResult<u64> {
+pub async fn expire_lapsed(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
     let ids: Vec<i64> = sqlx::query_scalar(
         "SELECT id FROM trials WHERE state = 'leased' AND lease_expires_at < ? ORDER BY id",
     )
@@ -254,36 +268,46 @@ pub async fn expire_lapsed(conn: &mut SqliteConnection, now: Timestamp) -> Store
     .fetch_all(&mut *conn)
     .await?;
     for &id in &ids {
-        sqlx::query("UPDATE trials SET state = 'expired' WHERE id = ?")
+        sqlx::query("UPDATE trials SET state = ? WHERE id = ?")
+            .bind(TrialState::Expired.as_str())
             .bind(id)
             .execute(&mut *conn)
             .await?;
-        insert_event(conn, id, Some("leased"), "expired", now, None, None).await?;
+        insert_event(
+            conn,
+            id,
+            Some(TrialState::Leased),
+            TrialState::Expired,
+            now,
+            None,
+            None,
+        )
+        .await?;
     }
     Ok(ids.len() as u64)
 }
 
 /// Completed trials of a run as (id, context, latent, weights, reward), in tell
 /// order (completion time, then id), so a surrogate sees them in the order they came.
-pub async fn completed_points<'e, E>(executor: E, run_id: i64) -> StoreResult<Vec<CompletedPoint>>
-where
-    E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
-{
+pub async fn completed_points(
+    conn: &mut Connection,
+    run_id: i64,
+) -> StoreResult<Vec<CompletedPoint>> {
     let rows = sqlx::query(
         "SELECT id, context_json, latent_json, weights_json, reward FROM trials
          WHERE run_id = ? AND state = 'completed' ORDER BY completed_at, id",
     )
     .bind(run_id)
-    .fetch_all(executor)
+    .fetch_all(conn)
     .await?;
     rows.iter()
         .map(|row| {
             Ok(CompletedPoint {
-                id: row.get("id"),
-                context: from_json("trials.context_json", row.get("context_json"))?,
-                latent: from_json_opt("trials.latent_json", row.get("latent_json"))?,
-                weights: from_json("trials.weights_json", row.get("weights_json"))?,
-                reward: row.get("reward"),
+                id: row.try_get("id")?,
+                context: from_json("trials.context_json", row.try_get("context_json")?)?,
+                latent: from_json_opt("trials.latent_json", row.try_get("latent_json")?)?,
+                weights: from_json("trials.weights_json", row.try_get("weights_json")?)?,
+                reward: row.try_get("reward")?,
             })
         })
         .collect()
@@ -291,10 +315,7 @@ where
 
 /// Trials of a run that are leased and not yet told, as (context, latent, weights)
 /// in ask order: the pending points a surrogate must not suggest again.
-pub async fn pending_points(
-    conn: &mut SqliteConnection,
-    run_id: i64,
-) -> StoreResult<Vec<PendingPoint>> {
+pub async fn pending_points(conn: &mut Connection, run_id: i64) -> StoreResult<Vec<PendingPoint>> {
     let rows = sqlx::query(
         "SELECT context_json, latent_json, weights_json FROM trials
          WHERE run_id = ? AND state = 'leased' ORDER BY id",
@@ -305,9 +326,9 @@ pub async fn pending_points(
     rows.iter()
         .map(|row| {
             Ok(PendingPoint {
-                context: from_json("trials.context_json", row.get("context_json"))?,
-                latent: from_json_opt("trials.latent_json", row.get("latent_json"))?,
-                weights: from_json("trials.weights_json", row.get("weights_json"))?,
+                context: from_json("trials.context_json", row.try_get("context_json")?)?,
+                latent: from_json_opt("trials.latent_json", row.try_get("latent_json")?)?,
+                weights: from_json("trials.weights_json", row.try_get("weights_json")?)?,
             })
         })
         .collect()
@@ -326,7 +347,7 @@ pub struct PendingPoint {
 
 /// Number of completed trials of a run sampled in `generation`.
 pub async fn count_completed_in_generation(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     run_id: i64,
     generation: i64,
 ) -> StoreResult<usize> {
@@ -361,7 +382,7 @@ pub enum SampleSelection {
 /// reward, generation) — the searched point is the latent point of latent-space
 /// runs, the weights otherwise.
 pub async fn samples(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     run_id: i64,
     selection: SampleSelection,
 ) -> StoreResult<Vec<(Vec<f64>, Vec<f64>, f64, i64)>> {
@@ -395,10 +416,10 @@ pub async fn samples(
     rows.iter()
         .map(|row| {
             Ok((
-                from_json("trials.context_json", row.get("context_json"))?,
-                from_json("trials.latent_json", row.get("searched_json"))?,
-                row.get("reward"),
-                row.get("generation"),
+                from_json("trials.context_json", row.try_get("context_json")?)?,
+                from_json("trials.latent_json", row.try_get("searched_json")?)?,
+                row.try_get("reward")?,
+                row.try_get("generation")?,
             ))
         })
         .collect()
@@ -422,142 +443,98 @@ pub struct CompletedPoint {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::test_support::{fresh_store, insert_raw_task};
-    use crate::store::{runs, Store};
+    use crate::store::contract::{lease, run_fixture};
+    use crate::store::test_support::fresh_store;
+    use crate::store::StoreError;
 
-    async fn run_fixture(store: &Store) -> i64 {
-        let mut tx = store.begin_write().await.unwrap();
-        let now = Timestamp::now();
-        let task_id = insert_raw_task(&mut tx, 2).await;
-        let run_id = runs::insert(
-            &mut tx,
-            &runs::NewRunRecord {
-                task_id,
-                model_id: None,
-                optimizer_kind: "random".into(),
-                settings_json: r#"{"kind":"random"}"#.into(),
-                space_json: r#"{"kind":"weights"}"#.into(),
-                seed: 1,
-                lease_seconds: 60,
-            },
-            now,
-        )
-        .await
-        .unwrap();
-        tx.commit().await.unwrap();
-        run_id
-    }
-
-    async fn lease(store: &Store, run_id: i64, lease_end: Timestamp) -> i64 {
-        let mut tx = store.begin_write().await.unwrap();
-        let number = next_number(&mut tx, run_id).await.unwrap();
-        let record = NewTrialRecord {
-            run_id,
-            number,
-            context: vec![],
-            latent: None,
-            weights: vec![0.5, -0.5],
-            generation: 0,
-            worker: Some("w".into()),
-            lease_expires_at: lease_end,
-        };
-        let id = insert_leased(&mut tx, &record, Timestamp::now())
-            .await
-            .unwrap();
-        tx.commit().await.unwrap();
-        id
-    }
-
-    async fn event_count(store: &Store) -> i64 {
-        sqlx::query_scalar("SELECT count(*) FROM trial_events")
-            .fetch_one(store.reader())
+    async fn events(conn: &mut Connection) -> Vec<(Option<String>, String, Option<String>)> {
+        sqlx::query_as("SELECT from_state, to_state, detail FROM trial_events ORDER BY id")
+            .fetch_all(conn)
             .await
             .unwrap()
     }
 
     #[tokio::test]
-    async fn numbers_transitions_and_events() {
+    async fn every_transition_writes_one_event() {
         let (store, _dir) = fresh_store().await;
         let run_id = run_fixture(&store).await;
         let later = Timestamp::now().plus_seconds(60);
         let a = lease(&store, run_id, later).await;
         let b = lease(&store, run_id, later).await;
-        let trial_b = get(store.reader(), run_id, b).await.unwrap().unwrap();
-        assert_eq!(trial_b.number, 2);
-        assert_eq!(trial_b.weights, vec![0.5, -0.5]);
-        assert_eq!(event_count(&store).await, 2);
-
+        let c = lease(&store, run_id, Timestamp::now().plus_seconds(-1)).await;
         let mut tx = store.begin_write().await.unwrap();
-        let metadata = serde_json::Map::from_iter([("k".to_owned(), serde_json::json!(1))]);
         let told = Outcome::Completed {
-            reward: -1.5,
-            success: Some(true),
-            metadata: Some(&metadata),
-            late: false,
+            reward: 1.0,
+            success: None,
+            metadata: None,
+            late: true,
         };
-        transition(&mut tx, a, "leased", &told, Timestamp::now())
+        transition(&mut tx, a, TrialState::Leased, &told, Timestamp::now())
             .await
             .unwrap();
-        transition(
-            &mut tx,
-            b,
-            "leased",
-            &Outcome::Failed { reason: "fault" },
-            Timestamp::now(),
-        )
-        .await
-        .unwrap();
+        let failed = Outcome::Failed { reason: "fault" };
+        transition(&mut tx, b, TrialState::Leased, &failed, Timestamp::now())
+            .await
+            .unwrap();
+        assert_eq!(expire_lapsed(&mut tx, Timestamp::now()).await.unwrap(), 1);
         tx.commit().await.unwrap();
-        let trial_a = get(store.reader(), run_id, a).await.unwrap().unwrap();
+        let text = |s: &str| Some(s.to_owned());
         assert_eq!(
-            (trial_a.state.as_str(), trial_a.reward),
-            ("completed", Some(-1.5))
+            events(&mut store.read().await.unwrap()).await,
+            vec![
+                (None, "leased".into(), None),
+                (None, "leased".into(), None),
+                (None, "leased".into(), None),
+                (text("leased"), "completed".into(), text("late")),
+                (text("leased"), "failed".into(), text("fault")),
+                (text("leased"), "expired".into(), None),
+            ]
         );
-        assert_eq!(trial_a.success, Some(true));
-        assert_eq!(trial_a.metadata, Some(metadata));
-        assert!(trial_a.completed_at.is_some());
-        assert_eq!(event_count(&store).await, 4);
-
-        let completed = list(store.reader(), run_id, Some("completed"), 0, 10)
+        assert!(get(&mut store.read().await.unwrap(), run_id, c)
             .await
-            .unwrap();
-        assert_eq!(completed.iter().map(|t| t.id).collect::<Vec<_>>(), vec![a]);
-        let all = list(store.reader(), run_id, None, 0, 10).await.unwrap();
-        assert_eq!(all.len(), 2);
-        let after_a = list(store.reader(), run_id, None, a, 10).await.unwrap();
-        assert_eq!(after_a.iter().map(|t| t.id).collect::<Vec<_>>(), vec![b]);
-        let stats = runs::stats(store.reader(), run_id).await.unwrap();
-        assert_eq!((stats.counts.completed, stats.counts.failed), (1, 1));
-        assert_eq!(stats.best, Some((a, -1.5)));
-        assert_eq!(stats.success_rate, Some(1.0));
-        let points = completed_points(store.reader(), run_id).await.unwrap();
-        assert_eq!(points.len(), 1);
-        assert_eq!(points[0].reward, -1.5);
+            .unwrap()
+            .is_some_and(|t| t.state == TrialState::Expired));
     }
 
     #[tokio::test]
-    async fn only_lapsed_leases_expire() {
+    async fn a_missing_column_is_an_error_not_a_panic() {
         let (store, _dir) = fresh_store().await;
         let run_id = run_fixture(&store).await;
-        let lapsed = lease(&store, run_id, Timestamp::now().plus_seconds(-1)).await;
-        let live = lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
-        let mut tx = store.begin_write().await.unwrap();
-        assert_eq!(expire_lapsed(&mut tx, Timestamp::now()).await.unwrap(), 1);
-        assert_eq!(expire_lapsed(&mut tx, Timestamp::now()).await.unwrap(), 0);
-        tx.commit().await.unwrap();
-        let state = |id| {
-            let store = store.clone();
-            async move {
-                get(store.reader(), run_id, id)
-                    .await
-                    .unwrap()
-                    .unwrap()
-                    .state
-            }
-        };
-        assert_eq!(state(lapsed).await, "expired");
-        assert_eq!(state(live).await, "leased");
-        assert_eq!(event_count(&store).await, 3);
+        lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
+        let mut conn = store.read().await.unwrap();
+        let row = sqlx::query("SELECT id, run_id, number FROM trials")
+            .fetch_one(&mut *conn)
+            .await
+            .unwrap();
+        let error = trial_from_row(&row).expect_err("the row lacks most columns");
+        assert!(
+            matches!(&error, StoreError::Database(sqlx::Error::ColumnNotFound(c)) if c == "state"),
+            "{error}"
+        );
+    }
+
+    #[tokio::test]
+    async fn an_unknown_stored_state_is_an_error() {
+        let (store, _dir) = fresh_store().await;
+        let run_id = run_fixture(&store).await;
+        let id = lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
+        let mut conn = store.read().await.unwrap();
+        // The schema's CHECK keeps unknown states out of the table, so the query
+        // puts one in the row it reads.
+        let row = sqlx::query(
+            "SELECT id, run_id, number, 'done' AS state, context_json, latent_json,
+                    weights_json, generation, worker, lease_expires_at, reward, success, late,
+                    metadata_json, fail_reason, created_at, completed_at FROM trials WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_one(&mut *conn)
+        .await
+        .unwrap();
+        let error = trial_from_row(&row).expect_err("`done` is no trial state");
+        assert!(
+            matches!(&error, StoreError::UnknownValue { column: "trials.state", value } if value == "done"),
+            "{error}"
+        );
     }
 
     #[tokio::test]

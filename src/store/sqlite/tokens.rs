@@ -1,8 +1,8 @@
 //! Tokens repository: bearer tokens, of which only the SHA-256 hash is stored.
 
-use sqlx::{Row, SqliteConnection, SqlitePool};
+use sqlx::Row;
 
-use super::{StoreResult, Timestamp};
+use crate::store::{Connection, StoreResult, Timestamp};
 
 /// A token ready to insert.
 #[derive(Debug, Clone)]
@@ -51,7 +51,7 @@ pub struct ActiveToken {
 
 /// Inserts a token and returns its id.
 pub async fn insert(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     token: &NewTokenRecord<'_>,
     now: Timestamp,
 ) -> StoreResult<i64> {
@@ -70,11 +70,11 @@ pub async fn insert(
 }
 
 /// Every token, revoked ones included, in creation order.
-pub async fn list(pool: &SqlitePool) -> StoreResult<Vec<TokenRecord>> {
+pub async fn list(conn: &mut Connection) -> StoreResult<Vec<TokenRecord>> {
     let rows = sqlx::query(
         "SELECT id, role, run_id, name, created_at, revoked_at FROM tokens ORDER BY id",
     )
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter()
         .map(|row| {
@@ -91,13 +91,13 @@ pub async fn list(pool: &SqlitePool) -> StoreResult<Vec<TokenRecord>> {
 }
 
 /// The tokens that are not revoked, with the task of each run-scoped one.
-pub async fn active(pool: &SqlitePool) -> StoreResult<Vec<ActiveToken>> {
+pub async fn active(conn: &mut Connection) -> StoreResult<Vec<ActiveToken>> {
     let rows = sqlx::query(
         "SELECT t.id, t.hash, t.role, t.run_id, r.task_id
          FROM tokens t LEFT JOIN runs r ON r.id = t.run_id
          WHERE t.revoked_at IS NULL ORDER BY t.id",
     )
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter()
         .map(|row| {
@@ -114,11 +114,7 @@ pub async fn active(pool: &SqlitePool) -> StoreResult<Vec<ActiveToken>> {
 
 /// Marks token `id` revoked. `None` when there is no such token, `Some(false)`
 /// when it was revoked before (its revocation time is kept).
-pub async fn revoke(
-    conn: &mut SqliteConnection,
-    id: i64,
-    now: Timestamp,
-) -> StoreResult<Option<bool>> {
+pub async fn revoke(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<Option<bool>> {
     let exists: Option<Option<String>> =
         sqlx::query_scalar("SELECT revoked_at FROM tokens WHERE id = ?")
             .bind(id)

@@ -1,9 +1,10 @@
 //! Tasks repository.
 
-use sqlx::{Row, SqliteConnection, SqlitePool};
+use sqlx::sqlite::SqliteRow;
+use sqlx::Row;
 
-use super::{from_json, from_json_opt, StoreResult, Timestamp};
 use crate::api::Task;
+use crate::store::{from_json, from_json_opt, Connection, StoreResult, Timestamp};
 
 /// A task ready to insert, its JSON columns already encoded.
 #[derive(Debug, Clone)]
@@ -30,7 +31,7 @@ pub struct NewTaskRecord {
 
 /// Inserts a task and returns its id.
 pub async fn insert(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     task: &NewTaskRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
@@ -62,40 +63,40 @@ const SELECT_TASK: &str = "SELECT t.id, t.name, t.context_json, t.trajectory_jso
         (SELECT count(*) FROM runs r WHERE r.task_id = t.id) AS runs
     FROM tasks t";
 
-fn task_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<Task> {
+fn task_from_row(row: &SqliteRow) -> StoreResult<Task> {
     Ok(Task {
-        id: row.get("id"),
-        name: row.get("name"),
-        context: from_json("tasks.context_json", row.get("context_json"))?,
-        trajectory: from_json_opt("tasks.trajectory_json", row.get("trajectory_json"))?,
-        encoding: from_json("tasks.encoding_json", row.get("encoding_json"))?,
-        bounds: from_json_opt("tasks.bounds_json", row.get("bounds_json"))?,
-        metadata: from_json("tasks.metadata_json", row.get("metadata_json"))?,
-        parameter_dim: row.get::<i64, _>("parameter_dim") as u32,
-        demonstrations: row.get("demonstrations"),
-        models: row.get("models"),
-        runs: row.get("runs"),
-        created_at: row.get("created_at"),
+        id: row.try_get("id")?,
+        name: row.try_get("name")?,
+        context: from_json("tasks.context_json", row.try_get("context_json")?)?,
+        trajectory: from_json_opt("tasks.trajectory_json", row.try_get("trajectory_json")?)?,
+        encoding: from_json("tasks.encoding_json", row.try_get("encoding_json")?)?,
+        bounds: from_json_opt("tasks.bounds_json", row.try_get("bounds_json")?)?,
+        metadata: from_json("tasks.metadata_json", row.try_get("metadata_json")?)?,
+        parameter_dim: row.try_get::<i64, _>("parameter_dim")? as u32,
+        demonstrations: row.try_get("demonstrations")?,
+        models: row.try_get("models")?,
+        runs: row.try_get("runs")?,
+        created_at: row.try_get("created_at")?,
     })
 }
 
 /// The task with this id, with its counts.
-pub async fn get(pool: &SqlitePool, id: i64) -> StoreResult<Option<Task>> {
+pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<Task>> {
     let row = sqlx::query(&format!("{SELECT_TASK} WHERE t.id = ?"))
         .bind(id)
-        .fetch_optional(pool)
+        .fetch_optional(&mut *conn)
         .await?;
     row.as_ref().map(task_from_row).transpose()
 }
 
 /// Up to `limit` tasks with ids greater than `after`, in id order.
-pub async fn list(pool: &SqlitePool, after: i64, limit: i64) -> StoreResult<Vec<Task>> {
+pub async fn list(conn: &mut Connection, after: i64, limit: i64) -> StoreResult<Vec<Task>> {
     let rows = sqlx::query(&format!(
         "{SELECT_TASK} WHERE t.id > ? ORDER BY t.id LIMIT ?"
     ))
     .bind(after)
     .bind(limit)
-    .fetch_all(pool)
+    .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(task_from_row).collect()
 }

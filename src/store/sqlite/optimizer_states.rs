@@ -1,12 +1,12 @@
 //! Optimiser state snapshots: one row per state change of a run's optimiser.
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::Row;
 
-use super::{StoreResult, Timestamp};
+use crate::store::{Connection, StoreResult, Timestamp};
 
 /// Appends a snapshot of a run's optimiser state.
 pub async fn insert(
-    conn: &mut SqliteConnection,
+    conn: &mut Connection,
     run_id: i64,
     generation: i64,
     format_version: i64,
@@ -29,7 +29,7 @@ pub async fn insert(
 
 /// Id of the newest snapshot of a run (snapshots are append-only, so an id names
 /// one immutable state).
-pub async fn latest_id(conn: &mut SqliteConnection, run_id: i64) -> StoreResult<Option<i64>> {
+pub async fn latest_id(conn: &mut Connection, run_id: i64) -> StoreResult<Option<i64>> {
     Ok(sqlx::query_scalar(
         "SELECT id FROM optimizer_states WHERE run_id = ? ORDER BY id DESC LIMIT 1",
     )
@@ -39,10 +39,11 @@ pub async fn latest_id(conn: &mut SqliteConnection, run_id: i64) -> StoreResult<
 }
 
 /// The snapshot with this id: (format version, state JSON).
-pub async fn get(conn: &mut SqliteConnection, id: i64) -> StoreResult<Option<(i64, String)>> {
+pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<(i64, String)>> {
     let row = sqlx::query("SELECT format_version, state_json FROM optimizer_states WHERE id = ?")
         .bind(id)
         .fetch_optional(conn)
         .await?;
-    Ok(row.map(|r| (r.get("format_version"), r.get("state_json"))))
+    row.map(|r| Ok((r.try_get("format_version")?, r.try_get("state_json")?)))
+        .transpose()
 }

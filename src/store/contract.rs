@@ -1,0 +1,597 @@
+//! The store contract: what every backend's repositories must do, written over
+//! the store interface alone (no SQL, no backend type), so the same checks run
+//! against each backend.
+//!
+//! Each check is an `async fn(&Store)` on an empty, migrated database;
+//! [`contract_suite!`] turns every check into a `#[tokio::test]` for one backend
+//! factory. A second backend adds one `contract_suite!` line with its factory.
+
+use super::{
+    demonstrations, models, optimizer_states, runs, tasks, tokens, trials, Store, Timestamp,
+};
+use crate::api::{ModelStatus, RunState, Space, TrialState};
+use crate::store::test_support::insert_raw_task;
+use trials::{NewTrialRecord, Outcome, SampleSelection};
+
+/// Instantiates every contract check as a test against the backend that
+/// `$factory().await` opens (it returns the store and a guard that keeps the
+/// database alive).
+macro_rules! contract_suite {
+    ($backend:ident, $factory:path) => {
+        contract_suite!(@tests $backend, $factory;
+            tasks_are_stored_counted_and_paged,
+            demonstrations_are_stored_and_aggregated,
+            models_move_through_their_statuses,
+            runs_are_stored_and_record_progress,
+            trials_are_numbered_transitioned_and_listed,
+            optimizer_samples_follow_the_selection,
+            only_lapsed_leases_expire_and_live_ones_extend,
+            optimizer_state_snapshots_are_append_only,
+            tokens_are_listed_and_revoked_once,
+            an_uncommitted_write_rolls_back,
+        );
+    };
+    (@tests $backend:ident, $factory:path; $($check:ident,)+) => {
+        mod $backend {
+            $(
+                #[tokio::test]
+                async fn $check() {
+                    let (store, _guard) = $factory().await;
+                    super::$check(&store).await;
+                }
+            )+
+        }
+    };
+}
+
+contract_suite!(sqlite, crate::store::test_support::fresh_store);
+
+/// Inserts a context-free raw task with two parameters and a random-search run
+/// on it; returns the run id.
+pub(crate) async fn run_fixture(store: &Store) -> i64 {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let run_id = runs::insert(&mut tx, &run_record(task_id), Timestamp::now())
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    run_id
+}
+
+fn run_record(task_id: i64) -> runs::NewRunRecord {
+    runs::NewRunRecord {
+        task_id,
+        model_id: None,
+        optimizer_kind: "random".into(),
+        settings_json: r#"{"kind":"random"}"#.into(),
+        space_json: r#"{"kind":"weights"}"#.into(),
+        seed: 1,
+        lease_seconds: 60,
+    }
+}
+
+/// Leases a trial of `run_id` with weights `[0.5, -0.5]` until `lease_end`;
+/// returns its id.
+pub(crate) async fn lease(store: &Store, run_id: i64, lease_end: Timestamp) -> i64 {
+    lease_at(store, run_id, lease_end, vec![0.5, -0.5], 0).await
+}
+
+async fn lease_at(
+    store: &Store,
+    run_id: i64,
+    lease_end: Timestamp,
+    weights: Vec<f64>,
+    generation: i64,
+) -> i64 {
+    let mut tx = store.begin_write().await.unwrap();
+    let number = trials::next_number(&mut tx, run_id).await.unwrap();
+    let record = NewTrialRecord {
+        run_id,
+        number,
+        context: vec![],
+        latent: None,
+        weights,
+        generation,
+        worker: Some("w".into()),
+        lease_expires_at: lease_end,
+    };
+    let id = trials::insert_leased(&mut tx, &record, Timestamp::now())
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    id
+}
+
+async fn tell(store: &Store, trial_id: i64, reward: f64, success: Option<bool>) {
+    let mut tx = store.begin_write().await.unwrap();
+    let outcome = Outcome::Completed {
+        reward,
+        success,
+        metadata: None,
+        late: false,
+    };
+    trials::transition(
+        &mut tx,
+        trial_id,
+        TrialState::Leased,
+        &outcome,
+        Timestamp::now(),
+    )
+    .await
+    .unwrap();
+    tx.commit().await.unwrap();
+}
+
+fn task_record(name: &str) -> tasks::NewTaskRecord {
+    tasks::NewTaskRecord {
+        name: name.into(),
+        context_json: r#"[{"name":"x","lower":0.0,"upper":1.0}]"#.into(),
+        context_dim: 1,
+        trajectory_json: None,
+        encoding_kind: "raw",
+        encoding_json: r#"{"kind":"raw","dim":3}"#.into(),
+        parameter_dim: 3,
+        bounds_json: None,
+        metadata_json: r#"{"robot":"arm"}"#.into(),
+    }
+}
+
+async fn tasks_are_stored_counted_and_paged(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let a = tasks::insert(&mut tx, &task_record("a"), Timestamp::now())
+        .await
+        .unwrap();
+    let b = tasks::insert(&mut tx, &task_record("b"), Timestamp::now())
+        .await
+        .unwrap();
+    runs::insert(&mut tx, &run_record(a), Timestamp::now())
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let task = tasks::get(&mut conn, a).await.unwrap().unwrap();
+    assert_eq!((task.name.as_str(), task.parameter_dim), ("a", 3));
+    assert_eq!(task.context[0].name, "x");
+    assert_eq!(task.metadata["robot"], "arm");
+    assert_eq!((task.demonstrations, task.models, task.runs), (0, 0, 1));
+    assert!(tasks::get(&mut conn, b + 1).await.unwrap().is_none());
+    let ids = |page: Vec<crate::api::Task>| page.iter().map(|t| t.id).collect::<Vec<_>>();
+    assert_eq!(
+        ids(tasks::list(&mut conn, 0, 10).await.unwrap()),
+        vec![a, b]
+    );
+    assert_eq!(ids(tasks::list(&mut conn, 0, 1).await.unwrap()), vec![a]);
+    assert_eq!(ids(tasks::list(&mut conn, a, 10).await.unwrap()), vec![b]);
+}
+
+async fn demonstrations_are_stored_and_aggregated(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let demo = |reward: Option<f64>, start: f64| demonstrations::NewDemonstrationRecord {
+        context: vec![],
+        weights: vec![start, 1.0],
+        trajectory: None,
+        start: Some(vec![start]),
+        goal: Some(vec![start + 1.0]),
+        reward,
+        label: Some("l".into()),
+    };
+    let first = demonstrations::insert(&mut tx, task_id, &demo(None, 0.0), Timestamp::now())
+        .await
+        .unwrap();
+    let second = demonstrations::insert(&mut tx, task_id, &demo(Some(2.5), 2.0), Timestamp::now())
+        .await
+        .unwrap();
+    assert_eq!(
+        demonstrations::all_points(&mut tx, task_id).await.unwrap(),
+        vec![
+            (first, vec![], vec![0.0, 1.0]),
+            (second, vec![], vec![2.0, 1.0])
+        ]
+    );
+    assert_eq!(
+        demonstrations::rewarded_points(&mut tx, task_id)
+            .await
+            .unwrap(),
+        vec![(second, vec![], vec![2.0, 1.0], 2.5)]
+    );
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let listed = demonstrations::list(&mut conn, task_id, first, 10)
+        .await
+        .unwrap();
+    assert_eq!(listed.len(), 1);
+    assert_eq!((listed[0].id, listed[0].reward), (second, Some(2.5)));
+    assert_eq!(listed[0].label.as_deref(), Some("l"));
+    assert_eq!(
+        demonstrations::mean_start_goal(&mut conn, task_id)
+            .await
+            .unwrap(),
+        Some((vec![1.0], vec![2.0]))
+    );
+    let task = tasks::get(&mut conn, task_id).await.unwrap().unwrap();
+    assert_eq!(task.demonstrations, 2);
+}
+
+async fn models_move_through_their_statuses(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let now = Timestamp::now();
+    let fitted = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+        .await
+        .unwrap();
+    let failed = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+        .await
+        .unwrap();
+    let queued = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+        .await
+        .unwrap();
+    let fitting = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+        .await
+        .unwrap();
+    for id in [fitted, failed, fitting] {
+        models::set_fitting(&mut tx, id, now).await.unwrap();
+    }
+    let fit = models::FittedModel {
+        log_likelihood: -3.5,
+        iterations: 7,
+        fit_ms: 12,
+        state_json: r#"{"fitted":true}"#,
+    };
+    models::set_ready(&mut tx, fitted, &fit, now).await.unwrap();
+    models::set_failed(&mut tx, failed, "diverged", now)
+        .await
+        .unwrap();
+    assert_eq!(models::fail_unfinished(&mut tx, now).await.unwrap(), 2);
+    assert_eq!(models::fail_unfinished(&mut tx, now).await.unwrap(), 0);
+    tx.commit().await.unwrap();
+
+    let mut conn = store.read().await.unwrap();
+    let ready = models::get(&mut conn, task_id, fitted)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(ready.status, ModelStatus::Ready);
+    assert_eq!(
+        (ready.log_likelihood, ready.iterations, ready.fit_ms),
+        (Some(-3.5), 7, Some(12))
+    );
+    assert_eq!(
+        models::state_json(&mut conn, fitted)
+            .await
+            .unwrap()
+            .as_deref(),
+        Some(r#"{"fitted":true}"#)
+    );
+    assert_eq!(models::state_json(&mut conn, failed).await.unwrap(), None);
+    let failures: Vec<(i64, ModelStatus, Option<String>)> =
+        models::list(&mut conn, task_id, fitted, 10)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|m| (m.id, m.status, m.error))
+            .collect();
+    let interrupted = Some(models::INTERRUPTED.to_owned());
+    assert_eq!(
+        failures,
+        vec![
+            (failed, ModelStatus::Failed, Some("diverged".into())),
+            (queued, ModelStatus::Failed, interrupted.clone()),
+            (fitting, ModelStatus::Failed, interrupted),
+        ]
+    );
+    assert!(models::get(&mut conn, task_id + 1, fitted)
+        .await
+        .unwrap()
+        .is_none());
+}
+
+async fn runs_are_stored_and_record_progress(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let mut conn = store.read().await.unwrap();
+    let run = runs::get(&mut conn, run_id).await.unwrap().unwrap();
+    assert_eq!(
+        (run.state, run.generation, run.seed),
+        (RunState::Active, 0, 1)
+    );
+    assert_eq!(
+        (run.optimizer_kind.as_str(), run.lease_seconds),
+        ("random", 60)
+    );
+    assert_eq!(run.space, Space::Weights);
+    assert_eq!(run.settings["kind"], "random");
+    drop(conn);
+    let mut tx = store.begin_write().await.unwrap();
+    runs::set_progress(&mut tx, run_id, 3, RunState::Converged)
+        .await
+        .unwrap();
+    let second = runs::insert(&mut tx, &run_record(run.task_id), Timestamp::now())
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let run = runs::get(&mut conn, run_id).await.unwrap().unwrap();
+    assert_eq!((run.state, run.generation), (RunState::Converged, 3));
+    let listed: Vec<i64> = runs::list(&mut conn, run.task_id, run_id, 10)
+        .await
+        .unwrap()
+        .iter()
+        .map(|r| r.id)
+        .collect();
+    assert_eq!(listed, vec![second]);
+    assert!(runs::get(&mut conn, second + 1).await.unwrap().is_none());
+    let stats = runs::stats(&mut conn, second).await.unwrap();
+    assert_eq!(
+        (stats.counts.leased, stats.best, stats.success_rate),
+        (0, None, None)
+    );
+}
+
+async fn trials_are_numbered_transitioned_and_listed(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let later = Timestamp::now().plus_seconds(60);
+    let a = lease(store, run_id, later).await;
+    let b = lease(store, run_id, later).await;
+    let c = lease(store, run_id, later).await;
+    let mut conn = store.read().await.unwrap();
+    let trial_b = trials::get(&mut conn, run_id, b).await.unwrap().unwrap();
+    assert_eq!((trial_b.number, trial_b.state), (2, TrialState::Leased));
+    assert_eq!(trial_b.weights, vec![0.5, -0.5]);
+    assert_eq!(trial_b.worker.as_deref(), Some("w"));
+    assert!(trials::get(&mut conn, run_id + 1, b)
+        .await
+        .unwrap()
+        .is_none());
+    drop(conn);
+
+    let mut tx = store.begin_write().await.unwrap();
+    assert_eq!(trials::next_number(&mut tx, run_id).await.unwrap(), 4);
+    let metadata = serde_json::Map::from_iter([("k".to_owned(), serde_json::json!(1))]);
+    let told = Outcome::Completed {
+        reward: -1.5,
+        success: Some(true),
+        metadata: Some(&metadata),
+        late: true,
+    };
+    trials::transition(&mut tx, a, TrialState::Leased, &told, Timestamp::now())
+        .await
+        .unwrap();
+    let failed = Outcome::Failed { reason: "fault" };
+    trials::transition(&mut tx, b, TrialState::Leased, &failed, Timestamp::now())
+        .await
+        .unwrap();
+    let pending = trials::pending_points(&mut tx, run_id).await.unwrap();
+    assert_eq!(pending.len(), 1);
+    assert_eq!(pending[0].weights, vec![0.5, -0.5]);
+    tx.commit().await.unwrap();
+
+    let mut conn = store.read().await.unwrap();
+    let trial_a = trials::get(&mut conn, run_id, a).await.unwrap().unwrap();
+    assert_eq!(
+        (trial_a.state, trial_a.reward, trial_a.success, trial_a.late),
+        (TrialState::Completed, Some(-1.5), Some(true), true)
+    );
+    assert_eq!(trial_a.metadata, Some(metadata));
+    assert!(trial_a.completed_at.is_some());
+    let trial_b = trials::get(&mut conn, run_id, b).await.unwrap().unwrap();
+    assert_eq!(trial_b.state, TrialState::Failed);
+    assert_eq!(trial_b.fail_reason.as_deref(), Some("fault"));
+
+    let ids = |page: Vec<crate::api::Trial>| page.iter().map(|t| t.id).collect::<Vec<_>>();
+    for (state, expected) in [
+        (Some(TrialState::Completed), vec![a]),
+        (Some(TrialState::Failed), vec![b]),
+        (Some(TrialState::Leased), vec![c]),
+        (Some(TrialState::Expired), vec![]),
+        (None, vec![a, b, c]),
+    ] {
+        let page = trials::list(&mut conn, run_id, state, 0, 10).await.unwrap();
+        assert_eq!(ids(page), expected, "{state:?}");
+    }
+    let after_a = trials::list(&mut conn, run_id, None, a, 1).await.unwrap();
+    assert_eq!(ids(after_a), vec![b]);
+
+    let stats = runs::stats(&mut conn, run_id).await.unwrap();
+    let counts = &stats.counts;
+    assert_eq!(
+        (
+            counts.leased,
+            counts.completed,
+            counts.failed,
+            counts.expired
+        ),
+        (1, 1, 1, 0)
+    );
+    assert_eq!(stats.late_tells, 1);
+    assert_eq!(stats.best, Some((a, -1.5)));
+    assert_eq!(stats.success_rate, Some(1.0));
+    let points = trials::completed_points(&mut conn, run_id).await.unwrap();
+    assert_eq!(points.len(), 1);
+    assert_eq!((points[0].id, points[0].reward), (a, -1.5));
+}
+
+async fn optimizer_samples_follow_the_selection(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let later = Timestamp::now().plus_seconds(60);
+    let mut told = Vec::new();
+    for (i, generation) in [0, 0, 1, 1, 1].into_iter().enumerate() {
+        let id = lease_at(store, run_id, later, vec![i as f64, 0.0], generation).await;
+        tell(store, id, i as f64, None).await;
+        told.push(id);
+    }
+    let untold = lease_at(store, run_id, later, vec![9.0, 0.0], 1).await;
+    let mut tx = store.begin_write().await.unwrap();
+    for (generation, told_in_it) in [(0, 2), (1, 3), (2, 0)] {
+        let count = trials::count_completed_in_generation(&mut tx, run_id, generation)
+            .await
+            .unwrap();
+        assert_eq!(count, told_in_it, "generation {generation}");
+    }
+    let rewards = |samples: Vec<(Vec<f64>, Vec<f64>, f64, i64)>| {
+        samples
+            .into_iter()
+            .map(|(_, theta, reward, generation)| (theta[0], reward, generation))
+            .collect::<Vec<_>>()
+    };
+    let generation = SampleSelection::Generation {
+        generation: 1,
+        limit: 2,
+    };
+    let first_two = trials::samples(&mut tx, run_id, generation).await.unwrap();
+    assert_eq!(rewards(first_two), vec![(2.0, 2.0, 1), (3.0, 3.0, 1)]);
+    let recent = SampleSelection::Recent { limit: 3 };
+    let last_three = trials::samples(&mut tx, run_id, recent).await.unwrap();
+    assert_eq!(
+        rewards(last_three),
+        vec![(2.0, 2.0, 1), (3.0, 3.0, 1), (4.0, 4.0, 1)]
+    );
+    let points = trials::completed_points(&mut tx, run_id).await.unwrap();
+    assert_eq!(points.iter().map(|p| p.id).collect::<Vec<_>>(), told);
+    assert!(!points.iter().any(|p| p.id == untold));
+}
+
+async fn only_lapsed_leases_expire_and_live_ones_extend(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let lapsed = lease(store, run_id, Timestamp::now().plus_seconds(-1)).await;
+    let live = lease(store, run_id, Timestamp::now().plus_seconds(60)).await;
+    let until = Timestamp::now().plus_seconds(600);
+    let mut tx = store.begin_write().await.unwrap();
+    assert_eq!(
+        trials::expire_lapsed(&mut tx, Timestamp::now())
+            .await
+            .unwrap(),
+        1
+    );
+    assert_eq!(
+        trials::expire_lapsed(&mut tx, Timestamp::now())
+            .await
+            .unwrap(),
+        0
+    );
+    trials::extend_lease(&mut tx, live, until).await.unwrap();
+    // An expired trial's lease is not extended.
+    trials::extend_lease(&mut tx, lapsed, until).await.unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let expired = trials::get(&mut conn, run_id, lapsed)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(expired.state, TrialState::Expired);
+    assert_ne!(expired.lease_expires_at, until.to_text());
+    let leased = trials::get(&mut conn, run_id, live).await.unwrap().unwrap();
+    assert_eq!(leased.state, TrialState::Leased);
+    assert_eq!(leased.lease_expires_at, until.to_text());
+    assert_eq!(
+        runs::stats(&mut conn, run_id).await.unwrap().counts.expired,
+        1
+    );
+}
+
+async fn optimizer_state_snapshots_are_append_only(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let mut tx = store.begin_write().await.unwrap();
+    assert_eq!(
+        optimizer_states::latest_id(&mut tx, run_id).await.unwrap(),
+        None
+    );
+    let now = Timestamp::now();
+    optimizer_states::insert(&mut tx, run_id, 0, 1, r#"{"g":0}"#, now)
+        .await
+        .unwrap();
+    let first = optimizer_states::latest_id(&mut tx, run_id)
+        .await
+        .unwrap()
+        .unwrap();
+    optimizer_states::insert(&mut tx, run_id, 1, 2, r#"{"g":1}"#, now)
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let latest = optimizer_states::latest_id(&mut conn, run_id)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_ne!(latest, first);
+    assert_eq!(
+        optimizer_states::get(&mut conn, first).await.unwrap(),
+        Some((1, r#"{"g":0}"#.to_owned()))
+    );
+    assert_eq!(
+        optimizer_states::get(&mut conn, latest).await.unwrap(),
+        Some((2, r#"{"g":1}"#.to_owned()))
+    );
+    assert_eq!(
+        optimizer_states::get(&mut conn, latest + 1).await.unwrap(),
+        None
+    );
+}
+
+async fn tokens_are_listed_and_revoked_once(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let mut tx = store.begin_write().await.unwrap();
+    let now = Timestamp::now();
+    let admin_hash = "a".repeat(64);
+    let worker_hash = "b".repeat(64);
+    let admin = tokens::NewTokenRecord {
+        hash: &admin_hash,
+        role: "admin",
+        run_id: None,
+        name: Some("ops"),
+    };
+    let worker = tokens::NewTokenRecord {
+        hash: &worker_hash,
+        role: "worker",
+        run_id: Some(run_id),
+        name: None,
+    };
+    let admin = tokens::insert(&mut tx, &admin, now).await.unwrap();
+    let worker = tokens::insert(&mut tx, &worker, now).await.unwrap();
+    assert_eq!(
+        tokens::revoke(&mut tx, admin, now).await.unwrap(),
+        Some(true)
+    );
+    assert_eq!(
+        tokens::revoke(&mut tx, admin, now).await.unwrap(),
+        Some(false)
+    );
+    assert_eq!(
+        tokens::revoke(&mut tx, worker + 1, now).await.unwrap(),
+        None
+    );
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let listed = tokens::list(&mut conn).await.unwrap();
+    assert_eq!(listed.len(), 2);
+    assert_eq!(listed[0].name.as_deref(), Some("ops"));
+    assert_eq!(listed[0].revoked_at, Some(now.to_text()));
+    assert_eq!(
+        (listed[1].role.as_str(), listed[1].run_id),
+        ("worker", Some(run_id))
+    );
+    let active = tokens::active(&mut conn).await.unwrap();
+    assert_eq!(active.len(), 1);
+    let run = runs::get(&mut conn, run_id).await.unwrap().unwrap();
+    assert_eq!(
+        (active[0].id, active[0].hash.as_str(), active[0].task_id),
+        (worker, worker_hash.as_str(), Some(run.task_id))
+    );
+}
+
+async fn an_uncommitted_write_rolls_back(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = tasks::insert(&mut tx, &task_record("gone"), Timestamp::now())
+        .await
+        .unwrap();
+    drop(tx);
+    let mut conn = store.read().await.unwrap();
+    assert!(tasks::get(&mut conn, task_id).await.unwrap().is_none());
+    drop(conn);
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = tasks::insert(&mut tx, &task_record("kept"), Timestamp::now())
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    assert!(tasks::get(&mut conn, task_id).await.unwrap().is_some());
+}

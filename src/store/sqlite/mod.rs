@@ -1,0 +1,182 @@
+//! The SQLite backend: sqlx over one SQLite file.
+//!
+//! One writer connection (every read-modify-write runs in `BEGIN IMMEDIATE` on it)
+//! and a small pool of read connections, all in WAL mode with `busy_timeout`,
+//! foreign keys on and, by default, `synchronous = FULL`, so an acknowledged
+//! commit survives a crash of the process or the machine (see [`Durability`]).
+//! The repository modules hold the SQL; rows are read with `try_get`, so a
+//! missing or mistyped column is a [`StoreError`], never a panic.
+
+pub mod demonstrations;
+pub mod models;
+pub mod optimizer_states;
+pub mod runs;
+pub mod tasks;
+pub mod tokens;
+pub mod trials;
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::migrate::Migrator;
+use sqlx::pool::PoolConnection;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
+use sqlx::{Row, Sqlite, Transaction};
+
+use super::{Durability, StoreResult};
+
+/// The schema migrations, embedded from `migrations/` at compile time.
+pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
+
+/// A connection of this backend.
+pub type Connection = sqlx::SqliteConnection;
+
+/// A connection borrowed from the read pool.
+pub type ReadConnection = PoolConnection<Sqlite>;
+
+/// A `BEGIN IMMEDIATE` transaction on the writer connection.
+pub type WriteTransaction = Transaction<'static, Sqlite>;
+
+/// An open SQLite database: the writer connection and the read pool.
+#[derive(Clone, Debug)]
+pub struct Database {
+    writer: SqlitePool,
+    reader: SqlitePool,
+}
+
+fn connect_options(path: &Path, durability: Durability) -> SqliteConnectOptions {
+    SqliteConnectOptions::new()
+        .filename(path)
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(match durability {
+            Durability::Full => SqliteSynchronous::Full,
+            Durability::Normal => SqliteSynchronous::Normal,
+        })
+        .busy_timeout(Duration::from_secs(10))
+        .foreign_keys(true)
+}
+
+impl Database {
+    /// Opens (creating if missing) the database at `path` and applies pending migrations.
+    pub async fn open(
+        path: &Path,
+        read_connections: u32,
+        durability: Durability,
+    ) -> StoreResult<Database> {
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .min_connections(1)
+            // No ping round trip to the connection thread on every acquire: a
+            // broken connection surfaces as an error of the statement instead.
+            .test_before_acquire(false)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect_with(connect_options(path, durability))
+            .await?;
+        MIGRATOR.run(&writer).await?;
+        let reader = SqlitePoolOptions::new()
+            .max_connections(read_connections.max(1))
+            .test_before_acquire(false)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect_with(connect_options(path, durability).read_only(true))
+            .await?;
+        Ok(Database { writer, reader })
+    }
+
+    /// How many migrations the database has applied.
+    pub async fn applied_migrations(&self) -> StoreResult<usize> {
+        let applied: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations WHERE success")
+                .fetch_one(&self.reader)
+                .await?;
+        Ok(applied as usize)
+    }
+
+    /// Starts a write transaction with `BEGIN IMMEDIATE` on the single writer connection.
+    pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
+        Ok(self.writer.begin_with("BEGIN IMMEDIATE").await?)
+    }
+
+    /// A connection from the read pool.
+    pub async fn read(&self) -> StoreResult<ReadConnection> {
+        Ok(self.reader.acquire().await?)
+    }
+
+    /// True when the database answers and every embedded migration is applied.
+    pub async fn is_ready(&self) -> bool {
+        matches!(self.applied_migrations().await, Ok(n) if n == MIGRATOR.iter().count())
+    }
+
+    /// Closes the read pool, checkpoints the WAL into the main file
+    /// (`PRAGMA wal_checkpoint(TRUNCATE)`, which also empties the `-wal` file),
+    /// logs the outcome and closes the writer.
+    pub async fn close(&self) {
+        self.reader.close().await;
+        let checkpoint: Result<(i64, i64, i64), _> =
+            sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+                .fetch_one(&self.writer)
+                .await;
+        match checkpoint {
+            Ok((0, frames, checkpointed)) => {
+                tracing::info!(frames, checkpointed, "WAL checkpointed and truncated")
+            }
+            Ok((_, frames, checkpointed)) => tracing::warn!(
+                frames,
+                checkpointed,
+                "WAL checkpoint incomplete: another connection is reading"
+            ),
+            Err(error) => tracing::warn!(%error, "WAL checkpoint on close failed"),
+        }
+        self.writer.close().await;
+    }
+}
+
+/// Reads the text column `column` that holds one value of a closed set (a state);
+/// a value no variant spells is a [`super::StoreError::UnknownValue`] naming `qualified`
+/// (`table.column`).
+fn text_enum<T: FromStr>(row: &SqliteRow, column: &str, qualified: &'static str) -> StoreResult<T> {
+    super::parse_stored(qualified, row.try_get(column)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::store::test_support::{fresh_store, insert_raw_task};
+
+    #[tokio::test]
+    async fn the_schema_has_its_views_and_runs_in_wal_mode() {
+        let (store, _dir) = fresh_store().await;
+        let mut conn = store.read().await.unwrap();
+        let views: Vec<String> =
+            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'view' ORDER BY name")
+                .fetch_all(&mut *conn)
+                .await
+                .unwrap();
+        assert_eq!(views, vec!["learning_curve", "trial_summary"]);
+        let journal: String = sqlx::query_scalar("PRAGMA journal_mode")
+            .fetch_one(&mut *conn)
+            .await
+            .unwrap();
+        assert_eq!(journal, "wal");
+    }
+
+    #[tokio::test]
+    async fn infinite_reals_are_refused_by_the_schema() {
+        let (store, _dir) = fresh_store().await;
+        let mut tx = store.begin_write().await.unwrap();
+        let task_id = insert_raw_task(&mut tx, 1).await;
+        let result = sqlx::query(
+            "INSERT INTO demonstrations (task_id, context_json, weights_json, reward, created_at)
+             VALUES (?, '[]', '[0]', ?, 'now')",
+        )
+        .bind(task_id)
+        .bind(f64::INFINITY)
+        .execute(&mut *tx)
+        .await;
+        let error = result.expect_err("an infinite reward must violate the CHECK");
+        assert!(error.to_string().contains("CHECK"), "{error}");
+    }
+}

@@ -7,6 +7,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::{IntoParams, ToSchema};
 
+pub use crate::core::latent::LatentKind;
+
 /// One named context dimension with its bounds (`lower < upper`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -201,28 +203,48 @@ pub struct Demonstration {
 }
 
 /// Body of `POST /v1/tasks/{task_id}/models` (latent model fitting).
-#[derive(Debug, Clone, Deserialize, ToSchema)]
+///
+/// Every field besides `kind`, `latent_dim`, `margin` and `seed` is an option of
+/// the kind, which parses it (a kind refuses the options it does not take).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewModel {
-    /// `pca`, `gplvm` or `cgplvm`.
-    #[schema(pattern = "^(pca|gplvm|cgplvm)$")]
-    pub kind: String,
+    /// The latent model kind.
+    #[schema(schema_with = latent_kind_schema)]
+    pub kind: LatentKind,
     /// Latent dimension Q.
     pub latent_dim: u32,
     /// `additive` or `product` (c-GPLVM only).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(pattern = "^(additive|product)$")]
     pub kernel: Option<String>,
     /// Iteration cap of the fit.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
     /// Widening of each side of the latent search box, as a fraction of the fitted
     /// points' extent (default 0.1).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub margin: Option<f64>,
     /// Seed of the fit (default 0).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+}
+
+/// The OpenAPI schema of a latent kind: the names of the core's table of kinds,
+/// described one by one.
+fn latent_kind_schema() -> utoipa::openapi::Object {
+    let described: Vec<String> = LatentKind::ALL
+        .iter()
+        .map(|k| format!("`{}`: {}", k.name(), k.description()))
+        .collect();
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(LatentKind::ALL.iter().map(|k| k.name())))
+        .description(Some(format!(
+            "The latent model kind. {}",
+            described.join(" ")
+        )))
+        .build()
 }
 
 /// A latent model of a task's demonstrations.
@@ -232,8 +254,9 @@ pub struct Model {
     pub id: i64,
     /// Task id.
     pub task_id: i64,
-    /// `pca`, `gplvm` or `cgplvm`.
-    pub kind: String,
+    /// The latent model kind.
+    #[schema(schema_with = latent_kind_schema)]
+    pub kind: LatentKind,
     /// Latent dimension Q.
     pub latent_dim: u32,
     /// `queued`, `fitting`, `ready` or `failed`.

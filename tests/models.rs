@@ -254,3 +254,48 @@ async fn a_restart_during_a_fit_fails_the_model_instead_of_leaving_it_fitting() 
         "{model}"
     );
 }
+
+#[tokio::test]
+async fn a_stored_state_of_an_unknown_format_version_is_refused_as_an_internal_error() {
+    let mut server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 10).await;
+    let created = server
+        .post(
+            &format!("/v1/tasks/{task}/models"),
+            json!({"kind": "pca", "latent_dim": 2}),
+        )
+        .await
+        .expect(202)
+        .json;
+    let id = created["id"].as_i64().unwrap();
+    assert_eq!(wait_for(&server, task, id).await["status"], "ready");
+    server.stop();
+    let db = server.db.clone();
+    let pool =
+        sqlx::SqlitePool::connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(&db))
+            .await
+            .unwrap();
+    let version: i64 = sqlx::query_scalar("SELECT state_format_version FROM models WHERE id = ?")
+        .bind(id)
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert_eq!(version, 1);
+    sqlx::query("UPDATE models SET state_format_version = 99 WHERE id = ?")
+        .bind(id)
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let server = Server::start_with(server.dir(), &[]);
+    server
+        .get(&format!("/v1/tasks/{task}/models/{id}"))
+        .await
+        .expect_problem(500);
+    assert!(
+        server.log().contains("state format 99"),
+        "the log names the version: {}",
+        server.log()
+    );
+}

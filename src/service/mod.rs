@@ -9,6 +9,7 @@ pub mod metrics;
 mod models;
 mod motion;
 mod runs;
+mod spaces;
 mod surrogate;
 mod tasks;
 mod trials;
@@ -77,7 +78,7 @@ struct RunSpec {
     /// Whether the optimiser proposes from a surrogate of its observations (`bo-ucb`).
     model_based: bool,
     /// The space the run searches.
-    space: models::RunSpace,
+    space: spaces::RunSpace,
 }
 
 /// Why a use case did not succeed; `http` maps each to a problem+json response.
@@ -145,9 +146,9 @@ impl App {
         }
         let record = self.run_record(run_id).await?;
         let space = match record.space {
-            crate::api::Space::Weights => models::RunSpace::Weights,
+            crate::api::Space::Weights => spaces::RunSpace::Weights,
             crate::api::Space::Latent { model_id } => {
-                models::RunSpace::Latent(self.stored_model(model_id).await?)
+                spaces::RunSpace::Latent(self.stored_model(model_id).await?)
             }
         };
         let spec = Arc::new(RunSpec {

@@ -1,5 +1,6 @@
-//! Use cases of latent models: create (fit in the background), read, decode, and
-//! the latent spaces runs search in.
+//! Use cases of latent models: create (fit in the background), read, decode.
+//! Everything kind-specific — settings, fit, decode, the summary's relevance —
+//! is asked of the core's registered kind ([`crate::core::latent::LatentKind`]).
 //!
 //! `POST .../models` validates, stores a `queued` row and returns at once; a tokio
 //! task waits for a fitting slot, marks the row `fitting` and runs the fit on the
@@ -11,14 +12,14 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
 
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-
-use crate::core::latent::{KernelStructure, LatentError, LatentKind, LatentModel, LatentSettings};
+use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
 /// Default widening of the latent search box: 10 % of the fitted points' extent.
@@ -40,34 +41,6 @@ impl StoredModel {
     pub fn latent_of(&self, id: i64) -> Option<&[f64]> {
         let index = self.demonstration_ids.iter().position(|d| *d == id)?;
         self.model.latent_points().get(index).map(Vec::as_slice)
-    }
-}
-
-/// The space a run searches: the task's weights, or a model's latent space.
-#[derive(Debug, Clone)]
-pub(super) enum RunSpace {
-    /// The D weights directly.
-    Weights,
-    /// The latent space of a ready model; asks decode (x, s) into weights.
-    Latent(Arc<StoredModel>),
-}
-
-impl RunSpace {
-    /// The (latent, weights) of a searched point at a context.
-    pub fn weights_of(
-        &self,
-        x: Vec<f64>,
-        context: &[f64],
-    ) -> ServiceResult<(Option<Vec<f64>>, Vec<f64>)> {
-        match self {
-            RunSpace::Weights => Ok((None, x)),
-            RunSpace::Latent(stored) => {
-                let decoded = stored.model.decode(&x, context).map_err(|e| {
-                    ServiceError::Internal(format!("a latent point does not decode: {e}"))
-                })?;
-                Ok((Some(x), decoded.mean))
-            }
-        }
     }
 }
 
@@ -96,31 +69,39 @@ impl App {
     pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
         let task = self.task(task_id).await?;
         let mut errors = FieldErrors::default();
-        let settings = latent_settings(&request, &task, &mut errors);
+        let settings = match request
+            .kind
+            .settings(request.latent_dim as usize, &kind_options(&request))
+        {
+            Ok(settings) => Some(settings),
+            Err(e) => {
+                errors.push(e.field, e.message);
+                None
+            }
+        };
         let margin = request.margin.unwrap_or(DEFAULT_MARGIN);
         if !(margin.is_finite() && margin >= 0.0) {
             errors.push("margin", "must be a finite number ≥ 0");
         }
         errors.into_result()?;
-        let mut errors = FieldErrors::default();
+        let settings = settings.expect("settings errors were returned above");
         let seed = request.seed.unwrap_or(0);
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
-        if demonstrations.len() <= settings.latent_dim {
-            errors.push(
-                "latent_dim",
-                format!(
-                    "must be below the number of demonstrations ({})",
-                    demonstrations.len()
-                ),
-            );
+        let mut errors = FieldErrors::default();
+        if let Err(LatentError::InvalidSetting { field, message }) = settings.check_data(
+            demonstrations.len(),
+            task.parameter_dim as usize,
+            task.context.len(),
+        ) {
+            errors.push(field, message);
         }
         errors.into_result()?;
         let id = store::models::insert(
             &mut tx,
             task_id,
-            &request.kind,
+            request.kind,
             request.latent_dim,
             &to_json(&settings),
             now,
@@ -145,7 +126,7 @@ impl App {
         self,
         id: i64,
         task: Task,
-        settings: LatentSettings,
+        settings: ModelSettings,
         margin: f64,
         seed: u64,
         demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
@@ -200,6 +181,7 @@ impl App {
                     iterations: fitted.model.iterations() as i64,
                     fit_ms,
                     state_json: &state_json,
+                    state_format_version: STATE_FORMAT_VERSION,
                 },
                 Timestamp::now(),
             )
@@ -321,9 +303,14 @@ impl App {
         if let Some(model) = cached {
             return Ok(model);
         }
-        let json = store::models::state_json(self.store.reader(), model_id)
+        let (version, json) = store::models::state_json(self.store.reader(), model_id)
             .await?
             .ok_or_else(|| ServiceError::Conflict(format!("model {model_id} is not ready")))?;
+        if version != STATE_FORMAT_VERSION {
+            return Err(ServiceError::Internal(format!(
+                "model {model_id} has state format {version}, this server reads {STATE_FORMAT_VERSION}"
+            )));
+        }
         let stored: Arc<StoredModel> = Arc::new(store::from_json("models.state_json", &json)?);
         self.latent_models
             .write()
@@ -375,7 +362,7 @@ struct Fit {
 /// Fits a latent model of the demonstrations and summarizes it: latent box with
 /// `margin`, relevance and the reconstruction error of the weights.
 fn fit_model(
-    settings: &LatentSettings,
+    settings: &ModelSettings,
     margin: f64,
     seed: u64,
     demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
@@ -403,14 +390,8 @@ fn fit_model(
         reconstructed.push(decoded.mean);
     }
     let (lower, upper) = model.bounding_box(margin);
-    let q = settings.latent_dim;
-    let relevance = model.ard_relevance().unwrap_or_else(|| {
-        let mut ratios = model.explained_variance_ratio().unwrap_or_default();
-        ratios.truncate(q);
-        ratios
-    });
     let summary = ModelSummary {
-        relevance,
+        relevance: model.relevance(),
         weights_rmse: model.reconstruction_rmse(),
         trajectory_rmse: None,
         latent_box: Bounds { lower, upper },
@@ -426,46 +407,16 @@ fn fit_model(
     })
 }
 
-/// The core settings of a model request, with every problem pushed to `errors`.
-fn latent_settings(request: &NewModel, task: &Task, errors: &mut FieldErrors) -> LatentSettings {
-    let kind = match request.kind.as_str() {
-        "pca" => LatentKind::Pca,
-        "gplvm" => LatentKind::Gplvm,
-        "cgplvm" => LatentKind::Cgplvm,
-        _ => {
-            errors.push("kind", "must be one of pca, gplvm, cgplvm");
-            LatentKind::Pca
-        }
+/// The options a model request gives its kind: every field it sets besides
+/// `kind`, `latent_dim`, `margin` and `seed`.
+fn kind_options(request: &NewModel) -> Map<String, Value> {
+    let Ok(Value::Object(mut options)) = serde_json::to_value(request) else {
+        unreachable!("NewModel serializes to an object")
     };
-    let mut settings = LatentSettings::new(kind, request.latent_dim as usize);
-    match request.kernel.as_deref() {
-        None => {}
-        Some(_) if kind != LatentKind::Cgplvm => {
-            errors.push("kernel", "applies to cgplvm models only");
-        }
-        Some("additive") => settings.kernel = KernelStructure::Additive,
-        Some("product") => settings.kernel = KernelStructure::Product,
-        Some(_) => errors.push("kernel", "must be additive or product"),
+    for common in ["kind", "latent_dim", "margin", "seed"] {
+        options.remove(common);
     }
-    if let Some(max_iters) = request.max_iters {
-        settings.max_iters = max_iters as usize;
-    }
-    if kind == LatentKind::Cgplvm && task.context.is_empty() {
-        errors.push("kind", "cgplvm needs a task with a context");
-    }
-    if settings.latent_dim > task.parameter_dim as usize {
-        errors.push(
-            "latent_dim",
-            format!(
-                "must be at most the parameter dimension {}",
-                task.parameter_dim
-            ),
-        );
-    }
-    if let Err(LatentError::InvalidSetting { field, message }) = settings.validate() {
-        errors.push(field, message);
-    }
-    settings
+    options
 }
 
 /// Root-mean-square difference of two equally long sequences.

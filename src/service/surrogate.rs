@@ -12,7 +12,7 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::models::RunSpace;
+use super::spaces::RunSpace;
 use super::{App, RunSpec, ServiceError, ServiceResult};
 use crate::core::bo_ucb::{AskReport, BoUcbState, Greedy, Observation, Pending};
 use crate::core::gp::GaussianProcess;

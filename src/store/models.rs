@@ -1,10 +1,11 @@
 //! Latent models repository: a model row goes `queued` → `fitting` → `ready`
-//! (with its fitted state) or `failed` (with the reason).
+//! (with its fitted state and the state's format version) or `failed` (with the
+//! reason). The kind is stored by its name in the core's table of latent kinds.
 
 use sqlx::{Row, SqliteConnection, SqlitePool};
 
-use super::{StoreResult, Timestamp};
-use crate::api::Model;
+use super::{StoreError, StoreResult, Timestamp};
+use crate::api::{LatentKind, Model};
 
 const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error, log_likelihood,
         iterations, fit_ms, created_at FROM models";
@@ -12,11 +13,23 @@ const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error,
 /// Why unfinished fits are failed when the server starts.
 pub const INTERRUPTED: &str = "the server stopped during the fit; create the model again";
 
-fn model_from_row(row: &sqlx::sqlite::SqliteRow) -> Model {
-    Model {
+/// The kind named in the `kind` column; a name the table does not know is a
+/// decoding error.
+fn kind_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<LatentKind> {
+    let name: String = row.try_get("kind")?;
+    LatentKind::from_name(&name).ok_or_else(|| {
+        StoreError::Database(sqlx::Error::ColumnDecode {
+            index: "kind".into(),
+            source: format!("unknown latent kind {name:?}").into(),
+        })
+    })
+}
+
+fn model_from_row(row: &sqlx::sqlite::SqliteRow) -> StoreResult<Model> {
+    Ok(Model {
         id: row.get("id"),
         task_id: row.get("task_id"),
-        kind: row.get("kind"),
+        kind: kind_from_row(row)?,
         latent_dim: row.get::<i64, _>("latent_dim") as u32,
         status: row.get("status"),
         log_likelihood: row.get("log_likelihood"),
@@ -26,14 +39,14 @@ fn model_from_row(row: &sqlx::sqlite::SqliteRow) -> Model {
         created_at: row.get("created_at"),
         latent: None,
         summary: None,
-    }
+    })
 }
 
 /// Inserts a `queued` model of `task_id` and returns its id.
 pub async fn insert(
     conn: &mut SqliteConnection,
     task_id: i64,
-    kind: &str,
+    kind: LatentKind,
     latent_dim: u32,
     settings_json: &str,
     now: Timestamp,
@@ -43,7 +56,7 @@ pub async fn insert(
          VALUES (?, ?, ?, ?, 'queued', ?, ?)",
     )
     .bind(task_id)
-    .bind(kind)
+    .bind(kind.name())
     .bind(i64::from(latent_dim))
     .bind(settings_json)
     .bind(now.to_text())
@@ -77,6 +90,8 @@ pub struct FittedModel<'a> {
     pub fit_ms: i64,
     /// The fitted state (JSON).
     pub state_json: &'a str,
+    /// The version of the state's format.
+    pub state_format_version: i64,
 }
 
 /// Stores a finished fit and marks the model ready.
@@ -88,13 +103,14 @@ pub async fn set_ready(
 ) -> StoreResult<()> {
     sqlx::query(
         "UPDATE models SET status = 'ready', log_likelihood = ?, iterations = ?, fit_ms = ?,
-                state_json = ?, error = NULL, updated_at = ?
+                state_json = ?, state_format_version = ?, error = NULL, updated_at = ?
          WHERE id = ?",
     )
     .bind(fitted.log_likelihood)
     .bind(fitted.iterations)
     .bind(fitted.fit_ms)
     .bind(fitted.state_json)
+    .bind(fitted.state_format_version)
     .bind(now.to_text())
     .bind(id)
     .execute(conn)
@@ -132,15 +148,14 @@ pub async fn fail_unfinished(conn: &mut SqliteConnection, now: Timestamp) -> Sto
     Ok(done.rows_affected())
 }
 
-/// The fitted state (JSON) of a ready model.
-pub async fn state_json(pool: &SqlitePool, model_id: i64) -> StoreResult<Option<String>> {
-    Ok(
-        sqlx::query_scalar("SELECT state_json FROM models WHERE id = ? AND status = 'ready'")
-            .bind(model_id)
-            .fetch_optional(pool)
-            .await?
-            .flatten(),
+/// The format version and fitted state (JSON) of a ready model.
+pub async fn state_json(pool: &SqlitePool, model_id: i64) -> StoreResult<Option<(i64, String)>> {
+    Ok(sqlx::query_as(
+        "SELECT state_format_version, state_json FROM models WHERE id = ? AND status = 'ready'",
     )
+    .bind(model_id)
+    .fetch_optional(pool)
+    .await?)
 }
 
 /// The model `model_id` of task `task_id`.
@@ -150,7 +165,7 @@ pub async fn get(pool: &SqlitePool, task_id: i64, model_id: i64) -> StoreResult<
         .bind(task_id)
         .fetch_optional(pool)
         .await?;
-    Ok(row.as_ref().map(model_from_row))
+    row.as_ref().map(model_from_row).transpose()
 }
 
 /// Up to `limit` models of a task with ids greater than `after`.
@@ -168,5 +183,111 @@ pub async fn list(
     .bind(limit)
     .fetch_all(pool)
     .await?;
-    Ok(rows.iter().map(model_from_row).collect())
+    rows.iter().map(model_from_row).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use sqlx::migrate::Migrator;
+    use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+
+    use super::super::{test_support, Durability, Store};
+
+    /// Rows written before migration 4 survive it: a ready model's state becomes
+    /// format version 1, an unfitted one has none, the run that uses the model
+    /// still references it (and references are still enforced), and the kind
+    /// column no longer lists the kinds.
+    #[tokio::test]
+    async fn models_written_before_format_versions_keep_their_rows_as_version_1() {
+        let dir = tempfile::tempdir().unwrap();
+        let before = dir.path().join("migrations");
+        std::fs::create_dir(&before).unwrap();
+        for name in [
+            "0001_initial.sql",
+            "0002_tokens.sql",
+            "0003_trial_sample_indexes.sql",
+        ] {
+            let source = format!("{}/migrations/{name}", env!("CARGO_MANIFEST_DIR"));
+            std::fs::copy(source, before.join(name)).unwrap();
+        }
+        let path = dir.path().join("test.db");
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(
+                SqliteConnectOptions::new()
+                    .filename(&path)
+                    .create_if_missing(true)
+                    .foreign_keys(true),
+            )
+            .await
+            .unwrap();
+        Migrator::new(before.as_path())
+            .await
+            .unwrap()
+            .run(&pool)
+            .await
+            .unwrap();
+        let mut conn = pool.acquire().await.unwrap();
+        let task_id = test_support::insert_raw_task(&mut conn, 3).await;
+        sqlx::query(
+            "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, state_json,
+                                 created_at, updated_at)
+             VALUES (?1, 'pca', 2, '{}', 'ready', '{\"fitted\": true}', 'then', 'then'),
+                    (?1, 'gplvm', 2, '{}', 'queued', NULL, 'then', 'then')",
+        )
+        .bind(task_id)
+        .execute(&mut *conn)
+        .await
+        .unwrap();
+        sqlx::query(
+            "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
+                               lease_seconds, created_at)
+             VALUES (?, 1, 'random', '{}', '{}', 0, 60, 'then')",
+        )
+        .bind(task_id)
+        .execute(&mut *conn)
+        .await
+        .unwrap();
+        drop(conn);
+        pool.close().await;
+
+        let store = Store::open(&path, 1, Durability::Full).await.unwrap();
+        let versions: Vec<(i64, Option<i64>)> =
+            sqlx::query_as("SELECT id, state_format_version FROM models ORDER BY id")
+                .fetch_all(store.reader())
+                .await
+                .unwrap();
+        assert_eq!(versions, [(1, Some(1)), (2, None)]);
+        assert_eq!(
+            super::state_json(store.reader(), 1).await.unwrap(),
+            Some((1, "{\"fitted\": true}".to_owned()))
+        );
+        let mut tx = store.begin_write().await.unwrap();
+        let dangling: Vec<(String,)> =
+            sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
+                .fetch_all(&mut *tx)
+                .await
+                .unwrap();
+        assert!(dangling.is_empty(), "{dangling:?}");
+        let unknown_model = sqlx::query(
+            "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
+                               lease_seconds, created_at)
+             VALUES (?, 99, 'random', '{}', '{}', 0, 60, 'now')",
+        )
+        .bind(task_id)
+        .execute(&mut *tx)
+        .await;
+        assert!(
+            unknown_model.is_err(),
+            "runs.model_id must still reference models"
+        );
+        sqlx::query(
+            "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, created_at, updated_at)
+             VALUES (?, 'a-kind-added-later', 1, '{}', 'queued', 'now', 'now')",
+        )
+        .bind(task_id)
+        .execute(&mut *tx)
+        .await
+        .expect("the schema leaves the list of kinds to the code");
+    }
 }

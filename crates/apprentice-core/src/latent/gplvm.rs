@@ -44,23 +44,28 @@
 //! * categorical context columns (e.g. an instructor style 0/1) go through the
 //!   same SE-ARD: with two levels, exp(−1/(2ℓ²)) spans every correlation in (0, 1).
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
-use rand::Rng;
+use rand::{Rng, RngCore};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
 
 use super::optim::{minimize, Budget};
 use super::pca::principal_axes;
-use super::{KernelStructure, LatentError, LatentSettings, Scaler};
+use super::{
+    tagged, untagged, Family, FittedLatent, KernelStructure, KindFit, LatentError, LatentKind,
+    LatentSettings, ModelSettings, Scaler, Training,
+};
 use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::gp::kernel::{Ard, Kernel};
 use crate::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
 };
+use crate::settings::SettingError;
 
 /// Initial noise variance of the standardized weights (above the floor).
 const INITIAL_NOISE: f64 = 0.1;
@@ -322,6 +327,97 @@ struct Factor {
     chol: Mat<f64>,
     /// (K + σ²I)⁻¹ Y, N×D.
     alpha: Mat<f64>,
+}
+
+/// The `gplvm` (`contexts: false`) and `cgplvm` (`contexts: true`) kinds:
+/// settings of [`LatentSettings`] (`kernel` for the c-GPLVM only), the L-BFGS
+/// fit with progress, an encoder.
+pub(super) struct GpFamily {
+    /// Whether the contexts are inputs (c-GPLVM).
+    pub contexts: bool,
+}
+
+/// The tag of a GP body in the stored state.
+const TAG: &str = "gp";
+
+impl Family for GpFamily {
+    fn has_encoder(&self) -> bool {
+        true
+    }
+
+    fn needs_context(&self) -> bool {
+        self.contexts
+    }
+
+    fn resolve(
+        &self,
+        kind: LatentKind,
+        latent_dim: usize,
+        options: &Map<String, Value>,
+    ) -> Result<Map<String, Value>, SettingError> {
+        LatentSettings::resolve_request(kind, latent_dim, options, self.contexts)
+    }
+
+    fn fit(
+        &self,
+        settings: &ModelSettings,
+        training: Training<'_>,
+        rng: &mut dyn RngCore,
+        progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> Result<KindFit, LatentError> {
+        let settings: LatentSettings = settings.parse()?;
+        settings.validate()?;
+        let weights = training.weights;
+        let weights_scaler = Scaler::fit(weights, weights[0].len(), true);
+        let y: Vec<Vec<f64>> = weights.iter().map(|w| weights_scaler.apply(w)).collect();
+        let contexts: &[Vec<f64>] = if self.contexts {
+            training.contexts
+        } else {
+            &[]
+        };
+        let fit = GpLatent::fit(&settings, y, contexts, rng, progress)?;
+        Ok(KindFit {
+            weights_scaler,
+            latent: fit.model.latent_points(),
+            log_likelihood: fit.log_likelihood,
+            iterations: fit.iterations,
+            stopped_early: fit.stopped_early,
+            body: Arc::new(fit.model),
+        })
+    }
+
+    fn restore(&self, body: Value) -> Result<Arc<dyn FittedLatent>, serde_json::Error> {
+        Ok(Arc::new(untagged::<GpLatent>(TAG, body)?))
+    }
+}
+
+impl FittedLatent for GpLatent {
+    fn decode(&self, latent: &[f64], context: &[f64]) -> Result<(Vec<f64>, Vec<f64>), LatentError> {
+        GpLatent::decode(self, latent, context)
+    }
+
+    fn encode(&self, weights: &[f64], context: &[f64]) -> Option<Result<Vec<f64>, LatentError>> {
+        Some(GpLatent::encode(self, weights, context))
+    }
+
+    fn relevance(&self) -> Vec<f64> {
+        self.latent_lengthscales()
+            .iter()
+            .map(|l| 1.0 / (l * l))
+            .collect()
+    }
+
+    fn noise_variance(&self) -> f64 {
+        self.noise_variance
+    }
+
+    fn ard_relevance(&self) -> Option<Vec<f64>> {
+        Some(self.relevance())
+    }
+
+    fn to_json(&self) -> Value {
+        tagged(TAG, self)
+    }
 }
 
 /// A fitted GPLVM or c-GPLVM (in standardized output units).
@@ -711,11 +807,6 @@ impl GpLatent {
         let mut out = vec![f64::INFINITY; self.latent_dim];
         walk(&self.kernel, &mut out);
         out
-    }
-
-    /// The fitted noise variance σ².
-    pub(super) fn noise_variance(&self) -> f64 {
-        self.noise_variance
     }
 }
 

@@ -1,41 +1,312 @@
 //! Latent models of demonstration weights: a low-dimensional space x (and, for the
 //! c-GPLVM, the context s) from which full policy weights ω are decoded.
 //!
-//! Three kinds share one API ([`LatentModel`]):
+//! Every kind shares one API ([`LatentModel`]) and registers in one place, the
+//! `latent_kinds!` table below: its name, its description and the module that
+//! implements it. A kind module provides a [`Family`] (strict settings parsing,
+//! the fit with progress, restoring a stored body) and a fitted body
+//! ([`FittedLatent`]: decode, encode where the kind can, the summary's relevance,
+//! serialization). The built-in kinds:
 //!
-//! * **PCA**, the linear baseline, in closed form (see [`pca`]);
+//! * **PCA**, the linear baseline, in closed form (see [`pca`]); has an encoder;
 //! * **GPLVM** (Lawrence): one GP from x to the D standardized weights, latent
 //!   points and kernel fitted jointly by L-BFGS on the exact marginal likelihood;
+//!   has an encoder (L-BFGS on the predictive density);
 //! * **c-GPLVM**: as the GPLVM, with the inputs (x, s) and the context columns s
-//!   fixed to each demonstration's context (see [`gplvm`]).
+//!   fixed to each demonstration's context (see [`gplvm`]); has an encoder.
 //!
 //! A fitted model is plain serde data (it is stored as JSON and must decode the
-//! same numbers after a restart); the GP factor is rebuilt lazily on first use.
+//! same numbers after a restart; [`STATE_FORMAT_VERSION`] names its layout); the
+//! GP factor is rebuilt lazily on first use.
 
 mod gplvm;
 mod optim;
 mod pca;
 
-use rand::Rng;
+use std::fmt::Debug;
+use std::sync::Arc;
+
+use rand::RngCore;
 use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
 use thiserror::Error;
 
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
+use crate::settings::{from_value_strict, SettingError};
 
-use gplvm::GpLatent;
-use pca::PcaLatent;
+/// Version of the serialized form of [`LatentModel`]; bump it when the stored
+/// JSON of existing models changes. Models stored before versions existed are
+/// version 1.
+pub const STATE_FORMAT_VERSION: i64 = 1;
 
-/// Which latent model to fit (the Model JSON's `kind`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LatentKind {
-    /// Principal component analysis (closed form, ignores the contexts).
-    Pca,
-    /// Lawrence's GPLVM over the weights alone (ignores the contexts).
-    Gplvm,
-    /// Covariate GPLVM: inputs (x, s) with s fixed to the demonstrations' contexts.
-    Cgplvm,
+/// The one table of latent kinds: each row is a variant, its API name, the
+/// [`Family`] that implements it and its description. Parsing (serde), the
+/// names the API and the OpenAPI document list, and the docs all read it.
+macro_rules! latent_kinds {
+    ($($variant:ident => $name:literal, $family:expr, $doc:literal;)*) => {
+        /// Which latent model to fit (the Model JSON's `kind`).
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+        pub enum LatentKind {
+            $(
+                #[doc = $doc]
+                #[serde(rename = $name)]
+                $variant,
+            )*
+        }
+
+        impl LatentKind {
+            /// Every kind, in table order.
+            pub const ALL: &'static [LatentKind] = &[$(LatentKind::$variant),*];
+
+            /// The kind's name in the API and the database.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(LatentKind::$variant => $name,)*
+                }
+            }
+
+            /// One sentence about the kind (for the API documentation).
+            pub fn description(self) -> &'static str {
+                match self {
+                    $(LatentKind::$variant => $doc,)*
+                }
+            }
+
+            fn family(self) -> &'static dyn Family {
+                match self {
+                    $(LatentKind::$variant => &$family,)*
+                }
+            }
+        }
+    };
+}
+
+latent_kinds! {
+    Pca => "pca", pca::PcaFamily,
+        "Principal component analysis (closed form, ignores the contexts; has an encoder).";
+    Gplvm => "gplvm", gplvm::GpFamily { contexts: false },
+        "Lawrence's GPLVM over the weights alone (ignores the contexts; has an encoder).";
+    Cgplvm => "cgplvm", gplvm::GpFamily { contexts: true },
+        "Covariate GPLVM: inputs (x, s) with s fixed to the demonstrations' contexts (needs a context; has an encoder).";
+}
+
+impl LatentKind {
+    /// The kind of API name `name`, if there is one.
+    pub fn from_name(name: &str) -> Option<LatentKind> {
+        LatentKind::ALL.iter().copied().find(|k| k.name() == name)
+    }
+
+    /// Whether the kind can encode new weights to a latent point.
+    pub fn has_encoder(self) -> bool {
+        self.family().has_encoder()
+    }
+
+    /// Whether the kind needs at least one context column.
+    pub fn needs_context(self) -> bool {
+        self.family().needs_context()
+    }
+
+    /// Resolves a model request: `options` are the request's keys besides `kind`
+    /// and `latent_dim`, parsed strictly by the kind (unknown keys are refused
+    /// with the key named) and completed with its defaults.
+    pub fn settings(
+        self,
+        latent_dim: usize,
+        options: &Map<String, Value>,
+    ) -> Result<ModelSettings, SettingError> {
+        Ok(ModelSettings {
+            kind: self,
+            latent_dim,
+            options: self.family().resolve(self, latent_dim, options)?,
+        })
+    }
+}
+
+impl std::fmt::Display for LatentKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What a latent kind implements: one value per row of the `latent_kinds!` table.
+trait Family: Sync {
+    /// Whether fitted models can encode weights to a latent point.
+    fn has_encoder(&self) -> bool;
+    /// Whether the kind needs at least one context column.
+    fn needs_context(&self) -> bool;
+    /// Strictly parses the request options of `kind` into the kind's resolved
+    /// options (defaults filled in, each checked with its field named).
+    fn resolve(
+        &self,
+        kind: LatentKind,
+        latent_dim: usize,
+        options: &Map<String, Value>,
+    ) -> Result<Map<String, Value>, SettingError>;
+    /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
+    /// a context when the kind needs one). `progress(step, objective)` after
+    /// every optimiser step or epoch; `false` stops the fit early.
+    fn fit(
+        &self,
+        settings: &ModelSettings,
+        training: Training<'_>,
+        rng: &mut dyn RngCore,
+        progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> Result<KindFit, LatentError>;
+    /// Restores a fitted body from its [`FittedLatent::to_json`] form.
+    fn restore(&self, body: Value) -> Result<Arc<dyn FittedLatent>, serde_json::Error>;
+}
+
+/// A fitted latent model of one kind, working in standardized weight units.
+trait FittedLatent: Debug + Send + Sync {
+    /// Standardized weights' mean and variance (D each) at (latent, context),
+    /// both checked for length and finiteness.
+    fn decode(&self, latent: &[f64], context: &[f64]) -> Result<(Vec<f64>, Vec<f64>), LatentError>;
+    /// The latent point of standardized weights at a context; `None` when the
+    /// kind has no encoder.
+    fn encode(&self, weights: &[f64], context: &[f64]) -> Option<Result<Vec<f64>, LatentError>>;
+    /// Relevance of each latent dimension, as the model summary shows it.
+    fn relevance(&self) -> Vec<f64>;
+    /// Noise variance of the standardized weights.
+    fn noise_variance(&self) -> f64;
+    /// ARD relevance 1/ℓ² of each latent dimension, for kernel kinds.
+    fn ard_relevance(&self) -> Option<Vec<f64>> {
+        None
+    }
+    /// Explained variance ratio of every component, for PCA-like kinds.
+    fn explained_variance_ratio(&self) -> Option<Vec<f64>> {
+        None
+    }
+    /// The stored form (restored by the kind's [`Family::restore`]).
+    fn to_json(&self) -> Value;
+}
+
+/// The checked training data a kind fits.
+#[derive(Debug, Clone, Copy)]
+struct Training<'a> {
+    /// N rows of D weights.
+    weights: &'a [Vec<f64>],
+    /// N rows of C contexts (C may be 0 unless the kind needs a context).
+    contexts: &'a [Vec<f64>],
+}
+
+/// What a kind's fit returns.
+struct KindFit {
+    /// The map from weights to the units the body works in.
+    weights_scaler: Scaler,
+    /// One latent point per demonstration, in demonstration order.
+    latent: Vec<Vec<f64>>,
+    /// The kind's fit objective at the end (a log-likelihood or its bound).
+    log_likelihood: f64,
+    /// Optimiser steps (iterations or epochs) over the whole fit.
+    iterations: usize,
+    /// Whether the progress callback stopped the fit.
+    stopped_early: bool,
+    /// The fitted body.
+    body: Arc<dyn FittedLatent>,
+}
+
+/// `{tag: value}`, the stored form of a body.
+fn tagged(tag: &str, value: &impl Serialize) -> Value {
+    let mut map = Map::new();
+    map.insert(
+        tag.to_owned(),
+        serde_json::to_value(value).expect("latent bodies serialize to JSON"),
+    );
+    Value::Object(map)
+}
+
+/// The value of a `{tag: value}` body, refusing any other shape.
+fn untagged<T: serde::de::DeserializeOwned>(
+    tag: &str,
+    body: Value,
+) -> Result<T, serde_json::Error> {
+    use serde::de::Error;
+    match body {
+        Value::Object(mut map) if map.len() == 1 && map.contains_key(tag) => {
+            serde_json::from_value(map.remove(tag).expect("checked key"))
+        }
+        _ => Err(serde_json::Error::custom(format!(
+            "expected a `{tag}` body"
+        ))),
+    }
+}
+
+/// The resolved settings of one model: its kind, its latent dimension and the
+/// kind's own options with every default filled in. Stored (in `settings_json`
+/// and in the fitted state) as `{"kind", "latent_dim", ...options}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSettings {
+    /// The model kind.
+    pub kind: LatentKind,
+    /// Latent dimension Q (at least 1, below the number of demonstrations and at
+    /// most the weight dimension; see [`ModelSettings::check_data`]).
+    pub latent_dim: usize,
+    /// The kind's options.
+    #[serde(flatten)]
+    pub options: Map<String, Value>,
+}
+
+impl ModelSettings {
+    /// Checks the settings against the training data's shape: the one place
+    /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights) and a
+    /// context is required of the kinds that need one. Errors name the field.
+    pub fn check_data(
+        &self,
+        demonstrations: usize,
+        weight_dim: usize,
+        context_dim: usize,
+    ) -> Result<(), LatentError> {
+        let q = self.latent_dim;
+        if q == 0 || q >= demonstrations || q > weight_dim {
+            return Err(LatentError::InvalidSetting {
+                field: "latent_dim",
+                message: format!(
+                    "must be at least 1, below the number of demonstrations ({demonstrations}) and at most the weight dimension ({weight_dim}), got {q}"
+                ),
+            });
+        }
+        if self.kind.needs_context() && context_dim == 0 {
+            return Err(LatentError::InvalidSetting {
+                field: "kind",
+                message: format!("{} needs at least one context column", self.kind),
+            });
+        }
+        Ok(())
+    }
+
+    /// The options as the kind's settings type `T`, which sees `kind` and
+    /// `latent_dim` beside them.
+    fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, LatentError> {
+        let mut all = self.options.clone();
+        all.insert("kind".into(), Value::String(self.kind.name().into()));
+        all.insert("latent_dim".into(), Value::from(self.latent_dim));
+        from_value_strict(Value::Object(all)).map_err(|e| LatentError::InvalidSetting {
+            field: "settings",
+            message: e.to_string(),
+        })
+    }
+}
+
+impl From<&ModelSettings> for ModelSettings {
+    fn from(settings: &ModelSettings) -> ModelSettings {
+        settings.clone()
+    }
+}
+
+impl From<&LatentSettings> for ModelSettings {
+    fn from(settings: &LatentSettings) -> ModelSettings {
+        let Ok(Value::Object(mut options)) = serde_json::to_value(settings) else {
+            unreachable!("LatentSettings serializes to an object")
+        };
+        options.remove("kind");
+        options.remove("latent_dim");
+        ModelSettings {
+            kind: settings.kind,
+            latent_dim: settings.latent_dim,
+            options,
+        }
+    }
 }
 
 /// How the c-GPLVM combines its latent and context kernels (the Model JSON's `kernel`).
@@ -63,7 +334,8 @@ defaults! {
 /// Largest accepted `max_iters`.
 const MAX_ITERS_LIMIT: usize = 100_000;
 
-/// Settings of a latent model: the Model JSON of the API plus optional extras.
+/// Settings of the built-in kinds (PCA, GPLVM, c-GPLVM): the Model JSON of the
+/// API plus optional extras. Other kinds bring their own settings type.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LatentSettings {
@@ -111,14 +383,12 @@ impl LatentSettings {
         }
     }
 
-    /// Checks each field on its own; errors name the field.
+    /// Checks each option on its own; errors name the field (`latent_dim` is
+    /// checked against the data by [`ModelSettings::check_data`]).
     pub fn validate(&self) -> Result<(), LatentError> {
         let invalid = |field: &'static str, message: String| {
             Err(LatentError::InvalidSetting { field, message })
         };
-        if self.latent_dim == 0 {
-            return invalid("latent_dim", "must be at least 1".into());
-        }
         if self.max_iters == 0 || self.max_iters > MAX_ITERS_LIMIT {
             return invalid(
                 "max_iters",
@@ -132,6 +402,44 @@ impl LatentSettings {
             );
         }
         Ok(())
+    }
+
+    /// Resolves the API options of a built-in kind: `max_iters` (every kind;
+    /// PCA ignores it) and `kernel` (only where `takes_kernel`), the rest at
+    /// their defaults.
+    fn resolve_request(
+        kind: LatentKind,
+        latent_dim: usize,
+        options: &Map<String, Value>,
+        takes_kernel: bool,
+    ) -> Result<Map<String, Value>, SettingError> {
+        /// The options the API accepts for the built-in kinds.
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Request {
+            #[serde(default)]
+            max_iters: Option<usize>,
+            #[serde(default)]
+            kernel: Option<KernelStructure>,
+        }
+        let request: Request = from_value_strict(Value::Object(options.clone()))?;
+        let mut settings = LatentSettings::new(kind, latent_dim);
+        if let Some(kernel) = request.kernel {
+            if !takes_kernel {
+                return Err(SettingError::new(
+                    "kernel",
+                    format!("applies to {} models only", LatentKind::Cgplvm),
+                ));
+            }
+            settings.kernel = kernel;
+        }
+        if let Some(max_iters) = request.max_iters {
+            settings.max_iters = max_iters;
+        }
+        settings
+            .validate()
+            .map_err(|e| SettingError::new(e.field(), e.to_string()))?;
+        Ok(ModelSettings::from(&settings).options)
     }
 }
 
@@ -163,6 +471,25 @@ pub enum LatentError {
     /// The optimizer found no point where the likelihood could be evaluated.
     #[error("fit failed: {0}")]
     FitFailed(String),
+    /// The kind has no encoder.
+    #[error("weights: {kind} models cannot encode")]
+    NoEncoder {
+        /// The model kind.
+        kind: LatentKind,
+    },
+}
+
+impl LatentError {
+    /// The field the error concerns (`model` for failures of the model itself).
+    pub fn field(&self) -> &'static str {
+        match self {
+            LatentError::InvalidSetting { field, .. } | LatentError::InvalidData { field, .. } => {
+                field
+            }
+            LatentError::NoEncoder { .. } => "weights",
+            LatentError::Linalg(_) | LatentError::Kernel(_) | LatentError::FitFailed(_) => "model",
+        }
+    }
 }
 
 fn invalid_data(field: &'static str, message: String) -> LatentError {
@@ -224,19 +551,10 @@ impl Scaler {
     }
 }
 
-/// The fitted model proper, by kind.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum Body {
-    Pca(PcaLatent),
-    Gp(Box<GpLatent>),
-}
-
 /// A fitted latent model (serde data; see the module doc).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone)]
 pub struct LatentModel {
-    settings: LatentSettings,
+    settings: ModelSettings,
     weight_dim: usize,
     context_dim: usize,
     /// Standardization of the weights (PCA: centering and optional scaling).
@@ -247,7 +565,66 @@ pub struct LatentModel {
     iterations: usize,
     stopped_early: bool,
     reconstruction_rmse: f64,
-    body: Body,
+    body: Arc<dyn FittedLatent>,
+}
+
+/// The stored form of a [`LatentModel`] (format [`STATE_FORMAT_VERSION`]): the
+/// body as its kind writes it.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StoredForm {
+    settings: ModelSettings,
+    weight_dim: usize,
+    context_dim: usize,
+    weights_scaler: Scaler,
+    latent: Vec<Vec<f64>>,
+    log_likelihood: f64,
+    iterations: usize,
+    stopped_early: bool,
+    reconstruction_rmse: f64,
+    body: Value,
+}
+
+impl Serialize for LatentModel {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        StoredForm {
+            settings: self.settings.clone(),
+            weight_dim: self.weight_dim,
+            context_dim: self.context_dim,
+            weights_scaler: self.weights_scaler.clone(),
+            latent: self.latent.clone(),
+            log_likelihood: self.log_likelihood,
+            iterations: self.iterations,
+            stopped_early: self.stopped_early,
+            reconstruction_rmse: self.reconstruction_rmse,
+            body: self.body.to_json(),
+        }
+        .serialize(serializer)
+    }
+}
+
+impl<'de> Deserialize<'de> for LatentModel {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let stored = StoredForm::deserialize(deserializer)?;
+        let body = stored
+            .settings
+            .kind
+            .family()
+            .restore(stored.body)
+            .map_err(serde::de::Error::custom)?;
+        Ok(LatentModel {
+            settings: stored.settings,
+            weight_dim: stored.weight_dim,
+            context_dim: stored.context_dim,
+            weights_scaler: stored.weights_scaler,
+            latent: stored.latent,
+            log_likelihood: stored.log_likelihood,
+            iterations: stored.iterations,
+            stopped_early: stored.stopped_early,
+            reconstruction_rmse: stored.reconstruction_rmse,
+            body,
+        })
+    }
 }
 
 /// Checks that `rows` are `n` finite rows of length `dim`.
@@ -281,7 +658,8 @@ fn check_vector(field: &'static str, v: &[f64], dim: usize) -> Result<(), Latent
 
 impl LatentModel {
     /// Fits a latent model to `weights` (N rows of D) with contexts `contexts`
-    /// (N rows of C; C may be 0 except for the c-GPLVM).
+    /// (N rows of C; C may be 0 unless the kind needs a context). `settings` are
+    /// a [`ModelSettings`] or, for the built-in kinds, a [`LatentSettings`].
     ///
     /// `rng` only fills latent dimensions that the PCA initialization leaves
     /// empty (rank-deficient data), so a fit is a function of the data, the
@@ -289,14 +667,14 @@ impl LatentModel {
     /// after every L-BFGS iteration of the GPLVM kinds with the best
     /// log-likelihood so far; returning `false` stops the fit, which then returns
     /// the best point reached (see [`LatentModel::stopped_early`]).
-    pub fn fit<R: Rng + ?Sized>(
-        settings: &LatentSettings,
+    pub fn fit(
+        settings: impl Into<ModelSettings>,
         weights: &[Vec<f64>],
         contexts: &[Vec<f64>],
-        rng: &mut R,
+        rng: &mut dyn RngCore,
         progress: &mut dyn FnMut(usize, f64) -> bool,
     ) -> Result<LatentModel, LatentError> {
-        settings.validate()?;
+        let settings = settings.into();
         let n = weights.len();
         if n < 2 {
             return Err(invalid_data(
@@ -317,59 +695,23 @@ impl LatentModel {
         }
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
-        let q = settings.latent_dim;
-        if q >= n || q > d {
-            return Err(LatentError::InvalidSetting {
-                field: "latent_dim",
-                message: format!(
-                    "must be below the number of demonstrations ({n}) and at most the weight dimension ({d}), got {q}"
-                ),
-            });
-        }
-        if settings.kind == LatentKind::Cgplvm && c == 0 {
-            return Err(LatentError::InvalidSetting {
-                field: "kind",
-                message: "cgplvm needs at least one context column".into(),
-            });
-        }
-        let standardize = settings.kind != LatentKind::Pca || settings.standardize;
-        let weights_scaler = Scaler::fit(weights, d, standardize);
-        let y: Vec<Vec<f64>> = weights.iter().map(|w| weights_scaler.apply(w)).collect();
-        let (body, latent, log_likelihood, iterations, stopped_early) = match settings.kind {
-            LatentKind::Pca => {
-                let p = PcaLatent::fit(&y, q, settings.noise_floor)?;
-                let latent = y.iter().map(|row| p.encode(row)).collect();
-                let ll = p.log_likelihood(n);
-                (Body::Pca(p), latent, ll, 0, false)
-            }
-            LatentKind::Gplvm | LatentKind::Cgplvm => {
-                let used_contexts: &[Vec<f64>] = if settings.kind == LatentKind::Cgplvm {
-                    contexts
-                } else {
-                    &[]
-                };
-                let fit = GpLatent::fit(settings, y, used_contexts, rng, progress)?;
-                let latent = fit.model.latent_points();
-                (
-                    Body::Gp(Box::new(fit.model)),
-                    latent,
-                    fit.log_likelihood,
-                    fit.iterations,
-                    fit.stopped_early,
-                )
-            }
-        };
+        settings.check_data(n, d, c)?;
+        let fit =
+            settings
+                .kind
+                .family()
+                .fit(&settings, Training { weights, contexts }, rng, progress)?;
         let mut model = LatentModel {
-            settings: settings.clone(),
+            settings,
             weight_dim: d,
             context_dim: c,
-            weights_scaler,
-            latent,
-            log_likelihood,
-            iterations,
-            stopped_early,
+            weights_scaler: fit.weights_scaler,
+            latent: fit.latent,
+            log_likelihood: fit.log_likelihood,
+            iterations: fit.iterations,
+            stopped_early: fit.stopped_early,
             reconstruction_rmse: 0.0,
-            body,
+            body: fit.body,
         };
         let mut sq = 0.0;
         for (i, w) in weights.iter().enumerate() {
@@ -385,8 +727,13 @@ impl LatentModel {
     }
 
     /// The settings the model was fitted with.
-    pub fn settings(&self) -> &LatentSettings {
+    pub fn settings(&self) -> &ModelSettings {
         &self.settings
+    }
+
+    /// The model kind.
+    pub fn kind(&self) -> LatentKind {
+        self.settings.kind
     }
 
     /// Latent dimension Q.
@@ -409,10 +756,7 @@ impl LatentModel {
     pub fn decode(&self, latent: &[f64], context: &[f64]) -> Result<Decoded, LatentError> {
         check_vector("latent", latent, self.latent_dim())?;
         check_vector("context", context, self.context_dim)?;
-        let (mean_std, var_std) = match &self.body {
-            Body::Pca(p) => p.decode(latent),
-            Body::Gp(g) => g.decode(latent, context)?,
-        };
+        let (mean_std, var_std) = self.body.decode(latent, context)?;
         let mean = self.weights_scaler.invert(&mean_std);
         let variance = self
             .weights_scaler
@@ -428,14 +772,16 @@ impl LatentModel {
     /// PCA in closed form; the GP kinds by maximizing the predictive density of
     /// the weights over x with s fixed (plus the prior when enabled), by L-BFGS
     /// from the best of the nearest training demonstrations' latent points.
+    /// [`LatentError::NoEncoder`] for kinds without an encoder.
     pub fn encode(&self, weights: &[f64], context: &[f64]) -> Result<Vec<f64>, LatentError> {
         check_vector("weights", weights, self.weight_dim)?;
         check_vector("context", context, self.context_dim)?;
         let y = self.weights_scaler.apply(weights);
-        match &self.body {
-            Body::Pca(p) => Ok(p.encode(&y)),
-            Body::Gp(g) => g.encode(&y, context),
-        }
+        self.body
+            .encode(&y, context)
+            .unwrap_or(Err(LatentError::NoEncoder {
+                kind: self.settings.kind,
+            }))
     }
 
     /// The fitted latent point of each demonstration, in demonstration order.
@@ -487,34 +833,27 @@ impl LatentModel {
         (lower, upper)
     }
 
+    /// Relevance of each latent dimension as the model summary shows it: the
+    /// ARD inverse squared length-scale (GP kinds), the explained variance
+    /// ratio of the kept components (PCA).
+    pub fn relevance(&self) -> Vec<f64> {
+        self.body.relevance()
+    }
+
     /// ARD relevance 1/ℓ² of each latent dimension (GP kinds; `None` for PCA).
     pub fn ard_relevance(&self) -> Option<Vec<f64>> {
-        match &self.body {
-            Body::Pca(_) => None,
-            Body::Gp(g) => Some(
-                g.latent_lengthscales()
-                    .iter()
-                    .map(|l| 1.0 / (l * l))
-                    .collect(),
-            ),
-        }
+        self.body.ard_relevance()
     }
 
     /// Fraction of the (standardized) variance explained by each principal
     /// component (PCA only; all D components, descending, summing to 1).
     pub fn explained_variance_ratio(&self) -> Option<Vec<f64>> {
-        match &self.body {
-            Body::Pca(p) => Some(p.explained_variance_ratio()),
-            Body::Gp(_) => None,
-        }
+        self.body.explained_variance_ratio()
     }
 
     /// Noise variance of the standardized weights (GP kinds: the fitted white
     /// noise; PCA: the residual variance).
     pub fn noise_variance(&self) -> f64 {
-        match &self.body {
-            Body::Pca(p) => p.noise_variance(),
-            Body::Gp(g) => g.noise_variance(),
-        }
+        self.body.noise_variance()
     }
 }

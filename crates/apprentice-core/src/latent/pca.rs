@@ -7,10 +7,103 @@
 //! Bishop) with the residual variance σ² = mean of the discarded eigenvalues,
 //! floored by the noise-floor setting.
 
-use faer::{Mat, Side};
-use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
-use super::LatentError;
+use faer::{Mat, Side};
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+use super::{
+    tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, LatentSettings,
+    ModelSettings, Scaler, Training,
+};
+use crate::settings::SettingError;
+
+/// The `pca` kind: settings of [`LatentSettings`] (`max_iters` accepted and
+/// unused), a closed-form fit, an encoder.
+pub(super) struct PcaFamily;
+
+/// The tag of a PCA body in the stored state.
+const TAG: &str = "pca";
+
+impl Family for PcaFamily {
+    fn has_encoder(&self) -> bool {
+        true
+    }
+
+    fn needs_context(&self) -> bool {
+        false
+    }
+
+    fn resolve(
+        &self,
+        kind: LatentKind,
+        latent_dim: usize,
+        options: &Map<String, Value>,
+    ) -> Result<Map<String, Value>, SettingError> {
+        LatentSettings::resolve_request(kind, latent_dim, options, false)
+    }
+
+    fn fit(
+        &self,
+        settings: &ModelSettings,
+        training: Training<'_>,
+        _rng: &mut dyn RngCore,
+        _progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> Result<KindFit, LatentError> {
+        let settings: LatentSettings = settings.parse()?;
+        settings.validate()?;
+        let weights = training.weights;
+        let weights_scaler = Scaler::fit(weights, weights[0].len(), settings.standardize);
+        let y: Vec<Vec<f64>> = weights.iter().map(|w| weights_scaler.apply(w)).collect();
+        let p = PcaLatent::fit(&y, settings.latent_dim, settings.noise_floor)?;
+        Ok(KindFit {
+            weights_scaler,
+            latent: y.iter().map(|row| p.encode(row)).collect(),
+            log_likelihood: p.log_likelihood(y.len()),
+            iterations: 0,
+            stopped_early: false,
+            body: Arc::new(p),
+        })
+    }
+
+    fn restore(&self, body: Value) -> Result<Arc<dyn FittedLatent>, serde_json::Error> {
+        Ok(Arc::new(untagged::<PcaLatent>(TAG, body)?))
+    }
+}
+
+impl FittedLatent for PcaLatent {
+    fn decode(
+        &self,
+        latent: &[f64],
+        _context: &[f64],
+    ) -> Result<(Vec<f64>, Vec<f64>), LatentError> {
+        Ok(PcaLatent::decode(self, latent))
+    }
+
+    fn encode(&self, weights: &[f64], _context: &[f64]) -> Option<Result<Vec<f64>, LatentError>> {
+        Some(Ok(PcaLatent::encode(self, weights)))
+    }
+
+    fn relevance(&self) -> Vec<f64> {
+        let mut ratios = PcaLatent::explained_variance_ratio(self);
+        ratios.truncate(self.components.len());
+        ratios
+    }
+
+    fn noise_variance(&self) -> f64 {
+        self.noise_variance
+    }
+
+    fn explained_variance_ratio(&self) -> Option<Vec<f64>> {
+        Some(PcaLatent::explained_variance_ratio(self))
+    }
+
+    fn to_json(&self) -> Value {
+        tagged(TAG, self)
+    }
+}
 
 /// Principal axes and spectrum of the (standardized) weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,16 +218,12 @@ impl PcaLatent {
             .map(|l| if total > 0.0 { l / total } else { 0.0 })
             .collect()
     }
-
-    /// Residual variance σ².
-    pub(super) fn noise_variance(&self) -> f64 {
-        self.noise_variance
-    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::super::{LatentKind, LatentModel, LatentSettings};
+    use super::super::{LatentKind, LatentModel, LatentSettings, Scaler};
+    use super::PcaLatent;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
@@ -215,10 +304,10 @@ mod tests {
             &mut |_, _| true,
         )
         .unwrap();
-        let super::super::Body::Pca(p) = &m.body else {
-            panic!("PCA body expected")
-        };
         let d = 6;
+        let scaler = Scaler::fit(&w, d, true);
+        let y: Vec<Vec<f64>> = w.iter().map(|row| scaler.apply(row)).collect();
+        let p = PcaLatent::fit(&y, 2, 1e-3).unwrap();
         let s2 = p.noise_variance;
         let c = faer::Mat::from_fn(d, d, |i, j| {
             let mut v = if i == j { s2 } else { 0.0 };
@@ -231,7 +320,7 @@ mod tests {
         let logdet = crate::linalg::log_det_from_cholesky(l.as_ref());
         let mut ll = 0.0;
         for row in &w {
-            let y = faer::Mat::from_fn(d, 1, |i, _| m.weights_scaler.apply(row)[i]);
+            let y = faer::Mat::from_fn(d, 1, |i, _| scaler.apply(row)[i]);
             let sol = crate::linalg::cholesky_solve(l.as_ref(), y.as_ref()).unwrap();
             let quad: f64 = (0..d).map(|i| y[(i, 0)] * sol[(i, 0)]).sum();
             ll += -0.5 * (d as f64 * (2.0 * std::f64::consts::PI).ln() + logdet + quad);

@@ -9,7 +9,7 @@
 use super::{
     demonstrations, models, optimizer_states, runs, tasks, tokens, trials, Store, Timestamp,
 };
-use crate::api::{ModelStatus, RunState, Space, TrialState};
+use crate::api::{LatentKind, ModelStatus, RunState, Space, TrialState};
 use crate::store::test_support::insert_raw_task;
 use trials::{NewTrialRecord, Outcome, SampleSelection};
 
@@ -217,16 +217,16 @@ async fn models_move_through_their_statuses(store: &Store) {
     let mut tx = store.begin_write().await.unwrap();
     let task_id = insert_raw_task(&mut tx, 2).await;
     let now = Timestamp::now();
-    let fitted = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+    let fitted = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
         .await
         .unwrap();
-    let failed = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+    let failed = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
         .await
         .unwrap();
-    let queued = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+    let queued = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
         .await
         .unwrap();
-    let fitting = models::insert(&mut tx, task_id, "pca", 1, "{}", now)
+    let fitting = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
         .await
         .unwrap();
     for id in [fitted, failed, fitting] {
@@ -237,6 +237,7 @@ async fn models_move_through_their_statuses(store: &Store) {
         iterations: 7,
         fit_ms: 12,
         state_json: r#"{"fitted":true}"#,
+        state_format_version: 1,
     };
     models::set_ready(&mut tx, fitted, &fit, now).await.unwrap();
     models::set_failed(&mut tx, failed, "diverged", now)
@@ -257,11 +258,8 @@ async fn models_move_through_their_statuses(store: &Store) {
         (Some(-3.5), 7, Some(12))
     );
     assert_eq!(
-        models::state_json(&mut conn, fitted)
-            .await
-            .unwrap()
-            .as_deref(),
-        Some(r#"{"fitted":true}"#)
+        models::state_json(&mut conn, fitted).await.unwrap(),
+        Some((1, r#"{"fitted":true}"#.to_owned()))
     );
     assert_eq!(models::state_json(&mut conn, failed).await.unwrap(), None);
     let failures: Vec<(i64, ModelStatus, Option<String>)> =

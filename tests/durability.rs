@@ -287,7 +287,7 @@ async fn migrate_prepares_a_database_file() {
         .output()
         .unwrap();
     assert!(output.status.success(), "{output:?}");
-    assert!(String::from_utf8_lossy(&output.stdout).contains("3 migrations applied"));
+    assert!(String::from_utf8_lossy(&output.stdout).contains("4 migrations applied"));
     let again = std::process::Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args(["migrate", "--db"])
         .arg(&db)

@@ -90,10 +90,7 @@ async fn models_fit_in_the_background_and_latent_runs_work_end_to_end() {
             .await
             .expect(202)
             .json;
-        assert!(
-            ["queued", "fitting"].contains(&created["status"].as_str().unwrap()),
-            "{created}"
-        );
+        assert!(created["status"] == "queued", "{created}");
         let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
         assert_eq!(model["status"], "ready", "{kind}: {model}");
         assert!(model["log_likelihood"].is_f64(), "{kind}: {model}");

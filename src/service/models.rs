@@ -114,12 +114,15 @@ impl App {
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, FitProgress::default());
         tracing::info!(task_id, model_id = id, kind = %request.kind, "latent model queued");
+        // Read before the fit starts, so the answer always shows the model
+        // `queued` (a fast fit would otherwise be `ready` already).
+        let queued = self.model(task_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
             app.fit_in_background(id, task, settings, margin, seed, demonstrations)
                 .await
         });
-        self.model(task_id, id).await
+        Ok(queued)
     }
 
     /// Waits for a fitting slot, fits on the blocking pool, stores the outcome.

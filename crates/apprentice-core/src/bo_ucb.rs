@@ -18,8 +18,10 @@ use serde_json::{Map, Value};
 
 use crate::bo::{self, AcquisitionSettings, BoError, Kappa, Suggestion};
 use crate::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardization};
-use crate::optimizer::{best_at_nearest_context, SearchBox};
+use crate::kind::{fields_of, Family, KindSettings, KindState, SamplingOptimizer};
 use crate::settings::{from_value_strict, SettingError};
+use crate::space::{best_at_nearest_context, SearchBox, StartData};
+pub use crate::space::{Observation, Pending};
 
 /// Salt of the refit RNG streams, so refits never share a stream with asks.
 const REFIT_SEED_SALT: u64 = 0x9E37_79B9_7F4A_7C15;
@@ -210,26 +212,6 @@ pub enum BoUcbError {
     /// The acquisition search could not run.
     #[error("acquisition: {0}")]
     Acquisition(#[from] BoError),
-}
-
-/// One observation of the surrogate: searched point x, context s, reward.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Observation {
-    /// Searched parameters (weights or latent point), length P.
-    pub x: Vec<f64>,
-    /// Context, length C.
-    pub context: Vec<f64>,
-    /// Observed reward.
-    pub reward: f64,
-}
-
-/// A leased, untold trial: a kriging-believer fantasy for the next ask.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Pending {
-    /// Searched parameters, length P.
-    pub x: Vec<f64>,
-    /// Context, length C.
-    pub context: Vec<f64>,
 }
 
 /// What one ask decided, for the run's telemetry.
@@ -613,6 +595,46 @@ impl BoUcbState {
             mean: Some(best.mean),
             std: Some(best.std),
         })
+    }
+}
+
+impl KindSettings for BoUcbSettings {
+    type State = BoUcbState;
+
+    fn parse(_kind: &'static str, object: Map<String, Value>) -> Result<Self, SettingError> {
+        BoUcbSettings::parse(object)
+    }
+
+    fn kind(&self) -> &'static str {
+        "bo-ucb"
+    }
+
+    fn fields(&self) -> Map<String, Value> {
+        fields_of(self)
+    }
+
+    fn start(&self, data: &StartData<'_>) -> Result<BoUcbState, SettingError> {
+        Ok(BoUcbState::new(
+            self.clone(),
+            data.search_box()?,
+            data.context_box.clone(),
+        ))
+    }
+}
+
+impl KindState for BoUcbState {
+    const FAMILY: Family = Family::ModelBased;
+
+    fn generation(&self) -> i64 {
+        self.generation
+    }
+
+    fn sampling(&self) -> Option<&dyn SamplingOptimizer> {
+        None
+    }
+
+    fn sampling_mut(&mut self) -> Option<&mut dyn SamplingOptimizer> {
+        None
     }
 }
 

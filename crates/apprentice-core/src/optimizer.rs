@@ -1,114 +1,187 @@
-//! One enum over all optimisers: settings, serializable state, ask, update.
+//! The registry of optimiser kinds: one enum over all optimisers' settings and
+//! serializable states, generated from one table, and the ask/update facade the
+//! service calls.
+//!
+//! Each kind registers once, in [`optimizers!`]: its settings type
+//! ([`KindSettings`]), its state type ([`KindState`]) and the kind names it
+//! serves. The table feeds parsing, the kind names the error messages and the
+//! OpenAPI document list ([`OPTIMIZER_KINDS`]), the family of each kind, and the
+//! dispatch below, so no per-kind match is written by hand.
 //!
 //! An ask is a pure function of (state, run seed, trial number, context): the
 //! random numbers of trial `n` come from `ChaCha8Rng` seeded with the run's seed
 //! on stream `n`, so concurrent asks need no shared mutable RNG and a restarted
-//! server reproduces the same sequence. Optimisers that learn from tells declare
-//! an [`UpdateRule`]; the service runs [`OptimizerState::update`] in the
-//! transaction of the tell that completes a generation and snapshots the state.
+//! server reproduces the same sequence. Sampling optimisers that learn from tells
+//! declare an [`UpdateRule`]; the service runs [`OptimizerState::update`] with the
+//! tell that completes a generation and snapshots the state.
 
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::bo_ucb::{BoUcbSettings, BoUcbState};
-use crate::es::ccmaes::{CcmaesSettings, CcmaesState};
-use crate::es::cmore::{MoreSettings, MoreState};
-use crate::es::creps::{CovarianceUpdate, RepsSettings, RepsState};
-use crate::es::features::{FeatureMap, FeatureSpec};
-use crate::es::policy::LinearGaussianPolicy;
-use crate::es::{Sample, SamplePool, Telemetry};
+use crate::es::ccmaes::CcmaesState;
+use crate::es::cmore::MoreState;
+use crate::es::creps::RepsState;
+pub use crate::es::start::{
+    Sigma, StartSettings, BOUNDS_SIGMA_FRACTION, DEFAULT_SIGMA, DEMONSTRATION_VARIANCE_FLOOR,
+};
+use crate::es::{Sample, Telemetry};
+pub use crate::es_run::{EsRun, EsSettings};
+pub use crate::kind::{Family, KindSettings, KindState, SamplingOptimizer, UpdateRule};
 use crate::linalg::LinalgError;
-use crate::settings::from_value_strict;
+pub use crate::random::{RandomSettings, RandomState};
 pub use crate::settings::SettingError;
+pub use crate::space::{
+    best_at_nearest_context, SearchBox, StartData, StartFrom, DEMONSTRATION_BOX_WIDENING,
+};
 
 /// Version of the serialized [`OptimizerState`] format, stored with every snapshot.
 pub const STATE_FORMAT_VERSION: i64 = 1;
 
-/// Relative widening of the demonstrations' bounding box for `random` (10 % in all:
-/// 5 % of the width on each side).
-pub const DEMONSTRATION_BOX_WIDENING: f64 = 0.10;
-
-/// Floor of the start variances fitted to demonstrations, relative to the mean
-/// per-parameter variance of the demonstrations (absolute 1e-12 when they agree).
-pub const DEMONSTRATION_VARIANCE_FLOOR: f64 = 1e-3;
-
-/// Start standard deviation of ES runs without bounds, demonstrations or `sigma`.
-pub const DEFAULT_SIGMA: f64 = 1.0;
-
-/// Start standard deviation of ES runs on bounded tasks, as a fraction of each
-/// parameter's range (the box is then ±2σ around its centre).
-pub const BOUNDS_SIGMA_FRACTION: f64 = 0.25;
-
-/// Names of the optimisers this version serves.
-pub const OPTIMIZER_KINDS: [&str; 7] = [
-    "random",
-    "bo-ucb",
-    "creps",
-    "creps-cma",
-    "cecer",
-    "ccmaes",
-    "cmore",
-];
-
-/// The start standard deviation: one number or one per parameter.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum Sigma {
-    /// The same σ for every parameter.
-    Scalar(f64),
-    /// One σ per parameter.
-    PerParameter(Vec<f64>),
+/// One optimiser kind this version serves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OptimizerKind {
+    /// The `kind` of a run's `optimizer` object.
+    pub name: &'static str,
+    /// How it proposes trials.
+    pub family: Family,
 }
 
-/// An explicit start distribution of an ES run (`mean`, `sigma` in its settings).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StartSettings {
-    /// Start mean (length D); otherwise from demonstrations, bounds or zero.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mean: Option<Vec<f64>>,
-    /// Start σ; otherwise from demonstrations, bounds or [`DEFAULT_SIGMA`].
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sigma: Option<Sigma>,
+/// The kind named `name`, if this version serves it.
+pub fn optimizer_kind(name: &str) -> Option<OptimizerKind> {
+    OPTIMIZER_KINDS.iter().copied().find(|k| k.name == name)
 }
 
-/// Settings of `random`: none besides the run's seed; unknown keys are refused.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RandomSettings {}
+/// The names of [`OPTIMIZER_KINDS`], in registration order.
+pub fn optimizer_kind_names() -> Vec<&'static str> {
+    OPTIMIZER_KINDS.iter().map(|k| k.name).collect()
+}
 
-/// Settings of a run's optimiser, parsed from the run's `optimizer` object.
-#[derive(Debug, Clone, PartialEq)]
-pub enum OptimizerSettings {
+/// Generates [`OptimizerSettings`], [`OptimizerState`], [`OPTIMIZER_KINDS`] and
+/// the per-kind dispatch from one line per settings/state pair.
+macro_rules! optimizers {
+    ($(
+        $(#[$doc:meta])*
+        $variant:ident($settings:ty => $state:ty) [$($kind:literal),+]
+    ),+ $(,)?) => {
+        /// Settings of a run's optimiser, parsed from the run's `optimizer` object.
+        #[derive(Debug, Clone, PartialEq)]
+        pub enum OptimizerSettings {
+            $( $(#[$doc])* $variant($settings), )+
+        }
+
+        /// Serializable state of a run's optimiser (stored as JSON with
+        /// [`STATE_FORMAT_VERSION`]); learning optimisers carry their settings so an
+        /// update needs nothing else.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(tag = "kind", rename_all = "kebab-case")]
+        pub enum OptimizerState {
+            $( $(#[$doc])* $variant($state), )+
+        }
+
+        /// Every optimiser kind this version serves, in registration order.
+        pub const OPTIMIZER_KINDS: &[OptimizerKind] = &[
+            $( $( OptimizerKind {
+                name: $kind,
+                family: <$state as KindState>::FAMILY,
+            }, )+ )+
+        ];
+
+        impl OptimizerSettings {
+            /// The settings of kind `kind` from the rest of the object, or `None`
+            /// for a kind this version does not serve.
+            fn parse_kind(
+                kind: &str,
+                object: Map<String, Value>,
+            ) -> Option<Result<OptimizerSettings, SettingError>> {
+                match kind {
+                    $( $( $kind => Some(
+                        <$settings as KindSettings>::parse($kind, object)
+                            .map(OptimizerSettings::$variant),
+                    ), )+ )+
+                    _ => None,
+                }
+            }
+
+            /// The `kind` string of these settings.
+            pub fn kind(&self) -> &'static str {
+                match self {
+                    $( OptimizerSettings::$variant(s) => s.kind(), )+
+                }
+            }
+
+            fn fields(&self) -> Map<String, Value> {
+                match self {
+                    $( OptimizerSettings::$variant(s) => s.fields(), )+
+                }
+            }
+
+            /// These settings with the defaults that depend on the task (C-CMA-ES's
+            /// population) taken from the run's initial `state`.
+            pub fn resolved_by(self, state: &OptimizerState) -> OptimizerSettings {
+                match (self, state) {
+                    $( (OptimizerSettings::$variant(s), OptimizerState::$variant(state)) => {
+                        OptimizerSettings::$variant(s.resolved_by(state))
+                    } )+
+                    (settings, _) => settings,
+                }
+            }
+        }
+
+        impl OptimizerState {
+            /// The initial state of a run with these settings.
+            pub fn start(
+                settings: &OptimizerSettings,
+                data: &StartData<'_>,
+            ) -> Result<OptimizerState, SettingError> {
+                match settings {
+                    $( OptimizerSettings::$variant(s) => s.start(data).map(OptimizerState::$variant), )+
+                }
+            }
+
+            /// The optimiser's current generation.
+            pub fn generation(&self) -> i64 {
+                match self {
+                    $( OptimizerState::$variant(s) => s.generation(), )+
+                }
+            }
+
+            /// How this optimiser proposes trials.
+            pub fn family(&self) -> Family {
+                match self {
+                    $( OptimizerState::$variant(_) => <$state as KindState>::FAMILY, )+
+                }
+            }
+
+            /// The sampling operations; `None` for model-based optimisers.
+            pub fn sampling(&self) -> Option<&dyn SamplingOptimizer> {
+                match self {
+                    $( OptimizerState::$variant(s) => s.sampling(), )+
+                }
+            }
+
+            fn sampling_mut(&mut self) -> Option<&mut dyn SamplingOptimizer> {
+                match self {
+                    $( OptimizerState::$variant(s) => s.sampling_mut(), )+
+                }
+            }
+        }
+    };
+}
+
+optimizers! {
     /// Uniform sampling inside the search box.
-    Random,
-    /// C-REPS and its covariance variants CREPS-CMA and CECER.
-    Reps {
-        /// Which covariance update.
-        variant: CovarianceUpdate,
-        /// Algorithm settings.
-        settings: RepsSettings,
-        /// Explicit start distribution.
-        start: StartSettings,
-    },
-    /// Contextual CMA-ES.
-    Ccmaes {
-        /// Algorithm settings.
-        settings: CcmaesSettings,
-        /// Explicit start distribution.
-        start: StartSettings,
-    },
-    /// Contextual MORE.
-    Cmore {
-        /// Algorithm settings.
-        settings: MoreSettings,
-        /// Explicit start distribution.
-        start: StartSettings,
-    },
+    Random(RandomSettings => RandomState) ["random"],
     /// Bayesian optimisation with UCB on a GP surrogate.
-    BoUcb(BoUcbSettings),
+    BoUcb(BoUcbSettings => BoUcbState) ["bo-ucb"],
+    /// C-REPS and its covariance variants CREPS-CMA and CECER.
+    Reps(EsSettings<RepsState> => EsRun<RepsState>) ["creps", "creps-cma", "cecer"],
+    /// Contextual CMA-ES.
+    Ccmaes(EsSettings<CcmaesState> => EsRun<CcmaesState>) ["ccmaes"],
+    /// Contextual MORE.
+    Cmore(EsSettings<MoreState> => EsRun<MoreState>) ["cmore"],
 }
 
 impl OptimizerSettings {
@@ -124,253 +197,29 @@ impl OptimizerSettings {
             Some(_) => return Err(SettingError::new("kind", "must be a string")),
             None => return Err(SettingError::new("kind", "is required")),
         };
-        let mut start = || -> Result<StartSettings, SettingError> {
-            let mut fields = Map::new();
-            for key in ["mean", "sigma"] {
-                if let Some(v) = object.remove(key) {
-                    fields.insert(key.to_owned(), v);
-                }
-            }
-            from_value_strict(Value::Object(fields))
-        };
-        let settings = match kind.as_str() {
-            "random" => {
-                from_value_strict::<RandomSettings>(Value::Object(object))?;
-                OptimizerSettings::Random
-            }
-            "bo-ucb" => OptimizerSettings::BoUcb(BoUcbSettings::parse(object)?),
-            "creps" | "creps-cma" | "cecer" => {
-                let start = start()?;
-                let settings: RepsSettings = from_value_strict(Value::Object(object))?;
-                settings.validate()?;
-                let variant = match kind.as_str() {
-                    "creps" => CovarianceUpdate::Creps,
-                    "creps-cma" => CovarianceUpdate::CrepsCma,
-                    _ => CovarianceUpdate::Cecer,
-                };
-                OptimizerSettings::Reps {
-                    variant,
-                    settings,
-                    start,
-                }
-            }
-            "ccmaes" => {
-                let start = start()?;
-                let settings: CcmaesSettings = from_value_strict(Value::Object(object))?;
-                settings.validate()?;
-                OptimizerSettings::Ccmaes { settings, start }
-            }
-            "cmore" => {
-                let start = start()?;
-                let settings: MoreSettings = from_value_strict(Value::Object(object))?;
-                settings.validate()?;
-                OptimizerSettings::Cmore { settings, start }
-            }
-            other => {
-                return Err(SettingError::new(
-                    "kind",
-                    format!(
-                        "unknown optimizer {other:?}; this version serves {}",
-                        OPTIMIZER_KINDS.join(", ")
-                    ),
-                ))
-            }
-        };
-        Ok(settings)
+        OptimizerSettings::parse_kind(&kind, object).unwrap_or_else(|| {
+            Err(SettingError::new(
+                "kind",
+                format!(
+                    "unknown optimizer {kind:?}; this version serves {}",
+                    optimizer_kind_names().join(", ")
+                ),
+            ))
+        })
     }
 
-    /// The `kind` string of these settings.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            OptimizerSettings::Random => "random",
-            OptimizerSettings::Reps { variant, .. } => match variant {
-                CovarianceUpdate::Creps => "creps",
-                CovarianceUpdate::CrepsCma => "creps-cma",
-                CovarianceUpdate::Cecer => "cecer",
-            },
-            OptimizerSettings::Ccmaes { .. } => "ccmaes",
-            OptimizerSettings::Cmore { .. } => "cmore",
-            OptimizerSettings::BoUcb(_) => "bo-ucb",
-        }
-    }
-
-    /// These settings with the defaults that depend on the task (C-CMA-ES's
-    /// population) taken from the run's initial `state`.
-    pub fn resolved_by(self, state: &OptimizerState) -> OptimizerSettings {
-        match (self, state) {
-            (OptimizerSettings::Ccmaes { start, .. }, OptimizerState::Ccmaes { settings, .. }) => {
-                OptimizerSettings::Ccmaes {
-                    settings: settings.clone(),
-                    start,
-                }
-            }
-            (settings, _) => settings,
-        }
+    /// How optimisers of these settings propose trials.
+    pub fn family(&self) -> Family {
+        optimizer_kind(self.kind()).map_or(Family::Sampling, |k| k.family)
     }
 
     /// The settings with every default resolved, as the run summary reports them.
     pub fn to_json(&self) -> Value {
-        let (settings, start) = match self {
-            OptimizerSettings::Random => (Value::Object(Map::new()), None),
-            OptimizerSettings::Reps {
-                settings, start, ..
-            } => (to_value(settings), Some(start)),
-            OptimizerSettings::Ccmaes { settings, start } => (to_value(settings), Some(start)),
-            OptimizerSettings::Cmore { settings, start } => (to_value(settings), Some(start)),
-            OptimizerSettings::BoUcb(settings) => (to_value(settings), None),
-        };
         let mut object = Map::new();
         object.insert("kind".into(), Value::String(self.kind().into()));
-        if let Value::Object(fields) = settings {
-            object.extend(fields);
-        }
-        if let Some(Value::Object(fields)) = start.map(to_value) {
-            object.extend(fields);
-        }
+        object.extend(self.fields());
         Value::Object(object)
     }
-}
-
-fn to_value<T: Serialize>(value: &T) -> Value {
-    serde_json::to_value(value).expect("settings serialize to JSON")
-}
-
-/// Where a run's start distribution comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StartFrom {
-    /// The task's demonstrations.
-    Demonstrations,
-    /// The task's parameter bounds.
-    Bounds,
-}
-
-/// An axis-aligned box in parameter space.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SearchBox {
-    /// Lower corner.
-    pub lower: Vec<f64>,
-    /// Upper corner.
-    pub upper: Vec<f64>,
-}
-
-impl SearchBox {
-    /// The bounding box of `points`, widened by `widening` of its width in all
-    /// (half on each side). A flat dimension gets a half-width of
-    /// `widening / 2 · max(|value|, 1)` so the box never degenerates.
-    pub fn around_points(points: &[Vec<f64>], widening: f64) -> Option<SearchBox> {
-        let first = points.first()?;
-        let mut lower = first.clone();
-        let mut upper = first.clone();
-        for point in &points[1..] {
-            for (i, &v) in point.iter().enumerate() {
-                lower[i] = lower[i].min(v);
-                upper[i] = upper[i].max(v);
-            }
-        }
-        for (lo, hi) in lower.iter_mut().zip(upper.iter_mut()) {
-            let width = *hi - *lo;
-            let half_extra = if width > 0.0 {
-                widening / 2.0 * width
-            } else {
-                widening / 2.0 * lo.abs().max(1.0)
-            };
-            *lo -= half_extra;
-            *hi += half_extra;
-        }
-        Some(SearchBox { lower, upper })
-    }
-
-    /// The centre of the box.
-    pub fn centre(&self) -> Vec<f64> {
-        self.lower
-            .iter()
-            .zip(&self.upper)
-            .map(|(l, u)| (l + u) / 2.0)
-            .collect()
-    }
-}
-
-/// What a run may start from.
-#[derive(Debug, Clone, Copy)]
-pub struct StartData<'a> {
-    /// Parameter dimension D.
-    pub parameter_dim: usize,
-    /// Context dimension C.
-    pub context_dim: usize,
-    /// The task's parameter bounds, if any.
-    pub bounds: Option<&'a SearchBox>,
-    /// The task's context bounds (empty boxes for C = 0).
-    pub context_box: &'a SearchBox,
-    /// The task's demonstrations as (context, weights).
-    pub demonstrations: &'a [(Vec<f64>, Vec<f64>)],
-    /// The requested start, if any (otherwise: explicit mean, demonstrations, bounds, zero).
-    pub start_from: Option<StartFrom>,
-    /// The run's seed (random features are drawn from it).
-    pub seed: u64,
-}
-
-impl StartData<'_> {
-    /// The box of optimisers that search one (`random`, `bo-ucb`): the task's
-    /// bounds, else the demonstrations' bounding box widened by
-    /// [`DEMONSTRATION_BOX_WIDENING`] (a requested `init` picks one).
-    fn search_box(&self) -> Result<SearchBox, SettingError> {
-        let weights: Vec<Vec<f64>> = self.demonstrations.iter().map(|(_, w)| w.clone()).collect();
-        let from_demonstrations = || SearchBox::around_points(&weights, DEMONSTRATION_BOX_WIDENING);
-        let search_box = match self.start_from {
-                    Some(StartFrom::Bounds) => self
-                        .bounds
-                        .cloned()
-                        .ok_or_else(|| SettingError::new("init", "the task has no parameter bounds"))?,
-                    Some(StartFrom::Demonstrations) => from_demonstrations()
-                        .ok_or_else(|| SettingError::new("init", "the task has no demonstrations"))?,
-                    None => self.bounds.cloned().or_else(from_demonstrations).ok_or_else(|| {
-                        SettingError::new(
-                            "",
-                            "this optimiser searches a box: it needs parameter bounds on the task or at least one demonstration",
-                        )
-                    })?,
-                };
-        Ok(search_box)
-    }
-}
-
-/// State of `random`: the box it samples from, fixed at run creation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RandomState {
-    /// The sampling box.
-    pub search_box: SearchBox,
-}
-
-/// Serializable state of a run's optimiser (stored as JSON with [`STATE_FORMAT_VERSION`]);
-/// learning optimisers carry their settings so an update needs nothing else.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "kebab-case")]
-pub enum OptimizerState {
-    /// State of `random`.
-    Random(RandomState),
-    /// State of `creps`, `creps-cma` and `cecer`.
-    Reps {
-        /// Settings of the run.
-        settings: RepsSettings,
-        /// Algorithm state.
-        state: RepsState,
-    },
-    /// State of `ccmaes`.
-    Ccmaes {
-        /// Settings of the run.
-        settings: CcmaesSettings,
-        /// Algorithm state.
-        state: CcmaesState,
-    },
-    /// State of `cmore`.
-    Cmore {
-        /// Settings of the run.
-        settings: MoreSettings,
-        /// Algorithm state.
-        state: MoreState,
-    },
-    /// State of `bo-ucb` (its settings inside).
-    BoUcb(BoUcbState),
 }
 
 /// Why an ask could not sample.
@@ -379,9 +228,9 @@ pub enum AskError {
     /// The search distribution could not be factored.
     #[error(transparent)]
     Linalg(#[from] LinalgError),
-    /// The optimiser proposes from its observations, through [`BoUcbState::suggest`].
-    #[error("{0} asks from its observations, not by sampling")]
-    ModelBased(&'static str),
+    /// The optimiser proposes from its observations (the service's model-based hooks).
+    #[error("a model-based optimiser asks from its observations, not by sampling")]
+    ModelBased,
 }
 
 /// What an ask proposes.
@@ -393,285 +242,39 @@ pub struct Proposal {
     pub generation: i64,
 }
 
-/// When a learning optimiser updates: after `samples_needed` tells of its
-/// current generation, from the samples of `pool`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct UpdateRule {
-    /// Tells of the current generation that trigger an update.
-    pub samples_needed: usize,
-    /// Which told samples the update reads.
-    pub pool: SamplePool,
-}
-
-/// The start policy of an ES run, in the order: explicit mean, demonstrations,
-/// bounds, zero (a requested `init` overrides the order).
-fn start_policy(
-    spec: &FeatureSpec,
-    start: &StartSettings,
-    data: &StartData<'_>,
-) -> Result<LinearGaussianPolicy, SettingError> {
-    let d = data.parameter_dim;
-    let features = FeatureMap::new(spec.clone(), data.context_dim, data.seed)
-        .map_err(|e| SettingError::new("policy_features", e.0))?;
-    let sigma = match &start.sigma {
-        None => None,
-        Some(Sigma::Scalar(s)) => Some(vec![*s; d]),
-        Some(Sigma::PerParameter(s)) if s.len() == d => Some(s.clone()),
-        Some(Sigma::PerParameter(s)) => {
-            return Err(SettingError::new(
-                "sigma",
-                format!("has {} values, expected {d}", s.len()),
-            ))
-        }
-    };
-    if let Some(sigma) = &sigma {
-        if sigma.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(SettingError::new("sigma", "must be positive and finite"));
-        }
-    }
-    if let Some(mean) = &start.mean {
-        if mean.len() != d {
-            return Err(SettingError::new(
-                "mean",
-                format!("has {} values, expected {d}", mean.len()),
-            ));
-        }
-        let sigma = sigma.unwrap_or_else(|| vec![DEFAULT_SIGMA; d]);
-        return Ok(LinearGaussianPolicy::isotropic(features, mean, &sigma));
-    }
-    let use_demonstrations = match data.start_from {
-        Some(StartFrom::Demonstrations) if data.demonstrations.is_empty() => {
-            return Err(SettingError::new("init", "the task has no demonstrations"))
-        }
-        Some(StartFrom::Demonstrations) => true,
-        Some(StartFrom::Bounds) if data.bounds.is_none() => {
-            return Err(SettingError::new(
-                "init",
-                "the task has no parameter bounds",
-            ))
-        }
-        Some(StartFrom::Bounds) => false,
-        None => !data.demonstrations.is_empty(),
-    };
-    if use_demonstrations {
-        let (contexts, weights): (Vec<Vec<f64>>, Vec<Vec<f64>>) =
-            data.demonstrations.iter().cloned().unzip();
-        let n = weights.len() as f64;
-        let mean_variance = (0..d)
-            .map(|j| {
-                let m = weights.iter().map(|w| w[j]).sum::<f64>() / n;
-                weights.iter().map(|w| (w[j] - m).powi(2)).sum::<f64>() / n
-            })
-            .sum::<f64>()
-            / d as f64;
-        let floor = (DEMONSTRATION_VARIANCE_FLOOR * mean_variance).max(1e-12);
-        let fitted =
-            LinearGaussianPolicy::from_demonstrations(features.clone(), &weights, &contexts, floor)
-                .map_err(|e| {
-                    SettingError::new("init", format!("cannot fit the demonstrations: {e}"))
-                })?;
-        return Ok(match sigma {
-            // An explicit σ replaces the residual covariance of the demonstrations.
-            Some(sigma) => {
-                let gain = fitted.gain_mat();
-                let cov =
-                    faer::Mat::from_fn(d, d, |i, j| if i == j { sigma[i] * sigma[i] } else { 0.0 });
-                LinearGaussianPolicy::new(features, gain.as_ref(), cov.as_ref())
-            }
-            None => fitted,
-        });
-    }
-    let (mean, default_sigma) = match data.bounds {
-        Some(bounds) => (
-            bounds.centre(),
-            bounds
-                .lower
-                .iter()
-                .zip(&bounds.upper)
-                .map(|(l, u)| BOUNDS_SIGMA_FRACTION * (u - l))
-                .collect(),
-        ),
-        None => (vec![0.0; d], vec![DEFAULT_SIGMA; d]),
-    };
-    Ok(LinearGaussianPolicy::isotropic(
-        features,
-        &mean,
-        &sigma.unwrap_or(default_sigma),
-    ))
-}
-
 impl OptimizerState {
-    /// The initial state of a run with these settings.
-    pub fn start(
-        settings: &OptimizerSettings,
-        data: &StartData<'_>,
-    ) -> Result<OptimizerState, SettingError> {
-        match settings {
-            OptimizerSettings::Random => {
-                let search_box = data.search_box()?;
-                Ok(OptimizerState::Random(RandomState { search_box }))
-            }
-            OptimizerSettings::BoUcb(settings) => {
-                let search_box = data.search_box()?;
-                Ok(OptimizerState::BoUcb(BoUcbState::new(
-                    settings.clone(),
-                    search_box,
-                    data.context_box.clone(),
-                )))
-            }
-            OptimizerSettings::Reps {
-                variant,
-                settings,
-                start,
-            } => {
-                let policy = start_policy(&settings.policy_features, start, data)?;
-                let state =
-                    RepsState::new(*variant, settings, policy, data.context_dim, data.seed)?;
-                Ok(OptimizerState::Reps {
-                    settings: settings.clone(),
-                    state,
-                })
-            }
-            OptimizerSettings::Ccmaes { settings, start } => {
-                let policy = start_policy(&settings.policy_features, start, data)?;
-                let sigma0 = match &start.sigma {
-                    Some(Sigma::Scalar(s)) => *s,
-                    _ => {
-                        let cov = policy.covariance_mat();
-                        ((0..policy.dim).map(|i| cov[(i, i)]).sum::<f64>() / policy.dim as f64)
-                            .sqrt()
-                    }
-                };
-                // The population depends on the dimensions: resolve it, so the run
-                // reports the λ it uses.
-                let mut settings = settings.clone();
-                settings.population = Some(settings.lambda(policy.dim, data.context_dim));
-                let state =
-                    CcmaesState::new(&settings, policy, sigma0, data.context_dim, data.seed)?;
-                Ok(OptimizerState::Ccmaes { settings, state })
-            }
-            OptimizerSettings::Cmore { settings, start } => {
-                let policy = start_policy(&settings.policy_features, start, data)?;
-                let state = MoreState::new(settings, policy, data.context_dim)?;
-                Ok(OptimizerState::Cmore {
-                    settings: settings.clone(),
-                    state,
-                })
-            }
-        }
-    }
-
     /// The proposal for trial `number` (1-based) of a run seeded with `seed`.
     pub fn ask(&self, seed: u64, number: u64, context: &[f64]) -> Result<Proposal, AskError> {
+        let sampler = self.sampling().ok_or(AskError::ModelBased)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(number);
-        let weights = match self {
-            OptimizerState::Random(state) => state
-                .search_box
-                .lower
-                .iter()
-                .zip(&state.search_box.upper)
-                .map(|(&lo, &hi)| lo + (hi - lo) * rng.random::<f64>())
-                .collect(),
-            OptimizerState::Reps { state, .. } => state.sample(context, &mut rng)?,
-            OptimizerState::Ccmaes { state, .. } => state.sample(context, &mut rng),
-            OptimizerState::Cmore { state, .. } => state.sample(context, &mut rng)?,
-            OptimizerState::BoUcb(_) => return Err(AskError::ModelBased("bo-ucb")),
-        };
         Ok(Proposal {
-            weights,
+            weights: sampler.sample(context, &mut rng)?,
             generation: self.generation(),
         })
     }
 
-    /// The optimiser's current generation.
-    pub fn generation(&self) -> i64 {
-        match self {
-            OptimizerState::Random(_) => 0,
-            OptimizerState::Reps { state, .. } => state.generation,
-            OptimizerState::Ccmaes { state, .. } => state.generation,
-            OptimizerState::Cmore { state, .. } => state.generation,
-            OptimizerState::BoUcb(state) => state.generation,
-        }
-    }
-
     /// When this optimiser updates; `None` for optimisers that do not learn from
-    /// generations of tells (`random`; `bo-ucb` refits on its own schedule).
+    /// generations of tells (`random`; model-based ones refit on their own schedule).
     pub fn update_rule(&self) -> Option<UpdateRule> {
-        match self {
-            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
-            OptimizerState::Reps { settings, .. } => Some(UpdateRule {
-                samples_needed: RepsState::samples_needed(settings),
-                pool: RepsState::pool(settings),
-            }),
-            OptimizerState::Ccmaes { settings, state } => Some(UpdateRule {
-                samples_needed: state.samples_needed(settings),
-                pool: CcmaesState::pool(settings),
-            }),
-            OptimizerState::Cmore { settings, .. } => Some(UpdateRule {
-                samples_needed: MoreState::samples_needed(settings),
-                pool: MoreState::pool(settings),
-            }),
-        }
+        self.sampling().and_then(SamplingOptimizer::update_rule)
     }
 
     /// Runs one update from told samples and returns its telemetry.
     pub fn update(&mut self, samples: &[Sample]) -> Option<Telemetry> {
-        match self {
-            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
-            OptimizerState::Reps { settings, state } => Some(state.update(settings, samples)),
-            OptimizerState::Ccmaes { settings, state } => Some(state.update(settings, samples)),
-            OptimizerState::Cmore { settings, state } => Some(state.update(settings, samples)),
-        }
+        self.sampling_mut().and_then(|s| s.update(samples))
     }
 
     /// Telemetry of the last update, if any.
     pub fn telemetry(&self) -> Option<&Telemetry> {
-        match self {
-            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
-            OptimizerState::Reps { state, .. } => state.last.as_ref(),
-            OptimizerState::Ccmaes { state, .. } => state.last(),
-            OptimizerState::Cmore { state, .. } => state.last.as_ref(),
-        }
+        self.sampling().and_then(SamplingOptimizer::telemetry)
     }
 
     /// The greedy motion (the search distribution's mean) at a context; `None`
     /// for optimisers without a distribution.
     pub fn greedy(&self, context: &[f64]) -> Option<Vec<f64>> {
-        match self {
-            OptimizerState::Random(_) | OptimizerState::BoUcb(_) => None,
-            OptimizerState::Reps { state, .. } => Some(state.mean(context)),
-            OptimizerState::Ccmaes { state, .. } => Some(state.mean(context)),
-            OptimizerState::Cmore { state, .. } => Some(state.mean(context)),
-        }
+        self.sampling().and_then(|s| s.greedy(context))
     }
-}
-
-/// Index of the best-rewarded point among those whose context is nearest to
-/// `context`; distances are per dimension scaled by `scale` (the context ranges).
-/// Points are `(context, reward)`; ties within 1e-12 count as equally near.
-pub fn best_at_nearest_context(
-    points: &[(&[f64], f64)],
-    context: &[f64],
-    scale: &[f64],
-) -> Option<usize> {
-    let distance = |c: &[f64]| -> f64 {
-        c.iter()
-            .zip(context)
-            .zip(scale)
-            .map(|((a, b), s)| ((a - b) / s).powi(2))
-            .sum::<f64>()
-    };
-    let nearest = points
-        .iter()
-        .map(|(c, _)| distance(c))
-        .fold(f64::INFINITY, f64::min);
-    points
-        .iter()
-        .enumerate()
-        .filter(|(_, (c, _))| distance(c) <= nearest + 1e-12)
-        .max_by(|(_, (_, a)), (_, (_, b))| a.total_cmp(b))
-        .map(|(i, _)| i)
 }
 
 #[cfg(test)]
@@ -717,9 +320,11 @@ mod tests {
     #[test]
     fn random_is_deterministic_per_seed_and_number_and_stays_in_the_box() {
         let bounds = unit_box(4);
-        let state =
-            OptimizerState::start(&OptimizerSettings::Random, &data(Some(&bounds), &[], None))
-                .unwrap();
+        let state = OptimizerState::start(
+            &OptimizerSettings::Random(RandomSettings {}),
+            &data(Some(&bounds), &[], None),
+        )
+        .unwrap();
         let a = weights(&state, 7, 1);
         assert_eq!(a, weights(&state, 7, 1));
         assert_ne!(a, weights(&state, 7, 2));
@@ -750,18 +355,24 @@ mod tests {
         let b = SearchBox::around_points(&points, DEMONSTRATION_BOX_WIDENING).unwrap();
         assert_eq!(b.lower, vec![-0.5, 5.0 - 0.25]);
         assert_eq!(b.upper, vec![10.5, 5.0 + 0.25]);
-        let state =
-            OptimizerState::start(&OptimizerSettings::Random, &data(None, &demos, None)).unwrap();
+        let state = OptimizerState::start(
+            &OptimizerSettings::Random(RandomSettings {}),
+            &data(None, &demos, None),
+        )
+        .unwrap();
         assert_eq!(state, OptimizerState::Random(RandomState { search_box: b }));
     }
 
     #[test]
     fn random_without_bounds_or_demonstrations_names_the_field() {
-        let err =
-            OptimizerState::start(&OptimizerSettings::Random, &data(None, &[], None)).unwrap_err();
+        let err = OptimizerState::start(
+            &OptimizerSettings::Random(RandomSettings {}),
+            &data(None, &[], None),
+        )
+        .unwrap_err();
         assert_eq!(err.field, "");
         let err = OptimizerState::start(
-            &OptimizerSettings::Random,
+            &OptimizerSettings::Random(RandomSettings {}),
             &data(None, &[], Some(StartFrom::Bounds)),
         )
         .unwrap_err();
@@ -855,6 +466,58 @@ mod tests {
         let es = OptimizerState::start(&settings, &data(None, &[], None)).unwrap();
         let text = serde_json::to_string(&es).unwrap();
         assert_eq!(serde_json::from_str::<OptimizerState>(&text).unwrap(), es);
+    }
+
+    #[test]
+    fn the_kind_table_drives_parsing_families_and_the_error_message() {
+        assert_eq!(
+            optimizer_kind_names(),
+            [
+                "random",
+                "bo-ucb",
+                "creps",
+                "creps-cma",
+                "cecer",
+                "ccmaes",
+                "cmore"
+            ]
+        );
+        for kind in OPTIMIZER_KINDS {
+            let parsed = OptimizerSettings::parse(&json!({"kind": kind.name})).unwrap();
+            assert_eq!(parsed.kind(), kind.name);
+            assert_eq!(parsed.family(), kind.family, "{}", kind.name);
+        }
+        assert_eq!(optimizer_kind("bo-ucb").unwrap().family, Family::ModelBased);
+        assert_eq!(optimizer_kind("cmore").unwrap().family, Family::Sampling);
+        assert!(optimizer_kind("nope").is_none());
+        let err = OptimizerSettings::parse(&json!({"kind": "nope"})).unwrap_err();
+        assert!(
+            err.message.ends_with(&optimizer_kind_names().join(", ")),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn states_keep_their_stored_json_shape() {
+        let settings = OptimizerSettings::parse(&json!({"kind": "creps-cma"})).unwrap();
+        let bounds = unit_box(2);
+        let state = OptimizerState::start(&settings, &data(Some(&bounds), &[], None)).unwrap();
+        assert_eq!(state.family(), Family::Sampling);
+        let value = serde_json::to_value(&state).unwrap();
+        let keys: Vec<&str> = value
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
+        assert_eq!(keys, ["kind", "settings", "state"]);
+        assert_eq!(value["kind"], "reps");
+        assert_eq!(value["state"]["kind"], "creps-cma");
+        let bo = OptimizerSettings::parse(&json!({"kind": "bo-ucb"})).unwrap();
+        let bo = OptimizerState::start(&bo, &data(Some(&bounds), &[], None)).unwrap();
+        assert_eq!(bo.family(), Family::ModelBased);
+        assert_eq!(serde_json::to_value(&bo).unwrap()["kind"], "bo-ucb");
+        assert_eq!(bo.ask(1, 1, &[]), Err(AskError::ModelBased));
     }
 
     #[test]

@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
-use super::{EsSettingError, Sample, SamplePool, Telemetry};
+use super::{EsSettingError, Sample, Telemetry};
 use crate::linalg;
 
 /// Relative ridge of the baseline regression V(s) (see [`linalg::ridge_least_squares`]).
@@ -329,11 +329,6 @@ impl CcmaesState {
         })
     }
 
-    /// C-CMA-ES updates from the current generation only.
-    pub fn pool(_settings: &CcmaesSettings) -> SamplePool {
-        SamplePool::CurrentGeneration
-    }
-
     /// λ, the samples one update needs.
     pub fn samples_needed(&self, settings: &CcmaesSettings) -> usize {
         settings.lambda(self.dim, self.features.context_dim)
@@ -621,6 +616,7 @@ impl CcmaesState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::es::{ContextualEs, SamplePool};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -898,7 +894,10 @@ mod tests {
             "sigma0"
         );
         let mut state = plain(&settings, &[1.0, 2.0], 0.5);
-        assert_eq!(CcmaesState::pool(&settings), SamplePool::CurrentGeneration);
+        assert_eq!(
+            ContextualEs::pool(&state, &settings),
+            SamplePool::CurrentGeneration
+        );
         assert_eq!(state.samples_needed(&settings), 6);
         let before = state.clone();
         let t = state.update(&settings, &[]);

@@ -45,7 +45,7 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
-use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
+use super::{condition_number, EsSettingError, Sample, Telemetry};
 use crate::linalg::{self, LinalgError};
 
 /// Smallest η the dual solver returns (the KL bound is then inactive).
@@ -421,16 +421,6 @@ impl MoreState {
         })
     }
 
-    /// The samples an update uses: the most recent `pool_size`.
-    pub fn pool(settings: &MoreSettings) -> SamplePool {
-        SamplePool::Recent(settings.pool_size)
-    }
-
-    /// Fresh samples per generation before an update runs.
-    pub fn samples_needed(settings: &MoreSettings) -> usize {
-        settings.samples_per_update
-    }
-
     /// A draw θ ~ π(·|s).
     pub fn sample<R: Rng>(&self, context: &[f64], rng: &mut R) -> Result<Vec<f64>, LinalgError> {
         self.policy.sample(context, rng)
@@ -589,6 +579,7 @@ fn candidate(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::es::{ContextualEs, SamplePool};
     use faer::linalg::solvers::DenseSolveCore;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
@@ -862,8 +853,11 @@ mod tests {
             .collect();
         let regret =
             |st: &MoreState| grid.iter().map(|s| -reward(&st.mean(s), s)).sum::<f64>() / 121.0;
-        let (initial, n) = (regret(&state), MoreState::samples_needed(&settings));
-        let SamplePool::Recent(keep) = MoreState::pool(&settings) else {
+        let (initial, n) = (
+            regret(&state),
+            ContextualEs::samples_needed(&state, &settings),
+        );
+        let SamplePool::Recent(keep) = ContextualEs::pool(&state, &settings) else {
             panic!()
         };
         let (mut rng, mut pool, mut kept) = (ChaCha8Rng::seed_from_u64(12), Vec::new(), 0);

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
-use super::{condition_number, EsSettingError, Sample, SamplePool, Telemetry};
+use super::{condition_number, EsSettingError, Sample, Telemetry};
 use crate::linalg::{self, LinalgError};
 
 /// Lower bound of the temperature η, in units of the pool's reward standard deviation.
@@ -483,16 +483,6 @@ impl RepsState {
         })
     }
 
-    /// The samples an update uses: the `pool_size` most recent.
-    pub fn pool(settings: &RepsSettings) -> SamplePool {
-        SamplePool::Recent(settings.pool_size)
-    }
-
-    /// Tells per update.
-    pub fn samples_needed(settings: &RepsSettings) -> usize {
-        settings.samples_per_update
-    }
-
     fn chol(&self) -> Result<&Mat<f64>, LinalgError> {
         self.cholesky
             .0
@@ -690,6 +680,7 @@ impl RepsState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::es::{ContextualEs, SamplePool};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -1007,10 +998,10 @@ mod tests {
             told.extend(draw(
                 &state,
                 &mut rng,
-                RepsState::samples_needed(&settings),
+                ContextualEs::samples_needed(&state, &settings),
                 target,
             ));
-            let SamplePool::Recent(size) = RepsState::pool(&settings) else {
+            let SamplePool::Recent(size) = ContextualEs::pool(&state, &settings) else {
                 unreachable!()
             };
             let t = state.update(&settings, &told[told.len().saturating_sub(size)..]);

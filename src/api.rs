@@ -324,13 +324,35 @@ pub enum Init {
     Bounds,
 }
 
+/// The schema of a run's `optimizer` object: `kind` from the core's table of
+/// kinds, the settings of that kind beside it.
+fn optimizer_schema() -> utoipa::openapi::Object {
+    use utoipa::openapi::schema::{AdditionalProperties, ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .description(Some(
+            "Optimiser: `{\"kind\": K, ...settings}`; settings and defaults in docs/OPTIMIZERS.md.",
+        ))
+        .property(
+            "kind",
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .enum_values(Some(crate::core::optimizer::optimizer_kind_names())),
+        )
+        .required("kind")
+        .additional_properties(Some(
+            AdditionalProperties::<utoipa::openapi::Schema>::FreeForm(true),
+        ))
+        .build()
+}
+
 /// Body of `POST /v1/tasks/{task_id}/runs`.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewRun {
-    /// Optimiser: `{"kind": K, ...settings}` with K one of `random`, `creps`,
-    /// `creps-cma`, `cecer`, `ccmaes`, `cmore`; settings and defaults in docs/OPTIMIZERS.md.
-    #[schema(value_type = Object)]
+    /// Optimiser: `{"kind": K, ...settings}` with K one of `random`, `bo-ucb`,
+    /// `creps`, `creps-cma`, `cecer`, `ccmaes`, `cmore` (the core's table of kinds);
+    /// settings and defaults in docs/OPTIMIZERS.md.
+    #[schema(schema_with = optimizer_schema)]
     pub optimizer: Value,
     /// Search space (default: weights).
     #[serde(default)]

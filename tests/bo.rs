@@ -190,7 +190,15 @@ async fn summary_reports_the_surrogate_and_the_policy_predicts_its_reward() {
     assert!(telemetry["hyperparameters"].is_object(), "{telemetry}");
     assert_eq!(telemetry["last_ask"]["pending"], 0, "{telemetry}");
     assert!(telemetry["last_ask"]["acquisition"].is_f64(), "{telemetry}");
-    assert!(telemetry["last_ask"]["milliseconds"].as_f64().unwrap() >= 0.0);
+    // The ask waited for the refit after the 12th tell, and asked on that kernel.
+    assert_eq!(telemetry["fitted_on"], 12, "{telemetry}");
+    assert_eq!(telemetry["refit_pending"], false, "{telemetry}");
+    assert_eq!(telemetry["last_ask"]["observations"], 12, "{telemetry}");
+    let milliseconds = telemetry["last_ask"]["milliseconds"].as_f64();
+    assert!(
+        milliseconds.is_some_and(|ms| ms > 0.0 && ms.is_finite()),
+        "{telemetry}"
+    );
 
     let policy = server
         .get_json(&format!("/v1/runs/{run}/policy?context=1.5"))
@@ -297,5 +305,57 @@ async fn rewarded_demonstrations_seed_the_surrogate_and_the_first_ask() {
         floats(&first["weights"]),
         [0.0, 0.0],
         "centre of the bounds"
+    );
+}
+
+/// Polls the run summary until no refit is pending (deadline 60 s) and returns it.
+async fn summary_after_refits(server: &Server, run: i64) -> Value {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let summary = server.get_json(&format!("/v1/runs/{run}")).await;
+        if summary["telemetry"]["refit_pending"] == false {
+            return summary;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "refit still pending: {summary}"
+        );
+        tokio::task::yield_now().await;
+    }
+}
+
+#[tokio::test]
+async fn tells_answer_before_their_refit_which_lands_in_the_background() {
+    let server = Server::start();
+    let task = create_task(&server, sphere_task()).await;
+    let run = create_run(
+        &server,
+        task,
+        json!({"optimizer": {"kind": "bo-ucb"}, "seed": 6}),
+    )
+    .await;
+    // Lease five trials, then tell them back to back: each tell schedules a
+    // refit and answers without waiting for it; refits of one run coalesce.
+    let mut trials = Vec::new();
+    for i in 0..5 {
+        let s = 1.0 + 0.2 * f64::from(i);
+        trials.push((server.ask(run, json!({ "context": [s] })).await, s));
+    }
+    for (trial, s) in &trials {
+        let r = reward(&floats(&trial["weights"]), *s);
+        server.tell(run, trial["id"].as_i64().unwrap(), r).await;
+    }
+    let summary = summary_after_refits(&server, run).await;
+    let telemetry = &summary["telemetry"];
+    assert_eq!(telemetry["observations"], 5, "{telemetry}");
+    assert_eq!(telemetry["fitted_on"], 5, "newest data wins: {telemetry}");
+    let generation = summary["generation"].as_i64().unwrap();
+    assert!((1..=5).contains(&generation), "{summary}");
+    // The next ask uses that kernel.
+    server.ask(run, json!({"context": [1.5]})).await;
+    let summary = server.get_json(&format!("/v1/runs/{run}")).await;
+    assert_eq!(
+        summary["telemetry"]["last_ask"]["observations"], 5,
+        "{summary}"
     );
 }

@@ -6,6 +6,7 @@
 
 pub mod auth;
 pub mod metrics;
+mod model_based;
 mod models;
 mod motion;
 mod runs;
@@ -56,12 +57,8 @@ pub struct App {
     latent_models: Arc<RwLock<HashMap<i64, Arc<models::StoredModel>>>>,
     /// Concurrent latent-model fits allowed (each uses one core of the blocking pool).
     fit_slots: Arc<tokio::sync::Semaphore>,
-    /// `bo-ucb` surrogates by run id, extended as tells arrive.
-    surrogates: Arc<std::sync::Mutex<HashMap<i64, surrogate::CachedSurrogate>>>,
-    /// Telemetry of each `bo-ucb` run's last ask served by this process.
-    last_asks: Arc<RwLock<HashMap<i64, crate::core::bo_ucb::AskReport>>>,
-    /// Serializes `bo-ucb` kernel refits (CPU-bound; one at a time).
-    refit_lock: Arc<tokio::sync::Mutex<()>>,
+    /// The model-based optimisers' hooks, ask locks and background refits.
+    model_based: Arc<model_based::ModelBasedRuns>,
 }
 
 /// A run's decoded optimiser state with the id of the snapshot it came from.
@@ -74,8 +71,8 @@ struct RunSpec {
     task: crate::api::Task,
     seed: u64,
     lease_seconds: u32,
-    /// Whether the optimiser proposes from a surrogate of its observations (`bo-ucb`).
-    model_based: bool,
+    /// The hooks of a model-based optimiser; `None` for sampling optimisers.
+    model: Option<Arc<dyn model_based::ModelBasedHooks>>,
     /// The space the run searches.
     space: models::RunSpace,
 }
@@ -121,9 +118,7 @@ impl App {
             model_progress: Arc::default(),
             latent_models: Arc::default(),
             fit_slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrent_fits.max(1))),
-            surrogates: Arc::default(),
-            last_asks: Arc::default(),
-            refit_lock: Arc::default(),
+            model_based: Arc::default(),
         }
     }
 
@@ -155,7 +150,7 @@ impl App {
             task: self.task(record.task_id).await?,
             seed: record.seed,
             lease_seconds: record.lease_seconds,
-            model_based: record.settings["kind"] == "bo-ucb",
+            model: self.model_based.hooks_for(&record.optimizer_kind)?,
         });
         self.run_specs
             .write()
@@ -219,6 +214,17 @@ impl App {
     pub async fn is_ready(&self) -> bool {
         self.store.is_ready().await
     }
+}
+
+/// Runs CPU-bound work (acquisitions, updates, fits) on tokio's blocking pool,
+/// never on an async worker thread.
+async fn on_blocking_pool<T: Send + 'static>(
+    what: &str,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> ServiceResult<T> {
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| ServiceError::Internal(format!("{what} panicked: {e}")))
 }
 
 /// Checks `?limit=` and `?after=` and returns (after, limit).

@@ -155,9 +155,10 @@ impl App {
             seed,
             "run created"
         );
-        if matches!(settings, OptimizerSettings::BoUcb(_)) {
-            // Rewarded demonstrations are observations: fit the kernel to them now.
-            self.refit_if_due(run_id).await?;
+        if settings.family() == optimizer::Family::ModelBased {
+            // Rewarded demonstrations are observations: fit the model to them
+            // before the run is answered, so its first ask uses the fitted one.
+            self.refit_now(run_id).await?;
         }
         self.run(run_id).await
     }
@@ -182,24 +183,14 @@ impl App {
         let serialize = |value: Result<serde_json::Value, serde_json::Error>| {
             value.map_err(|e| ServiceError::Internal(format!("telemetry does not serialize: {e}")))
         };
-        let telemetry = match (state.as_ref(), state.telemetry()) {
-            (OptimizerState::BoUcb(bo), _) => {
-                let mut telemetry = match &bo.last_refit {
-                    Some(refit) => serialize(serde_json::to_value(refit))?,
-                    None => serde_json::json!({"generation": 0}),
-                };
-                let run = self.run_spec(record.id).await?;
-                let data = self
-                    .bo_observation_count(&mut conn, record.id, &run, bo)
-                    .await?;
-                telemetry["observations"] = data.into();
-                if let Some(ask) = self.last_ask(record.id) {
-                    telemetry["last_ask"] = serialize(serde_json::to_value(ask))?;
-                }
-                telemetry
+        let run = self.run_spec(record.id).await?;
+        let telemetry = match (&run.model, state.telemetry()) {
+            (Some(hooks), _) => {
+                self.model_telemetry(&mut conn, record.id, &run, hooks, &state)
+                    .await?
             }
-            (_, Some(telemetry)) => serialize(serde_json::to_value(telemetry))?,
-            (_, None) => serde_json::json!({}),
+            (None, Some(telemetry)) => serialize(serde_json::to_value(telemetry))?,
+            (None, None) => serde_json::json!({}),
         };
         Ok(Run {
             id: record.id,
@@ -246,11 +237,8 @@ impl App {
         let mut errors = FieldErrors::default();
         errors.context("context", &context, &task.context);
         errors.into_result()?;
-        let mut conn = self.store.reader().acquire().await?;
-        let state = self.optimizer_state(&mut conn, run_id).await?;
-        drop(conn);
-        if run.model_based {
-            let greedy = self.greedy_bo(run_id, &run, &state, &context).await?;
+        if let Some(hooks) = &run.model {
+            let greedy = self.model_greedy(run_id, &run, hooks, &context).await?;
             let (latent, weights) = run.space.weights_of(greedy.x, &context)?;
             let trajectory = self.trajectory_of(task, &weights).await?;
             return Ok(Policy {
@@ -264,6 +252,9 @@ impl App {
                 observed_reward: None,
             });
         }
+        let mut conn = self.store.reader().acquire().await?;
+        let state = self.optimizer_state(&mut conn, run_id).await?;
+        drop(conn);
         if let Some(mean) = state.greedy(&context) {
             let (latent, weights) = run.space.weights_of(mean, &context)?;
             let trajectory = self.trajectory_of(task, &weights).await?;
@@ -341,6 +332,17 @@ mod tests {
         );
         for bad in ["nan", "1,inf", "x", "1,,2"] {
             assert!(parse_context_list(Some(bad)).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_optimizers_doc_names_every_kind() {
+        let doc = include_str!("../../docs/OPTIMIZERS.md");
+        for name in optimizer::optimizer_kind_names() {
+            assert!(
+                doc.contains(&format!("`{name}`")),
+                "docs/OPTIMIZERS.md omits {name}"
+            );
         }
     }
 

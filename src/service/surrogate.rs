@@ -1,30 +1,24 @@
-//! The service side of `bo-ucb`: the surrogate's data comes from the database
-//! (rewarded demonstrations, completed trials in tell order, pending trials), the
-//! GP is cached per run and extended row by row as tells arrive, and kernel
-//! refits run after the tell's commit on the blocking pool.
-//!
-//! Asks run inside the writer transaction, so two concurrent asks are serialized
-//! and the second sees the first's lease as a pending point: concurrent workers
-//! get distinct suggestions (kriging believer).
+//! `bo-ucb` behind the service's model-based hooks: the GP surrogate is cached
+//! per run and extended row by row as tells arrive; the telemetry of each run's
+//! last ask is kept for the run summary.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::models::RunSpace;
-use super::{App, RunSpec, ServiceError, ServiceResult};
-use crate::core::bo_ucb::{AskReport, BoUcbState, Greedy, Observation, Pending};
+use super::model_based::{AskInput, ModelBasedHooks, Observations};
+use crate::core::bo_ucb::{AskReport, BoUcbState, Greedy, Observation};
 use crate::core::gp::GaussianProcess;
-use crate::core::optimizer::{self, OptimizerState};
-use crate::store::{self, Timestamp};
+use crate::core::optimizer::OptimizerState;
 
 /// Stream of the policy query's RNG (asks use their trial number ≥ 1).
 const POLICY_STREAM: u64 = 0;
 
 /// A run's surrogate built on the observations with these keys, for one state.
 #[derive(Debug)]
-pub(super) struct CachedSurrogate {
+struct CachedSurrogate {
     /// The optimiser state (one snapshot) the GP was built with.
     state: Arc<OptimizerState>,
     /// Keys of the observations in order: −id for demonstrations, id for trials.
@@ -33,59 +27,21 @@ pub(super) struct CachedSurrogate {
     gp: Option<GaussianProcess>,
 }
 
-/// The surrogate's observations and their keys.
-struct Data {
-    observations: Vec<Observation>,
-    keys: Vec<i64>,
-    /// Completed trials among them.
-    completed: usize,
+/// The service state of `bo-ucb`: surrogates and last asks by run id.
+#[derive(Debug, Default)]
+pub(super) struct BoUcbHooks {
+    surrogates: Mutex<HashMap<i64, CachedSurrogate>>,
+    last_asks: Mutex<HashMap<i64, AskReport>>,
 }
 
-impl App {
-    /// Reads a run's observations: rewarded demonstrations (if the settings use
-    /// them) in id order, then completed trials in tell order.
-    async fn observations(
-        &self,
-        conn: &mut store::Connection,
-        run_id: i64,
-        run: &RunSpec,
-        state: &BoUcbState,
-    ) -> ServiceResult<Data> {
-        let mut observations = Vec::new();
-        let mut keys = Vec::new();
-        if state.settings.demonstrations {
-            for (id, context, weights, reward) in
-                store::demonstrations::rewarded_points(&mut *conn, run.task.id).await?
-            {
-                // In a latent space a demonstration is its fitted latent point
-                // (demonstrations added after the fit are not in the model).
-                let x = match &run.space {
-                    RunSpace::Weights => weights,
-                    RunSpace::Latent(stored) => match stored.latent_of(id) {
-                        Some(x) => x.to_vec(),
-                        None => continue,
-                    },
-                };
-                keys.push(-id);
-                observations.push(Observation { x, context, reward });
-            }
-        }
-        let demonstrations = observations.len();
-        for point in store::trials::completed_points(&mut *conn, run_id).await? {
-            keys.push(point.id);
-            observations.push(Observation {
-                x: point.latent.unwrap_or(point.weights),
-                context: point.context,
-                reward: point.reward,
-            });
-        }
-        Ok(Data {
-            completed: observations.len() - demonstrations,
-            observations,
-            keys,
-        })
+fn bo_ucb(state: &OptimizerState) -> Result<&BoUcbState, String> {
+    match state {
+        OptimizerState::BoUcb(bo) => Ok(bo),
+        _ => Err("the run's state is not bo-ucb".into()),
     }
+}
 
+impl BoUcbHooks {
     /// The GP on `data` for `state`: the cached one when it was built for the same
     /// state on a prefix of the same observations (extended by the new rows), else
     /// a new one. The result replaces the cache entry.
@@ -94,8 +50,8 @@ impl App {
         run_id: i64,
         state: &Arc<OptimizerState>,
         bo: &BoUcbState,
-        data: &Data,
-    ) -> ServiceResult<Option<GaussianProcess>> {
+        data: &Observations,
+    ) -> Result<Option<GaussianProcess>, String> {
         let cached = self
             .surrogates
             .lock()
@@ -113,12 +69,12 @@ impl App {
                 ..
             }) => {
                 bo.extend(&mut gp, &data.observations[keys.len()..])
-                    .map_err(|e| surrogate_error(run_id, e))?;
+                    .map_err(|e| format!("surrogate: {e}"))?;
                 Some(gp)
             }
             _ => bo
                 .surrogate(&data.observations)
-                .map_err(|e| surrogate_error(run_id, e))?,
+                .map_err(|e| format!("surrogate: {e}"))?,
         };
         self.surrogates
             .lock()
@@ -133,168 +89,99 @@ impl App {
             );
         Ok(gp)
     }
+}
 
-    /// The next point of a `bo-ucb` run at `context`, decided inside the ask's
-    /// write transaction (`conn`) for trial `number`.
-    pub(super) async fn suggest(
-        &self,
-        conn: &mut store::Connection,
-        run_id: i64,
-        run: &RunSpec,
-        state: &Arc<OptimizerState>,
-        number: i64,
-        context: &[f64],
-    ) -> ServiceResult<Vec<f64>> {
-        let OptimizerState::BoUcb(bo) = state.as_ref() else {
-            return Err(ServiceError::Internal(format!(
-                "run {run_id} is not bo-ucb"
-            )));
-        };
-        let data = self.observations(&mut *conn, run_id, run, bo).await?;
-        let pending: Vec<Pending> = store::trials::pending_points(&mut *conn, run_id)
-            .await?
-            .into_iter()
-            .map(|p| Pending {
-                x: p.latent.unwrap_or(p.weights),
-                context: p.context,
-            })
-            .collect();
-        let gp = self.surrogate(run_id, state, bo, &data)?;
-        let first = data.completed == 0 && pending.is_empty();
-        let mut rng = ChaCha8Rng::seed_from_u64(run.seed);
-        rng.set_stream(number as u64);
+impl ModelBasedHooks for BoUcbHooks {
+    fn uses_demonstrations(&self, state: &OptimizerState) -> bool {
+        bo_ucb(state).is_ok_and(|bo| bo.settings.demonstrations)
+    }
+
+    fn suggest(&self, ask: AskInput) -> Result<Vec<f64>, String> {
+        let bo = bo_ucb(&ask.state)?;
+        let gp = self.surrogate(ask.run_id, &ask.state, bo, &ask.data)?;
+        let first = ask.data.completed == 0 && ask.pending.is_empty();
+        let mut rng = ChaCha8Rng::seed_from_u64(ask.seed);
+        rng.set_stream(ask.number as u64);
         let (x, report) = bo
             .suggest(
                 gp.as_ref(),
-                &data.observations,
-                &pending,
-                context,
+                &ask.data.observations,
+                &ask.pending,
+                &ask.context,
                 first,
                 &mut rng,
             )
-            .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot suggest: {e}")))?;
+            .map_err(|e| e.to_string())?;
         tracing::debug!(
-            run_id,
+            run_id = ask.run_id,
             chosen_by = %report.chosen_by,
             milliseconds = report.milliseconds,
             "bo-ucb suggestion"
         );
         self.last_asks
-            .write()
+            .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .insert(run_id, report);
+            .insert(ask.run_id, report);
         Ok(x)
     }
 
-    /// How many observations a `bo-ucb` run's surrogate has.
-    pub(super) async fn bo_observation_count(
-        &self,
-        conn: &mut store::Connection,
-        run_id: i64,
-        run: &RunSpec,
-        state: &BoUcbState,
-    ) -> ServiceResult<usize> {
-        Ok(self
-            .observations(conn, run_id, run, state)
-            .await?
-            .observations
-            .len())
+    fn refit_due(&self, state: &OptimizerState, observations: usize) -> bool {
+        bo_ucb(state).is_ok_and(|bo| bo.refit_due(observations))
     }
 
-    /// Telemetry of the last ask of a run served by this process, if any.
-    pub(super) fn last_ask(&self, run_id: i64) -> Option<AskReport> {
-        self.last_asks
-            .read()
+    fn refit(
+        &self,
+        state: &OptimizerState,
+        observations: &[Observation],
+        seed: u64,
+    ) -> Result<OptimizerState, String> {
+        let mut refitted = bo_ucb(state)?.clone();
+        refitted
+            .refit(observations, seed)
+            .map_err(|e| e.to_string())?;
+        Ok(OptimizerState::BoUcb(refitted))
+    }
+
+    fn telemetry(
+        &self,
+        run_id: i64,
+        state: &OptimizerState,
+        observations: usize,
+    ) -> serde_json::Value {
+        let Ok(bo) = bo_ucb(state) else {
+            return serde_json::json!({});
+        };
+        let mut telemetry = match &bo.last_refit {
+            Some(refit) => serde_json::to_value(refit).unwrap_or_default(),
+            None => serde_json::json!({"generation": 0}),
+        };
+        telemetry["observations"] = observations.into();
+        telemetry["fitted_on"] = bo.fitted_on.into();
+        let last_ask = self
+            .last_asks
+            .lock()
             .unwrap_or_else(|e| e.into_inner())
             .get(&run_id)
-            .cloned()
+            .cloned();
+        if let Some(ask) = last_ask {
+            telemetry["last_ask"] = serde_json::to_value(ask).unwrap_or_default();
+        }
+        telemetry
     }
 
-    /// The `bo-ucb` policy at `context`: the posterior mean's argmax.
-    pub(super) async fn greedy_bo(
+    fn greedy(
         &self,
         run_id: i64,
-        run: &RunSpec,
         state: &Arc<OptimizerState>,
+        data: &Observations,
         context: &[f64],
-    ) -> ServiceResult<Greedy> {
-        let OptimizerState::BoUcb(bo) = state.as_ref() else {
-            return Err(ServiceError::Internal(format!(
-                "run {run_id} is not bo-ucb"
-            )));
-        };
-        let mut conn = self.store.reader().acquire().await?;
-        let data = self.observations(&mut conn, run_id, run, bo).await?;
-        drop(conn);
-        let gp = self.surrogate(run_id, state, bo, &data)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(run.seed);
+        seed: u64,
+    ) -> Result<Greedy, String> {
+        let bo = bo_ucb(state)?;
+        let gp = self.surrogate(run_id, state, bo, data)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(POLICY_STREAM);
         bo.greedy(gp.as_ref(), &data.observations, context, &mut rng)
-            .map_err(|e| {
-                ServiceError::Internal(format!("run {run_id} cannot answer its policy: {e}"))
-            })
+            .map_err(|e| e.to_string())
     }
-
-    /// After a tell of a `bo-ucb` run: refits the kernel when the schedule says so
-    /// and snapshots the new state. The tell is already committed; a refit that
-    /// fails keeps the previous kernel (logged), and the next tell retries.
-    pub(super) async fn refit_if_due(&self, run_id: i64) -> ServiceResult<()> {
-        let run = self.run_spec(run_id).await?;
-        let _serial = self.refit_lock.lock().await;
-        let mut conn = self.store.reader().acquire().await?;
-        let (snapshot, state) = self.optimizer_snapshot(&mut conn, run_id).await?;
-        let OptimizerState::BoUcb(bo) = state.as_ref() else {
-            return Ok(());
-        };
-        let data = self.observations(&mut conn, run_id, &run, bo).await?;
-        drop(conn);
-        if !bo.refit_due(data.observations.len()) {
-            return Ok(());
-        }
-        let mut refitted = bo.clone();
-        let seed = run.seed;
-        let refitted = tokio::task::spawn_blocking(move || {
-            refitted.refit(&data.observations, seed).map(|()| refitted)
-        })
-        .await
-        .map_err(|e| ServiceError::Internal(format!("the refit of run {run_id} panicked: {e}")))?;
-        let refitted = match refitted {
-            Ok(refitted) => OptimizerState::BoUcb(refitted),
-            Err(e) => {
-                tracing::warn!(run_id, error = %e, "bo-ucb refit failed; kept the previous kernel");
-                return Ok(());
-            }
-        };
-        let Some(json) = super::trials::finite_snapshot(&refitted) else {
-            tracing::error!(
-                run_id,
-                "bo-ucb refit produced a non-finite state; kept the previous one"
-            );
-            return Ok(());
-        };
-        let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
-        if store::optimizer_states::latest_id(&mut tx, run_id).await? != Some(snapshot) {
-            // Another refit got there first; its state stands.
-            return Ok(());
-        }
-        let generation = refitted.generation();
-        store::optimizer_states::insert(
-            &mut tx,
-            run_id,
-            generation,
-            optimizer::STATE_FORMAT_VERSION,
-            &json,
-            now,
-        )
-        .await?;
-        store::runs::set_progress(&mut tx, run_id, generation, "active").await?;
-        tx.commit().await?;
-        tracing::info!(run_id, generation, "bo-ucb kernel refitted");
-        Ok(())
-    }
-}
-
-fn surrogate_error(run_id: i64, error: impl std::fmt::Display) -> ServiceError {
-    ServiceError::Internal(format!("run {run_id} cannot build its surrogate: {error}"))
 }

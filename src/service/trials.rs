@@ -29,21 +29,36 @@ impl App {
         errors.text("worker", request.worker.as_deref(), MAX_WORKER_CHARS);
         errors.into_result()?;
 
+        // A model-based ask decides outside the write transaction, holding its
+        // run's ask lock until the lease is committed; a sampling ask draws inside
+        // it (a draw is a few microseconds).
+        let model_proposal = match &run.model {
+            Some(hooks) => Some(
+                self.model_ask(run_id, &run, hooks, &request.context)
+                    .await?,
+            ),
+            None => None,
+        };
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
-        let state = self.optimizer_state(&mut tx, run_id).await?;
-        let number = store::trials::next_number(&mut tx, run_id).await?;
-        let proposal = if run.model_based {
-            optimizer::Proposal {
-                weights: self
-                    .suggest(&mut tx, run_id, &run, &state, number, &request.context)
-                    .await?,
-                generation: state.generation(),
+        let (number, proposal) = match &model_proposal {
+            Some(model) => (
+                model.number,
+                optimizer::Proposal {
+                    weights: model.x.clone(),
+                    generation: model.generation,
+                },
+            ),
+            None => {
+                let state = self.optimizer_state(&mut tx, run_id).await?;
+                let number = store::trials::next_number(&mut tx, run_id).await?;
+                let proposal = state
+                    .ask(run.seed, number as u64, &request.context)
+                    .map_err(|e| {
+                        ServiceError::Internal(format!("run {run_id} cannot sample: {e}"))
+                    })?;
+                (number, proposal)
             }
-        } else {
-            state
-                .ask(run.seed, number as u64, &request.context)
-                .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot sample: {e}")))?
         };
         let (latent, weights) = run.space.weights_of(proposal.weights, &request.context)?;
         if weights
@@ -67,6 +82,7 @@ impl App {
         };
         let trial_id = store::trials::insert_leased(&mut tx, &record, now).await?;
         tx.commit().await?;
+        drop(model_proposal);
         let mut trial = Trial {
             id: trial_id,
             run_id,
@@ -142,10 +158,8 @@ impl App {
         store::trials::transition(&mut tx, trial_id, &trial.state, &outcome, now).await?;
         update_if_due(self, &mut tx, run_id, now).await?;
         tx.commit().await?;
-        if run.model_based {
-            if let Err(e) = self.refit_if_due(run_id).await {
-                tracing::warn!(run_id, error = %e, "bo-ucb refit after a tell failed");
-            }
+        if run.model.is_some() {
+            self.schedule_refit(run_id);
         }
         let told = Trial {
             state: "completed".into(),
@@ -353,7 +367,11 @@ async fn update_if_due(
         })
         .collect();
     let mut state = OptimizerState::clone(&current);
-    let telemetry = state.update(&samples).unwrap_or_default();
+    let (state, telemetry) = super::on_blocking_pool("an update", move || {
+        let telemetry = state.update(&samples).unwrap_or_default();
+        (state, telemetry)
+    })
+    .await?;
     let Some(state_json) = finite_snapshot(&state) else {
         // Keep the previous snapshot: the tell itself is still committed, and the
         // next tell of this generation retries the update.

@@ -21,7 +21,7 @@ use crate::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardizat
 use crate::kind::{fields_of, Family, KindSettings, KindState, SamplingOptimizer};
 use crate::settings::{from_value_strict, SettingError};
 use crate::space::{best_at_nearest_context, SearchBox, StartData};
-pub use crate::space::{Observation, Pending};
+pub use crate::space::{Greedy, Observation, Pending};
 
 /// Salt of the refit RNG streams, so refits never share a stream with asks.
 const REFIT_SEED_SALT: u64 = 0x9E37_79B9_7F4A_7C15;
@@ -237,17 +237,6 @@ pub struct AskReport {
     pub pending: usize,
     /// Time of the acquisition search, in milliseconds.
     pub milliseconds: f64,
-}
-
-/// What the policy query answers: argmax of the posterior mean at a context.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Greedy {
-    /// The searched parameters.
-    pub x: Vec<f64>,
-    /// Predicted reward (posterior mean).
-    pub mean: Option<f64>,
-    /// Its standard deviation (latent posterior std).
-    pub std: Option<f64>,
 }
 
 /// Telemetry of the last refit, reported in the run summary.
@@ -664,5 +653,159 @@ fn collect_hyperparameters(kernel: &Kernel, out: &mut Map<String, Value>) {
         }
         Kernel::Sum { terms } => terms.iter().for_each(|k| collect_hyperparameters(k, out)),
         Kernel::Product { factors } => factors.iter().for_each(|k| collect_hyperparameters(k, out)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(settings: BoUcbSettings, lower: f64, upper: f64) -> BoUcbState {
+        BoUcbState::new(
+            settings,
+            SearchBox {
+                lower: vec![lower; 2],
+                upper: vec![upper; 2],
+            },
+            SearchBox {
+                lower: vec![0.0],
+                upper: vec![10.0],
+            },
+        )
+    }
+
+    fn observation(x: [f64; 2], context: f64, reward: f64) -> Observation {
+        Observation {
+            x: x.to_vec(),
+            context: vec![context],
+            reward,
+        }
+    }
+
+    fn first_ask(state: &BoUcbState, observations: &[Observation], context: f64) -> AskReport {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        state
+            .suggest(None, observations, &[], &[context], true, &mut rng)
+            .unwrap()
+            .1
+    }
+
+    #[test]
+    fn refits_follow_the_schedule() {
+        let settings = BoUcbSettings {
+            refit_every_tell_below: 5,
+            refit_every: 3,
+            ..BoUcbSettings::default()
+        };
+        let mut bo = state(settings, -1.0, 1.0);
+        // Never on fewer than 2 observations; on every new one below 5.
+        let due: Vec<usize> = (0..5).filter(|&n| bo.refit_due(n)).collect();
+        assert_eq!(due, [2, 3, 4]);
+        // Not again on the count it was fitted on.
+        bo.fitted_on = 4;
+        assert!(!bo.refit_due(4));
+        assert!(bo.refit_due(3), "below the threshold any new count refits");
+        // From 5 on, every 3 observations after the last refit.
+        let due: Vec<usize> = (5..12).filter(|&n| bo.refit_due(n)).collect();
+        assert_eq!(due, [7, 8, 9, 10, 11]);
+        bo.fitted_on = 7;
+        let due: Vec<usize> = (5..14).filter(|&n| bo.refit_due(n)).collect();
+        assert_eq!(due, [10, 11, 12, 13]);
+    }
+
+    #[test]
+    fn a_refit_records_the_count_it_was_fitted_on() {
+        let mut bo = state(BoUcbSettings::default(), -1.0, 1.0);
+        let observations: Vec<Observation> = (0..6)
+            .map(|i| {
+                let x = -1.0 + 0.4 * i as f64;
+                observation([x, -x], i as f64, -x * x)
+            })
+            .collect();
+        bo.refit(&observations, 3).unwrap();
+        assert_eq!((bo.generation, bo.fitted_on), (1, 6));
+        assert!(!bo.refit_due(6) && bo.refit_due(7));
+        let refit = bo.last_refit.as_ref().unwrap();
+        assert_eq!((refit.generation, refit.observations), (1, 6));
+        assert!(refit.log_marginal_likelihood.is_finite());
+    }
+
+    #[test]
+    fn the_first_ask_starts_from_the_configured_point() {
+        let demos = [
+            observation([0.5, 0.5], 1.0, -3.0),
+            observation([-0.5, 0.2], 1.0, -1.0),
+            observation([0.9, 0.9], 9.0, 5.0),
+        ];
+        // Default: the best demonstration at the nearest context, else the origin.
+        let bo = state(BoUcbSettings::default(), -1.0, 1.0);
+        let (x, report) = {
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            bo.suggest(None, &demos, &[], &[2.0], true, &mut rng)
+                .unwrap()
+        };
+        assert_eq!(
+            (x, report.chosen_by.as_str()),
+            (vec![-0.5, 0.2], "best-demonstration")
+        );
+        assert_eq!(first_ask(&bo, &demos, 8.0).chosen_by, "best-demonstration");
+        assert_eq!(first_ask(&bo, &[], 2.0).chosen_by, "origin");
+        // The origin outside the box falls back to its centre.
+        let shifted = state(BoUcbSettings::default(), 1.0, 3.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (x, report) = shifted
+            .suggest(None, &[], &[], &[2.0], true, &mut rng)
+            .unwrap();
+        assert_eq!((x, report.chosen_by.as_str()), (vec![2.0, 2.0], "centre"));
+        for (start, chosen_by) in [
+            (BoStart::Centre, "centre"),
+            (BoStart::Origin, "origin"),
+            (BoStart::BestDemonstration, "best-demonstration"),
+        ] {
+            let bo = state(
+                BoUcbSettings {
+                    start: Some(start),
+                    ..BoUcbSettings::default()
+                },
+                -1.0,
+                1.0,
+            );
+            assert_eq!(
+                first_ask(&bo, &demos, 2.0).chosen_by,
+                chosen_by,
+                "{start:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn ucb_start_and_later_asks_run_the_acquisition() {
+        let demos = [
+            observation([0.5, 0.5], 1.0, -3.0),
+            observation([-0.5, 0.2], 1.0, -1.0),
+        ];
+        let ucb = state(
+            BoUcbSettings {
+                start: Some(BoStart::Ucb),
+                ..BoUcbSettings::default()
+            },
+            -1.0,
+            1.0,
+        );
+        let gp = ucb.surrogate(&demos).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (x, report) = ucb
+            .suggest(gp.as_ref(), &demos, &[], &[2.0], true, &mut rng)
+            .unwrap();
+        assert_eq!(report.chosen_by, "ucb");
+        assert!(report.acquisition.is_some_and(f64::is_finite));
+        assert!(x.iter().all(|v| (-1.0..=1.0).contains(v)), "{x:?}");
+        // Not the first ask: UCB even with a start point configured.
+        let bo = state(BoUcbSettings::default(), -1.0, 1.0);
+        let gp = bo.surrogate(&demos).unwrap();
+        let (_, report) = bo
+            .suggest(gp.as_ref(), &demos, &[], &[2.0], false, &mut rng)
+            .unwrap();
+        assert_eq!((report.chosen_by.as_str(), report.observations), ("ucb", 2));
     }
 }

@@ -131,6 +131,17 @@ pub struct Pending {
     pub context: Vec<f64>,
 }
 
+/// What a model-based policy query answers: the model's best point at a context.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Greedy {
+    /// The searched parameters.
+    pub x: Vec<f64>,
+    /// Predicted reward (e.g. the posterior mean), if the model predicts one.
+    pub mean: Option<f64>,
+    /// Its standard deviation, if the model has one.
+    pub std: Option<f64>,
+}
+
 /// Index of the best-rewarded point among those whose context is nearest to
 /// `context`; distances are per dimension scaled by `scale` (the context ranges).
 /// Points are `(context, reward)`; ties within 1e-12 count as equally near.

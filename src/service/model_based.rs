@@ -1,0 +1,392 @@
+//! The service side of model-based optimisers (`bo-ucb` today): one interface,
+//! [`ModelBasedHooks`], and the machinery every such optimiser shares — reading
+//! its observations and pending trials, the per-run ask lock, and background
+//! refits.
+//!
+//! Asks of one run are serialized by the run's ask lock, so the second of two
+//! concurrent asks sees the first's lease as a pending point (kriging believer)
+//! and concurrent workers get distinct suggestions. The acquisition runs on the
+//! blocking pool outside any write transaction; only the insert of the lease is
+//! a (short) write transaction, so an ask never stalls the other writers.
+//!
+//! A tell answers as soon as its transaction commits and then schedules a refit.
+//! Refits run in the background, one at a time per run, on the newest data:
+//! tells that arrive during a refit coalesce into one more refit afterwards. An
+//! ask waits for its run's refit in flight, so with one worker every ask sees a
+//! kernel fitted on every tell before it, and a seeded run reproduces its trials.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use super::models::RunSpace;
+use super::{on_blocking_pool, App, RunSpec, ServiceError, ServiceResult};
+use crate::core::optimizer::{self, OptimizerState};
+use crate::core::space::{Greedy, Observation, Pending};
+use crate::store::{self, Timestamp};
+
+/// A run's observations as a model-based optimiser sees them, with their keys.
+#[derive(Debug, Clone)]
+pub(super) struct Observations {
+    /// Rewarded demonstrations (if used) in id order, then completed trials in tell order.
+    pub observations: Vec<Observation>,
+    /// Key of each observation: −id for demonstrations, id for trials.
+    pub keys: Vec<i64>,
+    /// Completed trials among them.
+    pub completed: usize,
+}
+
+/// What an ask gives a model-based optimiser.
+pub(super) struct AskInput {
+    pub run_id: i64,
+    pub seed: u64,
+    /// The trial number (the stream of the ask's RNG).
+    pub number: i64,
+    pub context: Vec<f64>,
+    pub state: Arc<OptimizerState>,
+    pub data: Observations,
+    pub pending: Vec<Pending>,
+}
+
+/// The hooks a model-based optimiser gives the service. Every method is CPU work
+/// on data the service has read; the service calls them on the blocking pool.
+pub(super) trait ModelBasedHooks: std::fmt::Debug + Send + Sync {
+    /// Whether rewarded demonstrations join this state's observations.
+    fn uses_demonstrations(&self, state: &OptimizerState) -> bool;
+    /// The next point to try (in the run's searched space).
+    fn suggest(&self, ask: AskInput) -> Result<Vec<f64>, String>;
+    /// Whether the state should be refitted on `observations` observations.
+    fn refit_due(&self, state: &OptimizerState, observations: usize) -> bool;
+    /// The state refitted on `observations`.
+    fn refit(
+        &self,
+        state: &OptimizerState,
+        observations: &[Observation],
+        seed: u64,
+    ) -> Result<OptimizerState, String>;
+    /// The run summary's telemetry for this state with `observations` observations.
+    fn telemetry(
+        &self,
+        run_id: i64,
+        state: &OptimizerState,
+        observations: usize,
+    ) -> serde_json::Value;
+    /// The policy at `context`: the model's best point.
+    fn greedy(
+        &self,
+        run_id: i64,
+        state: &Arc<OptimizerState>,
+        data: &Observations,
+        context: &[f64],
+        seed: u64,
+    ) -> Result<Greedy, String>;
+}
+
+/// The locks and refit flags of one model-based run.
+#[derive(Debug, Default)]
+struct RunSlot {
+    /// Serializes the asks of the run.
+    ask: Arc<tokio::sync::Mutex<()>>,
+    /// Held while the run's refits run (asks wait on it).
+    refit: Arc<tokio::sync::Mutex<()>>,
+    /// Set when new data arrived that a refit has not read yet.
+    refit_again: AtomicBool,
+}
+
+/// The model-based optimisers the service serves, and their runs' slots.
+#[derive(Debug)]
+pub(super) struct ModelBasedRuns {
+    /// Hooks by optimiser kind: the one registration of a model-based kind here.
+    hooks: HashMap<&'static str, Arc<dyn ModelBasedHooks>>,
+    slots: Mutex<HashMap<i64, Arc<RunSlot>>>,
+}
+
+impl Default for ModelBasedRuns {
+    fn default() -> Self {
+        let bo_ucb: Arc<dyn ModelBasedHooks> = Arc::new(super::surrogate::BoUcbHooks::default());
+        ModelBasedRuns {
+            hooks: HashMap::from([("bo-ucb", bo_ucb)]),
+            slots: Mutex::default(),
+        }
+    }
+}
+
+impl ModelBasedRuns {
+    /// The hooks of a model-based kind; `None` for sampling kinds, an error for a
+    /// model-based kind without service hooks.
+    pub(super) fn hooks_for(&self, kind: &str) -> ServiceResult<Option<Arc<dyn ModelBasedHooks>>> {
+        match optimizer::optimizer_kind(kind).map(|k| k.family) {
+            Some(optimizer::Family::ModelBased) => {
+                self.hooks.get(kind).cloned().map(Some).ok_or_else(|| {
+                    ServiceError::Internal(format!(
+                        "model-based optimizer {kind} has no service hooks"
+                    ))
+                })
+            }
+            _ => Ok(None),
+        }
+    }
+
+    fn slot(&self, run_id: i64) -> Arc<RunSlot> {
+        self.slots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(run_id)
+            .or_default()
+            .clone()
+    }
+
+    /// Whether a refit of the run is scheduled or running.
+    pub(super) fn refit_pending(&self, run_id: i64) -> bool {
+        let slot = self.slot(run_id);
+        slot.refit_again.load(Ordering::SeqCst) || slot.refit.try_lock().is_err()
+    }
+}
+
+/// What a model-based ask decided, with the run's ask lock still held (drop it
+/// after the lease is committed).
+pub(super) struct ModelProposal {
+    pub number: i64,
+    pub x: Vec<f64>,
+    pub generation: i64,
+    pub _ask: tokio::sync::OwnedMutexGuard<()>,
+}
+
+impl App {
+    /// Reads a run's observations: rewarded demonstrations (if the optimiser uses
+    /// them) in id order, then completed trials in tell order.
+    pub(super) async fn observations(
+        &self,
+        conn: &mut store::Connection,
+        run_id: i64,
+        run: &RunSpec,
+        uses_demonstrations: bool,
+    ) -> ServiceResult<Observations> {
+        let mut observations = Vec::new();
+        let mut keys = Vec::new();
+        if uses_demonstrations {
+            for (id, context, weights, reward) in
+                store::demonstrations::rewarded_points(&mut *conn, run.task.id).await?
+            {
+                // In a latent space a demonstration is its fitted latent point
+                // (demonstrations added after the fit are not in the model).
+                let x = match &run.space {
+                    RunSpace::Weights => weights,
+                    RunSpace::Latent(stored) => match stored.latent_of(id) {
+                        Some(x) => x.to_vec(),
+                        None => continue,
+                    },
+                };
+                keys.push(-id);
+                observations.push(Observation { x, context, reward });
+            }
+        }
+        let demonstrations = observations.len();
+        for point in store::trials::completed_points(&mut *conn, run_id).await? {
+            keys.push(point.id);
+            observations.push(Observation {
+                x: point.latent.unwrap_or(point.weights),
+                context: point.context,
+                reward: point.reward,
+            });
+        }
+        Ok(Observations {
+            completed: observations.len() - demonstrations,
+            observations,
+            keys,
+        })
+    }
+
+    /// The next point of a model-based run at `context`: under the run's ask lock,
+    /// after its refit in flight, computed on the blocking pool from data read
+    /// outside any write transaction.
+    pub(super) async fn model_ask(
+        &self,
+        run_id: i64,
+        run: &RunSpec,
+        hooks: &Arc<dyn ModelBasedHooks>,
+        context: &[f64],
+    ) -> ServiceResult<ModelProposal> {
+        let slot = self.model_based.slot(run_id);
+        let guard = slot.ask.clone().lock_owned().await;
+        drop(slot.refit.lock().await);
+        let mut conn = self.store.reader().acquire().await?;
+        let state = self.optimizer_state(&mut conn, run_id).await?;
+        let number = store::trials::next_number(&mut conn, run_id).await?;
+        let data = self
+            .observations(&mut conn, run_id, run, hooks.uses_demonstrations(&state))
+            .await?;
+        let pending: Vec<Pending> = store::trials::pending_points(&mut conn, run_id)
+            .await?
+            .into_iter()
+            .map(|p| Pending {
+                x: p.latent.unwrap_or(p.weights),
+                context: p.context,
+            })
+            .collect();
+        drop(conn);
+        let generation = state.generation();
+        let input = AskInput {
+            run_id,
+            seed: run.seed,
+            number,
+            context: context.to_vec(),
+            state,
+            data,
+            pending,
+        };
+        let hooks = hooks.clone();
+        let x = on_blocking_pool("an acquisition", move || hooks.suggest(input))
+            .await?
+            .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot suggest: {e}")))?;
+        Ok(ModelProposal {
+            number,
+            x,
+            generation,
+            _ask: guard,
+        })
+    }
+
+    /// The policy of a model-based run at `context`.
+    pub(super) async fn model_greedy(
+        &self,
+        run_id: i64,
+        run: &RunSpec,
+        hooks: &Arc<dyn ModelBasedHooks>,
+        context: &[f64],
+    ) -> ServiceResult<Greedy> {
+        let mut conn = self.store.reader().acquire().await?;
+        let state = self.optimizer_state(&mut conn, run_id).await?;
+        let data = self
+            .observations(&mut conn, run_id, run, hooks.uses_demonstrations(&state))
+            .await?;
+        drop(conn);
+        let (hooks, context, seed) = (hooks.clone(), context.to_vec(), run.seed);
+        on_blocking_pool("a policy query", move || {
+            hooks.greedy(run_id, &state, &data, &context, seed)
+        })
+        .await?
+        .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot answer its policy: {e}")))
+    }
+
+    /// The run summary's telemetry of a model-based run, with `refit_pending`.
+    pub(super) async fn model_telemetry(
+        &self,
+        conn: &mut store::Connection,
+        run_id: i64,
+        run: &RunSpec,
+        hooks: &Arc<dyn ModelBasedHooks>,
+        state: &OptimizerState,
+    ) -> ServiceResult<serde_json::Value> {
+        let data = self
+            .observations(conn, run_id, run, hooks.uses_demonstrations(state))
+            .await?;
+        let mut telemetry = hooks.telemetry(run_id, state, data.observations.len());
+        telemetry["refit_pending"] = self.model_based.refit_pending(run_id).into();
+        Ok(telemetry)
+    }
+
+    /// Schedules a background refit of a model-based run after a tell: starts one
+    /// unless one is running, in which case that one runs once more afterwards.
+    pub(super) fn schedule_refit(&self, run_id: i64) {
+        let slot = self.model_based.slot(run_id);
+        slot.refit_again.store(true, Ordering::SeqCst);
+        let Ok(guard) = slot.refit.clone().try_lock_owned() else {
+            return;
+        };
+        let app = self.clone();
+        tokio::spawn(async move { app.refit_loop(run_id, slot, guard).await });
+    }
+
+    /// Refits while new data keeps arriving, then releases the run's refit lock.
+    async fn refit_loop(
+        self,
+        run_id: i64,
+        slot: Arc<RunSlot>,
+        mut guard: tokio::sync::OwnedMutexGuard<()>,
+    ) {
+        loop {
+            while slot.refit_again.swap(false, Ordering::SeqCst) {
+                if let Err(e) = self.refit_if_due(run_id).await {
+                    tracing::warn!(run_id, error = %e, "background refit failed");
+                }
+            }
+            drop(guard);
+            // A tell that came in while the lock was being released left the
+            // flag set and could not start its own loop: pick it up.
+            if !slot.refit_again.load(Ordering::SeqCst) {
+                return;
+            }
+            match slot.refit.clone().try_lock_owned() {
+                Ok(next) => guard = next,
+                Err(_) => return,
+            }
+        }
+    }
+
+    /// Refits a run now (at creation, on its rewarded demonstrations), under its
+    /// refit lock.
+    pub(super) async fn refit_now(&self, run_id: i64) -> ServiceResult<()> {
+        let slot = self.model_based.slot(run_id);
+        let _refit = slot.refit.lock().await;
+        self.refit_if_due(run_id).await
+    }
+
+    /// Refits the kernel of a model-based run when its schedule says so and
+    /// snapshots the new state. A refit that fails keeps the previous state
+    /// (logged), and the next tell retries.
+    async fn refit_if_due(&self, run_id: i64) -> ServiceResult<()> {
+        let run = self.run_spec(run_id).await?;
+        let Some(hooks) = run.model.clone() else {
+            return Ok(());
+        };
+        let mut conn = self.store.reader().acquire().await?;
+        let (snapshot, state) = self.optimizer_snapshot(&mut conn, run_id).await?;
+        let data = self
+            .observations(&mut conn, run_id, &run, hooks.uses_demonstrations(&state))
+            .await?;
+        drop(conn);
+        if !hooks.refit_due(&state, data.observations.len()) {
+            return Ok(());
+        }
+        let seed = run.seed;
+        let refitted = on_blocking_pool("a refit", move || {
+            hooks.refit(&state, &data.observations, seed)
+        })
+        .await?;
+        let refitted = match refitted {
+            Ok(refitted) => refitted,
+            Err(e) => {
+                tracing::warn!(run_id, error = %e, "refit failed; kept the previous state");
+                return Ok(());
+            }
+        };
+        let Some(json) = super::trials::finite_snapshot(&refitted) else {
+            tracing::error!(
+                run_id,
+                "refit produced a non-finite state; kept the previous one"
+            );
+            return Ok(());
+        };
+        let now = Timestamp::now();
+        let mut tx = self.store.begin_write().await?;
+        if store::optimizer_states::latest_id(&mut tx, run_id).await? != Some(snapshot) {
+            // Another refit got there first; its state stands.
+            return Ok(());
+        }
+        let generation = refitted.generation();
+        store::optimizer_states::insert(
+            &mut tx,
+            run_id,
+            generation,
+            optimizer::STATE_FORMAT_VERSION,
+            &json,
+            now,
+        )
+        .await?;
+        store::runs::set_progress(&mut tx, run_id, generation, "active").await?;
+        tx.commit().await?;
+        tracing::info!(run_id, generation, "model refitted");
+        Ok(())
+    }
+}

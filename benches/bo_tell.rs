@@ -6,6 +6,7 @@
 //! `BENCH_OBSERVATIONS` (default 500) observations. Reports ask and tell latency
 //! p50/p99/max, and how many tells arrived while a refit was pending.
 //! `APPRENTICE_BIN` names a server binary; `BENCH_JSON` a file for the results.
+//! Run by bench/bo_tell.sh.
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;

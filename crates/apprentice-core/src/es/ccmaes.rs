@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
-use super::{EsSettingError, Sample, SamplePool, Telemetry};
+use super::{EsSettingError, Sample, Telemetry};
 use crate::linalg;
 
 /// Relative ridge of the baseline regression V(s) (see [`linalg::ridge_least_squares`]).
@@ -302,11 +302,6 @@ impl CcmaesState {
             bottom_eigvec: unit,
             last: None,
         })
-    }
-
-    /// C-CMA-ES updates from the current generation only.
-    pub fn pool(_settings: &CcmaesSettings) -> SamplePool {
-        SamplePool::CurrentGeneration
     }
 
     /// λ, the samples one update needs.
@@ -596,6 +591,7 @@ impl CcmaesState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::es::{ContextualEs, SamplePool};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -873,7 +869,10 @@ mod tests {
             "sigma0"
         );
         let mut state = plain(&settings, &[1.0, 2.0], 0.5);
-        assert_eq!(CcmaesState::pool(&settings), SamplePool::CurrentGeneration);
+        assert_eq!(
+            ContextualEs::pool(&state, &settings),
+            SamplePool::CurrentGeneration
+        );
         assert_eq!(state.samples_needed(&settings), 6);
         let before = state.clone();
         let t = state.update(&settings, &[]);

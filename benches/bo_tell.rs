@@ -8,74 +8,24 @@
 //! `APPRENTICE_BIN` names a server binary; `BENCH_JSON` a file for the results.
 //! Run by bench/bo_tell.sh.
 
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use serde_json::{json, Value};
+
+#[path = "support/mod.rs"]
+mod support;
+
+use support::{call, env_usize, percentile, ServerProcess};
 
 /// Searched parameters and context of the task.
 const DIM: usize = 4;
 
-/// The server binary: `APPRENTICE_BIN`, cargo's bench-time path, `target/release`, or built.
-fn server_binary() -> PathBuf {
-    if let Ok(path) = std::env::var("APPRENTICE_BIN") {
-        return PathBuf::from(path);
-    }
-    if let Some(path) = option_env!("CARGO_BIN_EXE_apprentice").map(PathBuf::from) {
-        if path.exists() {
-            return path;
-        }
-    }
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let target =
-        std::env::var("CARGO_TARGET_DIR").map_or_else(|_| root.join("target"), PathBuf::from);
-    let path = target.join("release").join("apprentice");
-    if !path.exists() {
-        let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-            .args(["build", "--release", "--bin", "apprentice"])
-            .current_dir(&root)
-            .status()
-            .expect("run cargo build");
-        assert!(status.success(), "cargo build --release failed");
-    }
-    path
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let rank = (sorted.len().saturating_sub(1) as f64 * p).round() as usize;
-    sorted.get(rank).copied().unwrap_or(f64::NAN)
-}
-
-/// POSTs JSON; the parsed body on success, else a description of the failure.
-async fn call(http: &reqwest::Client, url: &str, body: Value) -> Result<Value, String> {
-    let r = http
-        .post(url)
-        .json(&body)
-        .send()
-        .await
-        .map_err(|e| e.to_string())?;
-    let status = r.status();
-    let text = r.text().await.map_err(|e| e.to_string())?;
-    match status.is_success() {
-        true => serde_json::from_str(&text).map_err(|e| e.to_string()),
-        false => Err(format!("{status}: {text}")),
-    }
-}
-
 async fn get(http: &reqwest::Client, url: &str) -> Result<Value, String> {
     let r = http.get(url).send().await.map_err(|e| e.to_string())?;
     r.json().await.map_err(|e| e.to_string())
-}
-
-fn env_usize(name: &str, default: usize) -> usize {
-    std::env::var(name)
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(default)
 }
 
 /// The benchmark's reward: a contextual sphere, optimum θ* = −0.5 s per parameter.
@@ -144,30 +94,13 @@ async fn main() {
     let demos = env_usize("BENCH_DEMOS", 450);
     let target = env_usize("BENCH_OBSERVATIONS", 500);
     let clients = env_usize("BENCH_CLIENTS", 4);
-    let binary = server_binary();
-    let dir = tempfile::tempdir().expect("temp dir");
-    let log = std::fs::File::create(dir.path().join("server.log")).expect("log file");
-    let mut child = Command::new(&binary)
-        .args(["serve", "--bind", "127.0.0.1:0", "--db"])
-        .arg(dir.path().join("bench.db"))
-        .env("APPRENTICE_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(log)
-        .spawn()
-        .unwrap_or_else(|e| panic!("spawn {}: {e}", binary.display()));
-    let stdout = child.stdout.take().expect("stdout");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(base) = line.strip_prefix("apprentice listening on ") {
-                let _ = tx.send(base.to_owned());
-            }
-        }
-    });
-    let base = rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("server did not start");
-    let pid = child.id().to_string();
+    // `_dir` keeps the database directory alive until the end of the run.
+    let ServerProcess {
+        mut child,
+        dir: _dir,
+        base,
+        pid,
+    } = ServerProcess::start();
 
     let http = reqwest::Client::new();
     let new_task = json!({"name": "bo-tell", "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
@@ -239,7 +172,7 @@ async fn main() {
         "bo-ucb tell latency while refits run: D={DIM}, C=1, {demos} rewarded demonstrations, \
               {clients} clients asking and telling up to N = {target} observations"
     );
-    println!("server: {}", binary.display());
+    println!("server: {}", support::server_binary().display());
     println!("run creation (one synchronous refit on {demos} observations): {create_ms:.0} ms");
     println!("| tells | tells during a refit | tell p50 ms | tell p99 ms | tell max ms | ask p50 ms | ask p99 ms | ask max ms | errors | wall s |");
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");

@@ -4,42 +4,20 @@
 //! (default 5) per level after a 1 s warm-up; `BENCH_JSON` names a file for the
 //! results; `APPRENTICE_BIN` a server binary.
 
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use serde_json::{json, Value};
+use serde_json::json;
+
+#[path = "support/mod.rs"]
+mod support;
+
+use support::{call, percentile, ServerProcess};
 
 const DIM: usize = 10;
 const LEVELS: [usize; 3] = [1, 8, 32];
 /// USER_HZ, the unit of /proc/<pid>/stat CPU times (100 on every Linux ABI).
 const CLK_TCK: f64 = 100.0;
-
-/// The server binary: `APPRENTICE_BIN`, cargo's bench-time path, `target/release`, or built.
-fn server_binary() -> PathBuf {
-    if let Ok(path) = std::env::var("APPRENTICE_BIN") {
-        return PathBuf::from(path);
-    }
-    if let Some(path) = option_env!("CARGO_BIN_EXE_apprentice").map(PathBuf::from) {
-        if path.exists() {
-            return path;
-        }
-    }
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let target =
-        std::env::var("CARGO_TARGET_DIR").map_or_else(|_| root.join("target"), PathBuf::from);
-    let path = target.join("release").join("apprentice");
-    if !path.exists() {
-        let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-            .args(["build", "--release", "--bin", "apprentice"])
-            .current_dir(&root)
-            .status()
-            .expect("run cargo build");
-        assert!(status.success(), "cargo build --release failed");
-    }
-    path
-}
 
 /// CPU seconds (user + system) a process has used so far, from /proc.
 fn cpu_seconds(pid: &str) -> f64 {
@@ -51,33 +29,12 @@ fn cpu_seconds(pid: &str) -> f64 {
     (ticks(11) + ticks(12)) / CLK_TCK // utime, stime (fields 14, 15 of stat)
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let rank = (sorted.len().saturating_sub(1) as f64 * p).round() as usize;
-    sorted.get(rank).copied().unwrap_or(f64::NAN)
-}
-
 #[derive(Default)]
 struct Tally {
     trials: u64,
     ask_ms: Vec<f64>,
     tell_ms: Vec<f64>,
     errors: Vec<String>,
-}
-
-/// POSTs JSON; the parsed body on success, else a description of the failure.
-async fn call(http: &reqwest::Client, url: &str, body: Value) -> Result<Value, String> {
-    let r = http
-        .post(url)
-        .json(&body)
-        .send()
-        .await
-        .map_err(|e| e.to_string())?;
-    let status = r.status();
-    let text = r.text().await.map_err(|e| e.to_string())?;
-    match status.is_success() {
-        true => serde_json::from_str(&text).map_err(|e| e.to_string()),
-        false => Err(format!("{status}: {text}")),
-    }
 }
 
 /// One client: ask then tell until `end`; counts the trials told within `from..=end`.
@@ -126,30 +83,12 @@ async fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(5.0);
-    let binary = server_binary();
-    let dir = tempfile::tempdir().expect("temp dir");
-    let log = std::fs::File::create(dir.path().join("server.log")).expect("log file");
-    let mut child = Command::new(&binary)
-        .args(["serve", "--bind", "127.0.0.1:0", "--db"])
-        .arg(dir.path().join("bench.db"))
-        .env("APPRENTICE_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(log)
-        .spawn()
-        .unwrap_or_else(|e| panic!("spawn {}: {e}", binary.display()));
-    let stdout = child.stdout.take().expect("stdout");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(base) = line.strip_prefix("apprentice listening on ") {
-                let _ = tx.send(base.to_owned());
-            }
-        }
-    });
-    let base = rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("server did not start");
-    let pid = child.id().to_string();
+    let ServerProcess {
+        mut child,
+        dir,
+        base,
+        pid,
+    } = ServerProcess::start();
 
     let http = reqwest::Client::new();
     let new_task = json!({"name": "bench", "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
@@ -162,7 +101,7 @@ async fn main() {
     let optimizers = std::env::var("BENCH_OPTIMIZERS").unwrap_or_else(|_| "random,ccmaes".into());
 
     println!("Apprentice ask+tell over HTTP, D={DIM}, {seconds} s per level after 1 s warm-up");
-    println!("server: {}\n", binary.display());
+    println!("server: {}\n", support::server_binary().display());
     println!("| optimizer | clients | trials/s | ask p50 ms | ask p99 ms | tell p50 ms | tell p99 ms | errors | server CPU % | bench CPU % |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut results, mut errors) = (Vec::new(), Vec::new());

@@ -52,6 +52,7 @@ struct RequestStats {
 pub struct Metrics {
     requests: Mutex<BTreeMap<(String, String, u16), RequestStats>>,
     trial_events: [AtomicU64; 5],
+    reaper_passes: AtomicU64,
 }
 
 impl Metrics {
@@ -68,6 +69,11 @@ impl Metrics {
     /// Counts `n` trial events of one kind.
     pub fn record_trials(&self, event: TrialEvent, n: u64) {
         self.trial_events[event as usize].fetch_add(n, Ordering::Relaxed);
+    }
+
+    /// Counts one finished pass of the lease reaper.
+    pub fn record_reaper_pass(&self) {
+        self.reaper_passes.fetch_add(1, Ordering::Relaxed);
     }
 
     /// The metrics in the Prometheus text exposition format.
@@ -110,6 +116,15 @@ impl Metrics {
                 self.trial_events[event as usize].load(Ordering::Relaxed)
             );
         }
+        out.push_str(
+            "# HELP apprentice_reaper_passes_total Finished passes of the lease reaper.\n",
+        );
+        out.push_str("# TYPE apprentice_reaper_passes_total counter\n");
+        let _ = writeln!(
+            out,
+            "apprentice_reaper_passes_total {}",
+            self.reaper_passes.load(Ordering::Relaxed)
+        );
         out
     }
 }
@@ -140,5 +155,10 @@ mod tests {
         ));
         assert!(text.contains("apprentice_trial_events_total{event=\"asked\"} 2"));
         assert!(text.contains("apprentice_trial_events_total{event=\"expired\"} 0"));
+        assert!(text.contains("apprentice_reaper_passes_total 0"));
+        metrics.record_reaper_pass();
+        assert!(metrics
+            .render()
+            .contains("apprentice_reaper_passes_total 1"));
     }
 }

@@ -291,6 +291,7 @@ impl App {
         let mut tx = self.store.begin_write().await?;
         let expired = store::trials::expire_lapsed(&mut tx, Timestamp::now()).await?;
         tx.commit().await?;
+        self.metrics.record_reaper_pass();
         if expired > 0 {
             self.metrics.record_trials(TrialEvent::Expired, expired);
             tracing::info!(expired, "lapsed leases expired");

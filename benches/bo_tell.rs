@@ -18,7 +18,7 @@ use serde_json::{json, Value};
 #[path = "support/mod.rs"]
 mod support;
 
-use support::{call, env_usize, percentile, ServerProcess};
+use support::{call, create_raw_task, env_usize, percentile, ServerProcess};
 
 /// Searched parameters and context of the task.
 const DIM: usize = 4;
@@ -103,12 +103,7 @@ async fn main() {
     } = ServerProcess::start();
 
     let http = reqwest::Client::new();
-    let new_task = json!({"name": "bo-tell", "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
-        "encoding": {"kind": "raw", "dim": DIM},
-        "bounds": {"lower": vec![-1.0; DIM], "upper": vec![1.0; DIM]}});
-    let task = call(&http, &format!("{base}/v1/tasks"), new_task)
-        .await
-        .expect("create task");
+    let task = create_raw_task(&http, &base, "bo-tell", DIM).await;
     let task_id = task["id"].as_i64().expect("task id");
     // Rewarded demonstrations on a low-discrepancy grid: the surrogate's first N.
     let demonstrations: Vec<Value> = (0..demos)

@@ -12,7 +12,7 @@ use serde_json::json;
 #[path = "support/mod.rs"]
 mod support;
 
-use support::{call, percentile, ServerProcess};
+use support::{call, create_raw_task, percentile, ServerProcess};
 
 const DIM: usize = 10;
 const LEVELS: [usize; 3] = [1, 8, 32];
@@ -91,12 +91,7 @@ async fn main() {
     } = ServerProcess::start();
 
     let http = reqwest::Client::new();
-    let new_task = json!({"name": "bench", "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
-        "encoding": {"kind": "raw", "dim": DIM},
-        "bounds": {"lower": vec![-1.0; DIM], "upper": vec![1.0; DIM]}});
-    let task = call(&http, &format!("{base}/v1/tasks"), new_task)
-        .await
-        .expect("create task");
+    let task = create_raw_task(&http, &base, "bench", DIM).await;
     let runs_url = format!("{base}/v1/tasks/{}/runs", task["id"]);
     let optimizers = std::env::var("BENCH_OPTIMIZERS").unwrap_or_else(|_| "random,ccmaes".into());
 

@@ -115,3 +115,14 @@ pub fn env_usize(name: &str, default: usize) -> usize {
         .and_then(|s| s.parse().ok())
         .unwrap_or(default)
 }
+
+/// Creates a raw task with `dim` parameters in [−1, 1] and one context variable
+/// `s` in [0, 1]; returns the created task.
+pub async fn create_raw_task(http: &reqwest::Client, base: &str, name: &str, dim: usize) -> Value {
+    let body = serde_json::json!({"name": name, "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
+        "encoding": {"kind": "raw", "dim": dim},
+        "bounds": {"lower": vec![-1.0; dim], "upper": vec![1.0; dim]}});
+    call(http, &format!("{base}/v1/tasks"), body)
+        .await
+        .expect("create task")
+}

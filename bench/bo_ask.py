@@ -34,6 +34,8 @@ from optuna.distributions import FloatDistribution
 
 LEVELS = [int(v) for v in os.environ.get("BO_LEVELS", "10,50,100,200,500").split(",")]
 ASKS = int(os.environ.get("BO_ASKS", "20"))
+# BO_OURS_ONLY=1 measures Apprentice's side only (a before/after check of our code).
+OURS_ONLY = os.environ.get("BO_OURS_ONLY") == "1"
 A = np.array([[0.3, -0.2, 0.1, 0.25], [-0.1, 0.2, 0.3, -0.15]])
 
 
@@ -110,8 +112,12 @@ def main():
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for n in LEVELS:
         ours, fit_ms = apprentice_level(api, n)
-        theirs = optuna_level(n)
         q = lambda t, p: statistics.quantiles(t, n=10)[p - 1] if len(t) > 1 else t[0]
+        if OURS_ONLY:
+            print(f"| {n} | {statistics.median(ours):.2f} | {q(ours, 9):.2f} | {fit_ms:.0f} | – | – | – |",
+                  flush=True)
+            continue
+        theirs = optuna_level(n)
         row = {
             "n": n,
             "apprentice_p50_ms": statistics.median(ours),

@@ -362,32 +362,23 @@ impl App {
                 return Ok(());
             }
         };
-        let Some(json) = super::trials::finite_snapshot(&refitted) else {
-            tracing::error!(
-                run_id,
-                "refit produced a non-finite state; kept the previous one"
-            );
-            return Ok(());
-        };
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         if store::optimizer_states::latest_id(&mut tx, run_id).await? != Some(snapshot) {
             // Another refit got there first; its state stands.
             return Ok(());
         }
-        let generation = refitted.generation();
-        store::optimizer_states::insert(
-            &mut tx,
-            run_id,
-            generation,
-            optimizer::STATE_FORMAT_VERSION,
-            &json,
-            now,
-        )
-        .await?;
-        store::runs::set_progress(&mut tx, run_id, generation, RunState::Active).await?;
+        if !super::trials::append_snapshot(&mut tx, run_id, &refitted, RunState::Active, now)
+            .await?
+        {
+            tracing::error!(
+                run_id,
+                "refit produced a non-finite state; kept the previous one"
+            );
+            return Ok(());
+        }
         tx.commit().await?;
-        tracing::info!(run_id, generation, "model refitted");
+        tracing::info!(run_id, generation = refitted.generation(), "model refitted");
         Ok(())
     }
 }

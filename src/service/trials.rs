@@ -316,10 +316,37 @@ fn lease_lapsed(trial: &Trial, now: Timestamp) -> bool {
     Timestamp::parse(&trial.lease_expires_at).is_some_and(|end| end < now)
 }
 
+/// Appends `state` as the run's newest snapshot and records its generation and
+/// `run_state`; `false`, with nothing written, when the state holds a
+/// non-finite number (see [`finite_snapshot`]).
+pub(super) async fn append_snapshot(
+    tx: &mut store::Connection,
+    run_id: i64,
+    state: &OptimizerState,
+    run_state: RunState,
+    now: Timestamp,
+) -> ServiceResult<bool> {
+    let Some(json) = finite_snapshot(state) else {
+        return Ok(false);
+    };
+    let generation = state.generation();
+    store::optimizer_states::insert(
+        tx,
+        run_id,
+        generation,
+        optimizer::STATE_FORMAT_VERSION,
+        &json,
+        now,
+    )
+    .await?;
+    store::runs::set_progress(tx, run_id, generation, run_state).await?;
+    Ok(true)
+}
+
 /// The state as JSON, or `None` when it holds a non-finite number: serde_json
 /// writes NaN and ±inf as `null`, which no number field reads back, so a state
 /// that does not survive the round trip is refused instead of stored.
-pub(super) fn finite_snapshot(state: &OptimizerState) -> Option<String> {
+fn finite_snapshot(state: &OptimizerState) -> Option<String> {
     let json = store::to_json(state);
     serde_json::from_str::<OptimizerState>(&json)
         .ok()
@@ -368,7 +395,12 @@ async fn update_if_due(
         (state, telemetry)
     })
     .await?;
-    let Some(state_json) = finite_snapshot(&state) else {
+    let run_state = if telemetry.converged.is_some() {
+        RunState::Converged
+    } else {
+        RunState::Active
+    };
+    if !append_snapshot(tx, run_id, &state, run_state, now).await? {
         // Keep the previous snapshot: the tell itself is still committed, and the
         // next tell of this generation retries the update.
         tracing::error!(
@@ -377,22 +409,7 @@ async fn update_if_due(
             "optimiser update produced non-finite state; kept the previous state"
         );
         return Ok(());
-    };
-    let run_state = if telemetry.converged.is_some() {
-        RunState::Converged
-    } else {
-        RunState::Active
-    };
-    store::optimizer_states::insert(
-        tx,
-        run_id,
-        state.generation(),
-        optimizer::STATE_FORMAT_VERSION,
-        &state_json,
-        now,
-    )
-    .await?;
-    store::runs::set_progress(tx, run_id, state.generation(), run_state).await?;
+    }
     tracing::info!(
         run_id,
         generation = state.generation(),

@@ -114,7 +114,7 @@ pub struct BoUcbSettings {
     pub refine_iterations: u64,
     /// Wall-clock cap of one acquisition search in milliseconds. It only binds
     /// far beyond the usual few ms (then the ask is no longer a function of the
-    /// seed alone); it bounds the time an ask holds the writer.
+    /// seed alone); it bounds the time an ask holds its run's ask lock.
     pub acquisition_ms: f64,
 }
 

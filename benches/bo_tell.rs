@@ -8,7 +8,6 @@
 //! `APPRENTICE_BIN` names a server binary; `BENCH_JSON` a file for the results.
 //! Run by bench/bo_tell.sh.
 
-use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -94,13 +93,8 @@ async fn main() {
     let demos = env_usize("BENCH_DEMOS", 450);
     let target = env_usize("BENCH_OBSERVATIONS", 500);
     let clients = env_usize("BENCH_CLIENTS", 4);
-    // `_dir` keeps the database directory alive until the end of the run.
-    let ServerProcess {
-        mut child,
-        dir: _dir,
-        base,
-        pid,
-    } = ServerProcess::start();
+    let server = ServerProcess::start();
+    let base = server.base.clone();
 
     let http = reqwest::Client::new();
     let task = create_raw_task(&http, &base, "bo-tell", DIM).await;
@@ -192,12 +186,7 @@ async fn main() {
     for error in total.errors.iter().take(5) {
         println!("error: {error}");
     }
-    let status = Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .expect("kill");
-    assert!(status.success(), "kill -TERM failed");
-    let exit = child.wait().expect("wait for server");
+    let exit = server.stop();
     println!("server exit: {exit}");
     if let Ok(path) = std::env::var("BENCH_JSON") {
         let doc = json!({"demos": demos, "observations": target, "clients": clients,

@@ -4,7 +4,6 @@
 //! (default 5) per level after a 1 s warm-up; `BENCH_JSON` names a file for the
 //! results; `APPRENTICE_BIN` a server binary.
 
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::json;
@@ -83,12 +82,8 @@ async fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(5.0);
-    let ServerProcess {
-        mut child,
-        dir,
-        base,
-        pid,
-    } = ServerProcess::start();
+    let server = ServerProcess::start();
+    let (base, pid) = (server.base.clone(), server.pid.clone());
 
     let http = reqwest::Client::new();
     let task = create_raw_task(&http, &base, "bench", DIM).await;
@@ -148,19 +143,7 @@ async fn main() {
         println!("error: {error}");
     }
 
-    let status = Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .expect("kill");
-    assert!(status.success(), "kill -TERM failed");
-    let exit = child.wait().expect("wait for server");
-    let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap_or_default();
-    if !log.trim().is_empty() {
-        println!("server log ({} lines), first lines:", log.lines().count());
-        for line in log.lines().take(5) {
-            println!("  {line}");
-        }
-    }
+    let exit = server.stop();
     println!("server exit: {exit}");
 
     if let Ok(path) = std::env::var("BENCH_JSON") {

@@ -6,7 +6,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::Duration;
 
 use serde_json::Value;
@@ -83,6 +83,27 @@ impl ServerProcess {
             base,
             pid,
         }
+    }
+}
+
+impl ServerProcess {
+    /// Stops the server with SIGTERM, waits for it, prints the first lines of a
+    /// non-empty server log and returns its exit status.
+    pub fn stop(mut self) -> ExitStatus {
+        let status = Command::new("kill")
+            .args(["-TERM", &self.pid])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill -TERM failed");
+        let exit = self.child.wait().expect("wait for server");
+        let log = std::fs::read_to_string(self.dir.path().join("server.log")).unwrap_or_default();
+        if !log.trim().is_empty() {
+            println!("server log ({} lines), first lines:", log.lines().count());
+            for line in log.lines().take(5) {
+                println!("  {line}");
+            }
+        }
+        exit
     }
 }
 

@@ -374,9 +374,7 @@ impl Family for GpFamily {
     ) -> Result<KindFit, LatentError> {
         let settings: LatentSettings = settings.parse()?;
         settings.validate()?;
-        let weights = training.weights;
-        let weights_scaler = Scaler::fit(weights, weights[0].len(), true);
-        let y: Vec<Vec<f64>> = weights.iter().map(|w| weights_scaler.apply(w)).collect();
+        let (weights_scaler, y) = training.standardized_weights(true);
         let contexts: &[Vec<f64>] = if self.contexts {
             training.contexts
         } else {

@@ -189,6 +189,16 @@ struct Training<'a> {
     contexts: &'a [Vec<f64>],
 }
 
+impl Training<'_> {
+    /// The weights' scaler (centring, and unit variance when `standardize`) and
+    /// the weights in its units, as a kind's fit starts from them.
+    fn standardized_weights(&self, standardize: bool) -> (Scaler, Vec<Vec<f64>>) {
+        let scaler = Scaler::fit(self.weights, self.weights[0].len(), standardize);
+        let rows = self.weights.iter().map(|w| scaler.apply(w)).collect();
+        (scaler, rows)
+    }
+}
+
 /// What a kind's fit returns.
 struct KindFit {
     /// The map from weights to the units the body works in.

@@ -16,7 +16,7 @@ use serde_json::{Map, Value};
 
 use super::{
     tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, LatentSettings,
-    ModelSettings, Scaler, Training,
+    ModelSettings, Training,
 };
 use crate::settings::SettingError;
 
@@ -54,9 +54,7 @@ impl Family for PcaFamily {
     ) -> Result<KindFit, LatentError> {
         let settings: LatentSettings = settings.parse()?;
         settings.validate()?;
-        let weights = training.weights;
-        let weights_scaler = Scaler::fit(weights, weights[0].len(), settings.standardize);
-        let y: Vec<Vec<f64>> = weights.iter().map(|w| weights_scaler.apply(w)).collect();
+        let (weights_scaler, y) = training.standardized_weights(settings.standardize);
         let p = PcaLatent::fit(&y, settings.latent_dim, settings.noise_floor)?;
         Ok(KindFit {
             weights_scaler,

@@ -320,7 +320,7 @@ async fn summary_after_refits(server: &Server, run: i64) -> Value {
             std::time::Instant::now() < deadline,
             "refit still pending: {summary}"
         );
-        tokio::task::yield_now().await;
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await; // poll interval
     }
 }
 

@@ -341,12 +341,16 @@ impl App {
         let Some(hooks) = run.model.clone() else {
             return Ok(());
         };
-        let mut conn = self.store.read().await?;
-        let (snapshot, state) = self.optimizer_snapshot(&mut conn, run_id).await?;
+        // Read the state and the observations on the writer (a short read-only
+        // transaction, rolled back on drop): a pooled read connection can still
+        // hold a snapshot from before the last refit's commit, and a refit from
+        // that stale state would then be refused below and the newest data lost.
+        let mut fresh = self.store.begin_write().await?;
+        let (snapshot, state) = self.optimizer_snapshot(&mut fresh, run_id).await?;
         let data = self
-            .observations(&mut conn, run_id, &run, hooks.uses_demonstrations(&state))
+            .observations(&mut fresh, run_id, &run, hooks.uses_demonstrations(&state))
             .await?;
-        drop(conn);
+        drop(fresh);
         if !hooks.refit_due(&state, data.observations.len()) {
             return Ok(());
         }
@@ -365,7 +369,11 @@ impl App {
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         if store::optimizer_states::latest_id(&mut tx, run_id).await? != Some(snapshot) {
-            // Another refit got there first; its state stands.
+            // The state moved while we fitted: fit again on the newest data.
+            self.model_based
+                .slot(run_id)
+                .refit_again
+                .store(true, Ordering::SeqCst);
             return Ok(());
         }
         if !super::trials::append_snapshot(&mut tx, run_id, &refitted, RunState::Active, now)

@@ -9,7 +9,9 @@
 //! sets the budget per run, default 40000).
 
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
+use apprentice::core::optimizer::{
+    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
+};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -125,7 +127,9 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
                 apprentice::core::es::SamplePool::Recent(n) => n,
             };
             let start = told.len().saturating_sub(pool);
-            state.update(&told[start..]);
+            state
+                .update(&told[start..], &Cancel::new())
+                .expect("not cancelled");
             generation_samples = 0;
             curve.push((number as f64, regret(&state).max(1e-300)));
         }

@@ -7,7 +7,9 @@
 use std::time::Instant;
 
 use apprentice::core::es::{Sample, SamplePool};
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
+use apprentice::core::optimizer::{
+    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
+};
 use serde_json::json;
 
 /// A context-free run of `kind` on `n` parameters starting at 3·1 with σ = 1.
@@ -59,7 +61,11 @@ fn time_updates(kind: &str, n: usize, generations: usize) -> f64 {
         };
         let samples = &history[history.len().saturating_sub(pool)..];
         let started = Instant::now();
-        std::hint::black_box(state.update(samples));
+        std::hint::black_box(
+            state
+                .update(samples, &Cancel::new())
+                .expect("not cancelled"),
+        );
         spent += started.elapsed().as_secs_f64();
     }
     spent * 1e3 / generations as f64

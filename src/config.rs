@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use crate::core::budget::Budget;
+
 /// `--durability`: when a commit is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum DurabilityFlag {
@@ -55,7 +57,7 @@ pub struct ServeConfig {
     pub request_timeout_ms: u64,
     /// Rate limit of `/v1` requests per token (per client IP for requests without
     /// a valid token), in requests per second; off when not set.
-    #[arg(long, env = "APPRENTICE_RATE_LIMIT_PER_SECOND", value_parser = positive_rate)]
+    #[arg(long, env = "APPRENTICE_RATE_LIMIT_PER_SECOND", value_parser = positive_number)]
     pub rate_limit_per_second: Option<f64>,
     /// Burst of the rate limit: requests allowed at once after a quiet period
     /// (default: the per-second rate rounded up).
@@ -66,6 +68,26 @@ pub struct ServeConfig {
         value_parser = clap::value_parser!(u32).range(1..)
     )]
     pub rate_limit_burst: Option<u32>,
+    /// Working memory one step (a run's creation, ask or update, a latent fit, a
+    /// decode) may need, in bytes; larger requests are refused with 422.
+    #[arg(long, env = "APPRENTICE_MAX_MEMORY_BYTES", default_value_t = Budget::default().memory_bytes, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_memory_bytes: u64,
+    /// Stored size one optimiser state, latent model or decoded trajectory may
+    /// take, in bytes (24 bytes per stored number); larger requests get 422.
+    #[arg(long, env = "APPRENTICE_MAX_STATE_BYTES", default_value_t = Budget::default().state_bytes, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_state_bytes: u64,
+    /// Estimated time one request step may take, in seconds at the reference
+    /// 1 GFLOP/s; larger requests get 422.
+    #[arg(long, env = "APPRENTICE_MAX_STEP_SECONDS", default_value_t = Budget::default().step_seconds, value_parser = positive_number)]
+    pub max_step_seconds: f64,
+    /// Estimated time one whole latent fit or refit may take, in seconds at the
+    /// reference 1 GFLOP/s; larger requests get 422.
+    #[arg(long, env = "APPRENTICE_MAX_FIT_SECONDS", default_value_t = Budget::default().fit_seconds, value_parser = positive_number)]
+    pub max_fit_seconds: f64,
+    /// Mounts `POST /v1/faults/panic/{handler|blocking}`, which panic on purpose
+    /// (for black-box tests of panic handling; never in production).
+    #[arg(long, env = "APPRENTICE_FAULT_INJECTION", hide = true)]
+    pub fault_injection: bool,
     /// How long the active tokens are cached before the table is read again, in
     /// milliseconds (so a revocation takes effect within it); 0 reads it on every request.
     #[arg(long, env = "APPRENTICE_AUTH_CACHE_MS", default_value_t = 1000)]
@@ -73,6 +95,16 @@ pub struct ServeConfig {
 }
 
 impl ServeConfig {
+    /// The resource budget of one step, from the `--max-*` flags.
+    pub fn budget(&self) -> Budget {
+        Budget {
+            memory_bytes: self.max_memory_bytes,
+            state_bytes: self.max_state_bytes,
+            step_seconds: self.max_step_seconds,
+            fit_seconds: self.max_fit_seconds,
+        }
+    }
+
     /// The defaults (with any `APPRENTICE_*` environment overrides) listening
     /// on `bind` with the database file `db`.
     pub fn for_database(bind: &str, db: &std::path::Path) -> anyhow::Result<ServeConfig> {
@@ -89,7 +121,7 @@ impl ServeConfig {
     }
 }
 
-fn positive_rate(text: &str) -> Result<f64, String> {
+fn positive_number(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(rate) if rate.is_finite() && rate > 0.0 => Ok(rate),
         _ => Err(format!("{text:?} is not a positive number")),

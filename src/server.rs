@@ -49,6 +49,7 @@ pub async fn serve_until(
         Limits {
             default_lease_seconds: config.lease_seconds,
             concurrent_fits: config.concurrent_fits,
+            budget: config.budget(),
         },
     );
     app.recover_models().await?;
@@ -90,6 +91,7 @@ pub async fn serve_until(
             rate_limiter,
         },
         (config.request_timeout_ms > 0).then_some(Duration::from_millis(config.request_timeout_ms)),
+        config.fault_injection,
     );
     on_listening(address)?;
     // Graceful shutdown stops accepting, lets every in-flight request run to

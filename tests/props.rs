@@ -6,7 +6,9 @@
 
 use apprentice::api::{AskRequest, NewDemonstrations, TellRequest};
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
+use apprentice::core::optimizer::{
+    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
+};
 use apprentice::http::extract::{find_non_finite, parse_json};
 use proptest::prelude::*;
 use serde_json::{json, Value};
@@ -225,7 +227,7 @@ fn drive(
             });
         }
         let mut next = state.clone();
-        let _ = next.update(&samples);
+        let _ = next.update(&samples, &Cancel::new()).unwrap();
         let json = serde_json::to_string(&next).unwrap();
         match serde_json::from_str::<OptimizerState>(&json) {
             Ok(decoded) => {

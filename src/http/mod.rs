@@ -8,6 +8,7 @@
 pub mod auth;
 pub mod error;
 pub mod extract;
+mod faults;
 mod health;
 pub mod limits;
 pub mod openapi;
@@ -15,6 +16,7 @@ mod runs;
 mod tasks;
 mod trials;
 
+use std::panic::AssertUnwindSafe;
 use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
@@ -22,10 +24,12 @@ use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::Router;
+use futures_util::FutureExt;
 use tracing::Instrument;
 
 pub use error::Problem;
 
+use crate::service::metrics::PanicSite;
 use crate::service::App;
 
 /// Request body limits in bytes.
@@ -37,19 +41,25 @@ pub struct BodyLimits {
     pub demonstrations: usize,
 }
 
-/// The whole HTTP application: the routes behind `guard` (tokens and rate limit
-/// of `/v1`), then `timeout` (if any) over each request.
+/// The whole HTTP application: the routes (with the fault-injection routes when
+/// `fault_injection`) behind `guard` (tokens and rate limit of `/v1`), then
+/// `timeout` (if any) over each request, and panics caught as 500s.
 pub fn router(
     app: App,
     limits: BodyLimits,
     guard: auth::Guard,
     timeout: Option<Duration>,
+    fault_injection: bool,
 ) -> Router {
-    let mut router = Router::new()
+    let mut routes = Router::new()
         .merge(health::router())
         .merge(tasks::router(limits.demonstrations))
         .merge(runs::router())
-        .merge(trials::router())
+        .merge(trials::router());
+    if fault_injection {
+        routes = routes.merge(faults::router());
+    }
+    let mut router = routes
         .fallback(|| async { Problem::for_status(StatusCode::NOT_FOUND) })
         .layer(DefaultBodyLimit::max(limits.default))
         .layer(middleware::from_fn_with_state(guard, auth::guard));
@@ -57,9 +67,28 @@ pub fn router(
         router = router.layer(middleware::from_fn_with_state(timeout, limits::timeout));
     }
     router
+        .layer(middleware::from_fn_with_state(app.clone(), catch_panics))
         .layer(middleware::from_fn(problems_only))
         .layer(middleware::from_fn_with_state(app.clone(), observe))
         .with_state(app)
+}
+
+/// Answers 500 problem+json for a request whose handler panicked, and counts
+/// it; the cause is logged, never shown to the client.
+async fn catch_panics(State(app): State<App>, request: Request, next: Next) -> Response {
+    match AssertUnwindSafe(next.run(request)).catch_unwind().await {
+        Ok(response) => response,
+        Err(panic) => {
+            app.metrics().record_panic(PanicSite::Handler);
+            let cause = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a non-text panic payload".into());
+            tracing::error!(%cause, "request handler panicked");
+            Problem::for_status(StatusCode::INTERNAL_SERVER_ERROR).into_response()
+        }
+    }
 }
 
 /// Turns every error response that is not problem+json yet into one.

@@ -41,6 +41,26 @@ impl TrialEvent {
     }
 }
 
+/// Where a panic was caught.
+#[derive(Debug, Clone, Copy)]
+pub enum PanicSite {
+    /// In a request handler (answered 500).
+    Handler,
+    /// In CPU-bound work on the blocking pool (its request answered 500).
+    BlockingWork,
+}
+
+impl PanicSite {
+    const ALL: [PanicSite; 2] = [PanicSite::Handler, PanicSite::BlockingWork];
+
+    fn label(self) -> &'static str {
+        match self {
+            PanicSite::Handler => "handler",
+            PanicSite::BlockingWork => "blocking",
+        }
+    }
+}
+
 #[derive(Debug, Default, Clone, Copy)]
 struct RequestStats {
     count: u64,
@@ -53,6 +73,8 @@ pub struct Metrics {
     requests: Mutex<BTreeMap<(String, String, u16), RequestStats>>,
     trial_events: [AtomicU64; 5],
     reaper_passes: AtomicU64,
+    panics: [AtomicU64; 2],
+    cancelled_steps: AtomicU64,
 }
 
 impl Metrics {
@@ -69,6 +91,16 @@ impl Metrics {
     /// Counts `n` trial events of one kind.
     pub fn record_trials(&self, event: TrialEvent, n: u64) {
         self.trial_events[event as usize].fetch_add(n, Ordering::Relaxed);
+    }
+
+    /// Counts one caught panic.
+    pub fn record_panic(&self, site: PanicSite) {
+        self.panics[site as usize].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Counts one step that stopped early because its request was gone.
+    pub fn record_cancelled_step(&self) {
+        self.cancelled_steps.fetch_add(1, Ordering::Relaxed);
     }
 
     /// Counts one finished pass of the lease reaper.
@@ -124,6 +156,27 @@ impl Metrics {
             out,
             "apprentice_reaper_passes_total {}",
             self.reaper_passes.load(Ordering::Relaxed)
+        );
+        out.push_str(
+            "# HELP apprentice_panics_total Panics caught, by where (each answered 500).\n",
+        );
+        out.push_str("# TYPE apprentice_panics_total counter\n");
+        for site in PanicSite::ALL {
+            let _ = writeln!(
+                out,
+                "apprentice_panics_total{{site=\"{}\"}} {}",
+                site.label(),
+                self.panics[site as usize].load(Ordering::Relaxed)
+            );
+        }
+        out.push_str(
+            "# HELP apprentice_cancelled_steps_total CPU-bound steps stopped early because their request was gone (timed out or disconnected).\n",
+        );
+        out.push_str("# TYPE apprentice_cancelled_steps_total counter\n");
+        let _ = writeln!(
+            out,
+            "apprentice_cancelled_steps_total {}",
+            self.cancelled_steps.load(Ordering::Relaxed)
         );
         out
     }

@@ -23,8 +23,10 @@ pub use metrics::Metrics;
 pub use validate::FieldErrors;
 
 use crate::api::FieldError;
+use crate::core::budget::{Budget, Cancel, Cancelled};
 use crate::core::optimizer::{self, OptimizerState};
 use crate::store::{self, Store, StoreError};
+use metrics::PanicSite;
 
 /// Limits of the service, from the configuration.
 #[derive(Debug, Clone, Copy)]
@@ -33,6 +35,8 @@ pub struct Limits {
     pub default_lease_seconds: u32,
     /// Latent-model fits that may run at once; more wait `queued`.
     pub concurrent_fits: usize,
+    /// What one step (a run's creation, ask or update, a fit, a decode) may cost.
+    pub budget: Budget,
 }
 
 impl Default for Limits {
@@ -40,6 +44,7 @@ impl Default for Limits {
         Limits {
             default_lease_seconds: 300,
             concurrent_fits: 1,
+            budget: Budget::default(),
         }
     }
 }
@@ -211,15 +216,87 @@ impl App {
     }
 }
 
-/// Runs CPU-bound work (acquisitions, updates, fits) on tokio's blocking pool,
-/// never on an async worker thread.
-async fn on_blocking_pool<T: Send + 'static>(
-    what: &str,
-    work: impl FnOnce() -> T + Send + 'static,
-) -> ServiceResult<T> {
-    tokio::task::spawn_blocking(work)
-        .await
-        .map_err(|e| ServiceError::Internal(format!("{what} panicked: {e}")))
+impl App {
+    /// Runs CPU-bound work (acquisitions, updates, fits) on tokio's blocking
+    /// pool, never on an async worker thread. A panic in it is counted and
+    /// becomes an internal error (a 500 for the request).
+    async fn on_blocking_pool<T: Send + 'static>(
+        &self,
+        what: &str,
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> ServiceResult<T> {
+        self.cancellable_on_blocking_pool(what, move |_| Ok(work()))
+            .await
+    }
+
+    /// [`App::on_blocking_pool`] for work that checks a cancellation flag: the
+    /// flag is raised when this future is dropped before the work is done (its
+    /// request timed out or its client left), and work that stops for it is
+    /// counted in `apprentice_cancelled_steps_total`.
+    async fn cancellable_on_blocking_pool<T: Send + 'static>(
+        &self,
+        what: &str,
+        work: impl FnOnce(&Cancel) -> Result<T, Cancelled> + Send + 'static,
+    ) -> ServiceResult<T> {
+        let cancel = Cancel::new();
+        let mut raise_on_drop = RaiseOnDrop(Some(cancel.clone()));
+        let metrics = self.metrics.clone();
+        let joined = tokio::task::spawn_blocking(move || {
+            let outcome = work(&cancel);
+            if outcome.is_err() {
+                metrics.record_cancelled_step();
+            }
+            outcome
+        })
+        .await;
+        raise_on_drop.0 = None;
+        match joined {
+            Ok(Ok(value)) => Ok(value),
+            Ok(Err(Cancelled)) => Err(ServiceError::Internal(format!("{what} was cancelled"))),
+            Err(e) => {
+                if e.is_panic() {
+                    self.metrics.record_panic(PanicSite::BlockingWork);
+                }
+                Err(ServiceError::Internal(format!("{what} panicked: {e}")))
+            }
+        }
+    }
+}
+
+/// Where an injected fault panics (`--fault-injection`, for tests).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultSite {
+    /// In the request handler itself.
+    Handler,
+    /// In work on the blocking pool.
+    BlockingWork,
+}
+
+impl App {
+    /// Panics at `site`, as a bug there would (fault injection for tests).
+    pub async fn injected_panic(&self, site: FaultSite) -> ServiceResult<()> {
+        match site {
+            FaultSite::Handler => panic!("injected fault in a handler"),
+            FaultSite::BlockingWork => {
+                self.on_blocking_pool::<()>("an injected fault", || {
+                    panic!("injected fault in blocking work")
+                })
+                .await
+            }
+        }
+    }
+}
+
+/// Raises its flag when dropped while it still holds one: the future that
+/// waited for the work was dropped before the work was done.
+struct RaiseOnDrop(Option<Cancel>);
+
+impl Drop for RaiseOnDrop {
+    fn drop(&mut self) {
+        if let Some(cancel) = self.0.take() {
+            cancel.cancel();
+        }
+    }
 }
 
 /// Checks `?limit=` and `?after=` and returns (after, limit).

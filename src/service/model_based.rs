@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::spaces::RunSpace;
-use super::{on_blocking_pool, App, RunSpec, ServiceError, ServiceResult};
+use super::{App, RunSpec, ServiceError, ServiceResult};
 use crate::api::RunState;
 use crate::core::optimizer::{self, OptimizerState};
 use crate::core::space::{Greedy, Observation, Pending};
@@ -237,7 +237,8 @@ impl App {
             pending,
         };
         let hooks = hooks.clone();
-        let x = on_blocking_pool("an acquisition", move || hooks.suggest(input))
+        let x = self
+            .on_blocking_pool("an acquisition", move || hooks.suggest(input))
             .await?
             .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot suggest: {e}")))?;
         Ok(ModelProposal {
@@ -263,7 +264,7 @@ impl App {
             .await?;
         drop(conn);
         let (hooks, context, seed) = (hooks.clone(), context.to_vec(), run.seed);
-        on_blocking_pool("a policy query", move || {
+        self.on_blocking_pool("a policy query", move || {
             hooks.greedy(run_id, &state, &data, &context, seed)
         })
         .await?
@@ -355,10 +356,11 @@ impl App {
             return Ok(());
         }
         let seed = run.seed;
-        let refitted = on_blocking_pool("a refit", move || {
-            hooks.refit(&state, &data.observations, seed)
-        })
-        .await?;
+        let refitted = self
+            .on_blocking_pool("a refit", move || {
+                hooks.refit(&state, &data.observations, seed)
+            })
+            .await?;
         let refitted = match refitted {
             Ok(refitted) => refitted,
             Err(e) => {

@@ -20,7 +20,9 @@ use serde_json::{Map, Value};
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
 use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
-use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
+use crate::core::latent::{
+    FitShape, LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION,
+};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
 /// Default widening of the latent search box: 10 % of the fitted points' extent.
@@ -92,9 +94,12 @@ impl App {
         let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
         let mut errors = FieldErrors::default();
         if let Err(LatentError::InvalidSetting { field, message }) = settings.check_data(
-            demonstrations.len(),
-            task.parameter_dim as usize,
-            task.context.len(),
+            FitShape {
+                demonstrations: demonstrations.len(),
+                weight_dim: task.parameter_dim as usize,
+                context_dim: task.context.len(),
+            },
+            &self.limits.budget,
         ) {
             errors.push(field, message);
         }

@@ -100,10 +100,8 @@ impl App {
             lower: task.context.iter().map(|c| c.lower).collect(),
             upper: task.context.iter().map(|c| c.upper).collect(),
         };
-        let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
         let demonstrations: Vec<(Vec<f64>, Vec<f64>)> =
-            store::demonstrations::all_points(&mut tx, task_id)
+            store::demonstrations::all_points(&mut *self.store.read().await?, task_id)
                 .await?
                 .into_iter()
                 .filter_map(|(id, context, weights)| match &latent_model {
@@ -115,19 +113,43 @@ impl App {
             Some((_, stored)) => stored.model.latent_dim(),
             None => task.parameter_dim as usize,
         };
-        let state = OptimizerState::start(
-            &settings,
-            &StartData {
-                parameter_dim,
-                context_dim: task.context.len(),
-                bounds: bounds.as_ref(),
-                context_box: &context_box,
-                demonstrations: &demonstrations,
-                start_from,
-                seed,
-            },
-        )
-        .map_err(|e| setting_error(&e))?;
+        let context_dim = task.context.len();
+        // Refused before anything of the size is allocated; then the start (which
+        // may fit the demonstrations) runs on the blocking pool, outside the writer.
+        settings
+            .check_budget(
+                &StartData {
+                    parameter_dim,
+                    context_dim,
+                    bounds: bounds.as_ref(),
+                    context_box: &context_box,
+                    demonstrations: &demonstrations,
+                    start_from,
+                    seed,
+                },
+                &self.limits.budget,
+            )
+            .map_err(|e| setting_error(&e))?;
+        let start_settings = settings.clone();
+        let state = self
+            .cancellable_on_blocking_pool("a run's start", move |cancel| {
+                let state = OptimizerState::start(
+                    &start_settings,
+                    &StartData {
+                        parameter_dim,
+                        context_dim,
+                        bounds: bounds.as_ref(),
+                        context_box: &context_box,
+                        demonstrations: &demonstrations,
+                        start_from,
+                        seed,
+                    },
+                );
+                cancel.check()?;
+                Ok(state)
+            })
+            .await?
+            .map_err(|e| setting_error(&e))?;
         let settings = settings.resolved_by(&state);
         let record = store::runs::NewRunRecord {
             task_id,
@@ -138,6 +160,8 @@ impl App {
             seed,
             lease_seconds,
         };
+        let now = Timestamp::now();
+        let mut tx = self.store.begin_write().await?;
         let run_id = store::runs::insert(&mut tx, &record, now).await?;
         store::optimizer_states::insert(
             &mut tx,

@@ -5,7 +5,8 @@ use std::collections::HashSet;
 use super::motion;
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{CreatedIds, Demonstration, Encoding, NewDemonstrations, NewTask, Page, Task};
-use crate::core::primitives::Dmp;
+use crate::core::budget::Budget;
+use crate::core::primitives::{self, Dmp};
 use crate::store::{self, demonstrations::NewDemonstrationRecord, to_json, Timestamp};
 
 /// Largest parameter dimension D a task may have.
@@ -18,7 +19,7 @@ pub const MAX_DEMONSTRATIONS_PER_UPLOAD: usize = 10_000;
 pub const MAX_NAME_CHARS: usize = 200;
 
 /// Validates a new task and returns (encoding with defaults resolved, D).
-fn validate_task(task: &NewTask) -> ServiceResult<(Encoding, u64)> {
+fn validate_task(task: &NewTask, budget: &Budget) -> ServiceResult<(Encoding, u64)> {
     let mut errors = FieldErrors::default();
     if task.name.trim().is_empty() {
         errors.push("name", "must not be empty");
@@ -143,6 +144,15 @@ fn validate_task(task: &NewTask) -> ServiceResult<(Encoding, u64)> {
             }
         }
     }
+    if let (true, Some(shape), Encoding::Promp { basis } | Encoding::Dmp { basis, .. }) =
+        (errors.is_empty(), &task.trajectory, &encoding)
+    {
+        let cost =
+            primitives::decode_cost(shape.steps as usize, shape.dof as usize, *basis as usize);
+        if let Err(e) = budget.check(&cost) {
+            errors.push(cost.field, e.message);
+        }
+    }
     errors.into_result()?;
     Ok((encoding, parameter_dim))
 }
@@ -150,7 +160,7 @@ fn validate_task(task: &NewTask) -> ServiceResult<(Encoding, u64)> {
 impl App {
     /// Creates a task.
     pub async fn create_task(&self, task: NewTask) -> ServiceResult<Task> {
-        let (encoding, parameter_dim) = validate_task(&task)?;
+        let (encoding, parameter_dim) = validate_task(&task, &self.limits.budget)?;
         let record = store::tasks::NewTaskRecord {
             name: task.name.clone(),
             context_json: to_json(&task.context),
@@ -332,18 +342,21 @@ mod tests {
 
     #[test]
     fn parameter_dim_follows_the_encoding() {
-        assert_eq!(validate_task(&promp_task()).unwrap().1, 45);
+        assert_eq!(
+            validate_task(&promp_task(), &Budget::default()).unwrap().1,
+            45
+        );
         let mut raw = promp_task();
         raw.trajectory = None;
         raw.encoding = Encoding::Raw { dim: 7 };
-        assert_eq!(validate_task(&raw).unwrap().1, 7);
+        assert_eq!(validate_task(&raw, &Budget::default()).unwrap().1, 7);
     }
 
     #[test]
     fn dmp_defaults_are_resolved() {
         let mut task = promp_task();
         task.encoding = serde_json::from_str(r#"{"kind":"dmp","basis":5}"#).unwrap();
-        let (encoding, d) = validate_task(&task).unwrap();
+        let (encoding, d) = validate_task(&task, &Budget::default()).unwrap();
         assert_eq!(d, 15);
         let Encoding::Dmp { beta, alpha_z, .. } = encoding else {
             panic!("dmp expected")
@@ -359,17 +372,23 @@ mod tests {
         task.trajectory.as_mut().unwrap().dt = 0.0;
         task.name = " ".into();
         assert_eq!(
-            fields(validate_task(&task)),
+            fields(validate_task(&task, &Budget::default())),
             ["name", "context[0]", "trajectory.dt"]
         );
         let mut task = promp_task();
         task.trajectory = None;
-        assert_eq!(fields(validate_task(&task)), ["trajectory"]);
+        assert_eq!(
+            fields(validate_task(&task, &Budget::default())),
+            ["trajectory"]
+        );
         let mut task = promp_task();
         task.bounds = Some(crate::api::Bounds {
             lower: vec![0.0; 44],
             upper: vec![1.0; 45],
         });
-        assert_eq!(fields(validate_task(&task)), ["bounds.lower"]);
+        assert_eq!(
+            fields(validate_task(&task, &Budget::default())),
+            ["bounds.lower"]
+        );
     }
 }

@@ -390,11 +390,12 @@ async fn update_if_due(
         })
         .collect();
     let mut state = OptimizerState::clone(&current);
-    let (state, telemetry) = super::on_blocking_pool("an update", move || {
-        let telemetry = state.update(&samples).unwrap_or_default();
-        (state, telemetry)
-    })
-    .await?;
+    let (state, telemetry) = app
+        .cancellable_on_blocking_pool("an update", move |cancel| {
+            let telemetry = state.update(&samples, cancel)?.unwrap_or_default();
+            Ok((state, telemetry))
+        })
+        .await?;
     let run_state = if telemetry.converged.is_some() {
         RunState::Converged
     } else {

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::bo::{self, AcquisitionSettings, BoError, Kappa, Suggestion};
+use crate::budget::{Cost, StepKind};
 use crate::gp::{Ard, FitSettings, GaussianProcess, GpError, Kernel, Standardization};
 use crate::kind::{fields_of, Family, KindSettings, KindState, SamplingOptimizer};
 use crate::settings::{from_value_strict, SettingError};
@@ -600,6 +601,46 @@ impl KindSettings for BoUcbSettings {
 
     fn fields(&self) -> Map<String, Value> {
         fields_of(self)
+    }
+
+    fn costs(&self, data: &StartData<'_>) -> Vec<Cost> {
+        let inputs = (data.parameter_dim + data.context_dim) as f64;
+        // Rewarded demonstrations are the first observations (an upper bound:
+        // only the rewarded ones join).
+        let n = if self.demonstrations {
+            data.demonstrations.len() as f64
+        } else {
+            0.0
+        };
+        let candidates = self.candidates as f64;
+        let subject = format!(
+            "a bo-ucb run over {inputs} inputs with {} candidates and {n} demonstrations",
+            self.candidates
+        );
+        // An ask's time is capped by acquisition_ms; its memory is the candidate
+        // set and their cross-covariances to the observations.
+        let ask = Cost {
+            subject: subject.clone(),
+            field: "candidates",
+            working_numbers: candidates * (inputs + n + 2.0) + 2.0 * n * n,
+            stored_numbers: 6.0 * inputs + 16.0,
+            flops: 0.0,
+            step: StepKind::Request,
+            way_out: "use fewer candidates, or search a latent space of the task (POST /v1/tasks/{task_id}/models)",
+        };
+        // A refit: each L-BFGS iteration factors the N × N kernel matrix and forms
+        // the gradient of every hyperparameter.
+        let per_iteration = n.powi(3) / 3.0 + 2.0 * n * n * (inputs + 2.0);
+        let refit = Cost {
+            subject,
+            field: "fit_iterations",
+            working_numbers: n * n * 4.0 + n * inputs,
+            stored_numbers: 0.0,
+            flops: (self.restarts as f64 + 1.0) * self.fit_iterations as f64 * per_iteration,
+            step: StepKind::Fit,
+            way_out: "use fewer fit_iterations or restarts, or leave the demonstrations out of the surrogate (demonstrations: false)",
+        };
+        vec![ask, refit]
     }
 
     fn start(&self, data: &StartData<'_>) -> Result<BoUcbState, SettingError> {

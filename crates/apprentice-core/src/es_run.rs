@@ -7,6 +7,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
+use crate::budget::{Cancel, Cancelled, Cost};
 use crate::es::start::StartSettings;
 use crate::es::{ContextualEs, Sample, Telemetry};
 use crate::kind::{fields_of, Family, KindSettings, KindState, SamplingOptimizer, UpdateRule};
@@ -70,6 +71,10 @@ where
         fields
     }
 
+    fn costs(&self, data: &StartData<'_>) -> Vec<Cost> {
+        vec![S::cost(self.kind, &self.settings, data)]
+    }
+
     fn start(&self, data: &StartData<'_>) -> Result<EsRun<S>, SettingError> {
         let (state, settings) = S::start(self.kind, &self.settings, &self.start, data)?;
         Ok(EsRun { settings, state })
@@ -111,8 +116,12 @@ impl<S: ContextualEs> SamplingOptimizer for EsRun<S> {
         })
     }
 
-    fn update(&mut self, samples: &[Sample]) -> Option<Telemetry> {
-        Some(self.state.update(&self.settings, samples))
+    fn update(
+        &mut self,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Option<Telemetry>, Cancelled> {
+        self.state.update(&self.settings, samples, cancel).map(Some)
     }
 
     fn telemetry(&self) -> Option<&Telemetry> {

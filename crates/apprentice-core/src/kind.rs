@@ -10,6 +10,7 @@
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Map, Value};
 
+use crate::budget::{Cancel, Cancelled, Cost};
 use crate::es::{Sample, SamplePool, Telemetry};
 use crate::linalg::LinalgError;
 use crate::settings::SettingError;
@@ -40,8 +41,14 @@ pub trait SamplingOptimizer {
     fn sample(&self, context: &[f64], rng: &mut ChaCha8Rng) -> Result<Vec<f64>, LinalgError>;
     /// When the optimiser updates; `None` if it never learns.
     fn update_rule(&self) -> Option<UpdateRule>;
-    /// One update from told samples, with its telemetry (`None` if it never learns).
-    fn update(&mut self, samples: &[Sample]) -> Option<Telemetry>;
+    /// One update from told samples, with its telemetry (`None` if it never
+    /// learns); `Err(Cancelled)` when `cancel` was raised during it (the state
+    /// must then be dropped).
+    fn update(
+        &mut self,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Option<Telemetry>, Cancelled>;
     /// Telemetry of the last update, if any.
     fn telemetry(&self) -> Option<&Telemetry>;
     /// The greedy motion (the search distribution's mean) at `context`, if the
@@ -72,6 +79,10 @@ pub trait KindSettings: Sized {
     fn kind(&self) -> &'static str;
     /// The settings' fields (without `kind`) with every default resolved.
     fn fields(&self) -> Map<String, Value>;
+    /// The estimated costs of a run of these settings on data of this shape (its
+    /// start, asks, updates or refits; see [`crate::budget`]), checked against
+    /// the budget before anything is allocated.
+    fn costs(&self, data: &StartData<'_>) -> Vec<Cost>;
     /// The initial state of a run.
     fn start(&self, data: &StartData<'_>) -> Result<Self::State, SettingError>;
     /// These settings with the defaults that depend on the task taken from the

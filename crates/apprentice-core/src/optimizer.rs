@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::bo_ucb::{BoUcbSettings, BoUcbState};
+pub use crate::budget::{Budget, Cancel, Cancelled, Cost};
 use crate::es::ccmaes::CcmaesState;
 use crate::es::cmore::MoreState;
 use crate::es::creps::RepsState;
@@ -118,6 +119,13 @@ macro_rules! optimizers {
                 }
             }
 
+            /// The estimated costs of a run of these settings on data of this shape.
+            pub fn costs(&self, data: &StartData<'_>) -> Vec<Cost> {
+                match self {
+                    $( OptimizerSettings::$variant(s) => s.costs(data), )+
+                }
+            }
+
             /// These settings with the defaults that depend on the task (C-CMA-ES's
             /// population) taken from the run's initial `state`.
             pub fn resolved_by(self, state: &OptimizerState) -> OptimizerSettings {
@@ -208,6 +216,14 @@ impl OptimizerSettings {
         })
     }
 
+    /// `Ok` when every cost of a run of these settings on `data` fits `budget`;
+    /// otherwise the first cost over it, with its field, the limit and a way out.
+    pub fn check_budget(&self, data: &StartData<'_>, budget: &Budget) -> Result<(), SettingError> {
+        self.costs(data)
+            .iter()
+            .try_for_each(|cost| budget.check(cost))
+    }
+
     /// How optimisers of these settings propose trials.
     pub fn family(&self) -> Family {
         optimizer_kind(self.kind()).map_or(Family::Sampling, |k| k.family)
@@ -260,9 +276,17 @@ impl OptimizerState {
         self.sampling().and_then(SamplingOptimizer::update_rule)
     }
 
-    /// Runs one update from told samples and returns its telemetry.
-    pub fn update(&mut self, samples: &[Sample]) -> Option<Telemetry> {
-        self.sampling_mut().and_then(|s| s.update(samples))
+    /// Runs one update from told samples and returns its telemetry;
+    /// `Err(Cancelled)` when `cancel` was raised during it (drop the state then).
+    pub fn update(
+        &mut self,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Option<Telemetry>, Cancelled> {
+        match self.sampling_mut() {
+            Some(sampler) => sampler.update(samples, cancel),
+            None => Ok(None),
+        }
     }
 
     /// Telemetry of the last update, if any.

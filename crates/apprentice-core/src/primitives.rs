@@ -8,12 +8,29 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::budget::{Cost, StepKind};
 use crate::linalg::{ridge_least_squares, LinalgError};
 
 /// Relative ridge strength used to fit primitive weights.
 const RIDGE_LAMBDA: f64 = 1e-8;
 /// `|g − y0|` below this counts as zero amplitude when scaling is on.
 const MIN_AMPLITUDE: f64 = 1e-12;
+
+/// The estimated cost of decoding one trajectory of `steps` × `dof` from
+/// `basis` functions per degree of freedom (ProMP product or DMP integration),
+/// and of the response that carries it, checked when a task is created.
+pub fn decode_cost(steps: usize, dof: usize, basis: usize) -> Cost {
+    let (t, d, k) = (steps as f64, dof as f64, basis as f64);
+    Cost {
+        subject: format!("a decoded trajectory of {steps} steps × {dof} degrees of freedom from {basis} basis functions each"),
+        field: "trajectory.steps",
+        working_numbers: t * (d + k) + d * k,
+        stored_numbers: t * d,
+        flops: 4.0 * t * k * d + 10.0 * t * k,
+        step: StepKind::Request,
+        way_out: "use fewer steps (a larger dt), fewer degrees of freedom or fewer basis functions",
+    }
+}
 
 /// Errors of the movement primitives.
 #[derive(Debug, Clone, PartialEq, Error)]

@@ -5,6 +5,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
+use crate::budget::{Cancel, Cancelled, Cost, StepKind};
 use crate::es::{Sample, Telemetry};
 use crate::kind::{Family, KindSettings, KindState, SamplingOptimizer, UpdateRule};
 use crate::linalg::LinalgError;
@@ -36,6 +37,19 @@ impl KindSettings for RandomSettings {
 
     fn fields(&self) -> Map<String, Value> {
         Map::new()
+    }
+
+    fn costs(&self, data: &StartData<'_>) -> Vec<Cost> {
+        let d = data.parameter_dim as f64;
+        vec![Cost {
+            subject: format!("a random run on {d} parameters"),
+            field: "",
+            working_numbers: 2.0 * d,
+            stored_numbers: 2.0 * d,
+            flops: d,
+            step: StepKind::Request,
+            way_out: "use fewer parameters",
+        }]
     }
 
     fn start(&self, data: &StartData<'_>) -> Result<RandomState, SettingError> {
@@ -76,8 +90,12 @@ impl SamplingOptimizer for RandomState {
         None
     }
 
-    fn update(&mut self, _samples: &[Sample]) -> Option<Telemetry> {
-        None
+    fn update(
+        &mut self,
+        _samples: &[Sample],
+        _cancel: &Cancel,
+    ) -> Result<Option<Telemetry>, Cancelled> {
+        Ok(None)
     }
 
     fn telemetry(&self) -> Option<&Telemetry> {

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
 use super::{EsSettingError, Sample, Telemetry};
+use crate::budget::{Cancel, Cancelled};
 use crate::linalg;
 
 /// Relative ridge of the baseline regression V(s) (see [`linalg::ridge_least_squares`]).
@@ -373,7 +374,25 @@ impl CcmaesState {
     /// One generation's update from its λ samples (the first λ of `samples` if
     /// more are given). Refuses, keeping the state, when fewer than λ samples,
     /// wrong dimensions or non-finite values arrive.
-    pub fn update(&mut self, settings: &CcmaesSettings, samples: &[Sample]) -> Telemetry {
+    pub fn update(
+        &mut self,
+        settings: &CcmaesSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
+        let telemetry = self.step(settings, samples, cancel);
+        cancel.check()?;
+        Ok(telemetry)
+    }
+
+    /// The update of [`CcmaesState::update`]; once `cancel` is raised it stops
+    /// before the covariance update (the caller drops the state).
+    fn step(
+        &mut self,
+        settings: &CcmaesSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Telemetry {
         let (n, lambda) = (self.dim, self.samples_needed(settings));
         if samples.len() < lambda {
             return self.refuse(format!("need {lambda} samples, got {}", samples.len()));
@@ -476,6 +495,9 @@ impl CcmaesState {
             *p = (1.0 - st.c_c) * *p + h * cc * y;
         }
 
+        if cancel.is_cancelled() {
+            return self.refuse("cancelled".into());
+        }
         // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ.
         let delta_h = (1.0 - h) * st.c_c * (2.0 - st.c_c);
         let decay = 1.0 - st.c_1 - st.c_mu + st.c_1 * delta_h;
@@ -637,7 +659,12 @@ mod tests {
             if samples.iter().any(|s| -s.reward < 1e-8) {
                 return Some(evals);
             }
-            if state.update(&settings, &samples).converged.is_some() {
+            if state
+                .update(&settings, &samples, &Cancel::new())
+                .unwrap()
+                .converged
+                .is_some()
+            {
                 return None;
             }
         }
@@ -743,7 +770,7 @@ mod tests {
                 contextual_reward,
             );
             evals += samples.len();
-            let t = state.update(settings, &samples);
+            let t = state.update(settings, &samples, &Cancel::new()).unwrap();
             assert!(t.kept_old_policy.is_none(), "{t:?}");
         }
         state
@@ -792,8 +819,10 @@ mod tests {
                 state.sample(&[0.1, 0.2], &mut rng.clone())
             );
             assert_eq!(
-                restored.update(&settings, &samples),
-                state.update(&settings, &samples)
+                restored
+                    .update(&settings, &samples, &Cancel::new())
+                    .unwrap(),
+                state.update(&settings, &samples, &Cancel::new()).unwrap()
             );
             assert_eq!(restored, state);
         }
@@ -875,7 +904,7 @@ mod tests {
         );
         assert_eq!(state.samples_needed(&settings), 6);
         let before = state.clone();
-        let t = state.update(&settings, &[]);
+        let t = state.update(&settings, &[], &Cancel::new()).unwrap();
         assert!(t.kept_old_policy.unwrap().contains("need 6"));
         let nan = Sample {
             context: vec![],
@@ -884,7 +913,8 @@ mod tests {
             generation: 0,
         };
         assert!(state
-            .update(&settings, &vec![nan; 6])
+            .update(&settings, &vec![nan; 6], &Cancel::new())
+            .unwrap()
             .kept_old_policy
             .is_some());
         assert_eq!(state.generation, before.generation);
@@ -925,7 +955,7 @@ mod tests {
         let mut telemetry = Telemetry::default();
         for _ in 0..400 {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], ellipsoid);
-            telemetry = state.update(&settings, &samples);
+            telemetry = state.update(&settings, &samples, &Cancel::new()).unwrap();
         }
         let exact =
             crate::es::condition_number(MatRef::from_row_major_slice(&state.cov, 6, 6)).unwrap();
@@ -948,7 +978,10 @@ mod tests {
         let mut fired = None;
         for _ in 0..5000 {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], |_, x| -sphere(x));
-            fired = state.update(&settings, &samples).converged;
+            fired = state
+                .update(&settings, &samples, &Cancel::new())
+                .unwrap()
+                .converged;
             if fired.is_some() {
                 break;
             }
@@ -963,7 +996,10 @@ mod tests {
         let mut fired = None;
         for _ in 0..5000 {
             let samples = generation(&state, &tight, &mut rng, |_| vec![], |_, x| -sphere(x));
-            fired = state.update(&tight, &samples).converged;
+            fired = state
+                .update(&tight, &samples, &Cancel::new())
+                .unwrap()
+                .converged;
             if fired.is_some() {
                 break;
             }
@@ -976,7 +1012,11 @@ mod tests {
         let mut state = plain(&low, &[3.0; 4], 1.0);
         let samples = generation(&state, &low, &mut rng, |_| vec![], |_, x| -sphere(x));
         assert_eq!(
-            state.update(&low, &samples).converged.as_deref(),
+            state
+                .update(&low, &samples, &Cancel::new())
+                .unwrap()
+                .converged
+                .as_deref(),
             Some("max_condition")
         );
     }

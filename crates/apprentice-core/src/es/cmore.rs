@@ -46,6 +46,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::{KlReference, LinearGaussianPolicy};
 use super::{condition_number, EsSettingError, Sample, Telemetry};
+use crate::budget::{Cancel, Cancelled};
 use crate::linalg::{self, LinalgError};
 
 /// Smallest η the dual solver returns (the KL bound is then inactive).
@@ -433,13 +434,20 @@ impl MoreState {
 
     /// One C-MORE update from `samples` (see the module docs). On failure the old
     /// policy is kept and `kept_old_policy` says why; the generation advances either way.
-    pub fn update(&mut self, settings: &MoreSettings, samples: &[Sample]) -> Telemetry {
+    pub fn update(
+        &mut self,
+        settings: &MoreSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
         self.generation += 1;
         let mut telemetry = Telemetry {
             generation: self.generation,
             ..Telemetry::default()
         };
-        match self.try_update(settings, samples) {
+        let outcome = self.try_update(settings, samples, cancel);
+        cancel.check()?;
+        match outcome {
             Ok((policy, eta, omega, kl, entropy)) => {
                 self.policy = policy;
                 (self.eta, self.omega) = (eta, omega);
@@ -456,7 +464,7 @@ impl MoreState {
         telemetry.omega = Some(self.omega);
         telemetry.condition_number = condition_number(self.policy.covariance_mat().as_ref());
         self.last = Some(telemetry.clone());
-        telemetry
+        Ok(telemetry)
     }
 
     /// Checked, whitened and standardized inputs of an update.
@@ -503,10 +511,19 @@ impl MoreState {
         Ok(settings.gamma * (h - self.min_entropy) + self.min_entropy)
     }
 
-    fn try_update(&self, settings: &MoreSettings, samples: &[Sample]) -> Result<Candidate, String> {
+    /// The candidate policy, or why the old one is kept; stops early (with an
+    /// error the caller drops) once `cancel` is raised.
+    fn try_update(
+        &self,
+        settings: &MoreSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Candidate, String> {
         let old = &self.policy;
         let err = |e: LinalgError| e.to_string();
+        let stop = || cancel.check().map_err(|e| e.to_string());
         let (z, phi, y, chol) = self.inputs(samples)?;
+        stop()?;
         let model = fit_model(z.as_ref(), phi.as_ref(), y.as_ref(), settings.ridge).map_err(err)?;
         let beta = self.entropy_bound(settings).map_err(err)?;
         let beta_z = beta - 0.5 * linalg::log_det_from_cholesky(chol.as_ref());
@@ -514,6 +531,7 @@ impl MoreState {
         let mut eta = dual.solve(self.eta);
         let mut reason = String::new();
         for _ in 0..=RETRIES {
+            stop()?;
             let omega = dual.omega_for(eta);
             let policy = candidate(old, &model, chol.as_ref(), eta, omega);
             match kl_and_entropy(&policy, old, chol.as_ref(), dual.phi2.as_ref()) {
@@ -772,7 +790,7 @@ mod tests {
                 state.entropy_bound(&settings),
             );
             let samples = draw(&state, &mut ChaCha8Rng::seed_from_u64(6), 50, &reward);
-            let t = state.update(&settings, &samples);
+            let t = state.update(&settings, &samples, &Cancel::new()).unwrap();
             let (kl, h) = (t.kl.unwrap(), t.entropy.unwrap());
             assert!(t.kept_old_policy.is_none() && t.generation == 1, "{t:?}");
             assert!(
@@ -799,13 +817,15 @@ mod tests {
             generation: 0,
         };
         let samples: Vec<Sample> = (0..5).map(flat).collect();
-        let t = state.update(&settings, &samples);
+        let t = state.update(&settings, &samples, &Cancel::new()).unwrap();
         assert_eq!(t.kept_old_policy.as_deref(), Some("rewards are constant"));
         assert_eq!(
             (&state.policy, state.generation, t.kl),
             (&before, 1, Some(0.0))
         );
-        let t = state.update(&settings, &samples[..1]);
+        let t = state
+            .update(&settings, &samples[..1], &Cancel::new())
+            .unwrap();
         assert!(t.kept_old_policy.unwrap().contains("at least 2"));
     }
 
@@ -816,7 +836,7 @@ mod tests {
         let (mut rng, mut pool) = (ChaCha8Rng::seed_from_u64(8), Vec::new());
         for _ in 0..4 {
             pool.extend(draw(&state, &mut rng, 50, &reward));
-            state.update(&settings, &pool);
+            state.update(&settings, &pool, &Cancel::new()).unwrap();
         }
         let json = serde_json::to_string(&state).unwrap();
         let mut restored: MoreState = serde_json::from_str(&json).unwrap();
@@ -824,9 +844,9 @@ mod tests {
         let (mut rng2, mut pool2) = (rng.clone(), pool.clone());
         for _ in 0..3 {
             pool.extend(draw(&state, &mut rng, 50, &reward));
-            state.update(&settings, &pool);
+            state.update(&settings, &pool, &Cancel::new()).unwrap();
             pool2.extend(draw(&restored, &mut rng2, 50, &reward));
-            restored.update(&settings, &pool2);
+            restored.update(&settings, &pool2, &Cancel::new()).unwrap();
         }
         assert_eq!(restored, state);
     }
@@ -850,7 +870,13 @@ mod tests {
         let (mut rng, mut pool, mut kept) = (ChaCha8Rng::seed_from_u64(12), Vec::new(), 0);
         for _ in 0..1000 / n {
             pool.extend(draw(&state, &mut rng, n, &reward));
-            let t = state.update(&settings, &pool[pool.len().saturating_sub(keep)..]);
+            let t = state
+                .update(
+                    &settings,
+                    &pool[pool.len().saturating_sub(keep)..],
+                    &Cancel::new(),
+                )
+                .unwrap();
             kept += usize::from(t.kept_old_policy.is_some());
         }
         let last = regret(&state);

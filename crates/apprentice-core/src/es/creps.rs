@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::{KlReference, LinearGaussianPolicy};
 use super::{condition_number, EsSettingError, Sample, Telemetry};
+use crate::budget::{Cancel, Cancelled};
 use crate::lbfgs::{self, CostTolerance, Lbfgs};
 use crate::linalg::{self, LinalgError};
 
@@ -428,10 +429,17 @@ impl RepsState {
     /// dropped: K and Σ are interpolated toward the old policy, (1 − τ)·old + τ·new,
     /// with the largest τ whose KL is at most ε (the KL is convex in τ), and
     /// `kept_old_policy` reports τ. The generation advances in every case.
-    pub fn update(&mut self, settings: &RepsSettings, samples: &[Sample]) -> Telemetry {
+    pub fn update(
+        &mut self,
+        settings: &RepsSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
         let pool = &samples[samples.len().saturating_sub(settings.pool_size)..];
         self.generation += 1;
-        let telemetry = self.try_update(settings, pool).unwrap_or_else(|reason| {
+        let outcome = self.try_update(settings, pool, cancel);
+        cancel.check()?;
+        let telemetry = outcome.unwrap_or_else(|reason| {
             let chol = self.chol().ok();
             Telemetry {
                 generation: self.generation,
@@ -444,14 +452,18 @@ impl RepsState {
             }
         });
         self.last = Some(telemetry.clone());
-        telemetry
+        Ok(telemetry)
     }
 
+    /// The update, or why the old policy is kept; stops early (with an error the
+    /// caller drops) once `cancel` is raised.
     fn try_update(
         &mut self,
         settings: &RepsSettings,
         pool: &[Sample],
+        cancel: &Cancel,
     ) -> Result<Telemetry, String> {
+        let stop = || cancel.check().map_err(|e| e.to_string());
         let (n, d, c) = (
             pool.len(),
             self.policy.dim,
@@ -497,6 +509,7 @@ impl RepsState {
             vec![0.0; fb]
         };
         let (eta, nu, weights) = dual.solve(self.eta, &nu0)?;
+        stop()?;
         // Weighted ML: K by weighted ridge regression, S around the new mean.
         let phi_p = self
             .policy
@@ -517,6 +530,7 @@ impl RepsState {
             Mat::from_fn(d, d, |i, j| 0.5 * (raw[(i, j)] + raw[(j, i)]) * scale),
             settings.variance_floor,
         );
+        stop()?;
         let old_chol = self.chol().map_err(|e| e.to_string())?.clone();
         let reference = Reference {
             old: KlReference::new(
@@ -540,6 +554,7 @@ impl RepsState {
                 old * lambda + &s * (1.0 - lambda)
             }
         };
+        stop()?;
         let mut sigma = floored(sigma, settings.variance_floor);
         let mut gain = gain_t.transpose().to_owned();
         let mut chol = cholesky(sigma.as_ref())?;
@@ -570,6 +585,7 @@ impl RepsState {
             ));
             kl = reference.old.kl(gain.as_ref(), chol.as_ref());
         }
+        stop()?;
         self.policy =
             LinearGaussianPolicy::new(self.policy.features.clone(), gain.as_ref(), sigma.as_ref());
         let entropy = linalg::gaussian_entropy(chol.as_ref());
@@ -766,7 +782,7 @@ mod tests {
             let start = LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]);
             let mut state = RepsState::new(kind, &settings, start.clone(), 1, 0).unwrap();
             let pool = quadratic_pool(&state, 4000, 5);
-            let t = state.update(&settings, &pool);
+            let t = state.update(&settings, &pool, &Cancel::new()).unwrap();
             let kl = t.kl.unwrap();
             let contexts: Vec<Vec<f64>> = pool.iter().map(|s| s.context.clone()).collect();
             let exact = state.policy.mean_kl_from(&start, &contexts).unwrap();
@@ -801,7 +817,7 @@ mod tests {
         let start = LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]);
         let mut state = RepsState::new(CovarianceUpdate::Cecer, &settings, start, 1, 11).unwrap();
         let first = quadratic_pool(&state, 50, 1);
-        state.update(&settings, &first);
+        state.update(&settings, &first, &Cancel::new()).unwrap();
         let json = serde_json::to_string(&state).unwrap();
         let mut copy: RepsState = serde_json::from_str(&json).unwrap();
         assert_eq!(copy, state);
@@ -813,8 +829,8 @@ mod tests {
             "same draws after a round trip"
         );
         let (a, b) = (
-            state.update(&settings, &second),
-            copy.update(&settings, &second),
+            state.update(&settings, &second, &Cancel::new()).unwrap(),
+            copy.update(&settings, &second, &Cancel::new()).unwrap(),
         );
         assert_eq!(a, b);
         assert_eq!(
@@ -915,7 +931,13 @@ mod tests {
             let SamplePool::Recent(size) = ContextualEs::pool(&state, &settings) else {
                 unreachable!()
             };
-            let t = state.update(&settings, &told[told.len().saturating_sub(size)..]);
+            let t = state
+                .update(
+                    &settings,
+                    &told[told.len().saturating_sub(size)..],
+                    &Cancel::new(),
+                )
+                .unwrap();
             assert!(t.kl.unwrap() <= 1.1 * settings.epsilon + 1e-9, "{t:?}");
         }
         (initial, regret(&state))

@@ -25,6 +25,18 @@ pub enum FeatureSpec {
     },
 }
 
+impl FeatureSpec {
+    /// Number of features F for contexts of dimension `context_dim`.
+    pub fn dim(&self, context_dim: usize) -> usize {
+        let c = context_dim;
+        match self {
+            FeatureSpec::Linear => 1 + c,
+            FeatureSpec::Quadratic => 1 + c + c * (c + 1) / 2,
+            FeatureSpec::RandomFourier { count, .. } => 1 + count,
+        }
+    }
+}
+
 /// A feature setting that cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{0}")]
@@ -78,12 +90,7 @@ impl FeatureMap {
 
     /// Number of features F.
     pub fn dim(&self) -> usize {
-        let c = self.context_dim;
-        match self.spec {
-            FeatureSpec::Linear => 1 + c,
-            FeatureSpec::Quadratic => 1 + c + c * (c + 1) / 2,
-            FeatureSpec::RandomFourier { count, .. } => 1 + count,
-        }
+        self.spec.dim(self.context_dim)
     }
 
     /// φ(s); `context` must have `context_dim` entries.

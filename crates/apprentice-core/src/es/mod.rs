@@ -18,11 +18,13 @@ use rand_chacha::ChaCha8Rng;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::budget::{Cancel, Cancelled, Cost, StepKind};
 use crate::linalg::LinalgError;
 use crate::space::StartData;
 use ccmaes::{CcmaesSettings, CcmaesState};
 use cmore::{MoreSettings, MoreState};
 use creps::{CovarianceUpdate, RepsSettings, RepsState};
+use features::FeatureSpec;
 use start::{start_policy, Sigma, StartSettings};
 
 /// The shape every contextual ES algorithm shares: its state between updates,
@@ -33,6 +35,9 @@ pub trait ContextualEs: Sized {
     type Settings: std::fmt::Debug + Clone + PartialEq + Serialize + DeserializeOwned;
     /// Checks settings parsed from a run's `optimizer` object.
     fn validate(settings: &Self::Settings) -> Result<(), EsSettingError>;
+    /// The estimated cost of a run of kind `kind` on data of this shape (its
+    /// start, asks and updates), checked against the budget before it starts.
+    fn cost(kind: &str, settings: &Self::Settings, data: &StartData<'_>) -> Cost;
     /// The state of a new run of kind `kind` and the settings resolved against
     /// the task (defaults that depend on the dimensions).
     fn start(
@@ -49,8 +54,14 @@ pub trait ContextualEs: Sized {
     fn sample(&self, context: &[f64], rng: &mut ChaCha8Rng) -> Result<Vec<f64>, LinalgError>;
     /// The greedy parameters (the distribution's mean) at a context.
     fn mean(&self, context: &[f64]) -> Vec<f64>;
-    /// One generation's update from told samples.
-    fn update(&mut self, settings: &Self::Settings, samples: &[Sample]) -> Telemetry;
+    /// One generation's update from told samples; `Err(Cancelled)` when
+    /// `cancel` was raised during it (the state must then be dropped).
+    fn update(
+        &mut self,
+        settings: &Self::Settings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled>;
     /// Telemetry of the last update, if any.
     fn last_telemetry(&self) -> Option<&Telemetry>;
     /// Updates so far (the generation samples are drawn in).
@@ -123,6 +134,23 @@ impl ContextualEs for RepsState {
         settings.validate()
     }
 
+    fn cost(kind: &str, settings: &RepsSettings, data: &StartData<'_>) -> Cost {
+        let shape = EsShape::new(
+            data,
+            &settings.policy_features,
+            Some(&settings.baseline_features),
+        );
+        let (d, n) = (shape.d, settings.pool_size as f64);
+        // The weighted covariance estimate, its factor, the condition number's
+        // eigenvalues and their temporaries: about a dozen D × D matrices.
+        Cost {
+            working_numbers: 12.0 * d * d + n * shape.row() + shape.demonstrations(),
+            stored_numbers: d * d + d * shape.f + shape.b,
+            flops: 2.0 * d.powi(3) + 4.0 * n * d * d + n * shape.f * shape.f,
+            ..shape.cost(kind, "pool_size")
+        }
+    }
+
     fn start(
         kind: &str,
         settings: &RepsSettings,
@@ -155,8 +183,13 @@ impl ContextualEs for RepsState {
         RepsState::mean(self, context)
     }
 
-    fn update(&mut self, settings: &RepsSettings, samples: &[Sample]) -> Telemetry {
-        RepsState::update(self, settings, samples)
+    fn update(
+        &mut self,
+        settings: &RepsSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
+        RepsState::update(self, settings, samples, cancel)
     }
 
     fn last_telemetry(&self) -> Option<&Telemetry> {
@@ -173,6 +206,24 @@ impl ContextualEs for CcmaesState {
 
     fn validate(settings: &CcmaesSettings) -> Result<(), EsSettingError> {
         settings.validate()
+    }
+
+    fn cost(kind: &str, settings: &CcmaesSettings, data: &StartData<'_>) -> Cost {
+        let shape = EsShape::new(
+            data,
+            &settings.policy_features,
+            Some(&settings.baseline_features),
+        );
+        let d = shape.d;
+        let lambda = settings.lambda(data.parameter_dim, data.context_dim) as f64;
+        // C and its Cholesky factor are stored; an update holds a few more D × D
+        // matrices (rank-μ sum, the new factor) and the power iterations.
+        Cost {
+            working_numbers: 8.0 * d * d + lambda * shape.row() + shape.demonstrations(),
+            stored_numbers: 2.0 * d * d + d * shape.f + 4.0 * d + shape.b,
+            flops: d.powi(3) / 3.0 + 2.0 * (lambda + 40.0) * d * d,
+            ..shape.cost(kind, "population")
+        }
     }
 
     fn start(
@@ -213,8 +264,13 @@ impl ContextualEs for CcmaesState {
         CcmaesState::mean(self, context)
     }
 
-    fn update(&mut self, settings: &CcmaesSettings, samples: &[Sample]) -> Telemetry {
-        CcmaesState::update(self, settings, samples)
+    fn update(
+        &mut self,
+        settings: &CcmaesSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
+        CcmaesState::update(self, settings, samples, cancel)
     }
 
     fn last_telemetry(&self) -> Option<&Telemetry> {
@@ -231,6 +287,31 @@ impl ContextualEs for MoreState {
 
     fn validate(settings: &MoreSettings) -> Result<(), EsSettingError> {
         settings.validate()
+    }
+
+    fn cost(kind: &str, settings: &MoreSettings, data: &StartData<'_>) -> Cost {
+        let shape = EsShape::new(data, &settings.policy_features, None);
+        let (d, f, n) = (shape.d, shape.f, settings.pool_size as f64);
+        // The quadratic model has D(D+1)/2 + DF + F(F+1)/2 coefficients: fitted by
+        // least squares when the pool has that many samples, else in its kernel form.
+        let coefficients = d * (d + 1.0) / 2.0 + d * f + f * (f + 1.0) / 2.0;
+        let (model_numbers, model_flops) = if n >= coefficients {
+            (
+                n * coefficients + coefficients * coefficients,
+                n * coefficients * coefficients + coefficients.powi(3) / 3.0,
+            )
+        } else {
+            (6.0 * n * n + n * d, 2.0 * n * n * (d + f) + n.powi(3) / 3.0)
+        };
+        Cost {
+            working_numbers: 24.0 * d * d
+                + model_numbers
+                + n * shape.row()
+                + shape.demonstrations(),
+            stored_numbers: d * d + d * f,
+            flops: 4.0 * d.powi(3) + model_flops,
+            ..shape.cost(kind, "pool_size")
+        }
     }
 
     fn start(
@@ -260,8 +341,13 @@ impl ContextualEs for MoreState {
         MoreState::mean(self, context)
     }
 
-    fn update(&mut self, settings: &MoreSettings, samples: &[Sample]) -> Telemetry {
-        MoreState::update(self, settings, samples)
+    fn update(
+        &mut self,
+        settings: &MoreSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
+        MoreState::update(self, settings, samples, cancel)
     }
 
     fn last_telemetry(&self) -> Option<&Telemetry> {
@@ -270,5 +356,59 @@ impl ContextualEs for MoreState {
 
     fn generation(&self) -> i64 {
         self.generation
+    }
+}
+
+/// The sizes every ES kind's cost is made of, as floats.
+struct EsShape {
+    /// Parameters D.
+    d: f64,
+    /// Policy features F.
+    f: f64,
+    /// Baseline (value-function) features B; 0 for kinds without a baseline.
+    b: f64,
+    /// Context dimension C.
+    c: f64,
+    /// Demonstrations N.
+    n_demonstrations: f64,
+}
+
+impl EsShape {
+    fn new(data: &StartData<'_>, policy: &FeatureSpec, baseline: Option<&FeatureSpec>) -> EsShape {
+        EsShape {
+            d: data.parameter_dim as f64,
+            f: policy.dim(data.context_dim) as f64,
+            b: baseline.map_or(0, |spec| spec.dim(data.context_dim)) as f64,
+            c: data.context_dim as f64,
+            n_demonstrations: data.demonstrations.len() as f64,
+        }
+    }
+
+    /// Numbers of one told sample held by an update: θ, the context and both
+    /// feature vectors.
+    fn row(&self) -> f64 {
+        self.d + self.c + self.f + self.b
+    }
+
+    /// Numbers of the demonstrations a start fits (rows of θ and context).
+    fn demonstrations(&self) -> f64 {
+        self.n_demonstrations * (self.d + self.c + self.f)
+    }
+
+    /// A cost with the subject, the field and the way out filled in (the sizes
+    /// are the caller's).
+    fn cost(&self, kind: &str, field: &'static str) -> Cost {
+        Cost {
+            subject: format!(
+                "a {kind} run on {} parameters (a full {0} × {0} covariance)",
+                self.d
+            ),
+            field,
+            working_numbers: 0.0,
+            stored_numbers: 0.0,
+            flops: 0.0,
+            step: StepKind::Request,
+            way_out: "search a latent space of the task (POST /v1/tasks/{task_id}/models), use fewer basis functions, a smaller pool, or a kind without a full covariance (random)",
+        }
     }
 }

@@ -56,9 +56,10 @@ use serde_json::{Map, Value};
 
 use super::pca::principal_axes;
 use super::{
-    tagged, untagged, Family, FittedLatent, KernelStructure, KindFit, LatentError, LatentKind,
-    LatentSettings, ModelSettings, Scaler, Training,
+    tagged, untagged, Family, FitShape, FittedLatent, KernelStructure, KindFit, LatentError,
+    LatentKind, LatentSettings, ModelSettings, Scaler, Training,
 };
+use crate::budget::{Cost, StepKind};
 use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::gp::kernel::{Ard, Kernel};
 use crate::lbfgs::{minimize, CostTolerance, Lbfgs, Stall};
@@ -363,6 +364,31 @@ impl Family for GpFamily {
         options: &Map<String, Value>,
     ) -> Result<Map<String, Value>, SettingError> {
         LatentSettings::resolve_request(kind, latent_dim, options, self.contexts)
+    }
+
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {
+        let settings: LatentSettings = settings.parse()?;
+        let (n, d) = (shape.demonstrations as f64, shape.weight_dim as f64);
+        let c = if self.contexts { shape.context_dim } else { 0 } as f64;
+        let inputs = settings.latent_dim as f64 + c;
+        let starts = if self.contexts { 1 } else { GPLVM_STARTS } as f64;
+        // One objective and gradient: the N × N kernel, its factor and inverse,
+        // K⁻¹Y and the gradients of the latent points and length-scales; L-BFGS
+        // takes about 1.5 of them per iteration.
+        let per_evaluation = 4.0 / 3.0 * n.powi(3) + 2.0 * n * n * d + 6.0 * n * n * inputs;
+        let iterations = starts * (WARM_ITERS + settings.max_iters) as f64;
+        Ok(Cost {
+            subject: format!(
+                "a {} fit of {n} demonstrations × {d} weights",
+                settings.kind
+            ),
+            field: "max_iters",
+            working_numbers: 6.0 * n * n + 4.0 * n * (d + inputs),
+            stored_numbers: n * (d + inputs) + 2.0 * d + inputs + 4.0,
+            flops: 1.5 * iterations * per_evaluation,
+            step: StepKind::Fit,
+            way_out: "use fewer max_iters or fewer demonstrations, or fit pca",
+        })
     }
 
     fn fit(

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use thiserror::Error;
 
+use crate::budget::{Budget, Cost};
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
 use crate::settings::{from_value_strict, SettingError};
@@ -142,6 +143,9 @@ trait Family: Sync {
         latent_dim: usize,
         options: &Map<String, Value>,
     ) -> Result<Map<String, Value>, SettingError>;
+    /// The estimated cost of a fit of `settings` to data of this shape and of
+    /// the model it stores (see [`crate::budget`]), checked before the fit is queued.
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError>;
     /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
     /// a context when the kind needs one). `progress(step, objective)` after
     /// every optimiser step or epoch; `false` stops the fit early.
@@ -178,6 +182,17 @@ trait FittedLatent: Debug + Send + Sync {
     }
     /// The stored form (restored by the kind's [`Family::restore`]).
     fn to_json(&self) -> Value;
+}
+
+/// The sizes of a fit's training data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FitShape {
+    /// Demonstrations N.
+    pub demonstrations: usize,
+    /// Weights per demonstration D.
+    pub weight_dim: usize,
+    /// Context dimension C.
+    pub context_dim: usize,
 }
 
 /// The checked training data a kind fits.
@@ -249,7 +264,7 @@ pub struct ModelSettings {
     /// The model kind.
     pub kind: LatentKind,
     /// Latent dimension Q (at least 1, below the number of demonstrations and at
-    /// most the weight dimension; see [`ModelSettings::check_data`]).
+    /// most the weight dimension; see [`ModelSettings::check_shape`]).
     pub latent_dim: usize,
     /// The kind's options.
     #[serde(flatten)]
@@ -260,12 +275,12 @@ impl ModelSettings {
     /// Checks the settings against the training data's shape: the one place
     /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights) and a
     /// context is required of the kinds that need one. Errors name the field.
-    pub fn check_data(
-        &self,
-        demonstrations: usize,
-        weight_dim: usize,
-        context_dim: usize,
-    ) -> Result<(), LatentError> {
+    pub fn check_shape(&self, shape: FitShape) -> Result<(), LatentError> {
+        let FitShape {
+            demonstrations,
+            weight_dim,
+            context_dim,
+        } = shape;
         let q = self.latent_dim;
         if q == 0 || q >= demonstrations || q > weight_dim {
             return Err(LatentError::InvalidSetting {
@@ -282,6 +297,19 @@ impl ModelSettings {
             });
         }
         Ok(())
+    }
+
+    /// [`ModelSettings::check_shape`], then the fit's estimated cost held
+    /// against `budget` (memory, stored size, the whole fit's time).
+    pub fn check_data(&self, shape: FitShape, budget: &Budget) -> Result<(), LatentError> {
+        self.check_shape(shape)?;
+        let cost = self.kind.family().cost(self, shape)?;
+        budget
+            .check(&cost)
+            .map_err(|e| LatentError::InvalidSetting {
+                field: cost.field,
+                message: e.message,
+            })
     }
 
     /// The options as the kind's settings type `T`, which sees `kind` and
@@ -393,7 +421,7 @@ impl LatentSettings {
     }
 
     /// Checks each option on its own; errors name the field (`latent_dim` is
-    /// checked against the data by [`ModelSettings::check_data`]).
+    /// checked against the data by [`ModelSettings::check_shape`]).
     pub fn validate(&self) -> Result<(), LatentError> {
         let invalid = |field: &'static str, message: String| {
             Err(LatentError::InvalidSetting { field, message })
@@ -704,7 +732,11 @@ impl LatentModel {
         }
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
-        settings.check_data(n, d, c)?;
+        settings.check_shape(FitShape {
+            demonstrations: n,
+            weight_dim: d,
+            context_dim: c,
+        })?;
         let fit =
             settings
                 .kind

@@ -15,9 +15,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::{
-    tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, LatentSettings,
-    ModelSettings, Training,
+    tagged, untagged, Family, FitShape, FittedLatent, KindFit, LatentError, LatentKind,
+    LatentSettings, ModelSettings, Training,
 };
+use crate::budget::{Cost, StepKind};
 use crate::settings::SettingError;
 
 /// The `pca` kind: settings of [`LatentSettings`] (`max_iters` accepted and
@@ -43,6 +44,21 @@ impl Family for PcaFamily {
         options: &Map<String, Value>,
     ) -> Result<Map<String, Value>, SettingError> {
         LatentSettings::resolve_request(kind, latent_dim, options, false)
+    }
+
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {
+        let (n, d) = (shape.demonstrations as f64, shape.weight_dim as f64);
+        let q = settings.latent_dim as f64;
+        // YᵀY and its full eigen-decomposition (D × D covariance, vectors, workspace).
+        Ok(Cost {
+            subject: format!("a pca fit of {n} demonstrations × {d} weights"),
+            field: "latent_dim",
+            working_numbers: 3.0 * d * d + 2.0 * n * d,
+            stored_numbers: q * d + d + n * q + 2.0 * d,
+            flops: n * d * d + 10.0 * d.powi(3),
+            step: StepKind::Fit,
+            way_out: "use fewer basis functions (a smaller weight dimension)",
+        })
     }
 
     fn fit(

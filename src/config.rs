@@ -84,8 +84,9 @@ pub struct ServeConfig {
     /// reference 1 GFLOP/s; larger requests get 422.
     #[arg(long, env = "APPRENTICE_MAX_FIT_SECONDS", default_value_t = Budget::default().fit_seconds, value_parser = positive_number)]
     pub max_fit_seconds: f64,
-    /// Mounts `POST /v1/faults/panic/{handler|blocking}`, which panic on purpose
-    /// (for black-box tests of panic handling; never in production).
+    /// Mounts `POST /v1/faults/panic/{handler|blocking}`, which panic on purpose,
+    /// and `POST /v1/faults/stall`, blocking work that runs until its request
+    /// times out (for black-box tests; never in production).
     #[arg(long, env = "APPRENTICE_FAULT_INJECTION", hide = true)]
     pub fault_injection: bool,
     /// How long the active tokens are cached before the table is read again, in

@@ -297,7 +297,9 @@ async fn leases_survive_a_server_crash_and_expire_at_their_own_time() {
     server.kill();
     let server = start(server.dir());
     // Several reaper passes after start-up (counted by the server): nothing has expired.
-    wait_for_reaper_passes(&server, 6).await;
+    server
+        .wait_for_metric("apprentice_reaper_passes_total", 6.0)
+        .await;
     let pool = server.db_pool().await;
     let leased: i64 = sqlx::query_scalar("SELECT count(*) FROM trials WHERE state = 'leased'")
         .fetch_one(&pool)
@@ -346,26 +348,4 @@ async fn leases_survive_a_server_crash_and_expire_at_their_own_time() {
     // Telling a still-leased trial after the restart is on time.
     let told = server.tell(long, kept, 1.0).await;
     assert_eq!(told["late"], false);
-}
-
-/// Waits until the server's lease reaper has finished `passes` passes since it
-/// started, read from `/metrics` (a 30 s deadline).
-async fn wait_for_reaper_passes(server: &Server, passes: u64) {
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        let metrics = server.get("/metrics").await.expect(200).text;
-        let done: u64 = metrics
-            .lines()
-            .find_map(|line| line.strip_prefix("apprentice_reaper_passes_total "))
-            .and_then(|count| count.parse().ok())
-            .expect("the reaper pass counter in /metrics");
-        if done >= passes {
-            return;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "only {done} reaper passes in 30 s"
-        );
-        tokio::time::sleep(Duration::from_millis(10)).await; // poll interval
-    }
 }

@@ -285,6 +285,21 @@ impl App {
             }
         }
     }
+
+    /// Blocking work that runs until its request is gone (at most a minute),
+    /// checking the cancellation flag as long updates do (fault injection for
+    /// tests of request timeouts).
+    pub async fn injected_stall(&self) -> ServiceResult<()> {
+        self.cancellable_on_blocking_pool("an injected stall", |cancel| {
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+            while std::time::Instant::now() < deadline {
+                cancel.check()?;
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            Ok(())
+        })
+        .await
+    }
 }
 
 /// Raises its flag when dropped while it still holds one: the future that

@@ -179,6 +179,33 @@ impl Server {
         .json
     }
 
+    /// The value of one metric series (its name with any labels, e.g.
+    /// `apprentice_panics_total{site="handler"}`) in `/metrics`.
+    pub async fn metric(&self, series: &str) -> f64 {
+        let metrics = self.get("/metrics").await.expect(200).text;
+        metrics
+            .lines()
+            .find_map(|line| line.strip_prefix(series)?.strip_prefix(' '))
+            .and_then(|value| value.parse().ok())
+            .unwrap_or_else(|| panic!("no series {series} in /metrics:\n{metrics}"))
+    }
+
+    /// Waits until the metric series `series` reaches `at_least` (a 30 s deadline).
+    pub async fn wait_for_metric(&self, series: &str, at_least: f64) {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        loop {
+            let value = self.metric(series).await;
+            if value >= at_least {
+                return;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{series} is {value} after 30 s, expected {at_least}"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await; // poll interval
+        }
+    }
+
     /// Row counts of every table, to check that a rejected request stored nothing.
     pub async fn row_counts(&self) -> Vec<(String, i64)> {
         let options = sqlx::sqlite::SqliteConnectOptions::new()

@@ -562,4 +562,122 @@ mod tests {
         let flat: Vec<(&[f64], f64)> = vec![(&[], 1.0), (&[], 4.0)];
         assert_eq!(best_at_nearest_context(&flat, &[], &[]), Some(1));
     }
+
+    /// Start data of a weight-space run on `d` parameters with one context.
+    fn sized(d: usize) -> StartData<'static> {
+        static ONE_CONTEXT: std::sync::LazyLock<SearchBox> =
+            std::sync::LazyLock::new(|| SearchBox {
+                lower: vec![0.0],
+                upper: vec![1.0],
+            });
+        StartData {
+            parameter_dim: d,
+            context_dim: 1,
+            bounds: None,
+            context_box: &ONE_CONTEXT,
+            demonstrations: &[],
+            start_from: None,
+            seed: 1,
+        }
+    }
+
+    /// The largest parameter count the budget admits for `settings`.
+    fn largest_admitted(settings: &OptimizerSettings, budget: &Budget) -> usize {
+        let (mut ok, mut over) = (1, 1_000_000);
+        while over - ok > 1 {
+            let mid = (ok + over) / 2;
+            match settings.check_budget(&sized(mid), budget) {
+                Ok(()) => ok = mid,
+                Err(_) => over = mid,
+            }
+        }
+        ok
+    }
+
+    #[test]
+    fn a_full_covariance_run_past_the_budget_is_refused_before_it_starts() {
+        // The 100,000-parameter C-CMA-ES run that once tried to allocate 80 GB.
+        let settings = OptimizerSettings::parse(&json!({"kind": "ccmaes"})).unwrap();
+        let err = settings
+            .check_budget(&sized(100_000), &Budget::default())
+            .unwrap_err();
+        assert_eq!(err.field, "kind");
+        assert!(
+            err.message.contains("--max-memory-bytes"),
+            "{}",
+            err.message
+        );
+        assert!(err.message.contains("latent space"), "{}", err.message);
+        // Over the stored-state limit only: the message names that flag.
+        let roomy = Budget {
+            memory_bytes: u64::MAX,
+            ..Budget::default()
+        };
+        let err = settings.check_budget(&sized(3_000), &roomy).unwrap_err();
+        assert!(err.message.contains("--max-state-bytes"), "{}", err.message);
+    }
+
+    #[test]
+    fn the_default_budget_admits_full_covariance_runs_of_over_a_thousand_parameters() {
+        // The papers' weight-space runs have tens to hundreds of parameters; the
+        // limits sit where a state is 64 MiB or an update ~10 s at 1 GFLOP/s.
+        let budget = Budget::default();
+        for (kind, low, high) in [
+            ("ccmaes", 1_100, 1_400),
+            ("creps", 1_100, 1_700),
+            ("creps-cma", 1_100, 1_700),
+            ("cecer", 1_100, 1_700),
+            ("cmore", 1_000, 1_700),
+        ] {
+            let settings = OptimizerSettings::parse(&json!({"kind": kind})).unwrap();
+            let largest = largest_admitted(&settings, &budget);
+            assert!((low..=high).contains(&largest), "{kind}: {largest}");
+        }
+        // Without a covariance, random takes any task the API accepts.
+        let random = OptimizerSettings::parse(&json!({"kind": "random"})).unwrap();
+        assert_eq!(random.check_budget(&sized(100_000), &budget), Ok(()));
+    }
+
+    #[test]
+    fn bo_ucb_candidates_are_bounded_by_memory() {
+        let budget = Budget::default();
+        let ok = OptimizerSettings::parse(&json!({"kind": "bo-ucb"})).unwrap();
+        assert_eq!(ok.check_budget(&sized(100), &budget), Ok(()));
+        let many =
+            OptimizerSettings::parse(&json!({"kind": "bo-ucb", "candidates": 100_000})).unwrap();
+        let err = many.check_budget(&sized(100_000), &budget).unwrap_err();
+        assert_eq!(err.field, "candidates");
+        assert!(err.message.contains("fewer candidates"), "{}", err.message);
+    }
+
+    #[test]
+    fn an_update_whose_flag_is_raised_stops_with_cancelled() {
+        let bounds = unit_box(3);
+        for kind in ["creps", "creps-cma", "cecer", "ccmaes", "cmore"] {
+            let settings = OptimizerSettings::parse(&json!({"kind": kind})).unwrap();
+            let state = OptimizerState::start(&settings, &data(Some(&bounds), &[], None)).unwrap();
+            let rule = state.update_rule().unwrap();
+            let samples: Vec<Sample> = (0..rule.samples_needed)
+                .map(|k| {
+                    let theta = weights(&state, 3, k as u64 + 1);
+                    let reward = -theta.iter().map(|x| x * x).sum::<f64>();
+                    Sample {
+                        context: vec![],
+                        theta,
+                        reward,
+                        generation: 0,
+                    }
+                })
+                .collect();
+            let raised = Cancel::new();
+            raised.cancel();
+            assert_eq!(
+                state.clone().update(&samples, &raised),
+                Err(Cancelled),
+                "{kind}"
+            );
+            let updated = state.clone().update(&samples, &Cancel::new()).unwrap();
+            assert!(updated.is_some(), "{kind}");
+        }
+    }
 }

@@ -147,7 +147,7 @@ impl ContextualEs for RepsState {
             working_numbers: 12.0 * d * d + n * shape.row() + shape.demonstrations(),
             stored_numbers: d * d + d * shape.f + shape.b,
             flops: 2.0 * d.powi(3) + 4.0 * n * d * d + n * shape.f * shape.f,
-            ..shape.cost(kind, "pool_size")
+            ..shape.cost(kind)
         }
     }
 
@@ -222,7 +222,7 @@ impl ContextualEs for CcmaesState {
             working_numbers: 8.0 * d * d + lambda * shape.row() + shape.demonstrations(),
             stored_numbers: 2.0 * d * d + d * shape.f + 4.0 * d + shape.b,
             flops: d.powi(3) / 3.0 + 2.0 * (lambda + 40.0) * d * d,
-            ..shape.cost(kind, "population")
+            ..shape.cost(kind)
         }
     }
 
@@ -310,7 +310,7 @@ impl ContextualEs for MoreState {
                 + shape.demonstrations(),
             stored_numbers: d * d + d * f,
             flops: 4.0 * d.powi(3) + model_flops,
-            ..shape.cost(kind, "pool_size")
+            ..shape.cost(kind)
         }
     }
 
@@ -395,15 +395,15 @@ impl EsShape {
         self.n_demonstrations * (self.d + self.c + self.f)
     }
 
-    /// A cost with the subject, the field and the way out filled in (the sizes
-    /// are the caller's).
-    fn cost(&self, kind: &str, field: &'static str) -> Cost {
+    /// A cost with the subject, the field (`kind`: a full covariance is what
+    /// grows) and the way out filled in; the sizes are the caller's.
+    fn cost(&self, kind: &str) -> Cost {
         Cost {
             subject: format!(
                 "a {kind} run on {} parameters (a full {0} × {0} covariance)",
                 self.d
             ),
-            field,
+            field: "kind",
             working_numbers: 0.0,
             stored_numbers: 0.0,
             flops: 0.0,

@@ -442,17 +442,46 @@ pub enum Init {
 /// The schema of a run's `optimizer` object: `kind` from the core's table of
 /// kinds, the settings of that kind beside it.
 fn optimizer_schema() -> utoipa::openapi::Object {
+    use crate::core::optimizer::{optimizer_kind_names, OptimizerSettings};
     use utoipa::openapi::schema::{AdditionalProperties, ObjectBuilder, Type};
-    ObjectBuilder::new()
+    let mut builder = ObjectBuilder::new()
         .description(Some(
-            "Optimiser: `{\"kind\": K, ...settings}`; settings and defaults in docs/OPTIMIZERS.md.",
+            "Optimiser: `{\"kind\": K, ...settings}`; settings and defaults in docs/OPTIMIZERS.md. The properties listed are the settings of every kind, typed by their defaults (each kind refuses the keys it does not have).",
         ))
         .property(
             "kind",
             ObjectBuilder::new()
                 .schema_type(Type::String)
-                .enum_values(Some(crate::core::optimizer::optimizer_kind_names())),
-        )
+                .enum_values(Some(optimizer_kind_names())),
+        );
+    // Every kind's settings, typed by their defaults, so that clients and API
+    // fuzzers see (and vary) them.
+    let mut seen = std::collections::BTreeMap::new();
+    for kind in optimizer_kind_names() {
+        let defaults = OptimizerSettings::parse(&serde_json::json!({ "kind": kind }))
+            .map(|settings| settings.to_json());
+        if let Ok(Value::Object(fields)) = defaults {
+            for (key, value) in fields {
+                let json_type = match value {
+                    Value::Bool(_) => Type::Boolean,
+                    Value::Number(n) if n.is_u64() || n.is_i64() => Type::Integer,
+                    Value::Number(_) => Type::Number,
+                    Value::String(_) => Type::String,
+                    Value::Array(_) => Type::Array,
+                    Value::Object(_) => Type::Object,
+                    // A default that depends on the task: its type is not known here.
+                    Value::Null => continue,
+                };
+                if key != "kind" {
+                    seen.entry(key).or_insert(json_type);
+                }
+            }
+        }
+    }
+    for (key, json_type) in seen {
+        builder = builder.property(key, ObjectBuilder::new().schema_type(json_type));
+    }
+    builder
         .required("kind")
         .additional_properties(Some(
             AdditionalProperties::<utoipa::openapi::Schema>::FreeForm(true),

@@ -27,8 +27,8 @@ fn raw_task(dim: usize) -> Value {
 async fn a_full_covariance_run_just_under_the_state_budget_starts_and_just_over_is_refused() {
     // 1,000,000 bytes at 24 per stored number: 41,666 numbers. A C-CMA-ES state
     // on D parameters with one context holds C and its factor (2D²), the gain
-    // (2D), two paths and two eigenvector warm starts (4D) and the baseline
-    // features (2): D = 142 stores 41,182 numbers, D = 143 stores 41,758.
+    // (2D), two paths and two eigenvector warm starts (4D) and the quadratic
+    // baseline's coefficients (3): D = 142 stores 41,183 numbers, D = 143 41,759.
     let server = start(&["--max-state-bytes", "1000000"]);
     let under = create_task(&server, raw_task(142)).await;
     let over = create_task(&server, raw_task(143)).await;

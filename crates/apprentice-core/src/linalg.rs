@@ -21,6 +21,14 @@ const JITTER_TRIES: usize = 5;
 /// Errors of the linear-algebra helpers.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum LinalgError {
+    /// A matrix could not be allocated (its size came from a client).
+    #[error("{what}: cannot allocate {numbers} numbers")]
+    OutOfMemory {
+        /// Which matrix.
+        what: &'static str,
+        /// How many `f64`s it needed.
+        numbers: usize,
+    },
     /// A matrix that must be square is not.
     #[error("{what} must be square, got {rows}x{cols}")]
     NotSquare {

@@ -621,7 +621,8 @@ mod tests {
 
     fn plain(settings: &CcmaesSettings, x0: &[f64], sigma0: f64) -> CcmaesState {
         let features = FeatureMap::new(FeatureSpec::Linear, 0, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, x0, &vec![sigma0; x0.len()]);
+        let policy =
+            LinearGaussianPolicy::isotropic(features, x0, &vec![sigma0; x0.len()]).unwrap();
         CcmaesState::new(settings, policy, sigma0, 0, 0).unwrap()
     }
 
@@ -741,7 +742,7 @@ mod tests {
 
     fn contextual_start(settings: &CcmaesSettings) -> CcmaesState {
         let features = FeatureMap::new(FeatureSpec::Linear, 2, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[0.0; 3], &[1.0; 3]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[0.0; 3], &[1.0; 3]).unwrap();
         CcmaesState::new(settings, policy, 1.0, 2, 0).unwrap()
     }
 
@@ -883,14 +884,15 @@ mod tests {
         );
         let settings = base();
         let features = FeatureMap::new(FeatureSpec::Quadratic, 1, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[0.0], &[1.0]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[0.0], &[1.0]).unwrap();
         let err = CcmaesState::new(&settings, policy.clone(), 1.0, 1, 0).unwrap_err();
         assert_eq!(err.field, "policy_features");
         let linear = LinearGaussianPolicy::isotropic(
             FeatureMap::new(FeatureSpec::Linear, 0, 0).unwrap(),
             &[0.0],
             &[1.0],
-        );
+        )
+        .unwrap();
         assert_eq!(
             CcmaesState::new(&settings, linear, 0.0, 0, 0)
                 .unwrap_err()
@@ -925,7 +927,7 @@ mod tests {
     fn initial_distribution_is_the_given_policy_and_constants_are_hansens() {
         let settings = CcmaesSettings::default();
         let features = FeatureMap::new(FeatureSpec::Linear, 1, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[1.0, -1.0], &[0.5, 2.0]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[1.0, -1.0], &[0.5, 2.0]).unwrap();
         let state = CcmaesState::new(&settings, policy.clone(), 0.5, 1, 0).unwrap();
         assert_eq!(state.policy(), policy);
         assert_eq!(state.mean(&[0.3]), vec![1.0, -1.0]);

@@ -779,7 +779,8 @@ mod tests {
                 pool_size: 4000,
                 ..RepsSettings::default()
             };
-            let start = LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]);
+            let start =
+                LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]).unwrap();
             let mut state = RepsState::new(kind, &settings, start.clone(), 1, 0).unwrap();
             let pool = quadratic_pool(&state, 4000, 5);
             let t = state.update(&settings, &pool, &Cancel::new()).unwrap();
@@ -814,7 +815,7 @@ mod tests {
             },
             ..RepsSettings::default()
         };
-        let start = LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]);
+        let start = LinearGaussianPolicy::isotropic(linear(1), &[0.0, 0.0], &[1.0, 1.0]).unwrap();
         let mut state = RepsState::new(CovarianceUpdate::Cecer, &settings, start, 1, 11).unwrap();
         let first = quadratic_pool(&state, 50, 1);
         state.update(&settings, &first, &Cancel::new()).unwrap();
@@ -880,7 +881,8 @@ mod tests {
             FeatureMap::new(FeatureSpec::Quadratic, 1, 0).unwrap(),
             &[0.0],
             &[1.0],
-        );
+        )
+        .unwrap();
         let err = RepsState::new(CovarianceUpdate::Creps, &d(), quad, 1, 0).unwrap_err();
         assert_eq!(err.field, "policy_features");
     }
@@ -910,7 +912,7 @@ mod tests {
             .map(|k| vec![-1.0 + 0.2 * (k / 11) as f64, -1.0 + 0.2 * (k % 11) as f64])
             .collect();
         let settings = RepsSettings::default();
-        let start = LinearGaussianPolicy::isotropic(linear(2), &[0.0; 3], &[1.0; 3]);
+        let start = LinearGaussianPolicy::isotropic(linear(2), &[0.0; 3], &[1.0; 3]).unwrap();
         let mut state = RepsState::new(kind, &settings, start, 2, 7).unwrap();
         let regret = |state: &RepsState| {
             let total: f64 = grid

@@ -41,11 +41,39 @@ impl LinearGaussianPolicy {
     }
 
     /// A context-independent start: mean `mean` for every context, Σ = diag(σ²).
-    pub fn isotropic(features: FeatureMap, mean: &[f64], sigma: &[f64]) -> Self {
+    /// Its D × D covariance is allocated fallibly: D comes from the client.
+    pub fn isotropic(
+        features: FeatureMap,
+        mean: &[f64],
+        sigma: &[f64],
+    ) -> Result<Self, LinalgError> {
         let d = mean.len();
-        let gain = Mat::from_fn(d, features.dim(), |i, j| if j == 0 { mean[i] } else { 0.0 });
-        let cov = Mat::from_fn(d, d, |i, j| if i == j { sigma[i] * sigma[i] } else { 0.0 });
-        LinearGaussianPolicy::new(features, gain.as_ref(), cov.as_ref())
+        let f = features.dim();
+        let numbers = d.saturating_mul(d);
+        let mut covariance = Vec::new();
+        covariance
+            .try_reserve_exact(numbers)
+            .map_err(|_| LinalgError::OutOfMemory {
+                what: "covariance",
+                numbers,
+            })?;
+        covariance.extend((0..numbers).map(|k| {
+            let (i, j) = (k / d, k % d);
+            if i == j {
+                sigma[i] * sigma[i]
+            } else {
+                0.0
+            }
+        }));
+        let gain = (0..d * f)
+            .map(|k| if k % f == 0 { mean[k / f] } else { 0.0 })
+            .collect();
+        Ok(LinearGaussianPolicy {
+            dim: d,
+            features,
+            gain,
+            covariance,
+        })
     }
 
     /// Fits K by ridge regression of `weights` on φ(`contexts`) and Σ from the
@@ -246,7 +274,7 @@ mod tests {
 
     #[test]
     fn samples_have_the_policy_moments() {
-        let policy = LinearGaussianPolicy::isotropic(linear(1), &[1.0, -2.0], &[0.5, 2.0]);
+        let policy = LinearGaussianPolicy::isotropic(linear(1), &[1.0, -2.0], &[0.5, 2.0]).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let n = 20_000;
         let draws: Vec<Vec<f64>> = (0..n)
@@ -260,8 +288,8 @@ mod tests {
 
     #[test]
     fn kl_and_entropy_match_closed_forms() {
-        let old = LinearGaussianPolicy::isotropic(linear(1), &[0.0], &[1.0]);
-        let new = LinearGaussianPolicy::isotropic(linear(1), &[1.0], &[2.0]);
+        let old = LinearGaussianPolicy::isotropic(linear(1), &[0.0], &[1.0]).unwrap();
+        let new = LinearGaussianPolicy::isotropic(linear(1), &[1.0], &[2.0]).unwrap();
         // KL(N(1, 4) ‖ N(0, 1)) = ½(4 + 1 − 1 + ln(1/4)).
         let expected = 0.5 * (4.0 + 1.0 - 1.0 + (0.25f64).ln());
         let kl = new.mean_kl_from(&old, &[vec![0.2], vec![0.9]]).unwrap();
@@ -270,5 +298,20 @@ mod tests {
         let h = new.entropy().unwrap();
         let expected_h = 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E * 4.0).ln();
         assert!((h - expected_h).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_covariance_too_large_to_allocate_is_an_error_not_a_panic() {
+        // 2^20 parameters: an 8 TiB covariance, far beyond any machine's memory.
+        let d = 1 << 20;
+        let err =
+            LinearGaussianPolicy::isotropic(linear(0), &vec![0.0; d], &vec![1.0; d]).unwrap_err();
+        assert_eq!(
+            err,
+            LinalgError::OutOfMemory {
+                what: "covariance",
+                numbers: d * d
+            }
+        );
     }
 }

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
+use crate::linalg::LinalgError;
 use crate::settings::SettingError;
 use crate::space::{StartData, StartFrom};
 
@@ -75,7 +76,7 @@ pub fn start_policy(
             ));
         }
         let sigma = sigma.unwrap_or_else(|| vec![DEFAULT_SIGMA; d]);
-        return Ok(LinearGaussianPolicy::isotropic(features, mean, &sigma));
+        return LinearGaussianPolicy::isotropic(features, mean, &sigma).map_err(too_large);
     }
     let use_demonstrations = match data.start_from {
         Some(StartFrom::Demonstrations) if data.demonstrations.is_empty() => {
@@ -131,9 +132,15 @@ pub fn start_policy(
         ),
         None => (vec![0.0; d], vec![DEFAULT_SIGMA; d]),
     };
-    Ok(LinearGaussianPolicy::isotropic(
-        features,
-        &mean,
-        &sigma.unwrap_or(default_sigma),
-    ))
+    LinearGaussianPolicy::isotropic(features, &mean, &sigma.unwrap_or(default_sigma))
+        .map_err(too_large)
+}
+
+/// An allocation that failed at the start as a setting error on the kind (a
+/// full covariance of the task's parameters).
+fn too_large(error: LinalgError) -> SettingError {
+    SettingError::new(
+        "kind",
+        format!("{error}: the task has too many parameters for a full covariance"),
+    )
 }

@@ -86,12 +86,13 @@ def test_a_run_on_a_model_that_is_not_ready_conflicts(tmp_path: Path) -> None:
     # The server refuses the run itself (409) while its model is queued or fitting,
     # so no ask can ever meet a model that is not ready. The model is fitted on a
     # server of its own that is killed afterwards: a c-GPLVM of 300 demonstrations
-    # with an iteration cap of 100 000 is still fitting when the run is asked for
-    # (its first iterations alone take far longer than one request).
+    # with an iteration cap of 30 000 (estimated at ~1800 s, inside the default
+    # --max-fit-seconds) is still fitting when the run is asked for (its first
+    # iterations alone take far longer than one request).
     with running_server(tmp_path, graceful=False) as url, Client(url, timeout=10.0) as client:
         task = create_promp_task(client)
         task.add_demonstrations(reach_demonstrations(300))
-        model = task.create_model("cgplvm", 3, kernel="product", max_iters=100_000)
+        model = task.create_model("cgplvm", 3, kernel="product", max_iters=30_000)
         with pytest.raises(Conflict, match="not ready"):
             task.create_run("ccmaes", space=model)
         assert model.refresh().status in ("queued", "fitting")

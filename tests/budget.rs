@@ -23,6 +23,18 @@ fn raw_task(dim: usize) -> Value {
     })
 }
 
+/// Asserts a 422 naming only `field` whose detail names the budget `flag`;
+/// returns the detail.
+fn over_budget(refused: common::Response, field: &str, flag: &str) -> String {
+    let detail = refused.json["detail"]
+        .as_str()
+        .unwrap_or_default()
+        .to_owned();
+    assert_eq!(refused.expect_problem(422), [field]);
+    assert!(detail.contains(flag), "{detail}");
+    detail
+}
+
 #[tokio::test]
 async fn a_full_covariance_run_just_under_the_state_budget_starts_and_just_over_is_refused() {
     // 1,000,000 bytes at 24 per stored number: 41,666 numbers. A C-CMA-ES state
@@ -52,12 +64,7 @@ async fn a_full_covariance_run_just_under_the_state_budget_starts_and_just_over_
             json!({"optimizer": {"kind": "ccmaes"}, "seed": 1}),
         )
         .await;
-    let detail = refused.json["detail"]
-        .as_str()
-        .unwrap_or_default()
-        .to_owned();
-    assert_eq!(refused.expect_problem(422), ["optimizer.kind"]);
-    assert!(detail.contains("--max-state-bytes"), "{detail}");
+    let detail = over_budget(refused, "optimizer.kind", "--max-state-bytes");
     assert!(detail.contains("latent space"), "{detail}");
     assert_eq!(
         server.row_counts().await,
@@ -152,12 +159,7 @@ async fn decoded_trajectories_are_held_to_the_state_budget() {
     server.post("/v1/tasks", task(27_962)).await.expect(201);
     let before = server.row_counts().await;
     let refused = server.post("/v1/tasks", task(27_963)).await;
-    let detail = refused.json["detail"]
-        .as_str()
-        .unwrap_or_default()
-        .to_owned();
-    assert_eq!(refused.expect_problem(422), ["trajectory.steps"]);
-    assert!(detail.contains("--max-state-bytes"), "{detail}");
+    over_budget(refused, "trajectory.steps", "--max-state-bytes");
     assert_eq!(server.row_counts().await, before);
 }
 
@@ -192,12 +194,7 @@ async fn latent_fits_are_held_to_the_fit_time_budget() {
             json!({"kind": "gplvm", "latent_dim": 2, "max_iters": 100_000}),
         )
         .await;
-    let detail = refused.json["detail"]
-        .as_str()
-        .unwrap_or_default()
-        .to_owned();
-    assert_eq!(refused.expect_problem(422), ["max_iters"]);
-    assert!(detail.contains("--max-fit-seconds"), "{detail}");
+    over_budget(refused, "max_iters", "--max-fit-seconds");
     assert_eq!(server.row_counts().await, before);
 }
 

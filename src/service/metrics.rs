@@ -111,74 +111,80 @@ impl Metrics {
     /// The metrics in the Prometheus text exposition format.
     pub fn render(&self) -> String {
         let mut out = String::new();
-        out.push_str(
-            "# HELP apprentice_http_requests_total HTTP requests by method, route and status.\n",
-        );
-        out.push_str("# TYPE apprentice_http_requests_total counter\n");
         let requests = self
             .requests
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .clone();
-        for ((method, route, status), stats) in &requests {
-            let _ = writeln!(
-                out,
-                "apprentice_http_requests_total{{method=\"{method}\",route=\"{route}\",status=\"{status}\"}} {}",
-                stats.count
-            );
-        }
-        out.push_str(
-            "# HELP apprentice_http_request_seconds_total Time spent serving HTTP requests.\n",
+        let request_labels = |(method, route, status): &(String, String, u16)| {
+            format!("{{method=\"{method}\",route=\"{route}\",status=\"{status}\"}}")
+        };
+        counter_family(
+            &mut out,
+            "apprentice_http_requests_total",
+            "HTTP requests by method, route and status.",
+            requests
+                .iter()
+                .map(|(key, stats)| (request_labels(key), stats.count)),
         );
-        out.push_str("# TYPE apprentice_http_request_seconds_total counter\n");
-        for ((method, route, status), stats) in &requests {
-            let _ = writeln!(
-                out,
-                "apprentice_http_request_seconds_total{{method=\"{method}\",route=\"{route}\",status=\"{status}\"}} {}",
-                stats.seconds
-            );
-        }
-        out.push_str("# HELP apprentice_trial_events_total Trial state transitions by event.\n");
-        out.push_str("# TYPE apprentice_trial_events_total counter\n");
-        for event in TrialEvent::ALL {
-            let _ = writeln!(
-                out,
-                "apprentice_trial_events_total{{event=\"{}\"}} {}",
-                event.label(),
-                self.trial_events[event as usize].load(Ordering::Relaxed)
-            );
-        }
-        out.push_str(
-            "# HELP apprentice_reaper_passes_total Finished passes of the lease reaper.\n",
+        counter_family(
+            &mut out,
+            "apprentice_http_request_seconds_total",
+            "Time spent serving HTTP requests.",
+            requests
+                .iter()
+                .map(|(key, stats)| (request_labels(key), stats.seconds)),
         );
-        out.push_str("# TYPE apprentice_reaper_passes_total counter\n");
-        let _ = writeln!(
-            out,
-            "apprentice_reaper_passes_total {}",
-            self.reaper_passes.load(Ordering::Relaxed)
+        counter_family(
+            &mut out,
+            "apprentice_trial_events_total",
+            "Trial state transitions by event.",
+            TrialEvent::ALL.iter().map(|&event| {
+                (
+                    format!("{{event=\"{}\"}}", event.label()),
+                    self.trial_events[event as usize].load(Ordering::Relaxed),
+                )
+            }),
         );
-        out.push_str(
-            "# HELP apprentice_panics_total Panics caught, by where (each answered 500).\n",
+        counter_family(
+            &mut out,
+            "apprentice_reaper_passes_total",
+            "Finished passes of the lease reaper.",
+            [(String::new(), self.reaper_passes.load(Ordering::Relaxed))],
         );
-        out.push_str("# TYPE apprentice_panics_total counter\n");
-        for site in PanicSite::ALL {
-            let _ = writeln!(
-                out,
-                "apprentice_panics_total{{site=\"{}\"}} {}",
-                site.label(),
-                self.panics[site as usize].load(Ordering::Relaxed)
-            );
-        }
-        out.push_str(
-            "# HELP apprentice_cancelled_steps_total CPU-bound steps stopped early because their request was gone (timed out or disconnected).\n",
+        counter_family(
+            &mut out,
+            "apprentice_panics_total",
+            "Panics caught, by where (each answered 500).",
+            PanicSite::ALL.iter().map(|&site| {
+                (
+                    format!("{{site=\"{}\"}}", site.label()),
+                    self.panics[site as usize].load(Ordering::Relaxed),
+                )
+            }),
         );
-        out.push_str("# TYPE apprentice_cancelled_steps_total counter\n");
-        let _ = writeln!(
-            out,
-            "apprentice_cancelled_steps_total {}",
-            self.cancelled_steps.load(Ordering::Relaxed)
+        counter_family(
+            &mut out,
+            "apprentice_cancelled_steps_total",
+            "CPU-bound steps stopped early because their request was gone (timed out or disconnected).",
+            [(String::new(), self.cancelled_steps.load(Ordering::Relaxed))],
         );
         out
+    }
+}
+
+/// Appends one counter family: its HELP and TYPE lines, then one sample per
+/// (label set, value).
+fn counter_family<V: std::fmt::Display>(
+    out: &mut String,
+    name: &str,
+    help: &str,
+    samples: impl IntoIterator<Item = (String, V)>,
+) {
+    let _ = writeln!(out, "# HELP {name} {help}");
+    let _ = writeln!(out, "# TYPE {name} counter");
+    for (labels, value) in samples {
+        let _ = writeln!(out, "{name}{labels} {value}");
     }
 }
 

@@ -109,42 +109,27 @@ impl App {
                     None => Some((context, weights)),
                 })
                 .collect();
-        let parameter_dim = match &latent_model {
-            Some((_, stored)) => stored.model.latent_dim(),
-            None => task.parameter_dim as usize,
-        };
-        let context_dim = task.context.len();
         // Refused before anything of the size is allocated; then the start (which
         // may fit the demonstrations) runs on the blocking pool, outside the writer.
+        let inputs = StartInputs {
+            parameter_dim: match &latent_model {
+                Some((_, stored)) => stored.model.latent_dim(),
+                None => task.parameter_dim as usize,
+            },
+            context_dim: task.context.len(),
+            bounds,
+            context_box,
+            demonstrations,
+            start_from,
+            seed,
+        };
         settings
-            .check_budget(
-                &StartData {
-                    parameter_dim,
-                    context_dim,
-                    bounds: bounds.as_ref(),
-                    context_box: &context_box,
-                    demonstrations: &demonstrations,
-                    start_from,
-                    seed,
-                },
-                &self.limits.budget,
-            )
+            .check_budget(&inputs.data(), &self.limits.budget)
             .map_err(|e| setting_error(&e))?;
         let start_settings = settings.clone();
         let state = self
             .cancellable_on_blocking_pool("a run's start", move |cancel| {
-                let state = OptimizerState::start(
-                    &start_settings,
-                    &StartData {
-                        parameter_dim,
-                        context_dim,
-                        bounds: bounds.as_ref(),
-                        context_box: &context_box,
-                        demonstrations: &demonstrations,
-                        start_from,
-                        seed,
-                    },
-                );
+                let state = OptimizerState::start(&start_settings, &inputs.data());
                 cancel.check()?;
                 Ok(state)
             })
@@ -344,6 +329,31 @@ fn parse_context_list(text: Option<&str>) -> ServiceResult<Vec<f64>> {
         .collect();
     errors.into_result()?;
     Ok(values)
+}
+
+/// What a run's start reads, owned so that the start can move to the blocking pool.
+struct StartInputs {
+    parameter_dim: usize,
+    context_dim: usize,
+    bounds: Option<SearchBox>,
+    context_box: SearchBox,
+    demonstrations: Vec<(Vec<f64>, Vec<f64>)>,
+    start_from: Option<StartFrom>,
+    seed: u64,
+}
+
+impl StartInputs {
+    fn data(&self) -> StartData<'_> {
+        StartData {
+            parameter_dim: self.parameter_dim,
+            context_dim: self.context_dim,
+            bounds: self.bounds.as_ref(),
+            context_box: &self.context_box,
+            demonstrations: &self.demonstrations,
+            start_from: self.start_from,
+            seed: self.seed,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -310,9 +310,23 @@ pub struct NewModel {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(pattern = "^(additive|product)$")]
     pub kernel: Option<String>,
-    /// Iteration cap of the fit.
+    /// Iteration cap of the fit (GPLVM kinds).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
+    /// How an `eigenforce` library splits the dofs: `"joint"` (one SVD over
+    /// all dofs, the default), `"independent"` (one per dof) or
+    /// `{"groups": [[0, 1], [2, 3]]}` (one per group; every dof in exactly one
+    /// group). `latent_dim` is the total, split equally between the groups.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = structure_schema)]
+    pub structure: Option<Value>,
+    /// Forcing-term samples per dof of an `eigenforce` library (default 100; at
+    /// least the task's basis count).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<u32>,
+    /// Subtract the mean forcing term before the SVD (`eigenforce`; default true).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub center: Option<bool>,
     /// Widening of each side of the latent search box, as a fraction of the fitted
     /// points' extent (default 0.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -337,6 +351,30 @@ fn latent_kind_schema() -> utoipa::openapi::Object {
             described.join(" ")
         )))
         .build()
+}
+
+/// The OpenAPI schema of an eigenforce `structure`: a name or explicit groups.
+fn structure_schema() -> utoipa::openapi::schema::Schema {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, OneOfBuilder, Type};
+    let dofs = ArrayBuilder::new().items(
+        ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .minimum(Some(0)),
+    );
+    let one_of = OneOfBuilder::new()
+        .item(
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .enum_values(Some(["joint", "independent"])),
+        )
+        .item(
+            ObjectBuilder::new()
+                .property("groups", ArrayBuilder::new().items(dofs))
+                .required("groups"),
+        )
+        .description(Some("Eigenforce library structure: `joint`, `independent` or `{\"groups\": [[dof, ...], ...]}`."))
+        .build();
+    utoipa::openapi::schema::Schema::OneOf(one_of)
 }
 
 /// A latent model of a task's demonstrations.
@@ -378,8 +416,13 @@ pub struct Model {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ModelSummary {
     /// Relevance of each latent dimension: the ARD inverse squared length-scale
-    /// (GPLVM, c-GPLVM) or the explained variance ratio (PCA).
+    /// (GPLVM, c-GPLVM) or the explained variance ratio (PCA; eigenforce: each
+    /// kept component's share of the variance over all groups).
     pub relevance: Vec<f64>,
+    /// The singular spectrum of each SVD of an `eigenforce` library (one per
+    /// group of dofs, in latent order); absent for other kinds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spectra: Option<Vec<SpectrumSummary>>,
     /// Root-mean-square error of the demonstrations' weights decoded from their latent points.
     pub weights_rmse: f64,
     /// The same for their trajectories (absent for `raw` tasks).
@@ -390,6 +433,19 @@ pub struct ModelSummary {
     pub latent_box: Bounds,
     /// Number of demonstrations fitted.
     pub demonstrations: usize,
+}
+
+/// The singular spectrum of one group of an `eigenforce` library.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SpectrumSummary {
+    /// The group's dofs.
+    pub dofs: Vec<usize>,
+    /// Every singular value of the group's forcing matrix, descending.
+    pub singular_values: Vec<f64>,
+    /// Each component's share of the group's variance (σᵢ² / Σσ²).
+    pub explained_variance_ratio: Vec<f64>,
+    /// Components the model keeps of the group.
+    pub components: usize,
 }
 
 /// Body of `POST .../models/{model_id}/decode`.

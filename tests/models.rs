@@ -296,3 +296,211 @@ async fn a_stored_state_of_an_unknown_format_version_is_refused_as_an_internal_e
         server.log()
     );
 }
+
+/// A 4-dof DMP task with 6 basis functions (D = 24): the reaching
+/// demonstrations plus a fourth dof that mirrors the first.
+fn dmp_task() -> Value {
+    json!({
+        "name": "reach-dmp",
+        "context": [{"name": "goal_x", "lower": 0.0, "upper": 1.0},
+                    {"name": "goal_y", "lower": 0.0, "upper": 1.0}],
+        "trajectory": {"dof": 4, "steps": 30, "dt": 0.02},
+        "encoding": {"kind": "dmp", "basis": 6}
+    })
+}
+
+fn dmp_demonstrations(n: usize) -> Vec<Value> {
+    demonstrations(n)
+        .into_iter()
+        .map(|mut d| {
+            let trajectory: Vec<Value> = d["trajectory"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|row| {
+                    let x = row[0].as_f64().unwrap();
+                    json!([row[0], row[1], row[2], -x])
+                })
+                .collect();
+            d["trajectory"] = json!(trajectory);
+            d
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn eigenforce_libraries_fit_summarize_decode_and_run() {
+    let server = Server::start();
+    let task = create_task(&server, dmp_task()).await;
+    server
+        .post(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            json!({ "demonstrations": dmp_demonstrations(30) }),
+        )
+        .await
+        .expect(201);
+    for (body, groups) in [
+        (json!({"kind": "eigenforce", "latent_dim": 3}), 1),
+        (
+            json!({"kind": "eigenforce", "latent_dim": 4, "structure": "independent", "samples": 50, "center": false}),
+            4,
+        ),
+        (
+            json!({"kind": "eigenforce", "latent_dim": 4, "structure": {"groups": [[0, 3], [1, 2]]}}),
+            2,
+        ),
+    ] {
+        let created = server
+            .post(&format!("/v1/tasks/{task}/models"), body.clone())
+            .await
+            .expect(202)
+            .json;
+        let id = created["id"].as_i64().unwrap();
+        let model = wait_for(&server, task, id).await;
+        assert_eq!(model["status"], "ready", "{body}: {model}");
+        let q = body["latent_dim"].as_u64().unwrap() as usize;
+        let summary = &model["summary"];
+        let spectra = summary["spectra"].as_array().expect("spectra");
+        assert_eq!(spectra.len(), groups, "{summary}");
+        for s in spectra {
+            assert_eq!(s["components"], q / groups);
+            let ratios: Vec<f64> =
+                serde_json::from_value(s["explained_variance_ratio"].clone()).unwrap();
+            assert!((ratios.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{s}");
+            assert_eq!(ratios.len(), s["singular_values"].as_array().unwrap().len());
+        }
+        assert_eq!(summary["relevance"].as_array().unwrap().len(), q);
+        assert!(
+            summary["trajectory_rmse"].as_f64().unwrap() < 0.1,
+            "{body}: {summary}"
+        );
+        let latent = model["latent"].as_array().unwrap();
+        let decoded = server
+            .post(
+                &format!("/v1/tasks/{task}/models/{id}/decode"),
+                json!({"latent": latent[0], "context": [0.0, 0.0]}),
+            )
+            .await
+            .expect(200)
+            .json;
+        assert_eq!(decoded["weights"].as_array().unwrap().len(), 24);
+        assert_eq!(decoded["trajectory"].as_array().unwrap().len(), 30);
+        let run = create_run(
+            &server,
+            task,
+            json!({"optimizer": {"kind": "bo-ucb"}, "space": {"kind": "latent", "model_id": id}, "seed": 5}),
+        )
+        .await;
+        for i in 0..4 {
+            let trial = server
+                .ask(
+                    run,
+                    json!({"context": [0.5, 0.2], "include_trajectory": true}),
+                )
+                .await;
+            assert_eq!(trial["latent"].as_array().unwrap().len(), q, "{trial}");
+            assert_eq!(trial["weights"].as_array().unwrap().len(), 24);
+            let trajectory = trial["trajectory"].as_array().unwrap();
+            assert_eq!(trajectory[0].as_array().unwrap().len(), 4);
+            server
+                .tell(run, trial["id"].as_i64().unwrap(), -(i as f64))
+                .await;
+        }
+    }
+}
+
+#[tokio::test]
+async fn bad_eigenforce_requests_are_refused_and_change_nothing() {
+    let server = Server::start();
+    let promp = create_task(&server, reaching_task()).await;
+    upload(&server, promp, 6).await;
+    let dmp = create_task(&server, dmp_task()).await;
+    // Six demonstrations that are two distinct ones: centred rank 1.
+    let two = dmp_demonstrations(2);
+    let six: Vec<Value> = (0..6).map(|i| two[i % 2].clone()).collect();
+    server
+        .post(
+            &format!("/v1/tasks/{dmp}/demonstrations"),
+            json!({ "demonstrations": six }),
+        )
+        .await
+        .expect(201);
+    let before = server.row_counts().await;
+    for (task, body, field) in [
+        (
+            promp,
+            json!({"kind": "eigenforce", "latent_dim": 2}),
+            "kind",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 2}),
+            "latent_dim",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 3, "center": false}),
+            "latent_dim",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 3, "structure": "independent"}),
+            "latent_dim",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 2, "structure": {"groups": [[0, 1], []]}}),
+            "structure.groups[1]",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 2, "structure": {"groups": [[0, 1], [1, 2, 3]]}}),
+            "structure.groups[1][0]",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 2, "structure": {"groups": [[0, 1], [2, 7]]}}),
+            "structure.groups[1][1]",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 2, "structure": {"groups": [[0, 1], [2]]}}),
+            "structure.groups",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 1, "structure": "pairs"}),
+            "structure",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 1, "samples": 3}),
+            "samples",
+        ),
+        (
+            dmp,
+            json!({"kind": "eigenforce", "latent_dim": 1, "max_iters": 3}),
+            "max_iters",
+        ),
+        (
+            dmp,
+            json!({"kind": "pca", "latent_dim": 1, "center": true}),
+            "center",
+        ),
+    ] {
+        let fields = server
+            .post(&format!("/v1/tasks/{task}/models"), body.clone())
+            .await
+            .expect_problem(422);
+        assert!(fields.iter().any(|f| f == field), "{body}: {fields:?}");
+    }
+    assert_eq!(server.row_counts().await, before);
+    // Within the rank the same data fit.
+    server
+        .post(
+            &format!("/v1/tasks/{dmp}/models"),
+            json!({"kind": "eigenforce", "latent_dim": 2, "center": false}),
+        )
+        .await
+        .expect(202);
+}

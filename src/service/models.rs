@@ -19,7 +19,9 @@ use serde_json::{Map, Value};
 
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
-use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
+use crate::api::{
+    Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, SpectrumSummary, Task,
+};
 use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
@@ -70,10 +72,11 @@ impl App {
     pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
         let task = self.task(task_id).await?;
         let mut errors = FieldErrors::default();
-        let settings = match request
-            .kind
-            .settings(request.latent_dim as usize, &kind_options(&request))
-        {
+        let settings = match request.kind.settings(
+            request.latent_dim as usize,
+            &kind_options(&request),
+            &super::motion::weight_layout(&task),
+        ) {
             Ok(settings) => Some(settings),
             Err(e) => {
                 errors.push(e.field, e.message);
@@ -91,11 +94,15 @@ impl App {
         let mut tx = self.store.begin_write().await?;
         let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
         let mut errors = FieldErrors::default();
-        if let Err(LatentError::InvalidSetting { field, message }) = settings.check_data(
-            demonstrations.len(),
-            task.parameter_dim as usize,
-            task.context.len(),
-        ) {
+        let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
+        let checked = settings
+            .check_data(
+                demonstrations.len(),
+                task.parameter_dim as usize,
+                task.context.len(),
+            )
+            .and_then(|()| settings.check_weights(&weights));
+        if let Err(LatentError::InvalidSetting { field, message }) = checked {
             errors.push(field, message);
         }
         errors.into_result()?;
@@ -397,6 +404,17 @@ fn fit_model(
     let (lower, upper) = model.bounding_box(margin);
     let summary = ModelSummary {
         relevance: model.relevance(),
+        spectra: model.spectra().map(|spectra| {
+            spectra
+                .into_iter()
+                .map(|s| SpectrumSummary {
+                    dofs: s.dofs,
+                    singular_values: s.singular_values,
+                    explained_variance_ratio: s.explained_variance_ratio,
+                    components: s.components,
+                })
+                .collect()
+        }),
         weights_rmse: model.reconstruction_rmse(),
         trajectory_rmse: None,
         latent_box: Bounds { lower, upper },

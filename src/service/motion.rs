@@ -3,6 +3,7 @@
 
 use super::{App, ServiceResult};
 use crate::api::{Encoding, Task};
+use crate::core::latent::WeightLayout;
 use crate::core::primitives::{Dmp, PrimitiveError, Promp};
 use crate::store;
 
@@ -34,6 +35,19 @@ fn dmp_of(encoding: &Encoding) -> Option<Dmp> {
             scale_amplitude: *scale_amplitude,
         }),
         _ => None,
+    }
+}
+
+/// What the task's weights parameterize, for the latent kinds that depend on it.
+pub(super) fn weight_layout(task: &Task) -> WeightLayout {
+    match (&task.encoding, dmp_of(&task.encoding), &task.trajectory) {
+        (_, Some(dmp), Some(shape)) => WeightLayout::Dmp {
+            dmp,
+            dof: shape.dof as usize,
+        },
+        (Encoding::Promp { .. }, ..) => WeightLayout::Other("promp"),
+        (Encoding::Raw { .. }, ..) => WeightLayout::Other("raw"),
+        (Encoding::Dmp { .. }, ..) => unreachable!("dmp tasks have a trajectory shape"),
     }
 }
 

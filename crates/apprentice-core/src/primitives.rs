@@ -322,6 +322,20 @@ impl Dmp {
         }
     }
 
+    /// The `samples × n_basis` forcing basis: row `j` holds the features
+    /// `z ψ_i(z) / Σψ` at the phase of `samples ≥ 2` evenly spaced times over the
+    /// movement (row 0 at z = 1, the last at z = exp(−α_z)). The forcing term of
+    /// one dof with weights `w` at those times is this matrix times `w` (before
+    /// the amplitude factor `g − y0` when scaling is on).
+    pub fn forcing_basis(&self, samples: usize) -> Result<Mat<f64>, PrimitiveError> {
+        let (centres, widths) = self.kernels()?;
+        at_least("samples", samples, 2)?;
+        let rows: Vec<Vec<f64>> = (0..samples)
+            .map(|j| Self::features(self.phase(j, samples), &centres, &widths))
+            .collect();
+        Ok(Mat::from_fn(samples, self.n_basis, |j, i| rows[j][i]))
+    }
+
     /// Imitates a demonstration of ≥ 3 rows sampled every `dt` seconds.
     ///
     /// Derivatives by central differences (one-sided at the ends), target force
@@ -441,6 +455,21 @@ mod tests {
 
     const X0: [f64; 3] = [0.0, 1.0, -0.5];
     const X1: [f64; 3] = [1.0, -1.0, 0.5];
+
+    #[test]
+    fn forcing_basis_rows_sum_to_the_phase() {
+        // Σ_i z ψ_i / Σψ = z: each row sums to the phase of its time.
+        let dmp = Dmp::new(10);
+        let phi = dmp.forcing_basis(50).unwrap();
+        assert_eq!((phi.nrows(), phi.ncols()), (50, 10));
+        for j in 0..50 {
+            let s: f64 = (0..10).map(|i| phi[(j, i)]).sum();
+            let z = (-dmp.alpha_z * j as f64 / 49.0).exp();
+            assert!((s - z).abs() < 1e-14, "{j}: {s} vs {z}");
+        }
+        assert!(dmp.forcing_basis(1).is_err());
+        assert!(Dmp::new(0).forcing_basis(10).is_err());
+    }
 
     #[test]
     fn promp_basis_is_normalized() {

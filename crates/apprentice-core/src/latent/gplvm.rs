@@ -57,7 +57,7 @@ use serde_json::{Map, Value};
 use super::pca::principal_axes;
 use super::{
     tagged, untagged, Family, FittedLatent, KernelStructure, KindFit, LatentError, LatentKind,
-    LatentSettings, ModelSettings, Scaler, Training,
+    LatentSettings, ModelSettings, Scaler, Training, WeightLayout,
 };
 use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::gp::kernel::{Ard, Kernel};
@@ -361,6 +361,7 @@ impl Family for GpFamily {
         kind: LatentKind,
         latent_dim: usize,
         options: &Map<String, Value>,
+        _layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
         LatentSettings::resolve_request(kind, latent_dim, options, self.contexts)
     }

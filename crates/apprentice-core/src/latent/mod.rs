@@ -19,6 +19,7 @@
 //! same numbers after a restart; [`STATE_FORMAT_VERSION`] names its layout); the
 //! GP factor is rebuilt lazily on first use.
 
+mod eigenforce;
 mod gplvm;
 mod pca;
 
@@ -32,6 +33,7 @@ use thiserror::Error;
 
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
+use crate::primitives::Dmp;
 use crate::settings::{from_value_strict, SettingError};
 
 /// Version of the serialized form of [`LatentModel`]; bump it when the stored
@@ -88,6 +90,23 @@ latent_kinds! {
         "Lawrence's GPLVM over the weights alone (ignores the contexts; has an encoder).";
     Cgplvm => "cgplvm", gplvm::GpFamily { contexts: true },
         "Covariate GPLVM: inputs (x, s) with s fixed to the demonstrations' contexts (needs a context; has an encoder).";
+    Eigenforce => "eigenforce", eigenforce::EigenforceFamily,
+        "Dynamic motion library: SVD of the demonstrations' DMP forcing terms, joint, per dof or per group of dofs (dmp tasks only; has an encoder).";
+}
+
+/// What a task's weights parameterize, as the kinds that depend on it see it
+/// (the eigenforce library needs the DMP; the other kinds ignore it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum WeightLayout {
+    /// DMP forcing weights, dof-major (`dof × dmp.n_basis`).
+    Dmp {
+        /// The task's DMP, defaults resolved.
+        dmp: Dmp,
+        /// Degrees of freedom.
+        dof: usize,
+    },
+    /// Any other encoding, by its name (`promp`, `raw`).
+    Other(&'static str),
 }
 
 impl LatentKind {
@@ -108,16 +127,18 @@ impl LatentKind {
 
     /// Resolves a model request: `options` are the request's keys besides `kind`
     /// and `latent_dim`, parsed strictly by the kind (unknown keys are refused
-    /// with the key named) and completed with its defaults.
+    /// with the key named) and completed with its defaults; `layout` is what the
+    /// task's weights encode (kinds that depend on it refuse other encodings).
     pub fn settings(
         self,
         latent_dim: usize,
         options: &Map<String, Value>,
+        layout: &WeightLayout,
     ) -> Result<ModelSettings, SettingError> {
         Ok(ModelSettings {
             kind: self,
             latent_dim,
-            options: self.family().resolve(self, latent_dim, options)?,
+            options: self.family().resolve(self, latent_dim, options, layout)?,
         })
     }
 }
@@ -135,13 +156,25 @@ trait Family: Sync {
     /// Whether the kind needs at least one context column.
     fn needs_context(&self) -> bool;
     /// Strictly parses the request options of `kind` into the kind's resolved
-    /// options (defaults filled in, each checked with its field named).
+    /// options (defaults filled in, each checked with its field named) for a
+    /// task whose weights have `layout`.
     fn resolve(
         &self,
         kind: LatentKind,
         latent_dim: usize,
         options: &Map<String, Value>,
+        layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError>;
+    /// Checks the settings against the training weights beyond their shape
+    /// (finite rows of one length, checked before), e.g. `latent_dim` against
+    /// the data's rank; errors are [`LatentError::InvalidSetting`]s.
+    fn check_weights(
+        &self,
+        _settings: &ModelSettings,
+        _weights: &[Vec<f64>],
+    ) -> Result<(), LatentError> {
+        Ok(())
+    }
     /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
     /// a context when the kind needs one). `progress(step, objective)` after
     /// every optimiser step or epoch; `false` stops the fit early.
@@ -176,8 +209,25 @@ trait FittedLatent: Debug + Send + Sync {
     fn explained_variance_ratio(&self) -> Option<Vec<f64>> {
         None
     }
+    /// The singular spectrum of each group of a library kind.
+    fn spectra(&self) -> Option<Vec<Spectrum>> {
+        None
+    }
     /// The stored form (restored by the kind's [`Family::restore`]).
     fn to_json(&self) -> Value;
+}
+
+/// The singular spectrum of one SVD of a library kind (one group of dofs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Spectrum {
+    /// The degrees of freedom of the group, ascending.
+    pub dofs: Vec<usize>,
+    /// Every singular value of the group's matrix, descending.
+    pub singular_values: Vec<f64>,
+    /// Each component's share of the group's total variance (σᵢ² / Σσ²).
+    pub explained_variance_ratio: Vec<f64>,
+    /// Components the model keeps of this group (its share of `latent_dim`).
+    pub components: usize,
 }
 
 /// The checked training data a kind fits.
@@ -282,6 +332,12 @@ impl ModelSettings {
             });
         }
         Ok(())
+    }
+
+    /// The kind's checks of the training weights (N finite rows of D) beyond
+    /// [`ModelSettings::check_data`], e.g. `latent_dim` against their rank.
+    pub fn check_weights(&self, weights: &[Vec<f64>]) -> Result<(), LatentError> {
+        self.kind.family().check_weights(self, weights)
     }
 
     /// The options as the kind's settings type `T`, which sees `kind` and
@@ -705,6 +761,7 @@ impl LatentModel {
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
         settings.check_data(n, d, c)?;
+        settings.check_weights(weights)?;
         let fit =
             settings
                 .kind
@@ -861,8 +918,15 @@ impl LatentModel {
     }
 
     /// Noise variance of the standardized weights (GP kinds: the fitted white
-    /// noise; PCA: the residual variance).
+    /// noise; PCA: the residual variance; eigenforce: the mean residual
+    /// variance of the training weights).
     pub fn noise_variance(&self) -> f64 {
         self.body.noise_variance()
+    }
+
+    /// The singular spectrum of each SVD (eigenforce libraries: one per group
+    /// of dofs, in the order of the latent dimensions; `None` for other kinds).
+    pub fn spectra(&self) -> Option<Vec<Spectrum>> {
+        self.body.spectra()
     }
 }

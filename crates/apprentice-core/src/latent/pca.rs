@@ -16,7 +16,7 @@ use serde_json::{Map, Value};
 
 use super::{
     tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, LatentSettings,
-    ModelSettings, Training,
+    ModelSettings, Training, WeightLayout,
 };
 use crate::settings::SettingError;
 
@@ -41,6 +41,7 @@ impl Family for PcaFamily {
         kind: LatentKind,
         latent_dim: usize,
         options: &Map<String, Value>,
+        _layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
         LatentSettings::resolve_request(kind, latent_dim, options, false)
     }

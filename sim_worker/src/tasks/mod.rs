@@ -3,8 +3,10 @@
 
 pub mod benchmark;
 pub mod feeding;
+pub mod fullbody;
 pub mod reaching;
 pub mod shoe;
+pub mod strokes;
 pub mod tetherball;
 
 use rand::SeedableRng;
@@ -310,6 +312,14 @@ pub const TASKS: &[(&str, &str)] = &[
         "tetherball",
         "BioRob tetherball with a 4-joint DMP (CPS thesis)",
     ),
+    (
+        "strokes",
+        "2-D pen strokes of letter-like templates by many writers, spec strokes:B (motion library thesis)",
+    ),
+    (
+        "fullbody",
+        "12-DoF human motion, target clapping while walking, spec fullbody:B (motion library thesis)",
+    ),
 ];
 
 /// Builds a task model from its spec (`name` or `name:args`) and seed.
@@ -321,6 +331,8 @@ pub fn from_spec(spec: &str, seed: u64) -> anyhow::Result<Box<dyn TaskModel>> {
         "feeding" if args.is_empty() => Box::new(feeding::Feeding),
         "shoe" if args.is_empty() => Box::new(shoe::Shoe::new()),
         "tetherball" if args.is_empty() => Box::new(tetherball::Tetherball::new()),
+        "strokes" => Box::new(strokes::Strokes::parse(args, seed)?),
+        "fullbody" => Box::new(fullbody::Fullbody::parse(args)?),
         _ => anyhow::bail!("unknown task {spec:?}; `apprentice-sim tasks` lists them"),
     })
 }

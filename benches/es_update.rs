@@ -55,7 +55,7 @@ fn time_updates(kind: &str, n: usize, generations: usize) -> f64 {
         }
         let pool = match rule.pool {
             SamplePool::CurrentGeneration => rule.samples_needed,
-            SamplePool::Recent(n) => n,
+            SamplePool::Recent(n) | SamplePool::Best(n) => n,
         };
         let samples = &history[history.len().saturating_sub(pool)..];
         let started = Instant::now();

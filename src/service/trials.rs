@@ -127,6 +127,15 @@ impl App {
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
+        if let Some(message) = self
+            .optimizer_state(&mut tx, run_id)
+            .await?
+            .reward_error(request.reward)
+        {
+            let mut errors = FieldErrors::default();
+            errors.push("reward", message);
+            errors.into_result()?;
+        }
         match trial.state {
             TrialState::Completed => {
                 let same = trial.reward == Some(request.reward)
@@ -378,6 +387,7 @@ async fn update_if_due(
             limit: rule.samples_needed,
         },
         SamplePool::Recent(limit) => SampleSelection::Recent { limit },
+        SamplePool::Best(limit) => SampleSelection::Best { limit },
     };
     let samples: Vec<Sample> = store::trials::samples(tx, run_id, selection)
         .await?

@@ -443,6 +443,9 @@ async fn optimizer_samples_follow_the_selection(store: &Store) {
         rewards(last_three),
         vec![(2.0, 2.0, 1), (3.0, 3.0, 1), (4.0, 4.0, 1)]
     );
+    let best = SampleSelection::Best { limit: 2 };
+    let best_two = trials::samples(&mut tx, run_id, best).await.unwrap();
+    assert_eq!(rewards(best_two), vec![(4.0, 4.0, 1), (3.0, 3.0, 1)]);
     let points = trials::completed_points(&mut tx, run_id).await.unwrap();
     assert_eq!(points.iter().map(|p| p.id).collect::<Vec<_>>(), told);
     assert!(!points.iter().any(|p| p.id == untold));

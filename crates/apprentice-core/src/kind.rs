@@ -47,6 +47,13 @@ pub trait SamplingOptimizer {
     /// The greedy motion (the search distribution's mean) at `context`, if the
     /// optimiser has a distribution.
     fn greedy(&self, context: &[f64]) -> Option<Vec<f64>>;
+    /// Why a tell of `reward` cannot be learned from, if it cannot (PoWER
+    /// without a reward transform needs positive rewards); checked before the
+    /// tell is stored.
+    fn reward_error(&self, reward: f64) -> Option<String> {
+        let _ = reward;
+        None
+    }
 }
 
 /// The serializable state of one kind.

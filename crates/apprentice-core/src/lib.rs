@@ -3,7 +3,7 @@
 //!
 //! Module order (each depends only on those before it): `settings`, `linalg`,
 //! `space` → `primitives`, `gp`, `bo`, `latent`, `es` → `kind` (the optimiser
-//! seam) → `random`, `es_run`, `bo_ucb` (the kinds) → `optimizer` (the registry).
+//! seam) → `random`, `es_run`, `bo_ucb`, `power` (the kinds) → `optimizer` (the registry).
 
 pub mod bo;
 pub mod bo_ucb;
@@ -15,6 +15,7 @@ pub mod latent;
 mod lbfgs;
 pub mod linalg;
 pub mod optimizer;
+pub mod power;
 pub mod primitives;
 pub mod random;
 pub mod settings;

@@ -31,6 +31,7 @@ use crate::es::{Sample, Telemetry};
 pub use crate::es_run::{EsRun, EsSettings};
 pub use crate::kind::{Family, KindSettings, KindState, SamplingOptimizer, UpdateRule};
 use crate::linalg::LinalgError;
+pub use crate::power::{PowerSettings, PowerState, RewardTransform};
 pub use crate::random::{RandomSettings, RandomState};
 pub use crate::settings::SettingError;
 pub use crate::space::{
@@ -182,6 +183,8 @@ optimizers! {
     Ccmaes(EsSettings<CcmaesState> => EsRun<CcmaesState>) ["ccmaes"],
     /// Contextual MORE.
     Cmore(EsSettings<MoreState> => EsRun<MoreState>) ["cmore"],
+    /// Episodic PoWER: return-weighted exploration from the best rollouts.
+    Power(PowerSettings => PowerState) ["power"],
 }
 
 impl OptimizerSettings {
@@ -268,6 +271,11 @@ impl OptimizerState {
     /// Telemetry of the last update, if any.
     pub fn telemetry(&self) -> Option<&Telemetry> {
         self.sampling().and_then(SamplingOptimizer::telemetry)
+    }
+
+    /// Why a tell of `reward` cannot be learned from, if it cannot.
+    pub fn reward_error(&self, reward: f64) -> Option<String> {
+        self.sampling().and_then(|s| s.reward_error(reward))
     }
 
     /// The greedy motion (the search distribution's mean) at a context; `None`
@@ -479,7 +487,8 @@ mod tests {
                 "creps-cma",
                 "cecer",
                 "ccmaes",
-                "cmore"
+                "cmore",
+                "power"
             ]
         );
         for kind in OPTIMIZER_KINDS {

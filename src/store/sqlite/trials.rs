@@ -376,6 +376,12 @@ pub enum SampleSelection {
         /// How many.
         limit: usize,
     },
+    /// The `limit` best-rewarded told trials of any generation, best first
+    /// (ties: told first).
+    Best {
+        /// How many.
+        limit: usize,
+    },
 }
 
 /// Completed trials of a run as optimiser samples: (context, searched point,
@@ -411,6 +417,17 @@ pub async fn samples(
             .await?;
             rows.reverse();
             rows
+        }
+        SampleSelection::Best { limit } => {
+            sqlx::query(
+                "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
+                 WHERE run_id = ? AND state = 'completed'
+                 ORDER BY reward DESC, completed_at, id LIMIT ?",
+            )
+            .bind(run_id)
+            .bind(limit as i64)
+            .fetch_all(conn)
+            .await?
         }
     };
     rows.iter()

@@ -77,6 +77,9 @@ pub enum SamplePool {
     CurrentGeneration,
     /// The most recent `n` told samples of any generation (REPS family, C-MORE).
     Recent(usize),
+    /// The `n` best-rewarded told samples of the run, any generation (PoWER's
+    /// importance sampling).
+    Best(usize),
 }
 
 /// What one update did, reported in the run summary.

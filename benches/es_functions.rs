@@ -120,12 +120,18 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
         });
         generation_samples += 1;
         if generation_samples == rule.samples_needed {
-            let pool = match rule.pool {
-                apprentice::core::es::SamplePool::CurrentGeneration => rule.samples_needed,
-                apprentice::core::es::SamplePool::Recent(n) => n,
+            let recent = |n: usize| told[told.len().saturating_sub(n)..].to_vec();
+            let samples = match rule.pool {
+                apprentice::core::es::SamplePool::CurrentGeneration => recent(rule.samples_needed),
+                apprentice::core::es::SamplePool::Recent(n) => recent(n),
+                apprentice::core::es::SamplePool::Best(n) => {
+                    let mut best = told.clone();
+                    best.sort_by(|a, b| b.reward.total_cmp(&a.reward));
+                    best.truncate(n);
+                    best
+                }
             };
-            let start = told.len().saturating_sub(pool);
-            state.update(&told[start..]);
+            state.update(&samples);
             generation_samples = 0;
             curve.push((number as f64, regret(&state).max(1e-300)));
         }

@@ -53,11 +53,17 @@ fn time_updates(kind: &str, n: usize, generations: usize) -> f64 {
                 generation: state.generation(),
             });
         }
-        let pool = match rule.pool {
-            SamplePool::CurrentGeneration => rule.samples_needed,
-            SamplePool::Recent(n) | SamplePool::Best(n) => n,
+        let recent = |n: usize| history[history.len().saturating_sub(n)..].to_vec();
+        let samples = &match rule.pool {
+            SamplePool::CurrentGeneration => recent(rule.samples_needed),
+            SamplePool::Recent(n) => recent(n),
+            SamplePool::Best(n) => {
+                let mut best = history.clone();
+                best.sort_by(|a, b| b.reward.total_cmp(&a.reward));
+                best.truncate(n);
+                best
+            }
         };
-        let samples = &history[history.len().saturating_sub(pool)..];
         let started = Instant::now();
         std::hint::black_box(state.update(samples));
         spent += started.elapsed().as_secs_f64();

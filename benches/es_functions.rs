@@ -9,7 +9,9 @@
 //! sets the budget per run, default 40000).
 
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
+use apprentice::core::optimizer::{
+    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
+};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -131,7 +133,9 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
                     best
                 }
             };
-            state.update(&samples);
+            state
+                .update(&samples, &Cancel::new())
+                .expect("not cancelled");
             generation_samples = 0;
             curve.push((number as f64, regret(&state).max(1e-300)));
         }

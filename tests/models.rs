@@ -504,3 +504,40 @@ async fn bad_eigenforce_requests_are_refused_and_change_nothing() {
         .await
         .expect(202);
 }
+
+#[tokio::test]
+async fn eigenforce_fits_over_the_budget_are_refused_with_nothing_stored() {
+    let server = Server::start_with(
+        std::sync::Arc::new(tempfile::tempdir().unwrap()),
+        &["--max-fit-seconds", "0.01"],
+    );
+    let task = create_task(&server, dmp_task()).await;
+    server
+        .post(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            json!({ "demonstrations": dmp_demonstrations(6) }),
+        )
+        .await
+        .expect(201);
+    let path = format!("/v1/tasks/{task}/models");
+    // T = 100 forcing samples: a few hundred thousand operations. T = 10,000:
+    // Φ⁺ and the eigenforces cost ~10⁹, over 0.01 s at 1 GFLOP/s.
+    server
+        .post(&path, json!({"kind": "eigenforce", "latent_dim": 2}))
+        .await
+        .expect(202);
+    let before = server.row_counts().await;
+    let refused = server
+        .post(
+            &path,
+            json!({"kind": "eigenforce", "latent_dim": 2, "samples": 10_000}),
+        )
+        .await;
+    let detail = refused.json["detail"]
+        .as_str()
+        .unwrap_or_default()
+        .to_owned();
+    assert_eq!(refused.expect_problem(422), ["samples"]);
+    assert!(detail.contains("--max-fit-seconds"), "{detail}");
+    assert_eq!(server.row_counts().await, before);
+}

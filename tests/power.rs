@@ -140,6 +140,16 @@ async fn power_settings_and_unusable_rewards_are_refused_with_nothing_stored() {
         .expect_problem(422);
     assert_eq!(fields, ["reward"]);
     assert_eq!(server.row_counts().await, before);
+    // Zero is not positive either.
+    let fields = server
+        .post(
+            &format!("/v1/runs/{run}/trials/{id}/tell"),
+            json!({"reward": 0.0}),
+        )
+        .await
+        .expect_problem(422);
+    assert_eq!(fields, ["reward"]);
+    assert_eq!(server.row_counts().await, before);
     let trial = server
         .get_json(&format!("/v1/runs/{run}/trials/{id}"))
         .await;

@@ -22,7 +22,9 @@ use crate::api::ModelStatus;
 use crate::api::{
     Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, SpectrumSummary, Task,
 };
-use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
+use crate::core::latent::{
+    FitShape, LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION,
+};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
 /// Default widening of the latent search box: 10 % of the fitted points' extent.
@@ -97,9 +99,12 @@ impl App {
         let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
         let checked = settings
             .check_data(
-                demonstrations.len(),
-                task.parameter_dim as usize,
-                task.context.len(),
+                FitShape {
+                    demonstrations: demonstrations.len(),
+                    weight_dim: task.parameter_dim as usize,
+                    context_dim: task.context.len(),
+                },
+                &self.limits.budget,
             )
             .and_then(|()| settings.check_weights(&weights));
         if let Err(LatentError::InvalidSetting { field, message }) = checked {

@@ -32,13 +32,13 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use crate::es::features::FeatureSpec;
-use crate::es::start::{start_policy, Sigma, StartSettings};
+use crate::budget::{Cancel, Cancelled, Cost, StepKind};
+use crate::es::start::{start_diagonal, Sigma, StartSettings};
 use crate::es::{Sample, SamplePool, Telemetry};
 use crate::kind::{fields_of, Family, KindSettings, KindState, SamplingOptimizer, UpdateRule};
 use crate::linalg::LinalgError;
 use crate::settings::{from_value_strict, SettingError};
-use crate::space::{SearchBox, StartData};
+use crate::space::StartData;
 
 /// Default number of best rollouts the mean update reads (Kober's sample code).
 pub const DEFAULT_BEST: usize = 10;
@@ -235,34 +235,35 @@ impl KindSettings for PowerSettings {
         fields_of(self)
     }
 
+    fn costs(&self, data: &StartData<'_>) -> Vec<Cost> {
+        let d = data.parameter_dim as f64;
+        let n = data.demonstrations.len() as f64;
+        let pool = self.pool_size() as f64;
+        // Start: the demonstrations' column means and variances (N·D). Update:
+        // the pool's rows, their ranking and two weighted passes over them.
+        vec![Cost {
+            subject: format!("a power run on {d} parameters"),
+            field: "",
+            working_numbers: n * d + pool * d + 6.0 * d,
+            stored_numbers: 5.0 * d,
+            flops: (4.0 * n * d).max(pool * (4.0 * d + pool.log2().max(1.0))),
+            step: StepKind::Request,
+            way_out: "use fewer parameters, or smaller best and variance_best",
+        }]
+    }
+
     fn start(&self, data: &StartData<'_>) -> Result<PowerState, SettingError> {
-        // The context-free start: the ES start logic with constant features and
-        // the demonstrations' contexts dropped (mean = their mean).
-        let demonstrations: Vec<(Vec<f64>, Vec<f64>)> = data
-            .demonstrations
-            .iter()
-            .map(|(_, w)| (Vec::new(), w.clone()))
-            .collect();
-        let no_context = SearchBox {
-            lower: Vec::new(),
-            upper: Vec::new(),
-        };
-        let context_free = StartData {
-            context_dim: 0,
-            context_box: &no_context,
-            demonstrations: &demonstrations,
-            ..*data
-        };
+        // Context-free and diagonal: the ES start's mean and variances without
+        // a D × D covariance (explicit mean and σ, the demonstrations, the
+        // bounds, or the origin).
         let start = StartSettings {
             mean: self.mean.clone(),
             sigma: self.sigma.clone(),
         };
-        let policy = start_policy(&FeatureSpec::Linear, &start, &context_free)?;
-        let covariance = policy.covariance_mat();
-        let variance: Vec<f64> = (0..policy.dim).map(|i| covariance[(i, i)]).collect();
+        let (mean, variance) = start_diagonal(&start, data)?;
         Ok(PowerState {
             settings: self.clone(),
-            mean: policy.mean(&[]),
+            mean,
             start_variance: variance.clone(),
             variance,
             generation: 0,
@@ -406,8 +407,15 @@ impl SamplingOptimizer for PowerState {
         })
     }
 
-    fn update(&mut self, samples: &[Sample]) -> Option<Telemetry> {
-        Some(PowerState::update(self, samples))
+    fn update(
+        &mut self,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Option<Telemetry>, Cancelled> {
+        // One pass over at most `MAX_ROLLOUTS` rows: nothing to interrupt
+        // within it, but a request already gone is not worth the update.
+        cancel.check()?;
+        Ok(Some(PowerState::update(self, samples)))
     }
 
     fn telemetry(&self) -> Option<&Telemetry> {
@@ -432,7 +440,14 @@ impl SamplingOptimizer for PowerState {
 mod tests {
     use super::*;
     use crate::optimizer::{OptimizerSettings, OptimizerState};
+    use crate::space::SearchBox;
     use serde_json::json;
+
+    fn told(state: &mut OptimizerState, samples: &[Sample]) -> Option<Telemetry> {
+        state
+            .update(samples, &Cancel::new())
+            .expect("not cancelled")
+    }
 
     static NO_CONTEXT: SearchBox = SearchBox {
         lower: Vec::new(),
@@ -491,7 +506,7 @@ mod tests {
             sample(vec![5.0, 5.0], 0.5),
             sample(vec![2.0, -1.0], 3.0),
         ];
-        let telemetry = state.update(&samples).unwrap();
+        let telemetry = told(&mut state, &samples).unwrap();
         let p = power(&state);
         assert_eq!(p.mean, vec![1.5, -0.5]);
         assert_eq!(p.variance, vec![2.5, 2.5]);
@@ -503,7 +518,7 @@ mod tests {
                    "adapt_variance": true, "variance_best": 3, "variance_bounds": [0.01, 100.0]}),
             2,
         );
-        wide.update(&samples);
+        told(&mut wide, &samples);
         let v = &power(&wide).variance;
         assert!((v[0] - 12.0 / 4.5).abs() < 1e-12 && (v[1] - 22.0 / 4.5).abs() < 1e-12);
         // KL(new ‖ old) of the first update, by hand: 0.5 Σ (v1/v0 + Δ²/v0 − 1 + ln(v0/v1)).
@@ -549,7 +564,10 @@ mod tests {
             json!({"kind": "power", "mean": [0.0], "reward_transform": {"kind": "exp", "scale": 1.0}}),
             1,
         );
-        state.update(&[sample(vec![1.0], -0.0), sample(vec![-1.0], -1.0)]);
+        told(
+            &mut state,
+            &[sample(vec![1.0], -0.0), sample(vec![-1.0], -1.0)],
+        );
         // (1·1 + e⁻¹·(−1)) / (1 + e⁻¹)
         let e = (-1.0_f64).exp();
         assert!((power(&state).mean[0] - (1.0 - e) / (1.0 + e)).abs() < 1e-15);
@@ -559,7 +577,7 @@ mod tests {
         assert!(plain.reward_error(1e-9).is_none());
         // Non-positive rewards reaching an untransformed update keep the policy.
         let mut plain = plain;
-        let t = plain.update(&[sample(vec![1.0], -1.0)]).unwrap();
+        let t = told(&mut plain, &[sample(vec![1.0], -1.0)]).unwrap();
         assert!(t.kept_old_policy.is_some());
         assert_eq!(power(&plain).mean, vec![0.0]);
         assert_eq!(power(&plain).generation, 0);
@@ -655,7 +673,7 @@ mod tests {
             .collect();
         assert_eq!(state.ask(9, 1, &[]), state.ask(9, 1, &[]));
         assert_ne!(state.ask(9, 1, &[]), state.ask(9, 2, &[]));
-        state.update(&samples);
+        told(&mut state, &samples);
         let text = serde_json::to_string(&state).unwrap();
         assert_eq!(
             serde_json::from_str::<OptimizerState>(&text).unwrap(),
@@ -743,7 +761,7 @@ mod tests {
             history.push(sample(theta, reward));
             history.sort_by(|a, b| b.reward.total_cmp(&a.reward));
             history.truncate(pool);
-            state.update(&history);
+            told(&mut state, &history);
             if number == 100 {
                 at_100 = kober_return(&state.greedy(&[]).unwrap());
             }
@@ -772,5 +790,65 @@ mod tests {
                 "adapt {adapt} seed {seed}: {last}"
             );
         }
+    }
+
+    #[test]
+    fn the_diagonal_start_is_the_es_start_without_its_covariance() {
+        use crate::es::features::FeatureSpec;
+        use crate::es::start::{start_policy, StartSettings};
+        let demonstrations: Vec<(Vec<f64>, Vec<f64>)> = vec![
+            (vec![], vec![1.0, 5.0, 2.0]),
+            (vec![], vec![3.0, 5.0, -2.0]),
+            (vec![], vec![2.0, 5.0, 0.0]),
+        ];
+        let bounds = SearchBox {
+            lower: vec![-1.0, 0.0, 2.0],
+            upper: vec![1.0, 4.0, 6.0],
+        };
+        let with = |demonstrations, bounds| StartData {
+            demonstrations,
+            bounds,
+            ..data(3)
+        };
+        for data in [
+            with(&demonstrations[..], None),
+            with(&[], Some(&bounds)),
+            with(&[], None),
+        ] {
+            for sigma in [None, Some(Sigma::Scalar(0.5))] {
+                let start = StartSettings { mean: None, sigma };
+                let policy = start_policy(&FeatureSpec::Linear, &start, &data).unwrap();
+                let (mean, variance) = start_diagonal(&start, &data).unwrap();
+                let cov = policy.covariance_mat();
+                // Up to the ES fit's ridge of 1e-6 on the constant feature.
+                for i in 0..3 {
+                    let (m, v) = (policy.mean(&[])[i], cov[(i, i)]);
+                    assert!((m - mean[i]).abs() < 1e-5, "{m} vs {}", mean[i]);
+                    assert!((v - variance[i]).abs() < 1e-5, "{v} vs {}", variance[i]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn costs_grow_linearly_and_a_raised_flag_stops_the_update() {
+        let settings = OptimizerSettings::parse(&json!({"kind": "power"})).unwrap();
+        let cost = |d| settings.costs(&data(d))[0].clone();
+        let (small, large) = (cost(1_000), cost(100_000));
+        assert!((large.working_numbers / small.working_numbers - 100.0).abs() < 1.0);
+        assert!((large.stored_numbers / small.stored_numbers - 100.0).abs() < 1e-9);
+        // 100,000 parameters fit the default budget: no D × D anywhere.
+        assert!(settings
+            .check_budget(&data(100_000), &crate::budget::Budget::default())
+            .is_ok());
+        let mut state = start(json!({"kind": "power", "mean": [0.0]}), 1);
+        let before = state.clone();
+        let raised = Cancel::new();
+        raised.cancel();
+        assert_eq!(
+            state.update(&[sample(vec![1.0], 1.0)], &raised),
+            Err(Cancelled)
+        );
+        assert_eq!(state, before);
     }
 }

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::features::{FeatureMap, FeatureSpec};
 use super::policy::LinearGaussianPolicy;
 use super::{EsSettingError, Sample, Telemetry};
+use crate::budget::{Cancel, Cancelled};
 use crate::linalg;
 
 /// Relative ridge of the baseline regression V(s) (see [`linalg::ridge_least_squares`]).
@@ -373,7 +374,25 @@ impl CcmaesState {
     /// One generation's update from its λ samples (the first λ of `samples` if
     /// more are given). Refuses, keeping the state, when fewer than λ samples,
     /// wrong dimensions or non-finite values arrive.
-    pub fn update(&mut self, settings: &CcmaesSettings, samples: &[Sample]) -> Telemetry {
+    pub fn update(
+        &mut self,
+        settings: &CcmaesSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Result<Telemetry, Cancelled> {
+        let telemetry = self.step(settings, samples, cancel);
+        cancel.check()?;
+        Ok(telemetry)
+    }
+
+    /// The update of [`CcmaesState::update`]; once `cancel` is raised it stops
+    /// before the covariance update (the caller drops the state).
+    fn step(
+        &mut self,
+        settings: &CcmaesSettings,
+        samples: &[Sample],
+        cancel: &Cancel,
+    ) -> Telemetry {
         let (n, lambda) = (self.dim, self.samples_needed(settings));
         if samples.len() < lambda {
             return self.refuse(format!("need {lambda} samples, got {}", samples.len()));
@@ -476,6 +495,9 @@ impl CcmaesState {
             *p = (1.0 - st.c_c) * *p + h * cc * y;
         }
 
+        if cancel.is_cancelled() {
+            return self.refuse("cancelled".into());
+        }
         // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ.
         let delta_h = (1.0 - h) * st.c_c * (2.0 - st.c_c);
         let decay = 1.0 - st.c_1 - st.c_mu + st.c_1 * delta_h;
@@ -599,7 +621,8 @@ mod tests {
 
     fn plain(settings: &CcmaesSettings, x0: &[f64], sigma0: f64) -> CcmaesState {
         let features = FeatureMap::new(FeatureSpec::Linear, 0, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, x0, &vec![sigma0; x0.len()]);
+        let policy =
+            LinearGaussianPolicy::isotropic(features, x0, &vec![sigma0; x0.len()]).unwrap();
         CcmaesState::new(settings, policy, sigma0, 0, 0).unwrap()
     }
 
@@ -637,7 +660,12 @@ mod tests {
             if samples.iter().any(|s| -s.reward < 1e-8) {
                 return Some(evals);
             }
-            if state.update(&settings, &samples).converged.is_some() {
+            if state
+                .update(&settings, &samples, &Cancel::new())
+                .unwrap()
+                .converged
+                .is_some()
+            {
                 return None;
             }
         }
@@ -714,7 +742,7 @@ mod tests {
 
     fn contextual_start(settings: &CcmaesSettings) -> CcmaesState {
         let features = FeatureMap::new(FeatureSpec::Linear, 2, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[0.0; 3], &[1.0; 3]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[0.0; 3], &[1.0; 3]).unwrap();
         CcmaesState::new(settings, policy, 1.0, 2, 0).unwrap()
     }
 
@@ -743,7 +771,7 @@ mod tests {
                 contextual_reward,
             );
             evals += samples.len();
-            let t = state.update(settings, &samples);
+            let t = state.update(settings, &samples, &Cancel::new()).unwrap();
             assert!(t.kept_old_policy.is_none(), "{t:?}");
         }
         state
@@ -792,8 +820,10 @@ mod tests {
                 state.sample(&[0.1, 0.2], &mut rng.clone())
             );
             assert_eq!(
-                restored.update(&settings, &samples),
-                state.update(&settings, &samples)
+                restored
+                    .update(&settings, &samples, &Cancel::new())
+                    .unwrap(),
+                state.update(&settings, &samples, &Cancel::new()).unwrap()
             );
             assert_eq!(restored, state);
         }
@@ -854,14 +884,15 @@ mod tests {
         );
         let settings = base();
         let features = FeatureMap::new(FeatureSpec::Quadratic, 1, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[0.0], &[1.0]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[0.0], &[1.0]).unwrap();
         let err = CcmaesState::new(&settings, policy.clone(), 1.0, 1, 0).unwrap_err();
         assert_eq!(err.field, "policy_features");
         let linear = LinearGaussianPolicy::isotropic(
             FeatureMap::new(FeatureSpec::Linear, 0, 0).unwrap(),
             &[0.0],
             &[1.0],
-        );
+        )
+        .unwrap();
         assert_eq!(
             CcmaesState::new(&settings, linear, 0.0, 0, 0)
                 .unwrap_err()
@@ -875,7 +906,7 @@ mod tests {
         );
         assert_eq!(state.samples_needed(&settings), 6);
         let before = state.clone();
-        let t = state.update(&settings, &[]);
+        let t = state.update(&settings, &[], &Cancel::new()).unwrap();
         assert!(t.kept_old_policy.unwrap().contains("need 6"));
         let nan = Sample {
             context: vec![],
@@ -884,7 +915,8 @@ mod tests {
             generation: 0,
         };
         assert!(state
-            .update(&settings, &vec![nan; 6])
+            .update(&settings, &vec![nan; 6], &Cancel::new())
+            .unwrap()
             .kept_old_policy
             .is_some());
         assert_eq!(state.generation, before.generation);
@@ -895,7 +927,7 @@ mod tests {
     fn initial_distribution_is_the_given_policy_and_constants_are_hansens() {
         let settings = CcmaesSettings::default();
         let features = FeatureMap::new(FeatureSpec::Linear, 1, 0).unwrap();
-        let policy = LinearGaussianPolicy::isotropic(features, &[1.0, -1.0], &[0.5, 2.0]);
+        let policy = LinearGaussianPolicy::isotropic(features, &[1.0, -1.0], &[0.5, 2.0]).unwrap();
         let state = CcmaesState::new(&settings, policy.clone(), 0.5, 1, 0).unwrap();
         assert_eq!(state.policy(), policy);
         assert_eq!(state.mean(&[0.3]), vec![1.0, -1.0]);
@@ -925,7 +957,7 @@ mod tests {
         let mut telemetry = Telemetry::default();
         for _ in 0..400 {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], ellipsoid);
-            telemetry = state.update(&settings, &samples);
+            telemetry = state.update(&settings, &samples, &Cancel::new()).unwrap();
         }
         let exact =
             crate::es::condition_number(MatRef::from_row_major_slice(&state.cov, 6, 6)).unwrap();
@@ -948,7 +980,10 @@ mod tests {
         let mut fired = None;
         for _ in 0..5000 {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], |_, x| -sphere(x));
-            fired = state.update(&settings, &samples).converged;
+            fired = state
+                .update(&settings, &samples, &Cancel::new())
+                .unwrap()
+                .converged;
             if fired.is_some() {
                 break;
             }
@@ -963,7 +998,10 @@ mod tests {
         let mut fired = None;
         for _ in 0..5000 {
             let samples = generation(&state, &tight, &mut rng, |_| vec![], |_, x| -sphere(x));
-            fired = state.update(&tight, &samples).converged;
+            fired = state
+                .update(&tight, &samples, &Cancel::new())
+                .unwrap()
+                .converged;
             if fired.is_some() {
                 break;
             }
@@ -976,7 +1014,11 @@ mod tests {
         let mut state = plain(&low, &[3.0; 4], 1.0);
         let samples = generation(&state, &low, &mut rng, |_| vec![], |_, x| -sphere(x));
         assert_eq!(
-            state.update(&low, &samples).converged.as_deref(),
+            state
+                .update(&low, &samples, &Cancel::new())
+                .unwrap()
+                .converged
+                .as_deref(),
             Some("max_condition")
         );
     }

@@ -31,9 +31,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::{
-    tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, ModelSettings,
-    Scaler, Spectrum, Training, WeightLayout,
+    tagged, untagged, Family, FitShape, FittedLatent, KindFit, LatentError, LatentKind,
+    ModelSettings, Scaler, Spectrum, Training, WeightLayout,
 };
+use crate::budget::{Cost, StepKind};
 use crate::primitives::Dmp;
 use crate::settings::{from_value_strict, SettingError};
 
@@ -263,6 +264,83 @@ impl Family for EigenforceFamily {
         Ok(resolved)
     }
 
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {
+        let settings: EigenforceSettings = settings.parse()?;
+        let n = shape.demonstrations as f64;
+        let (t, nb) = (settings.samples as f64, settings.dmp.n_basis as f64);
+        let k = settings.per_group() as f64;
+        let groups = settings.structure.groups(settings.dof);
+        let d = (settings.dof * settings.dmp.n_basis) as f64;
+        // Per group of g dofs: the thin SVD of Z (N × g·K, X's SVD) with U and
+        // V, the k eigenforces (g·T each) with their weights and encoder rows.
+        let (mut working, mut stored, mut svd, mut forces) = (0.0_f64, 0.0, 0.0, 0.0);
+        for dofs in &groups {
+            let g = dofs.len() as f64;
+            let (rows, cols) = (n.max(g * nb), n.min(g * nb));
+            working = working.max(2.0 * n * g * nb + cols * cols);
+            stored += n.min(g * t) + k * g * (t + 2.0 * nb);
+            svd += svd_flops(rows, cols);
+            forces += k * g * t * (nb + 2.0 * t);
+        }
+        // The weights and their centred copy, Φ, Q, R and Φ⁺ (T × T identity
+        // solved); the residuals encode and decode every row.
+        working += 2.0 * n * d + 2.0 * t * t + 3.0 * t * nb;
+        forces += 2.0 * t * t * nb;
+        svd += 4.0 * n * d * settings.latent_dim as f64;
+        // Scaler, residual variances and the demonstrations' library weights.
+        stored += 3.0 * d + n * settings.latent_dim as f64;
+        Ok(Cost {
+            subject: format!(
+                "an eigenforce fit of {n} demonstrations × {} dofs × {} samples",
+                settings.dof, settings.samples
+            ),
+            // The setting that drives the cost: the forcing samples when their
+            // T² terms dominate, else the size of the library.
+            field: if forces > svd {
+                "samples"
+            } else {
+                "latent_dim"
+            },
+            working_numbers: working,
+            stored_numbers: stored,
+            flops: svd + forces,
+            step: StepKind::Fit,
+            way_out:
+                "use fewer demonstrations, fewer basis functions, or smaller groups (structure)",
+        })
+    }
+
+    fn check_weights_cost(
+        &self,
+        settings: &ModelSettings,
+        shape: FitShape,
+    ) -> Result<Option<Cost>, LatentError> {
+        // The rank check: the singular values (no vectors) of every group's Z.
+        let settings: EigenforceSettings = settings.parse()?;
+        let n = shape.demonstrations as f64;
+        let nb = settings.dmp.n_basis as f64;
+        let d = (settings.dof * settings.dmp.n_basis) as f64;
+        let (mut working, mut flops) = (0.0_f64, 0.0);
+        for dofs in settings.structure.groups(settings.dof) {
+            let c = dofs.len() as f64 * nb;
+            working = working.max(2.0 * n * c);
+            flops += singular_value_flops(n.max(c), n.min(c));
+        }
+        Ok(Some(Cost {
+            subject: format!(
+                "the rank check of an eigenforce library of {n} demonstrations × {} dofs",
+                settings.dof
+            ),
+            field: "latent_dim",
+            working_numbers: working + n * d,
+            stored_numbers: 0.0,
+            flops,
+            step: StepKind::Request,
+            way_out:
+                "use fewer demonstrations, fewer basis functions, or smaller groups (structure)",
+        }))
+    }
+
     fn check_weights(
         &self,
         settings: &ModelSettings,
@@ -373,6 +451,18 @@ impl ForcingBasis {
                 .sum::<f64>()
         })
     }
+}
+
+/// Operations of a thin SVD with both factors of an m × n matrix, m ≥ n
+/// (Golub and Van Loan's R-SVD count, 6mn² + 20n³).
+fn svd_flops(m: f64, n: f64) -> f64 {
+    6.0 * m * n * n + 20.0 * n.powi(3)
+}
+
+/// Operations of the singular values alone of an m × n matrix, m ≥ n
+/// (bidiagonalisation, 4mn² − 4n³/3, and the iterations, rounded up to 4mn²).
+fn singular_value_flops(m: f64, n: f64) -> f64 {
+    4.0 * m * n * n
 }
 
 /// Singular values above `σ₁ · max(rows, cols) · ε` (NumPy's `matrix_rank` rule).
@@ -981,5 +1071,41 @@ mod tests {
                 LatentModel::fit(bad, &weights, &vec![vec![]; 5], &mut rng, &mut |_, _| true);
             assert_eq!(fitted.unwrap_err().field(), "latent_dim");
         }
+    }
+
+    #[test]
+    fn costs_follow_the_group_svds_and_the_budget_refuses_large_fits() {
+        use crate::budget::Budget;
+        let shape = |demonstrations| FitShape {
+            demonstrations,
+            weight_dim: 120,
+            context_dim: 0,
+        };
+        let lay = layout(12, 10);
+        let joint = settings(12, json!({}), &lay);
+        let independent = settings(12, json!({"structure": "independent"}), &lay);
+        let family = EigenforceFamily;
+        let (j, i) = (
+            family.cost(&joint, shape(6000)).unwrap(),
+            family.cost(&independent, shape(6000)).unwrap(),
+        );
+        // One 6000 × 120 SVD against twelve 6000 × 10 ones.
+        assert!(j.flops > svd_flops(6000.0, 120.0));
+        assert!(i.flops < j.flops / 5.0, "{} vs {}", i.flops, j.flops);
+        assert_eq!(j.step, StepKind::Fit);
+        let check = family
+            .check_weights_cost(&joint, shape(6000))
+            .unwrap()
+            .unwrap();
+        assert_eq!(check.step, StepKind::Request);
+        assert!(check.flops < j.flops);
+        // The bench's size fits the defaults; a million demonstrations' rank
+        // check does not fit one request step.
+        joint.check_data(shape(6000), &Budget::default()).unwrap();
+        let err = joint
+            .check_data(shape(1_000_000), &Budget::default())
+            .unwrap_err();
+        assert_eq!(err.field(), "latent_dim", "{err}");
+        assert!(err.to_string().contains("--max-"), "{err}");
     }
 }

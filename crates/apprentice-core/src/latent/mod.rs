@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use thiserror::Error;
 
+use crate::budget::{Budget, Cost};
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
 use crate::primitives::Dmp;
@@ -175,6 +176,19 @@ trait Family: Sync {
     ) -> Result<(), LatentError> {
         Ok(())
     }
+    /// The estimated cost of a fit of `settings` to data of this shape and of
+    /// the model it stores (see [`crate::budget`]), checked before the fit is queued.
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError>;
+    /// The estimated cost of [`Family::check_weights`], which runs on the
+    /// request path (a [`crate::budget::StepKind::Request`] cost), if it does
+    /// more than read the weights.
+    fn check_weights_cost(
+        &self,
+        _settings: &ModelSettings,
+        _shape: FitShape,
+    ) -> Result<Option<Cost>, LatentError> {
+        Ok(None)
+    }
     /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
     /// a context when the kind needs one). `progress(step, objective)` after
     /// every optimiser step or epoch; `false` stops the fit early.
@@ -228,6 +242,17 @@ pub struct Spectrum {
     pub explained_variance_ratio: Vec<f64>,
     /// Components the model keeps of this group (its share of `latent_dim`).
     pub components: usize,
+}
+
+/// The sizes of a fit's training data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FitShape {
+    /// Demonstrations N.
+    pub demonstrations: usize,
+    /// Weights per demonstration D.
+    pub weight_dim: usize,
+    /// Context dimension C.
+    pub context_dim: usize,
 }
 
 /// The checked training data a kind fits.
@@ -299,7 +324,7 @@ pub struct ModelSettings {
     /// The model kind.
     pub kind: LatentKind,
     /// Latent dimension Q (at least 1, below the number of demonstrations and at
-    /// most the weight dimension; see [`ModelSettings::check_data`]).
+    /// most the weight dimension; see [`ModelSettings::check_shape`]).
     pub latent_dim: usize,
     /// The kind's options.
     #[serde(flatten)]
@@ -310,12 +335,12 @@ impl ModelSettings {
     /// Checks the settings against the training data's shape: the one place
     /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights) and a
     /// context is required of the kinds that need one. Errors name the field.
-    pub fn check_data(
-        &self,
-        demonstrations: usize,
-        weight_dim: usize,
-        context_dim: usize,
-    ) -> Result<(), LatentError> {
+    pub fn check_shape(&self, shape: FitShape) -> Result<(), LatentError> {
+        let FitShape {
+            demonstrations,
+            weight_dim,
+            context_dim,
+        } = shape;
         let q = self.latent_dim;
         if q == 0 || q >= demonstrations || q > weight_dim {
             return Err(LatentError::InvalidSetting {
@@ -335,9 +360,30 @@ impl ModelSettings {
     }
 
     /// The kind's checks of the training weights (N finite rows of D) beyond
-    /// [`ModelSettings::check_data`], e.g. `latent_dim` against their rank.
+    /// [`ModelSettings::check_shape`], e.g. `latent_dim` against their rank.
     pub fn check_weights(&self, weights: &[Vec<f64>]) -> Result<(), LatentError> {
         self.kind.family().check_weights(self, weights)
+    }
+
+    /// [`ModelSettings::check_shape`], then the estimated costs of the fit
+    /// (memory, stored size, the whole fit's time) and of the kind's
+    /// [`ModelSettings::check_weights`] (a request step) held against `budget`.
+    pub fn check_data(&self, shape: FitShape, budget: &Budget) -> Result<(), LatentError> {
+        self.check_shape(shape)?;
+        let family = self.kind.family();
+        let fit = family.cost(self, shape)?;
+        let check = family.check_weights_cost(self, shape)?;
+        [Some(fit), check]
+            .into_iter()
+            .flatten()
+            .try_for_each(|cost| {
+                budget
+                    .check(&cost)
+                    .map_err(|e| LatentError::InvalidSetting {
+                        field: cost.field,
+                        message: e.message,
+                    })
+            })
     }
 
     /// The options as the kind's settings type `T`, which sees `kind` and
@@ -449,7 +495,7 @@ impl LatentSettings {
     }
 
     /// Checks each option on its own; errors name the field (`latent_dim` is
-    /// checked against the data by [`ModelSettings::check_data`]).
+    /// checked against the data by [`ModelSettings::check_shape`]).
     pub fn validate(&self) -> Result<(), LatentError> {
         let invalid = |field: &'static str, message: String| {
             Err(LatentError::InvalidSetting { field, message })
@@ -760,7 +806,11 @@ impl LatentModel {
         }
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
-        settings.check_data(n, d, c)?;
+        settings.check_shape(FitShape {
+            demonstrations: n,
+            weight_dim: d,
+            context_dim: c,
+        })?;
         settings.check_weights(weights)?;
         let fit =
             settings

@@ -27,6 +27,9 @@ pub struct Adaptation {
     pub rewards: Vec<f64>,
     /// Success of trial 1..=T, where the task has a criterion.
     pub successes: Vec<Option<bool>>,
+    /// Reward of the run's greedy policy after the last trial, where the
+    /// optimizer has one.
+    pub greedy: Option<f64>,
 }
 
 impl Adaptation {
@@ -49,27 +52,120 @@ pub fn contexts(task: &dyn TaskModel, k: usize, seed: u64) -> Vec<Vec<f64>> {
         .collect()
 }
 
-/// Runs `trials` sequential trials of a new run at `context`; the run is
-/// created from `kind`, `settings` and the optional latent `model`.
-#[allow(clippy::too_many_arguments)]
+/// Stream of the random start points (apart from the contexts).
+const START_STREAM: u64 = 1 << 43;
+
+/// Random initial search distributions: a run's start mean is the search-space
+/// point of a random demonstration (its weights, or its latent point) and its
+/// start σ is `scale` times the demonstrations' per-coordinate standard
+/// deviation there, given to the optimizer as `mean` and `sigma`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RandomStart {
+    /// The demonstrations' points in the run's search space.
+    pub points: Vec<Vec<f64>>,
+    /// Start σ per coordinate.
+    pub sigma: Vec<f64>,
+}
+
+impl RandomStart {
+    /// From the demonstrations' `points`, σ = `scale` × their standard deviation
+    /// (at least 1e-6).
+    pub fn new(points: Vec<Vec<f64>>, scale: f64) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            points.len() >= 2,
+            "a random start needs 2 or more demonstrations"
+        );
+        let n = points.len() as f64;
+        let sigma = (0..points[0].len())
+            .map(|j| {
+                let m = points.iter().map(|p| p[j]).sum::<f64>() / n;
+                let v = points.iter().map(|p| (p[j] - m).powi(2)).sum::<f64>() / n;
+                (scale * v.sqrt()).max(1e-6)
+            })
+            .collect();
+        Ok(RandomStart { points, sigma })
+    }
+
+    /// The start of run `index` of `seed`: `settings` with `mean` and `sigma` set.
+    pub fn settings(&self, settings: Option<&Value>, seed: u64, index: u64) -> Value {
+        let mut rng = stream_rng(seed, START_STREAM + index);
+        let pick = rand::Rng::random_range(&mut rng, 0..self.points.len());
+        let mut out = settings.cloned().unwrap_or_else(|| serde_json::json!({}));
+        out["mean"] = serde_json::json!(self.points[pick]);
+        out["sigma"] = serde_json::json!(self.sigma);
+        out
+    }
+}
+
+/// The search-space points of the task's demonstrations: their stored
+/// weights, or the latent points of `model`.
+pub async fn demonstration_points(
+    client: &Client,
+    task_id: i64,
+    model: Option<i64>,
+) -> anyhow::Result<Vec<Vec<f64>>> {
+    if let Some(model) = model {
+        let answer = client
+            .get(&format!("/v1/tasks/{task_id}/models/{model}"))
+            .await?;
+        return Ok(serde_json::from_value(answer["latent"].clone())?);
+    }
+    let mut points = Vec::new();
+    let mut after = 0;
+    loop {
+        let page = client
+            .get(&format!(
+                "/v1/tasks/{task_id}/demonstrations?limit=1000&after={after}"
+            ))
+            .await?;
+        for item in page["items"].as_array().into_iter().flatten() {
+            points.push(serde_json::from_value(item["weights"].clone())?);
+        }
+        match page["next_after"].as_i64() {
+            Some(next) => after = next,
+            None => return Ok(points),
+        }
+    }
+}
+
+/// How `adapt` creates and works its run.
+#[derive(Debug, Clone, Copy)]
+pub struct AdaptRun<'a> {
+    /// Optimizer kind.
+    pub kind: &'a str,
+    /// Extra optimizer settings (a JSON object).
+    pub settings: Option<&'a Value>,
+    /// Latent model to search in, if any.
+    pub model: Option<i64>,
+    /// Ask the server for the trajectory (else the task decodes the weights).
+    pub include_trajectory: bool,
+}
+
+/// Runs `trials` sequential trials of a new run at `context`, then evaluates
+/// the run's greedy policy there once (not told).
 pub async fn adapt(
     client: &Client,
     task_id: i64,
     task: &dyn TaskModel,
-    kind: &str,
-    settings: Option<&Value>,
-    model: Option<i64>,
+    run: AdaptRun<'_>,
     context: &[f64],
     trials: usize,
     seed: u64,
 ) -> anyhow::Result<Adaptation> {
-    let body = run_body(kind, settings, model, seed)?;
-    let run = client.create_run(task_id, &body).await?;
+    let body = run_body(run.kind, run.settings, run.model, seed)?;
+    let run_id = client.create_run(task_id, &body).await?;
+    let (run, include_trajectory) = (run_id, run.include_trajectory);
     let mut rewards = Vec::with_capacity(trials);
     let mut successes = Vec::with_capacity(trials);
     for _ in 0..trials {
         let trial = client
-            .ask(run, context, "apprentice-sim adapt", true, &|| false)
+            .ask(
+                run,
+                context,
+                "apprentice-sim adapt",
+                include_trajectory,
+                &|| false,
+            )
             .await?;
         let out = task.episode(
             &trial.weights,
@@ -81,11 +177,25 @@ pub async fn adapt(
         rewards.push(out.reward);
         successes.push(out.success);
     }
+    let list: Vec<String> = context.iter().map(|c| format!("{c}")).collect();
+    let policy = client
+        .get(&format!("/v1/runs/{run}/policy?context={}", list.join(",")))
+        .await?;
+    let greedy = match policy["weights"].as_array() {
+        Some(_) => {
+            let weights: Vec<f64> = serde_json::from_value(policy["weights"].clone())?;
+            let trajectory: Option<Vec<Vec<f64>>> =
+                serde_json::from_value(policy["trajectory"].clone())?;
+            Some(task.episode(&weights, trajectory, context, 0).reward)
+        }
+        None => None,
+    };
     Ok(Adaptation {
         context: context.to_vec(),
         run,
         rewards,
         successes,
+        greedy,
     })
 }
 
@@ -146,7 +256,11 @@ pub fn write_outputs(
         csv,
         "context_index,run,trial,reward,best_reward,success,context"
     )?;
+    let mut greedy = std::fs::File::create(dir.join(format!("{name}_greedy.csv")))?;
+    writeln!(greedy, "context_index,run,greedy_reward")?;
     for (i, a) in adaptations.iter().enumerate() {
+        let reward = a.greedy.map_or(String::new(), |g| g.to_string());
+        writeln!(greedy, "{i},{},{reward}", a.run)?;
         for (t, (reward, best)) in a.rewards.iter().zip(a.best_so_far()).enumerate() {
             let success = a.successes[t].map_or(String::new(), |s| u8::from(s).to_string());
             let context: Vec<String> = a.context.iter().map(|c| format!("{c}")).collect();
@@ -224,6 +338,7 @@ mod tests {
             run: 1,
             rewards: rewards.to_vec(),
             successes: successes.iter().map(|s| Some(*s)).collect(),
+            greedy: None,
         }
     }
 
@@ -257,5 +372,22 @@ mod tests {
         assert!(std::fs::read_to_string(svg).unwrap().contains("polyline"));
         let csv = std::fs::read_to_string(dir.path().join("x_adapt.csv")).unwrap();
         assert_eq!(csv.lines().count(), 4);
+        let greedy = std::fs::read_to_string(dir.path().join("x_greedy.csv")).unwrap();
+        assert_eq!(greedy.lines().count(), 2);
+    }
+
+    #[test]
+    fn random_starts_pick_a_demonstration_and_scale_its_spread() {
+        let start = RandomStart::new(vec![vec![0.0, 1.0], vec![2.0, 1.0]], 0.5).unwrap();
+        assert_eq!(start.sigma, vec![0.5, 1e-6]);
+        let a = start.settings(Some(&serde_json::json!({"best": 3})), 1, 0);
+        assert_eq!(a["best"], 3);
+        let mean: Vec<f64> = serde_json::from_value(a["mean"].clone()).unwrap();
+        assert!(start.points.contains(&mean));
+        assert_eq!(
+            a,
+            start.settings(Some(&serde_json::json!({"best": 3})), 1, 0)
+        );
+        assert!(RandomStart::new(vec![vec![1.0]], 1.0).is_err());
     }
 }

@@ -50,19 +50,25 @@ pub async fn setup(
 /// A latent model to fit: kind and latent dimension, written `kind:Q`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LatentSpec {
-    /// `pca`, `gplvm` or `cgplvm`.
+    /// `pca`, `gplvm`, `cgplvm` or `eigenforce`.
     pub kind: String,
     /// Latent dimension Q.
     pub dim: u32,
 }
+
+/// The latent kinds a [`LatentSpec`] may name.
+const LATENT_KINDS: [&str; 4] = ["pca", "gplvm", "cgplvm", "eigenforce"];
 
 impl std::str::FromStr for LatentSpec {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let (kind, dim) = s.split_once(':').ok_or("expected KIND:Q, e.g. cgplvm:2")?;
-        if !["pca", "gplvm", "cgplvm"].contains(&kind) {
-            return Err(format!("unknown model kind {kind:?} (pca, gplvm, cgplvm)"));
+        if !LATENT_KINDS.contains(&kind) {
+            return Err(format!(
+                "unknown model kind {kind:?} ({})",
+                LATENT_KINDS.join(", ")
+            ));
         }
         let dim = dim
             .parse()
@@ -84,13 +90,27 @@ pub async fn setup_with_model(
     latent: Option<&LatentSpec>,
     progress: bool,
 ) -> anyhow::Result<(i64, Option<i64>)> {
+    setup_with_model_options(client, task, demos, seed, latent, None, progress).await
+}
+
+/// [`setup_with_model`] with extra model `options` (a JSON object merged into
+/// the model's body, e.g. an eigenforce library's `structure`).
+pub async fn setup_with_model_options(
+    client: &Client,
+    task: &dyn TaskModel,
+    demos: usize,
+    seed: u64,
+    latent: Option<&LatentSpec>,
+    options: Option<&Value>,
+    progress: bool,
+) -> anyhow::Result<(i64, Option<i64>)> {
     let task_id = setup(client, task, demos, seed).await?;
     eprintln!(
         "task {task_id}: {} with {demos} demonstrations",
         task.spec()
     );
     let model_id = match latent {
-        Some(spec) => Some(fit_model(client, task_id, spec, progress).await?),
+        Some(spec) => Some(fit_model(client, task_id, spec, options, progress).await?),
         None => None,
     };
     Ok((task_id, model_id))
@@ -107,9 +127,18 @@ pub async fn fit_model(
     client: &Client,
     task: i64,
     spec: &LatentSpec,
+    options: Option<&Value>,
     progress: bool,
 ) -> anyhow::Result<i64> {
-    let body = json!({"kind": spec.kind, "latent_dim": spec.dim});
+    let mut body = json!({"kind": spec.kind, "latent_dim": spec.dim});
+    if let Some(options) = options {
+        let map = options
+            .as_object()
+            .ok_or_else(|| anyhow::anyhow!("model options must be a JSON object"))?;
+        for (k, v) in map {
+            body[k] = v.clone();
+        }
+    }
     let model = client
         .post(&format!("/v1/tasks/{task}/models"), &body)
         .await?;
@@ -392,6 +421,7 @@ mod tests {
             }
         );
         assert!("vae:2".parse::<LatentSpec>().is_err());
+        assert_eq!("eigenforce:10".parse::<LatentSpec>().unwrap().dim, 10);
         assert!("cgplvm".parse::<LatentSpec>().is_err());
         let body = run_body("creps", Some(&json!({"epsilon": 1.0})), Some(4), 3).unwrap();
         assert_eq!(body["optimizer"], json!({"kind": "creps", "epsilon": 1.0}));

@@ -105,6 +105,22 @@ enum Command {
         /// Trials per context.
         #[arg(long, default_value_t = 12)]
         trials: usize,
+        /// Runs per context, each from its own random start (with
+        /// `--random-start`).
+        #[arg(long, default_value_t = 1)]
+        inits: usize,
+        /// Start every run at the search-space point of a random demonstration
+        /// with σ = SCALE × the demonstrations' per-coordinate spread (sets the
+        /// optimizer's `mean` and `sigma`).
+        #[arg(long, value_name = "SCALE")]
+        random_start: Option<f64>,
+        /// Extra latent model options as a JSON object (e.g. an eigenforce
+        /// library's `{"structure": "independent"}`).
+        #[arg(long)]
+        latent_options: Option<String>,
+        /// Decode weights locally instead of asking the server for the trajectory.
+        #[arg(long)]
+        local_decode: bool,
         /// Seed of task, demonstrations, runs (seed + context index) and contexts.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -280,6 +296,10 @@ async fn main() -> anyhow::Result<()> {
             demos,
             contexts,
             trials,
+            inits,
+            random_start,
+            latent_options,
+            local_decode,
             seed,
             out,
             server,
@@ -288,42 +308,64 @@ async fn main() -> anyhow::Result<()> {
             let client = Client::new(&server, token)?;
             let model = tasks::from_spec(&task, seed)?;
             let settings = run_args.settings()?;
+            let latent_options: Option<serde_json::Value> = latent_options
+                .as_deref()
+                .map(serde_json::from_str)
+                .transpose()?;
             let RunArgs {
                 optimizer, latent, ..
             } = run_args;
-            let (task_id, model_id) = experiment::setup_with_model(
+            let (task_id, model_id) = experiment::setup_with_model_options(
                 &client,
                 model.as_ref(),
                 demos,
                 seed,
                 latent.as_ref(),
+                latent_options.as_ref(),
                 true,
             )
             .await?;
+            let start = match random_start {
+                Some(scale) => Some(adapt::RandomStart::new(
+                    adapt::demonstration_points(&client, task_id, model_id).await?,
+                    scale,
+                )?),
+                None => None,
+            };
             let mut adaptations = Vec::new();
             for (i, context) in adapt::contexts(model.as_ref(), contexts, seed)
                 .iter()
                 .enumerate()
             {
-                let a = adapt::adapt(
-                    &client,
-                    task_id,
-                    model.as_ref(),
-                    &optimizer,
-                    settings.as_ref(),
-                    model_id,
-                    context,
-                    trials,
-                    seed + i as u64,
-                )
-                .await?;
-                let best = a.best_so_far().last().copied().unwrap_or(f64::NAN);
-                eprintln!(
-                    "context {i} {context:?}: run {}, best reward {best:.3e} (−log10(−R) = {:.2})",
-                    a.run,
-                    adapt::precision(best)
-                );
-                adaptations.push(a);
+                for init in 0..inits {
+                    let index = (i * inits + init) as u64;
+                    let run_settings = match &start {
+                        Some(start) => Some(start.settings(settings.as_ref(), seed, index)),
+                        None => settings.clone(),
+                    };
+                    let run = adapt::AdaptRun {
+                        kind: &optimizer,
+                        settings: run_settings.as_ref(),
+                        model: model_id,
+                        include_trajectory: !local_decode,
+                    };
+                    let a = adapt::adapt(
+                        &client,
+                        task_id,
+                        model.as_ref(),
+                        run,
+                        context,
+                        trials,
+                        seed + index,
+                    )
+                    .await?;
+                    let best = a.best_so_far().last().copied().unwrap_or(f64::NAN);
+                    eprintln!(
+                        "context {i} {context:?} init {init}: run {}, best reward {best:.3e}, greedy {:?}",
+                        a.run, a.greedy
+                    );
+                    adaptations.push(a);
+                }
             }
             let name = experiment::output_name(&model.spec(), &optimizer, latent.as_ref());
             let title = format!(

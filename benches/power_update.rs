@@ -9,7 +9,9 @@
 use std::time::Instant;
 
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
+use apprentice::core::optimizer::{
+    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -55,9 +57,14 @@ fn time_updates(n: usize, updates: usize) -> f64 {
         })
         .collect();
     let mut state = start(n);
+    let cancel = Cancel::new();
     let started = Instant::now();
     for _ in 0..updates {
-        std::hint::black_box(state.update(std::hint::black_box(&pool)));
+        std::hint::black_box(
+            state
+                .update(std::hint::black_box(&pool), &cancel)
+                .expect("not cancelled"),
+        );
     }
     started.elapsed().as_secs_f64() * 1e3 / updates as f64
 }

@@ -123,7 +123,9 @@ fn random_settings_for_every_optimiser_never_panic_the_server() {
                         accepted.set(accepted.get() + 1);
                         let run = response.json["id"].as_i64().unwrap();
                         let trial = server.ask(run, json!({"context": [0.5]})).await;
-                        server.tell(run, trial["id"].as_i64().unwrap(), -1.0).await;
+                        // Positive: `power` without a reward transform
+                        // refuses r ≤ 0 (422 on reward, tested in tests/power.rs).
+                        server.tell(run, trial["id"].as_i64().unwrap(), 0.5).await;
                     }
                     422 => {
                         refused.set(refused.get() + 1);

@@ -52,47 +52,12 @@ pub fn start_policy(
     let d = data.parameter_dim;
     let features = FeatureMap::new(spec.clone(), data.context_dim, data.seed)
         .map_err(|e| SettingError::new("policy_features", e.0))?;
-    let sigma = match &start.sigma {
-        None => None,
-        Some(Sigma::Scalar(s)) => Some(vec![*s; d]),
-        Some(Sigma::PerParameter(s)) if s.len() == d => Some(s.clone()),
-        Some(Sigma::PerParameter(s)) => {
-            return Err(SettingError::new(
-                "sigma",
-                format!("has {} values, expected {d}", s.len()),
-            ))
-        }
-    };
-    if let Some(sigma) = &sigma {
-        if sigma.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(SettingError::new("sigma", "must be positive and finite"));
-        }
-    }
-    if let Some(mean) = &start.mean {
-        if mean.len() != d {
-            return Err(SettingError::new(
-                "mean",
-                format!("has {} values, expected {d}", mean.len()),
-            ));
-        }
+    let sigma = explicit_sigma(start, d)?;
+    if let Some(mean) = explicit_mean(start, d)? {
         let sigma = sigma.unwrap_or_else(|| vec![DEFAULT_SIGMA; d]);
         return LinearGaussianPolicy::isotropic(features, mean, &sigma).map_err(too_large);
     }
-    let use_demonstrations = match data.start_from {
-        Some(StartFrom::Demonstrations) if data.demonstrations.is_empty() => {
-            return Err(SettingError::new("init", "the task has no demonstrations"))
-        }
-        Some(StartFrom::Demonstrations) => true,
-        Some(StartFrom::Bounds) if data.bounds.is_none() => {
-            return Err(SettingError::new(
-                "init",
-                "the task has no parameter bounds",
-            ))
-        }
-        Some(StartFrom::Bounds) => false,
-        None => !data.demonstrations.is_empty(),
-    };
-    if use_demonstrations {
+    if use_demonstrations(data)? {
         let (contexts, weights): (Vec<Vec<f64>>, Vec<Vec<f64>>) =
             data.demonstrations.iter().cloned().unzip();
         let n = weights.len() as f64;
@@ -103,7 +68,7 @@ pub fn start_policy(
             })
             .sum::<f64>()
             / d as f64;
-        let floor = (DEMONSTRATION_VARIANCE_FLOOR * mean_variance).max(1e-12);
+        let floor = variance_floor(mean_variance);
         let fitted =
             LinearGaussianPolicy::from_demonstrations(features.clone(), &weights, &contexts, floor)
                 .map_err(|e| {
@@ -120,7 +85,69 @@ pub fn start_policy(
             None => fitted,
         });
     }
-    let (mean, default_sigma) = match data.bounds {
+    let (mean, default_sigma) = bounds_or_origin(data);
+    LinearGaussianPolicy::isotropic(features, &mean, &sigma.unwrap_or(default_sigma))
+        .map_err(too_large)
+}
+
+/// The explicit σ of `start` (length D, positive and finite), if any.
+fn explicit_sigma(start: &StartSettings, d: usize) -> Result<Option<Vec<f64>>, SettingError> {
+    let sigma = match &start.sigma {
+        None => return Ok(None),
+        Some(Sigma::Scalar(s)) => vec![*s; d],
+        Some(Sigma::PerParameter(s)) if s.len() == d => s.clone(),
+        Some(Sigma::PerParameter(s)) => {
+            return Err(SettingError::new(
+                "sigma",
+                format!("has {} values, expected {d}", s.len()),
+            ))
+        }
+    };
+    if sigma.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        return Err(SettingError::new("sigma", "must be positive and finite"));
+    }
+    Ok(Some(sigma))
+}
+
+/// The explicit mean of `start` (length D), if any.
+fn explicit_mean(start: &StartSettings, d: usize) -> Result<Option<&[f64]>, SettingError> {
+    match &start.mean {
+        Some(mean) if mean.len() != d => Err(SettingError::new(
+            "mean",
+            format!("has {} values, expected {d}", mean.len()),
+        )),
+        mean => Ok(mean.as_deref()),
+    }
+}
+
+/// Whether the start is fitted to the demonstrations (else bounds or zero).
+fn use_demonstrations(data: &StartData<'_>) -> Result<bool, SettingError> {
+    Ok(match data.start_from {
+        Some(StartFrom::Demonstrations) if data.demonstrations.is_empty() => {
+            return Err(SettingError::new("init", "the task has no demonstrations"))
+        }
+        Some(StartFrom::Demonstrations) => true,
+        Some(StartFrom::Bounds) if data.bounds.is_none() => {
+            return Err(SettingError::new(
+                "init",
+                "the task has no parameter bounds",
+            ))
+        }
+        Some(StartFrom::Bounds) => false,
+        None => !data.demonstrations.is_empty(),
+    })
+}
+
+/// The floor of start variances fitted to demonstrations whose per-parameter
+/// variances average `mean_variance`.
+fn variance_floor(mean_variance: f64) -> f64 {
+    (DEMONSTRATION_VARIANCE_FLOOR * mean_variance).max(1e-12)
+}
+
+/// The mean and σ of a start from the bounds, or the origin and [`DEFAULT_SIGMA`].
+fn bounds_or_origin(data: &StartData<'_>) -> (Vec<f64>, Vec<f64>) {
+    let d = data.parameter_dim;
+    match data.bounds {
         Some(bounds) => (
             bounds.centre(),
             bounds
@@ -131,9 +158,48 @@ pub fn start_policy(
                 .collect(),
         ),
         None => (vec![0.0; d], vec![DEFAULT_SIGMA; d]),
-    };
-    LinearGaussianPolicy::isotropic(features, &mean, &sigma.unwrap_or(default_sigma))
-        .map_err(too_large)
+    }
+}
+
+/// The context-free, diagonal start of a sampling optimiser without a full
+/// covariance (`power`): the same choice and values as [`start_policy`]'s
+/// mean and covariance diagonal with constant features, in O(N·D) rather than
+/// O(N·D²) time and D² memory. Returns (mean, variance).
+pub fn start_diagonal(
+    start: &StartSettings,
+    data: &StartData<'_>,
+) -> Result<(Vec<f64>, Vec<f64>), SettingError> {
+    let d = data.parameter_dim;
+    let sigma = explicit_sigma(start, d)?;
+    let squared = |s: Vec<f64>| s.iter().map(|s| s * s).collect::<Vec<f64>>();
+    if let Some(mean) = explicit_mean(start, d)? {
+        let sigma = sigma.unwrap_or_else(|| vec![DEFAULT_SIGMA; d]);
+        return Ok((mean.to_vec(), squared(sigma)));
+    }
+    if use_demonstrations(data)? {
+        let weights: Vec<&[f64]> = data.demonstrations.iter().map(|(_, w)| &w[..]).collect();
+        let n = weights.len() as f64;
+        let mean: Vec<f64> = (0..d)
+            .map(|j| weights.iter().map(|w| w[j]).sum::<f64>() / n)
+            .collect();
+        let variance: Vec<f64> = (0..d)
+            .map(|j| {
+                weights
+                    .iter()
+                    .map(|w| (w[j] - mean[j]).powi(2))
+                    .sum::<f64>()
+                    / n
+            })
+            .collect();
+        let floor = variance_floor(variance.iter().sum::<f64>() / d as f64);
+        let variance = match sigma {
+            Some(sigma) => squared(sigma),
+            None => variance.iter().map(|v| v.max(floor)).collect(),
+        };
+        return Ok((mean, variance));
+    }
+    let (mean, default_sigma) = bounds_or_origin(data);
+    Ok((mean, squared(sigma.unwrap_or(default_sigma))))
 }
 
 /// An allocation that failed at the start as a setting error on the kind (a

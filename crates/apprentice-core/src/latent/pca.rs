@@ -16,7 +16,7 @@ use serde_json::{Map, Value};
 
 use super::{
     tagged, untagged, Family, FitShape, FittedLatent, KindFit, LatentError, LatentKind,
-    LatentSettings, ModelSettings, Training,
+    LatentSettings, ModelSettings, Training, WeightLayout,
 };
 use crate::budget::{Cost, StepKind};
 use crate::settings::SettingError;
@@ -42,6 +42,7 @@ impl Family for PcaFamily {
         kind: LatentKind,
         latent_dim: usize,
         options: &Map<String, Value>,
+        _layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
         LatentSettings::resolve_request(kind, latent_dim, options, false)
     }

@@ -33,6 +33,20 @@ const INITIAL_NOISE: f64 = 1e-2;
 /// is interpolating noise, longer than 100 boxes is a constant.
 const LENGTHSCALE_BOUNDS: [f64; 2] = [1e-2, 1e2];
 
+/// The BO-CPS kernel of the VTAE paper (Appendix A.4):
+/// k = c₁·Matérn(ν = 1.5, ARD) + W + c₂, each hyperparameter's initial value and
+/// bounds as the paper gives them.
+mod paper {
+    /// c₁: initial value and bounds.
+    pub const SIGNAL: (f64, [f64; 2]) = (100.0, [1e-3, 1e5]);
+    /// Every ARD length-scale: initial value and bounds.
+    pub const LENGTHSCALE: (f64, [f64; 2]) = (1.0, [1e-2, 1e2]);
+    /// W, the white-noise level: initial value and bounds.
+    pub const NOISE: (f64, [f64; 2]) = (1.0, [1e-5, 1e5]);
+    /// c₂, the additive constant: initial value and bounds.
+    pub const BIAS: (f64, [f64; 2]) = (100.0, [1e-2, 1e5]);
+}
+
 /// The stationary kernel of the surrogate (always · constant + white).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -73,8 +87,22 @@ pub enum BoStart {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum BoPreset {
-    /// Metzen/Fabisch BO-CPS: Matérn 3/2 ARD · constant + white, κ = 2.
+    /// BO-CPS as the VTAE paper configures it (Appendix A.4): the kernel
+    /// c₁·Matérn 3/2 ARD + white + c₂ with the paper's initial values and bounds
+    /// (the `kernel` setting picks the stationary part, `matern32` by default),
+    /// on raw inputs, κ = 2.
     BoCps,
+}
+
+/// The coordinates the GP sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputScaling {
+    /// x scaled to the unit cube by the search box, s by the context bounds
+    /// (the default): length-scales are fractions of the box.
+    UnitCube,
+    /// x and s as they are (BO-CPS): length-scales are in the space's own units.
+    Raw,
 }
 
 /// Settings of `bo-ucb`; every field has a default and unknown keys are refused.
@@ -86,6 +114,13 @@ pub struct BoUcbSettings {
     pub preset: Option<BoPreset>,
     /// Stationary kernel (default `se`; `matern32` under `bo-cps`).
     pub kernel: KernelChoice,
+    /// The GP's input coordinates (default `unit-cube`; `raw` under `bo-cps`).
+    pub inputs: InputScaling,
+    /// The box searched, replacing the space's (the task's bounds, or a latent
+    /// model's box); its length must be the searched dimension. The VTAE paper
+    /// searches [−3, 3]^Q.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub search_box: Option<SearchBox>,
     /// κ of UCB (default 1, the c-GPLVM paper; 2 under `bo-cps`).
     pub kappa: f64,
     /// `fixed` κ (default) or the `gp-ucb` schedule.
@@ -123,6 +158,8 @@ impl Default for BoUcbSettings {
         BoUcbSettings {
             preset: None,
             kernel: KernelChoice::Se,
+            inputs: InputScaling::UnitCube,
+            search_box: None,
             kappa: 1.0,
             kappa_schedule: KappaSchedule::Fixed,
             delta: 0.1,
@@ -151,6 +188,9 @@ impl BoUcbSettings {
                     .entry("kernel")
                     .or_insert_with(|| Value::String("matern32".into()));
                 object.entry("kappa").or_insert_with(|| Value::from(2.0));
+                object
+                    .entry("inputs")
+                    .or_insert_with(|| Value::String("raw".into()));
             }
         }
         let settings: BoUcbSettings = from_value_strict(Value::Object(object))?;
@@ -161,6 +201,22 @@ impl BoUcbSettings {
     fn validate(&self) -> Result<(), SettingError> {
         if !(self.kappa.is_finite() && self.kappa >= 0.0) {
             return Err(SettingError::new("kappa", "must be a finite number ≥ 0"));
+        }
+        if let Some(b) = &self.search_box {
+            if b.lower.is_empty() || b.lower.len() != b.upper.len() {
+                return Err(SettingError::new(
+                    "search_box",
+                    "needs lower and upper of one equal, non-zero length",
+                ));
+            }
+            for (i, (lo, hi)) in b.lower.iter().zip(&b.upper).enumerate() {
+                if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                    return Err(SettingError::new(
+                        format!("search_box.lower[{i}]"),
+                        "must be finite and below search_box.upper",
+                    ));
+                }
+            }
         }
         if !(self.delta > 0.0 && self.delta < 1.0) {
             return Err(SettingError::new("delta", "must be in (0, 1)"));
@@ -276,27 +332,68 @@ pub struct BoUcbState {
     pub fitted_on: usize,
     /// Telemetry of the last refit.
     pub last_refit: Option<RefitTelemetry>,
+    /// Bounds of each kernel hyperparameter in parameter order (BO-CPS); `None`:
+    /// the fixed bounds of [`LENGTHSCALE_BOUNDS`] and the GP fit's defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit_bounds: Option<Vec<[f64; 2]>>,
 }
 
 impl BoUcbState {
     /// The state of a new run searching `search_box` over contexts in `context_box`.
     pub fn new(settings: BoUcbSettings, search_box: SearchBox, context_box: SearchBox) -> Self {
         let dim = search_box.lower.len() + context_box.lower.len();
-        let stationary = Ard::all(dim, INITIAL_LENGTHSCALE);
+        let paper = settings.preset == Some(BoPreset::BoCps);
+        let lengthscale = match paper {
+            true => paper::LENGTHSCALE.0,
+            false => INITIAL_LENGTHSCALE,
+        };
+        let stationary = Ard::all(dim, lengthscale);
         let stationary = match settings.kernel {
             KernelChoice::Se => Kernel::SeArd(stationary),
             KernelChoice::Matern32 => Kernel::Matern32Ard(stationary),
             KernelChoice::Matern52 => Kernel::Matern52Ard(stationary),
         };
-        let kernel = Kernel::Sum {
-            terms: vec![
-                Kernel::Product {
-                    factors: vec![Kernel::Constant { variance: 1.0 }, stationary],
+        let (kernel, fit_bounds) = match paper {
+            // c₁·M + W + c₂; parameter order c₁, ℓ₁..ℓ_dim, W, c₂.
+            true => (
+                Kernel::Sum {
+                    terms: vec![
+                        Kernel::Product {
+                            factors: vec![
+                                Kernel::Constant {
+                                    variance: paper::SIGNAL.0,
+                                },
+                                stationary,
+                            ],
+                        },
+                        Kernel::White {
+                            variance: paper::NOISE.0,
+                        },
+                        Kernel::Constant {
+                            variance: paper::BIAS.0,
+                        },
+                    ],
                 },
-                Kernel::White {
-                    variance: INITIAL_NOISE,
+                Some(
+                    std::iter::once(paper::SIGNAL.1)
+                        .chain(std::iter::repeat_n(paper::LENGTHSCALE.1, dim))
+                        .chain([paper::NOISE.1, paper::BIAS.1])
+                        .collect(),
+                ),
+            ),
+            false => (
+                Kernel::Sum {
+                    terms: vec![
+                        Kernel::Product {
+                            factors: vec![Kernel::Constant { variance: 1.0 }, stationary],
+                        },
+                        Kernel::White {
+                            variance: INITIAL_NOISE,
+                        },
+                    ],
                 },
-            ],
+                None,
+            ),
         };
         BoUcbState {
             settings,
@@ -308,6 +405,7 @@ impl BoUcbState {
             generation: 0,
             fitted_on: 0,
             last_refit: None,
+            fit_bounds,
         }
     }
 
@@ -316,8 +414,12 @@ impl BoUcbState {
         self.search_box.lower.len()
     }
 
-    /// The GP input of (x, s): both scaled to the unit cube by their boxes.
+    /// The GP input of (x, s): both scaled to the unit cube by their boxes, or
+    /// as they are with raw inputs.
     fn input(&self, x: &[f64], context: &[f64]) -> Vec<f64> {
+        if self.settings.inputs == InputScaling::Raw {
+            return x.iter().chain(context).copied().collect();
+        }
         let scale = |v: f64, lo: f64, hi: f64| if hi > lo { (v - lo) / (hi - lo) } else { 0.0 };
         let xs = x
             .iter()
@@ -330,8 +432,15 @@ impl BoUcbState {
         xs.chain(ss).collect()
     }
 
-    /// x from its unit-cube coordinates.
+    /// x from its GP coordinates (unit cube, or raw), clamped into the box.
     fn unscale(&self, u: &[f64]) -> Vec<f64> {
+        if self.settings.inputs == InputScaling::Raw {
+            return u
+                .iter()
+                .zip(self.search_box.lower.iter().zip(&self.search_box.upper))
+                .map(|(u, (lo, hi))| u.clamp(*lo, *hi))
+                .collect();
+        }
         u.iter()
             .zip(self.search_box.lower.iter().zip(&self.search_box.upper))
             .map(|(u, (lo, hi))| (lo + u * (hi - lo)).clamp(*lo, *hi))
@@ -397,6 +506,7 @@ impl BoUcbState {
             restarts: self.settings.restarts,
             max_iters: self.settings.fit_iterations,
             lengthscale_bounds: LENGTHSCALE_BOUNDS,
+            param_bounds: self.fit_bounds.clone(),
             ..FitSettings::default()
         };
         let report = gp.fit(&fit, &mut rng)?;
@@ -414,6 +524,14 @@ impl BoUcbState {
             milliseconds: started.elapsed().as_secs_f64() * 1e3,
         });
         Ok(())
+    }
+
+    /// The search box in GP coordinates: the unit cube, or the box itself.
+    fn gp_box(&self) -> (Vec<f64>, Vec<f64>) {
+        match self.settings.inputs {
+            InputScaling::Raw => (self.search_box.lower.clone(), self.search_box.upper.clone()),
+            InputScaling::UnitCube => (vec![0.0; self.dim()], vec![1.0; self.dim()]),
+        }
     }
 
     fn acquisition_settings(&self) -> AcquisitionSettings {
@@ -530,13 +648,11 @@ impl BoUcbState {
             },
         }
         .at(observations.len() + 1, surrogate.dim());
-        let unit_context = self.input(&[], context);
-        let unit_context = &unit_context[..];
-        let lower = vec![0.0; self.dim()];
-        let upper = vec![1.0; self.dim()];
+        let gp_context = self.input(&[], context);
+        let (lower, upper) = self.gp_box();
         let best = bo::maximize_ucb(
             &surrogate,
-            unit_context,
+            &gp_context,
             &lower,
             &upper,
             kappa,
@@ -568,12 +684,11 @@ impl BoUcbState {
                 std: None,
             });
         };
-        let unit_context = self.input(&[], context);
-        let lower = vec![0.0; self.dim()];
-        let upper = vec![1.0; self.dim()];
+        let gp_context = self.input(&[], context);
+        let (lower, upper) = self.gp_box();
         let best = bo::maximize_mean(
             gp,
-            &unit_context,
+            &gp_context,
             &lower,
             &upper,
             &self.acquisition_settings(),
@@ -603,9 +718,23 @@ impl KindSettings for BoUcbSettings {
     }
 
     fn start(&self, data: &StartData<'_>) -> Result<BoUcbState, SettingError> {
+        let search_box = match &self.search_box {
+            Some(b) if b.lower.len() != data.parameter_dim => {
+                return Err(SettingError::new(
+                    "search_box",
+                    format!(
+                        "has {} dimensions, the searched space {}",
+                        b.lower.len(),
+                        data.parameter_dim
+                    ),
+                ))
+            }
+            Some(b) => b.clone(),
+            None => data.search_box()?,
+        };
         Ok(BoUcbState::new(
             self.clone(),
-            data.search_box()?,
+            search_box,
             data.context_box.clone(),
         ))
     }
@@ -651,7 +780,13 @@ fn collect_hyperparameters(kernel: &Kernel, out: &mut Map<String, Value>) {
         Kernel::White { variance } => {
             out.insert("noise_variance".into(), Value::from(*variance));
         }
-        Kernel::Sum { terms } => terms.iter().for_each(|k| collect_hyperparameters(k, out)),
+        Kernel::Sum { terms } => terms.iter().for_each(|k| match k {
+            // An additive constant (BO-CPS's c₂), not a signal variance.
+            Kernel::Constant { variance } => {
+                out.insert("bias_variance".into(), Value::from(*variance));
+            }
+            k => collect_hyperparameters(k, out),
+        }),
         Kernel::Product { factors } => factors.iter().for_each(|k| collect_hyperparameters(k, out)),
     }
 }
@@ -807,5 +942,132 @@ mod tests {
             .suggest(gp.as_ref(), &demos, &[], &[2.0], false, &mut rng)
             .unwrap();
         assert_eq!((report.chosen_by.as_str(), report.observations), ("ucb", 2));
+    }
+
+    fn paper_state(lower: f64, upper: f64) -> BoUcbState {
+        let settings = BoUcbSettings::parse(
+            serde_json::json!({"preset": "bo-cps"})
+                .as_object()
+                .unwrap()
+                .clone(),
+        )
+        .unwrap();
+        state(settings, lower, upper)
+    }
+
+    #[test]
+    fn the_bo_cps_preset_is_the_vtae_papers_configuration() {
+        let bo = paper_state(-3.0, 3.0);
+        let s = &bo.settings;
+        assert_eq!(
+            (s.kernel, s.kappa, s.inputs),
+            (KernelChoice::Matern32, 2.0, InputScaling::Raw)
+        );
+        // c₁·Matérn 3/2 (ℓ = 1 on every column) + white (1) + c₂ (100), c₁ = 100.
+        assert_eq!(bo.kernel, Kernel::paper_bo_cps(3));
+        let bounds = bo.fit_bounds.clone().unwrap();
+        assert_eq!(
+            bounds,
+            vec![
+                [1e-3, 1e5],
+                [1e-2, 1e2],
+                [1e-2, 1e2],
+                [1e-2, 1e2],
+                [1e-5, 1e5],
+                [1e-2, 1e5]
+            ]
+        );
+        assert_eq!(bounds.len(), bo.kernel.n_params());
+        // Explicit keys still win over the preset's.
+        let settings = BoUcbSettings::parse(
+            serde_json::json!({"preset": "bo-cps", "kappa": 1.5, "inputs": "unit-cube"})
+                .as_object()
+                .unwrap()
+                .clone(),
+        )
+        .unwrap();
+        assert_eq!(
+            (settings.kappa, settings.inputs),
+            (1.5, InputScaling::UnitCube)
+        );
+        // Without the preset: the kernel and bounds of before.
+        assert!(state(BoUcbSettings::default(), -1.0, 1.0)
+            .fit_bounds
+            .is_none());
+    }
+
+    #[test]
+    fn a_bo_cps_refit_stays_inside_the_papers_bounds_and_asks_inside_the_box() {
+        let mut bo = paper_state(-3.0, 3.0);
+        let observations: Vec<Observation> = (0..15)
+            .map(|i| {
+                let x = -2.8 + 0.4 * i as f64;
+                let s = (i % 5) as f64 * 2.0;
+                observation([x, 0.5 * x], s, -(x - 1.0).powi(2) - 0.1 * s)
+            })
+            .collect();
+        bo.refit(&observations, 7).unwrap();
+        let bounds = bo.fit_bounds.clone().unwrap();
+        let params = bo.kernel.log_params();
+        for (p, [lo, hi]) in params.iter().zip(&bounds) {
+            let v = p.exp();
+            assert!(
+                *lo * (1.0 - 1e-9) <= v && v <= *hi * (1.0 + 1e-9),
+                "{v} outside [{lo}, {hi}]"
+            );
+        }
+        let hyper = &bo.last_refit.as_ref().unwrap().hyperparameters;
+        assert!(hyper["bias_variance"].is_f64() && hyper["signal_variance"].is_f64());
+        // Raw inputs: the GP sees (x, s) as they are, and the suggestion is in the box.
+        assert_eq!(bo.input(&[1.5, -2.0], &[4.0]), vec![1.5, -2.0, 4.0]);
+        let gp = bo.surrogate(&observations).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (x, report) = bo
+            .suggest(gp.as_ref(), &observations, &[], &[4.0], false, &mut rng)
+            .unwrap();
+        assert_eq!(report.chosen_by, "ucb");
+        assert!(x.iter().all(|v| (-3.0..=3.0).contains(v)), "{x:?}");
+        // The reward peaks at x₀ = 1: the greedy policy finds it.
+        let greedy = bo
+            .greedy(gp.as_ref(), &observations, &[4.0], &mut rng)
+            .unwrap();
+        assert!((greedy.x[0] - 1.0).abs() < 0.3, "{:?}", greedy.x);
+    }
+
+    #[test]
+    fn an_explicit_search_box_is_validated_and_replaces_the_spaces_box() {
+        let parse = |v: serde_json::Value| BoUcbSettings::parse(v.as_object().unwrap().clone());
+        let ok =
+            parse(serde_json::json!({"search_box": {"lower": [-3, -3], "upper": [3, 3]}})).unwrap();
+        for (bad, field) in [
+            (
+                serde_json::json!({"lower": [1], "upper": [0]}),
+                "search_box.lower[0]",
+            ),
+            (serde_json::json!({"lower": [], "upper": []}), "search_box"),
+            (
+                serde_json::json!({"lower": [0, 0], "upper": [1]}),
+                "search_box",
+            ),
+        ] {
+            let e = parse(serde_json::json!({ "search_box": bad })).unwrap_err();
+            assert_eq!(e.field, field, "{e:?}");
+        }
+        let context_box = SearchBox {
+            lower: vec![0.0],
+            upper: vec![1.0],
+        };
+        let data = |dim| StartData {
+            parameter_dim: dim,
+            context_dim: 1,
+            bounds: None,
+            context_box: &context_box,
+            demonstrations: &[],
+            start_from: None,
+            seed: 1,
+        };
+        let started = ok.start(&data(2)).unwrap();
+        assert_eq!(started.search_box.lower, vec![-3.0, -3.0]);
+        assert_eq!(ok.start(&data(3)).unwrap_err().field, "search_box");
     }
 }

@@ -56,6 +56,12 @@ pub struct FitSettings {
     /// of 1e-6 of the targets' variance).
     #[serde(default = "default_noise_bounds")]
     pub noise_bounds: [f64; 2],
+    /// Bounds of each hyperparameter in the kernel's parameter order, replacing
+    /// the three per-kind bounds above when given (e.g. BO-CPS bounds its two
+    /// constant kernels differently); its length must be the kernel's number of
+    /// parameters.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub param_bounds: Option<Vec<[f64; 2]>>,
 }
 
 impl Default for FitSettings {
@@ -66,6 +72,7 @@ impl Default for FitSettings {
             lengthscale_bounds: default_lengthscale_bounds(),
             variance_bounds: default_variance_bounds(),
             noise_bounds: default_noise_bounds(),
+            param_bounds: None,
         }
     }
 }
@@ -79,11 +86,19 @@ impl FitSettings {
                 message: "must be at least 1",
             });
         }
+        let each = self
+            .param_bounds
+            .iter()
+            .flatten()
+            .map(|b| ("param_bounds", *b));
         for (field, [lo, hi]) in [
             ("lengthscale_bounds", self.lengthscale_bounds),
             ("variance_bounds", self.variance_bounds),
             ("noise_bounds", self.noise_bounds),
-        ] {
+        ]
+        .into_iter()
+        .chain(each)
+        {
             if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
                 return Err(GpError::Setting {
                     field,
@@ -95,8 +110,17 @@ impl FitSettings {
     }
 
     /// Lower and upper log bounds of each hyperparameter of `kernel`.
-    fn log_bounds(&self, kernel: &Kernel) -> (Vec<f64>, Vec<f64>) {
-        kernel
+    fn log_bounds(&self, kernel: &Kernel) -> Result<(Vec<f64>, Vec<f64>), GpError> {
+        if let Some(bounds) = &self.param_bounds {
+            if bounds.len() != kernel.n_params() {
+                return Err(GpError::Setting {
+                    field: "param_bounds",
+                    message: "must have one entry per kernel hyperparameter",
+                });
+            }
+            return Ok(bounds.iter().map(|[lo, hi]| (lo.ln(), hi.ln())).unzip());
+        }
+        Ok(kernel
             .param_kinds()
             .into_iter()
             .map(|kind| {
@@ -107,7 +131,7 @@ impl FitSettings {
                 };
                 (lo.ln(), hi.ln())
             })
-            .unzip()
+            .unzip())
     }
 }
 
@@ -198,7 +222,7 @@ impl GaussianProcess {
         self.standardization = Standardization::of(&self.y);
         let yt = self.standardized_targets();
         let rows = self.rows();
-        let (lower, upper) = settings.log_bounds(&self.kernel);
+        let (lower, upper) = settings.log_bounds(&self.kernel)?;
         let warm: Vec<f64> = self
             .kernel
             .log_params()

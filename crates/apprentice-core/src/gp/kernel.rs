@@ -705,8 +705,26 @@ impl Kernel {
         }
     }
 
-    /// The `bo-cps` preset (Metzen/Fabisch): Matérn 3/2 ARD · constant + white over
-    /// all `dim` columns (length-scales 1, constant 1, noise 1e-2).
+    /// The VTAE paper's BO-CPS kernel c₁·Matérn 3/2 ARD + white + c₂ at its
+    /// initial values (as `bo_ucb` builds it under the `bo-cps` preset).
+    pub fn paper_bo_cps(dim: usize) -> Kernel {
+        Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Constant { variance: 100.0 },
+                        Kernel::Matern32Ard(Ard::all(dim, 1.0)),
+                    ],
+                },
+                Kernel::White { variance: 1.0 },
+                Kernel::Constant { variance: 100.0 },
+            ],
+        }
+    }
+
+    /// Matérn 3/2 ARD · constant + white over all `dim` columns (length-scales 1,
+    /// constant 1, noise 1e-2); the `bo-cps` preset's kernel before it took the
+    /// VTAE paper's form (see `paper_bo_cps`).
     pub fn bo_cps(dim: usize) -> Kernel {
         Kernel::Sum {
             terms: vec![
@@ -759,6 +777,7 @@ mod tests {
             Kernel::Constant { variance: 1.7 },
             Kernel::default_se(4),
             Kernel::bo_cps(4),
+            Kernel::paper_bo_cps(4),
             Kernel::Sum {
                 terms: vec![latent.clone(), context.clone(), m52.clone()],
             },

@@ -416,6 +416,30 @@ pub struct Decoded {
     pub trajectory: Option<Vec<Vec<f64>>>,
 }
 
+/// Body of `POST .../models/{model_id}/encode`: exactly one of `trajectory` and
+/// `weights`, and the context.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EncodeRequest {
+    /// A trajectory of the task's shape (`steps` rows of `dof` values); encoded
+    /// to weights by the task's encoding first (not for `raw` tasks).
+    #[serde(default)]
+    pub trajectory: Option<Vec<Vec<f64>>>,
+    /// Parameters (length D).
+    #[serde(default)]
+    pub weights: Option<Vec<f64>>,
+    /// Context (length C).
+    #[serde(default)]
+    pub context: Vec<f64>,
+}
+
+/// Answer of `POST .../models/{model_id}/encode`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Encoded {
+    /// The latent point (length Q) the model assigns to the input.
+    pub latent: Vec<f64>,
+}
+
 /// Where a run searches.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]

@@ -21,6 +21,7 @@ const CONTRACT: &[(&str, &str)] = &[
     ("get", "/v1/tasks/{task_id}/models"),
     ("get", "/v1/tasks/{task_id}/models/{model_id}"),
     ("post", "/v1/tasks/{task_id}/models/{model_id}/decode"),
+    ("post", "/v1/tasks/{task_id}/models/{model_id}/encode"),
     ("post", "/v1/tasks/{task_id}/runs"),
     ("get", "/v1/tasks/{task_id}/runs"),
     ("get", "/v1/runs/{run_id}"),

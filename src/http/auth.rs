@@ -45,6 +45,7 @@ const WORKER_POSTS: &[&str] = &[
     "/v1/runs/{run_id}/trials/{trial_id}/fail",
     "/v1/runs/{run_id}/trials/{trial_id}/heartbeat",
     "/v1/tasks/{task_id}/models/{model_id}/decode",
+    "/v1/tasks/{task_id}/models/{model_id}/encode",
 ];
 
 /// Task routes a run-scoped token may not read although they name its task.

@@ -8,8 +8,8 @@ use axum::{Json, Router};
 use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
-    CreatedIds, DecodeRequest, Decoded, Demonstration, Model, NewDemonstrations, NewModel, NewTask,
-    Page, PageQuery, ProblemDetails, Task,
+    CreatedIds, DecodeRequest, Decoded, Demonstration, EncodeRequest, Encoded, Model,
+    NewDemonstrations, NewModel, NewTask, Page, PageQuery, ProblemDetails, Task,
 };
 use crate::service::App;
 
@@ -29,6 +29,7 @@ pub(super) fn router(demonstration_body_limit: usize) -> Router<App> {
         )
         .route("/v1/tasks/{task_id}/models/{model_id}", get(get_model))
         .route("/v1/tasks/{task_id}/models/{model_id}/decode", post(decode))
+        .route("/v1/tasks/{task_id}/models/{model_id}/encode", post(encode))
 }
 
 /// Create a task.
@@ -171,4 +172,23 @@ pub async fn decode(
     JsonBody(request): JsonBody<DecodeRequest>,
 ) -> Result<Json<Decoded>, Problem> {
     Ok(Json(app.decode(task_id, model_id, request).await?))
+}
+
+/// Encode a trajectory (or weights) at a context to a latent point of the model;
+/// 409 unless the model is `ready` and its kind can encode.
+#[utoipa::path(post, path = "/v1/tasks/{task_id}/models/{model_id}/encode", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Model id")),
+    request_body = EncodeRequest,
+    responses(
+        (status = 200, body = Encoded),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn encode(
+    State(app): State<App>,
+    PathIds((task_id, model_id)): PathIds<(i64, i64)>,
+    JsonBody(request): JsonBody<EncodeRequest>,
+) -> Result<Json<Encoded>, Problem> {
+    Ok(Json(app.encode(task_id, model_id, request).await?))
 }

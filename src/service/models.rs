@@ -17,10 +17,15 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
+use super::{motion, page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
-use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
-use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
+use crate::api::{
+    Bounds, DecodeRequest, Decoded, EncodeRequest, Encoded, Encoding, Model, ModelSummary,
+    NewModel, Page, Task,
+};
+use crate::core::latent::{
+    LatentError, LatentKind, LatentModel, ModelSettings, STATE_FORMAT_VERSION,
+};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
 /// Default widening of the latent search box: 10 % of the fitted points' extent.
@@ -355,6 +360,109 @@ impl App {
             trajectory,
         })
     }
+}
+
+impl App {
+    /// Encodes a trajectory (through the task's encoding) or weights at a
+    /// context to the model's latent point. 409 unless the model is ready and
+    /// its kind has an encoder; 422 naming the field for a bad body.
+    pub async fn encode(
+        &self,
+        task_id: i64,
+        model_id: i64,
+        request: EncodeRequest,
+    ) -> ServiceResult<Encoded> {
+        let model = self.model(task_id, model_id).await?;
+        if model.status != ModelStatus::Ready {
+            return Err(ServiceError::Conflict(format!(
+                "model {model_id} is {}, not ready",
+                model.status
+            )));
+        }
+        if !model.kind.has_encoder() {
+            return Err(ServiceError::Conflict(format!(
+                "model {model_id} is a {} model, which cannot encode (kinds that can: {})",
+                model.kind,
+                encoding_kinds()
+            )));
+        }
+        let task = self.task(task_id).await?;
+        let mut errors = FieldErrors::default();
+        errors.context("context", &request.context, &task.context);
+        let weights = match (&request.trajectory, &request.weights) {
+            (Some(_), Some(_)) | (None, None) => {
+                errors.push("trajectory", "needs exactly one of trajectory and weights");
+                None
+            }
+            (None, Some(weights)) => {
+                errors.vector("weights", weights, task.parameter_dim as usize);
+                Some(weights.clone())
+            }
+            (Some(trajectory), None) => trajectory_weights(&task, trajectory, &mut errors),
+        };
+        errors.into_result()?;
+        let weights = weights.expect("input errors were returned above");
+        let stored = self.stored_model(model_id).await?;
+        let latent = stored
+            .model
+            .encode(&weights, &request.context)
+            .map_err(|e| ServiceError::Internal(format!("model {model_id} cannot encode: {e}")))?;
+        Ok(Encoded { latent })
+    }
+}
+
+/// The task's weights of an encode request's trajectory, checked for the task's
+/// shape (`steps` rows of `dof` finite values); `None` with the errors noted.
+fn trajectory_weights(
+    task: &Task,
+    trajectory: &[Vec<f64>],
+    errors: &mut FieldErrors,
+) -> Option<Vec<f64>> {
+    let shape = match (&task.encoding, &task.trajectory) {
+        (Encoding::Raw { .. }, _) | (_, None) => {
+            errors.push("trajectory", "raw tasks take weights, not trajectories");
+            return None;
+        }
+        (_, Some(shape)) => shape,
+    };
+    let mut shaped = true;
+    if trajectory.len() != shape.steps as usize {
+        shaped = false;
+        errors.push(
+            "trajectory",
+            format!(
+                "has {} rows, expected steps = {}",
+                trajectory.len(),
+                shape.steps
+            ),
+        );
+    }
+    for (row, values) in trajectory.iter().enumerate() {
+        if values.len() != shape.dof as usize || values.iter().any(|v| !v.is_finite()) {
+            shaped = false;
+            errors.vector(&format!("trajectory[{row}]"), values, shape.dof as usize);
+        }
+    }
+    if !shaped {
+        return None;
+    }
+    match motion::encode(task, trajectory) {
+        Ok(encoded) => Some(encoded.weights),
+        Err(e) => {
+            errors.push("trajectory", e.to_string());
+            None
+        }
+    }
+}
+
+/// The kinds that can encode, for the 409 of a kind that cannot.
+fn encoding_kinds() -> String {
+    LatentKind::ALL
+        .iter()
+        .filter(|k| k.has_encoder())
+        .map(|k| k.name())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// A fitted model with its summary, before the trajectory error is added.

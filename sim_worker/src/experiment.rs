@@ -50,7 +50,7 @@ pub async fn setup(
 /// A latent model to fit: kind and latent dimension, written `kind:Q`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LatentSpec {
-    /// `pca`, `gplvm` or `cgplvm`.
+    /// `pca`, `gplvm`, `cgplvm` or `vtae`.
     pub kind: String,
     /// Latent dimension Q.
     pub dim: u32,
@@ -61,8 +61,10 @@ impl std::str::FromStr for LatentSpec {
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let (kind, dim) = s.split_once(':').ok_or("expected KIND:Q, e.g. cgplvm:2")?;
-        if !["pca", "gplvm", "cgplvm"].contains(&kind) {
-            return Err(format!("unknown model kind {kind:?} (pca, gplvm, cgplvm)"));
+        if !["pca", "gplvm", "cgplvm", "vtae"].contains(&kind) {
+            return Err(format!(
+                "unknown model kind {kind:?} (pca, gplvm, cgplvm, vtae)"
+            ));
         }
         let dim = dim
             .parse()

@@ -75,6 +75,15 @@ enum Command {
         /// Episodes per point of the learning curve.
         #[arg(long, default_value_t = 25)]
         bin: usize,
+        /// Reuse this task (made by `setup` with the same task spec) instead
+        /// of creating one and uploading demonstrations (`--demos` then only
+        /// titles the plot).
+        #[arg(long)]
+        task_id: Option<i64>,
+        /// Search the latent space of this ready model of `--task-id` instead
+        /// of fitting one (`--latent` then only names the outputs).
+        #[arg(long, requires = "task_id")]
+        model_id: Option<i64>,
         /// Output directory.
         #[arg(long, default_value = "experiments")]
         out: PathBuf,
@@ -228,6 +237,8 @@ async fn main() -> anyhow::Result<()> {
             seed,
             eval,
             bin,
+            task_id,
+            model_id,
             out,
             server,
             token,
@@ -239,15 +250,20 @@ async fn main() -> anyhow::Result<()> {
             let RunArgs {
                 optimizer, latent, ..
             } = run_args;
-            let (task_id, model_id) = experiment::setup_with_model(
-                &client,
-                model.as_ref(),
-                demos,
-                seed,
-                latent.as_ref(),
-                !work.quiet,
-            )
-            .await?;
+            let (task_id, model_id) = match task_id {
+                Some(task_id) => (task_id, model_id),
+                None => {
+                    experiment::setup_with_model(
+                        &client,
+                        model.as_ref(),
+                        demos,
+                        seed,
+                        latent.as_ref(),
+                        !work.quiet,
+                    )
+                    .await?
+                }
+            };
             let body = experiment::run_body(&optimizer, settings.as_ref(), model_id, seed)?;
             let run = client.create_run(task_id, &body).await?;
             eprintln!("run {run}: {}", body["optimizer"]);

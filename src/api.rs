@@ -313,6 +313,30 @@ pub struct NewModel {
     /// Iteration cap of the fit.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
+    /// `vtae` (default) or `vae`: the VTAE with or without its trajectory layer
+    /// (vtae only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(pattern = "^(vtae|vae)$")]
+    pub variant: Option<String>,
+    /// Weight β ≥ 0 of the KL term (vtae only; default 0.1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beta: Option<f64>,
+    /// Training epochs, 1..=100000 (vtae only; default 500).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<u32>,
+    /// Demonstrations per Adam step, at most the number of demonstrations
+    /// (vtae only; default 16).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<u32>,
+    /// Adam step size in (0, 1] (vtae only; default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    /// Adam's first-moment decay in [0, 1) (vtae only; default 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adam_beta1: Option<f64>,
+    /// Adam's second-moment decay in [0, 1) (vtae only; default 0.999).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adam_beta2: Option<f64>,
     /// Widening of each side of the latent search box, as a fraction of the fitted
     /// points' extent (default 0.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]

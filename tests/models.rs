@@ -296,3 +296,148 @@ async fn a_stored_state_of_an_unknown_format_version_is_refused_as_an_internal_e
         server.log()
     );
 }
+
+/// The `vtae` options for a short fit on the 30 demonstrations of the
+/// reaching task (F = 30 steps × 3 dof = 90).
+fn vtae_request(variant: &str, epochs: u32) -> Value {
+    json!({"kind": "vtae", "latent_dim": 2, "variant": variant, "epochs": epochs,
+           "batch_size": 8, "learning_rate": 0.003, "seed": 4})
+}
+
+#[tokio::test]
+async fn vtae_models_fit_trajectories_decode_through_the_encoding_and_host_runs() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 30).await;
+    for variant in ["vtae", "vae"] {
+        let created = server
+            .post(
+                &format!("/v1/tasks/{task}/models"),
+                vtae_request(variant, 150),
+            )
+            .await
+            .expect(202)
+            .json;
+        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        assert_eq!(model["status"], "ready", "{variant}: {model}");
+        assert_eq!(model["kind"], "vtae");
+        assert_eq!(model["iterations"], 150, "one step per epoch: {model}");
+        assert!(
+            model["log_likelihood"].as_f64().unwrap() < 0.0,
+            "−loss: {model}"
+        );
+        let latent = model["latent"].as_array().expect("latent points");
+        assert_eq!(latent.len(), 30);
+        let summary = &model["summary"];
+        assert!(
+            summary["trajectory_rmse"].as_f64().unwrap() < 0.2,
+            "{variant}: {summary}"
+        );
+        let id = model["id"].as_i64().unwrap();
+        let decoded = server
+            .post(
+                &format!("/v1/tasks/{task}/models/{id}/decode"),
+                json!({"latent": latent[3], "context": [0.0, 0.0]}),
+            )
+            .await
+            .expect(200)
+            .json;
+        assert_eq!(decoded["weights"].as_array().unwrap().len(), 24);
+        assert_eq!(decoded["trajectory"].as_array().unwrap().len(), 30);
+        for optimizer in ["bo-ucb", "creps"] {
+            let run = create_run(
+                &server,
+                task,
+                json!({"optimizer": {"kind": optimizer}, "space": {"kind": "latent", "model_id": id}, "seed": 3}),
+            )
+            .await;
+            for i in 0..4 {
+                let trial = server
+                    .ask(run, json!({"context": [0.5, 0.2 * f64::from(i)]}))
+                    .await;
+                assert_eq!(trial["latent"].as_array().unwrap().len(), 2, "{trial}");
+                assert_eq!(trial["weights"].as_array().unwrap().len(), 24);
+                server
+                    .tell(run, trial["id"].as_i64().unwrap(), -(i as f64))
+                    .await;
+            }
+        }
+    }
+    // Progress while fitting: epochs and −loss before the fit is done.
+    let created = server
+        .post(
+            &format!("/v1/tasks/{task}/models"),
+            vtae_request("vtae", 100_000),
+        )
+        .await
+        .expect(202)
+        .json;
+    let id = created["id"].as_i64().unwrap();
+    let started = Instant::now();
+    loop {
+        let model = server
+            .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+            .await;
+        assert!(
+            model["status"] == "fitting" || model["status"] == "queued",
+            "{model}"
+        );
+        if model["iterations"].as_i64().unwrap() > 0 {
+            assert!(model["log_likelihood"].as_f64().unwrap() < 0.0, "{model}");
+            break;
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "{model}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test]
+async fn bad_vtae_requests_are_refused_and_change_nothing() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 12).await;
+    let raw = create_task(
+        &server,
+        json!({"name": "raw", "encoding": {"kind": "raw", "dim": 24}}),
+    )
+    .await;
+    server
+        .post(
+            &format!("/v1/tasks/{raw}/demonstrations"),
+            json!({"demonstrations": (0..20).map(|i| json!({"weights": vec![f64::from(i) * 0.1; 24]})).collect::<Vec<_>>()}),
+        )
+        .await
+        .expect(201);
+    let before = server.row_counts().await;
+    let vtae = |extra: Value| {
+        let mut body = json!({"kind": "vtae", "latent_dim": 2, "batch_size": 8});
+        for (k, v) in extra.as_object().unwrap() {
+            body[k] = v.clone();
+        }
+        body
+    };
+    for (t, body, field) in [
+        (task, vtae(json!({"beta": -0.5})), "beta"),
+        (task, vtae(json!({"epochs": 0})), "epochs"),
+        (task, vtae(json!({"batch_size": 13})), "batch_size"),
+        (task, vtae(json!({"batch_size": 0})), "batch_size"),
+        (task, vtae(json!({"learning_rate": 0.0})), "learning_rate"),
+        (task, vtae(json!({"adam_beta1": 1.5})), "adam_beta1"),
+        (task, vtae(json!({"variant": "gan"})), "variant"),
+        (task, vtae(json!({"max_iters": 50})), "max_iters"),
+        (task, json!({"kind": "vtae", "latent_dim": 2}), "batch_size"),
+        (
+            task,
+            json!({"kind": "pca", "latent_dim": 2, "beta": 0.1}),
+            "beta",
+        ),
+        (raw, vtae(json!({})), "kind"),
+    ] {
+        let fields = server
+            .post(&format!("/v1/tasks/{t}/models"), body.clone())
+            .await
+            .expect_problem(422);
+        assert!(fields.iter().any(|f| f == field), "{body}: {fields:?}");
+    }
+    assert_eq!(server.row_counts().await, before);
+}

@@ -20,7 +20,10 @@ use serde_json::{Map, Value};
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
 use crate::api::{Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, Task};
-use crate::core::latent::{LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION};
+use crate::core::latent::{
+    resample_trajectory, LatentError, LatentModel, ModelSettings, TrajectoryData,
+    STATE_FORMAT_VERSION,
+};
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
 /// Default widening of the latent search box: 10 % of the fitted points' extent.
@@ -99,6 +102,11 @@ impl App {
             errors.push(field, message);
         }
         errors.into_result()?;
+        let trajectories = if request.kind.needs_trajectories() {
+            Some(trajectory_data(&mut tx, &task, &settings, demonstrations.len()).await?)
+        } else {
+            None
+        };
         let id = store::models::insert(
             &mut tx,
             task_id,
@@ -119,7 +127,11 @@ impl App {
         let queued = self.model(task_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
-            app.fit_in_background(id, task, settings, margin, seed, demonstrations)
+            let data = FitData {
+                demonstrations,
+                trajectories,
+            };
+            app.fit_in_background(id, task, settings, margin, seed, data)
                 .await
         });
         Ok(queued)
@@ -133,8 +145,12 @@ impl App {
         settings: ModelSettings,
         margin: f64,
         seed: u64,
-        demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+        data: FitData,
     ) {
+        let FitData {
+            demonstrations,
+            trajectories,
+        } = data;
         let outcome = async {
             let _slot = self
                 .fit_slots
@@ -156,6 +172,7 @@ impl App {
                     margin,
                     seed,
                     &demonstrations,
+                    trajectories.as_ref(),
                     |iterations, ll| {
                         progress.write().unwrap_or_else(|e| e.into_inner()).insert(
                             id,
@@ -357,6 +374,13 @@ impl App {
     }
 }
 
+/// What a fit learns from: the demonstrations (id, context, weights) and, for
+/// the kinds that need them, their trajectories.
+struct FitData {
+    demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+    trajectories: Option<TrajectoryData>,
+}
+
 /// A fitted model with its summary, before the trajectory error is added.
 struct Fit {
     stored: StoredModel,
@@ -371,15 +395,17 @@ fn fit_model(
     margin: f64,
     seed: u64,
     demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
+    trajectories: Option<&TrajectoryData>,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<Fit, String> {
     let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
     let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let model = LatentModel::fit(
+    let model = LatentModel::fit_with_trajectories(
         settings,
         &weights,
         &contexts,
+        trajectories,
         &mut rng,
         &mut |iteration, ll| {
             progress(iteration, ll);
@@ -409,6 +435,63 @@ fn fit_model(
             demonstration_ids: demonstrations.iter().map(|d| d.0).collect(),
         },
         reconstructed,
+    })
+}
+
+/// The demonstrations' trajectories for a kind that fits trajectories, in id
+/// order: each uploaded trajectory resampled to the task's steps, or the
+/// trajectory its weights decode to (weights-only uploads). A task without
+/// trajectories (`raw`) is refused naming `kind`; settings that do not fit the
+/// data (e.g. a batch larger than the demonstrations) name their field.
+async fn trajectory_data(
+    conn: &mut store::Connection,
+    task: &Task,
+    settings: &ModelSettings,
+    count: usize,
+) -> ServiceResult<TrajectoryData> {
+    let mut errors = FieldErrors::default();
+    let Some(shape) = task.trajectory.as_ref() else {
+        errors.push(
+            "kind",
+            format!(
+                "{} models fit trajectories: the task needs a trajectory shape and a promp or dmp encoding, it is raw",
+                settings.kind
+            ),
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    };
+    let (steps, dof) = (shape.steps as usize, shape.dof as usize);
+    if let Err(LatentError::InvalidSetting { field, message }) =
+        settings.check_trajectories(count, steps, dof)
+    {
+        errors.push(field, message);
+    }
+    errors.into_result()?;
+    let Some(codec) = super::motion::trajectory_codec(conn, task).await? else {
+        let mut errors = FieldErrors::default();
+        errors.push(
+            "demonstrations",
+            "the task's DMP has no start and goal and no demonstration carries them, so weights-only demonstrations have no trajectory",
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    };
+    let mut trajectories = Vec::with_capacity(count);
+    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX).await? {
+        let trajectory = match demo.trajectory {
+            Some(uploaded) => resample_trajectory(&uploaded, steps),
+            None => codec.trajectory(&demo.weights, dof, steps).map_err(|e| {
+                ServiceError::Internal(format!(
+                    "stored weights of demonstration {} do not decode: {e}",
+                    demo.id
+                ))
+            })?,
+        };
+        trajectories.push(trajectory);
+    }
+    Ok(TrajectoryData {
+        trajectories,
+        dt: shape.dt,
+        codec,
     })
 }
 

@@ -3,8 +3,9 @@
 
 use super::{App, ServiceResult};
 use crate::api::{Encoding, Task};
+use crate::core::latent::TrajectoryCodec;
 use crate::core::primitives::{Dmp, PrimitiveError, Promp};
-use crate::store;
+use crate::store::{self, Connection};
 
 /// A demonstration trajectory encoded by the task's primitive.
 pub(super) struct Encoded {
@@ -64,6 +65,49 @@ pub(super) fn encode(task: &Task, trajectory: &[Vec<f64>]) -> Result<Encoded, Pr
             goal: None,
         }),
     }
+}
+
+/// The codec between a task's trajectories and weights that trajectory latent
+/// kinds decode through: the ProMP basis, or the DMP with the start and goal
+/// its decoding uses (the task's, else the demonstrations' mean; see
+/// [`App::trajectory_of`]). `None` for `raw` tasks and for DMP tasks with
+/// neither.
+pub(super) async fn trajectory_codec(
+    conn: &mut Connection,
+    task: &Task,
+) -> ServiceResult<Option<TrajectoryCodec>> {
+    let dt = task.trajectory.as_ref().map_or(1.0, |t| t.dt);
+    Ok(match &task.encoding {
+        Encoding::Promp { basis } => Some(TrajectoryCodec::Promp {
+            promp: Promp {
+                n_basis: *basis as usize,
+            },
+        }),
+        encoding @ Encoding::Dmp { start, goal, .. } => {
+            let dmp = dmp_of(encoding).expect("a dmp encoding has a DMP");
+            let demonstrated = if start.is_none() || goal.is_none() {
+                store::demonstrations::mean_start_goal(conn, task.id).await?
+            } else {
+                None
+            };
+            let start = start
+                .clone()
+                .or_else(|| demonstrated.as_ref().map(|d| d.0.clone()));
+            let goal = goal
+                .clone()
+                .or_else(|| demonstrated.as_ref().map(|d| d.1.clone()));
+            match (start, goal) {
+                (Some(start), Some(goal)) => Some(TrajectoryCodec::Dmp {
+                    dmp,
+                    dt,
+                    start,
+                    goal,
+                }),
+                _ => None,
+            }
+        }
+        Encoding::Raw { .. } => None,
+    })
 }
 
 impl App {

@@ -14,6 +14,7 @@ pub mod kind;
 pub mod latent;
 mod lbfgs;
 pub mod linalg;
+pub mod nn;
 pub mod optimizer;
 pub mod primitives;
 pub mod random;

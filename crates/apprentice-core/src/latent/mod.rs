@@ -13,7 +13,11 @@
 //!   points and kernel fitted jointly by L-BFGS on the exact marginal likelihood;
 //!   has an encoder (L-BFGS on the predictive density);
 //! * **c-GPLVM**: as the GPLVM, with the inputs (x, s) and the context columns s
-//!   fixed to each demonstration's context (see [`gplvm`]); has an encoder.
+//!   fixed to each demonstration's context (see [`gplvm`]); has an encoder;
+//! * **VTAE** (Fabisch et al.): a variational autoencoder of the demonstration
+//!   *trajectories* whose decoder ends in a smoothing trajectory layer, trained
+//!   by Adam (see [`vtae`]); decodes through the task's encoding
+//!   ([`TrajectoryCodec`]); has an encoder (μ of a trajectory).
 //!
 //! A fitted model is plain serde data (it is stored as JSON and must decode the
 //! same numbers after a restart; [`STATE_FORMAT_VERSION`] names its layout); the
@@ -21,6 +25,9 @@
 
 mod gplvm;
 mod pca;
+mod vtae;
+
+pub use vtae::{Variant as VtaeVariant, VtaeSettings};
 
 use std::fmt::Debug;
 use std::sync::Arc;
@@ -32,6 +39,7 @@ use thiserror::Error;
 
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
+use crate::primitives::{Dmp, Promp};
 use crate::settings::{from_value_strict, SettingError};
 
 /// Version of the serialized form of [`LatentModel`]; bump it when the stored
@@ -88,6 +96,8 @@ latent_kinds! {
         "Lawrence's GPLVM over the weights alone (ignores the contexts; has an encoder).";
     Cgplvm => "cgplvm", gplvm::GpFamily { contexts: true },
         "Covariate GPLVM: inputs (x, s) with s fixed to the demonstrations' contexts (needs a context; has an encoder).";
+    Vtae => "vtae", vtae::VtaeFamily,
+        "Variational trajectory autoencoder of the demonstration trajectories, with the smoothing trajectory layer or (`variant: vae`) without (trajectory tasks only; ignores the contexts; has an encoder).";
 }
 
 impl LatentKind {
@@ -104,6 +114,12 @@ impl LatentKind {
     /// Whether the kind needs at least one context column.
     pub fn needs_context(self) -> bool {
         self.family().needs_context()
+    }
+
+    /// Whether the kind learns from the demonstrations' trajectories
+    /// ([`LatentModel::fit_with_trajectories`]) rather than their weights.
+    pub fn needs_trajectories(self) -> bool {
+        self.family().needs_trajectories()
     }
 
     /// Resolves a model request: `options` are the request's keys besides `kind`
@@ -134,6 +150,22 @@ trait Family: Sync {
     fn has_encoder(&self) -> bool;
     /// Whether the kind needs at least one context column.
     fn needs_context(&self) -> bool;
+    /// Whether the kind fits the demonstrations' trajectories (given in
+    /// [`Training::trajectories`]) rather than their weights.
+    fn needs_trajectories(&self) -> bool {
+        false
+    }
+    /// Checks the resolved settings against the trajectory data's shape (N
+    /// demonstrations of `steps` × `dof`), for the kinds that need trajectories.
+    fn check_trajectories(
+        &self,
+        _settings: &ModelSettings,
+        _demonstrations: usize,
+        _steps: usize,
+        _dof: usize,
+    ) -> Result<(), LatentError> {
+        Ok(())
+    }
     /// Strictly parses the request options of `kind` into the kind's resolved
     /// options (defaults filled in, each checked with its field named).
     fn resolve(
@@ -164,6 +196,16 @@ trait FittedLatent: Debug + Send + Sync {
     /// The latent point of standardized weights at a context; `None` when the
     /// kind has no encoder.
     fn encode(&self, weights: &[f64], context: &[f64]) -> Option<Result<Vec<f64>, LatentError>>;
+    /// The trajectory a latent point decodes to directly, for kinds that model
+    /// trajectories (`None` otherwise).
+    fn decode_trajectory(&self, _latent: &[f64]) -> Option<Result<Vec<Vec<f64>>, LatentError>> {
+        None
+    }
+    /// The latent point of a trajectory of the model's shape, for kinds that
+    /// model trajectories (`None` otherwise).
+    fn encode_trajectory(&self, _trajectory: &[Vec<f64>]) -> Option<Result<Vec<f64>, LatentError>> {
+        None
+    }
     /// Relevance of each latent dimension, as the model summary shows it.
     fn relevance(&self) -> Vec<f64>;
     /// Noise variance of the standardized weights.
@@ -187,6 +229,101 @@ struct Training<'a> {
     weights: &'a [Vec<f64>],
     /// N rows of C contexts (C may be 0 unless the kind needs a context).
     contexts: &'a [Vec<f64>],
+    /// The N demonstrations' trajectories, for the kinds that need them.
+    trajectories: Option<&'a TrajectoryData>,
+}
+
+/// How a task's trajectories and weights map to each other, for kinds that
+/// model trajectories: decoding a latent point gives a trajectory, which the
+/// codec encodes to the task's weights (so optimisers and workers see weights
+/// as with every kind); encoding weights decodes them to a trajectory first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "encoding", rename_all = "lowercase", deny_unknown_fields)]
+pub enum TrajectoryCodec {
+    /// A ProMP task: ridge least squares on the basis, evaluation of the basis.
+    Promp {
+        /// The task's basis.
+        promp: Promp,
+    },
+    /// A DMP task: imitation at `dt`; rollouts from `start` to `goal` (the
+    /// task's fixed ones or the demonstrations' mean, as its decoding uses).
+    Dmp {
+        /// The task's DMP.
+        dmp: Dmp,
+        /// Time step (seconds).
+        dt: f64,
+        /// Start of decoded weights' rollouts.
+        start: Vec<f64>,
+        /// Goal of decoded weights' rollouts.
+        goal: Vec<f64>,
+    },
+}
+
+impl TrajectoryCodec {
+    /// The task's weights of a trajectory (T rows of D).
+    pub fn weights(&self, trajectory: &[Vec<f64>]) -> Result<Vec<f64>, LatentError> {
+        let encoded = match self {
+            TrajectoryCodec::Promp { promp } => promp.encode(trajectory),
+            TrajectoryCodec::Dmp { dmp, dt, .. } => dmp.encode(trajectory, *dt).map(|e| e.weights),
+        };
+        encoded.map_err(|e| invalid_data("trajectory", e.to_string()))
+    }
+
+    /// The trajectory (`steps` rows of `dof`) of the task's weights.
+    pub fn trajectory(
+        &self,
+        weights: &[f64],
+        dof: usize,
+        steps: usize,
+    ) -> Result<Vec<Vec<f64>>, LatentError> {
+        let decoded = match self {
+            TrajectoryCodec::Promp { promp } => promp.decode(weights, dof, steps),
+            TrajectoryCodec::Dmp {
+                dmp,
+                dt,
+                start,
+                goal,
+            } => dmp.decode(weights, start, goal, steps, *dt),
+        };
+        decoded.map_err(|e| invalid_data("weights", e.to_string()))
+    }
+}
+
+/// The demonstrations' trajectories a trajectory kind fits: N trajectories of
+/// the task's shape (T rows of D; see [`resample_trajectory`]), their time step
+/// and the task's codec.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryData {
+    /// N trajectories, each `steps` rows of `dof` values.
+    pub trajectories: Vec<Vec<Vec<f64>>>,
+    /// Time step Δt (seconds).
+    pub dt: f64,
+    /// The map to the task's weights.
+    pub codec: TrajectoryCodec,
+}
+
+/// A trajectory of ≥ 1 rows resampled to `steps` ≥ 2 rows, linearly
+/// interpolated at evenly spaced normalized times (the rows are taken to be
+/// evenly spaced over [0, 1], as the task encodings take them).
+pub fn resample_trajectory(trajectory: &[Vec<f64>], steps: usize) -> Vec<Vec<f64>> {
+    let n = trajectory.len();
+    if n == steps || n < 2 {
+        return (0..steps)
+            .map(|j| trajectory[j.min(n.saturating_sub(1))].clone())
+            .collect();
+    }
+    (0..steps)
+        .map(|j| {
+            let pos = j as f64 * (n - 1) as f64 / (steps - 1).max(1) as f64;
+            let i = (pos.floor() as usize).min(n - 2);
+            let w = pos - i as f64;
+            trajectory[i]
+                .iter()
+                .zip(&trajectory[i + 1])
+                .map(|(a, b)| a + w * (b - a))
+                .collect()
+        })
+        .collect()
 }
 
 impl Training<'_> {
@@ -282,6 +419,20 @@ impl ModelSettings {
             });
         }
         Ok(())
+    }
+
+    /// Checks the settings against the trajectories of a trajectory kind (N
+    /// demonstrations of `steps` × `dof`): e.g. the VTAE's `latent_dim` ≤ F and
+    /// `batch_size` ≤ N. No check for the other kinds. Errors name the field.
+    pub fn check_trajectories(
+        &self,
+        demonstrations: usize,
+        steps: usize,
+        dof: usize,
+    ) -> Result<(), LatentError> {
+        self.kind
+            .family()
+            .check_trajectories(self, demonstrations, steps, dof)
     }
 
     /// The options as the kind's settings type `T`, which sees `kind` and
@@ -683,6 +834,22 @@ impl LatentModel {
         rng: &mut dyn RngCore,
         progress: &mut dyn FnMut(usize, f64) -> bool,
     ) -> Result<LatentModel, LatentError> {
+        LatentModel::fit_with_trajectories(settings, weights, contexts, None, rng, progress)
+    }
+
+    /// [`LatentModel::fit`] with the demonstrations' trajectories, which the
+    /// kinds that need trajectories ([`LatentKind::needs_trajectories`]) fit
+    /// (in demonstration order, one per weights row; checked against the
+    /// settings by [`ModelSettings::check_trajectories`]). Other kinds ignore
+    /// them. A VTAE fit reports every epoch to `progress` with −loss.
+    pub fn fit_with_trajectories(
+        settings: impl Into<ModelSettings>,
+        weights: &[Vec<f64>],
+        contexts: &[Vec<f64>],
+        trajectories: Option<&TrajectoryData>,
+        rng: &mut dyn RngCore,
+        progress: &mut dyn FnMut(usize, f64) -> bool,
+    ) -> Result<LatentModel, LatentError> {
         let settings = settings.into();
         let n = weights.len();
         if n < 2 {
@@ -705,11 +872,40 @@ impl LatentModel {
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
         settings.check_data(n, d, c)?;
-        let fit =
-            settings
-                .kind
-                .family()
-                .fit(&settings, Training { weights, contexts }, rng, progress)?;
+        let trajectories = match trajectories {
+            Some(data) if settings.kind.needs_trajectories() => {
+                if data.trajectories.len() != n {
+                    return Err(invalid_data(
+                        "trajectories",
+                        format!("{} for {n} demonstrations", data.trajectories.len()),
+                    ));
+                }
+                let steps = data.trajectories[0].len();
+                let dof = data.trajectories[0].first().map_or(0, Vec::len);
+                settings.check_trajectories(n, steps, dof)?;
+                Some(data)
+            }
+            Some(_) => None,
+            None if settings.kind.needs_trajectories() => {
+                return Err(LatentError::InvalidSetting {
+                    field: "kind",
+                    message: format!(
+                        "{} models fit the demonstrations' trajectories (a promp or dmp task)",
+                        settings.kind
+                    ),
+                })
+            }
+            None => None,
+        };
+        let training = Training {
+            weights,
+            contexts,
+            trajectories,
+        };
+        let fit = settings
+            .kind
+            .family()
+            .fit(&settings, training, rng, progress)?;
         let mut model = LatentModel {
             settings,
             weight_dim: d,
@@ -791,6 +987,26 @@ impl LatentModel {
             .unwrap_or(Err(LatentError::NoEncoder {
                 kind: self.settings.kind,
             }))
+    }
+
+    /// The trajectory a latent point decodes to directly (trajectory kinds:
+    /// the network's output, before the task's encoding), or `None` for kinds
+    /// that model weights.
+    pub fn decode_trajectory(&self, latent: &[f64]) -> Option<Result<Vec<Vec<f64>>, LatentError>> {
+        if let Err(e) = check_vector("latent", latent, self.latent_dim()) {
+            return Some(Err(e));
+        }
+        self.body.decode_trajectory(latent)
+    }
+
+    /// The latent point (μ) of a trajectory of the model's shape (trajectory
+    /// kinds), or `None` for kinds that model weights (encode the trajectory's
+    /// weights with [`LatentModel::encode`] instead).
+    pub fn encode_trajectory(
+        &self,
+        trajectory: &[Vec<f64>],
+    ) -> Option<Result<Vec<f64>, LatentError>> {
+        self.body.encode_trajectory(trajectory)
     }
 
     /// The fitted latent point of each demonstration, in demonstration order.

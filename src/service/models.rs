@@ -24,7 +24,8 @@ use crate::api::{
     NewModel, Page, Task,
 };
 use crate::core::latent::{
-    LatentError, LatentKind, LatentModel, ModelSettings, STATE_FORMAT_VERSION,
+    resample_trajectory, LatentError, LatentKind, LatentModel, ModelSettings, TrajectoryData,
+    STATE_FORMAT_VERSION,
 };
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
@@ -104,6 +105,11 @@ impl App {
             errors.push(field, message);
         }
         errors.into_result()?;
+        let trajectories = if request.kind.needs_trajectories() {
+            Some(trajectory_data(&mut tx, &task, &settings, demonstrations.len()).await?)
+        } else {
+            None
+        };
         let id = store::models::insert(
             &mut tx,
             task_id,
@@ -124,7 +130,11 @@ impl App {
         let queued = self.model(task_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
-            app.fit_in_background(id, task, settings, margin, seed, demonstrations)
+            let data = FitData {
+                demonstrations,
+                trajectories,
+            };
+            app.fit_in_background(id, task, settings, margin, seed, data)
                 .await
         });
         Ok(queued)
@@ -138,8 +148,12 @@ impl App {
         settings: ModelSettings,
         margin: f64,
         seed: u64,
-        demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+        data: FitData,
     ) {
+        let FitData {
+            demonstrations,
+            trajectories,
+        } = data;
         let outcome = async {
             let _slot = self
                 .fit_slots
@@ -161,6 +175,7 @@ impl App {
                     margin,
                     seed,
                     &demonstrations,
+                    trajectories.as_ref(),
                     |iterations, ll| {
                         progress.write().unwrap_or_else(|e| e.into_inner()).insert(
                             id,
@@ -403,10 +418,17 @@ impl App {
         errors.into_result()?;
         let weights = weights.expect("input errors were returned above");
         let stored = self.stored_model(model_id).await?;
-        let latent = stored
-            .model
-            .encode(&weights, &request.context)
-            .map_err(|e| ServiceError::Internal(format!("model {model_id} cannot encode: {e}")))?;
+        // Trajectory kinds encode the trajectory itself (μ of the VTAE's
+        // encoder); the others, and every weights input, encode the weights.
+        let direct = request
+            .trajectory
+            .as_deref()
+            .and_then(|t| stored.model.encode_trajectory(t));
+        let latent = match direct {
+            Some(latent) => latent,
+            None => stored.model.encode(&weights, &request.context),
+        }
+        .map_err(|e| ServiceError::Internal(format!("model {model_id} cannot encode: {e}")))?;
         Ok(Encoded { latent })
     }
 }
@@ -465,6 +487,13 @@ fn encoding_kinds() -> String {
         .join(", ")
 }
 
+/// What a fit learns from: the demonstrations (id, context, weights) and, for
+/// the kinds that need them, their trajectories.
+struct FitData {
+    demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+    trajectories: Option<TrajectoryData>,
+}
+
 /// A fitted model with its summary, before the trajectory error is added.
 struct Fit {
     stored: StoredModel,
@@ -479,15 +508,17 @@ fn fit_model(
     margin: f64,
     seed: u64,
     demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
+    trajectories: Option<&TrajectoryData>,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<Fit, String> {
     let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
     let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let model = LatentModel::fit(
+    let model = LatentModel::fit_with_trajectories(
         settings,
         &weights,
         &contexts,
+        trajectories,
         &mut rng,
         &mut |iteration, ll| {
             progress(iteration, ll);
@@ -517,6 +548,63 @@ fn fit_model(
             demonstration_ids: demonstrations.iter().map(|d| d.0).collect(),
         },
         reconstructed,
+    })
+}
+
+/// The demonstrations' trajectories for a kind that fits trajectories, in id
+/// order: each uploaded trajectory resampled to the task's steps, or the
+/// trajectory its weights decode to (weights-only uploads). A task without
+/// trajectories (`raw`) is refused naming `kind`; settings that do not fit the
+/// data (e.g. a batch larger than the demonstrations) name their field.
+async fn trajectory_data(
+    conn: &mut store::Connection,
+    task: &Task,
+    settings: &ModelSettings,
+    count: usize,
+) -> ServiceResult<TrajectoryData> {
+    let mut errors = FieldErrors::default();
+    let Some(shape) = task.trajectory.as_ref() else {
+        errors.push(
+            "kind",
+            format!(
+                "{} models fit trajectories: the task needs a trajectory shape and a promp or dmp encoding, it is raw",
+                settings.kind
+            ),
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    };
+    let (steps, dof) = (shape.steps as usize, shape.dof as usize);
+    if let Err(LatentError::InvalidSetting { field, message }) =
+        settings.check_trajectories(count, steps, dof)
+    {
+        errors.push(field, message);
+    }
+    errors.into_result()?;
+    let Some(codec) = super::motion::trajectory_codec(conn, task).await? else {
+        let mut errors = FieldErrors::default();
+        errors.push(
+            "demonstrations",
+            "the task's DMP has no start and goal and no demonstration carries them, so weights-only demonstrations have no trajectory",
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    };
+    let mut trajectories = Vec::with_capacity(count);
+    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX).await? {
+        let trajectory = match demo.trajectory {
+            Some(uploaded) => resample_trajectory(&uploaded, steps),
+            None => codec.trajectory(&demo.weights, dof, steps).map_err(|e| {
+                ServiceError::Internal(format!(
+                    "stored weights of demonstration {} do not decode: {e}",
+                    demo.id
+                ))
+            })?,
+        };
+        trajectories.push(trajectory);
+    }
+    Ok(TrajectoryData {
+        trajectories,
+        dt: shape.dt,
+        codec,
     })
 }
 

@@ -68,7 +68,7 @@ for spec in $kinds; do
     [ "$q" = "$spec" ] && q=2
     case "$kind" in
         vtae) body="{\"kind\": \"vtae\", \"latent_dim\": $q}" ;;
-        vae) body="{\"kind\": \"vtae\", \"latent_dim\": $q, \"trajectory_layer\": false}" ;;
+        vae) body="{\"kind\": \"vtae\", \"latent_dim\": $q, \"variant\": \"vae\"}" ;;
         *) body="{\"kind\": \"$kind\", \"latent_dim\": $q}" ;;
     esac
     model_of[$spec]=$(python3 scripts/lib/vtae_grid.py fit "$url" "$task" "$body")

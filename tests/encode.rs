@@ -99,6 +99,7 @@ async fn every_kind_that_can_encode_maps_a_demonstration_back_to_its_latent_poin
         json!({"kind": "pca", "latent_dim": 2}),
         json!({"kind": "gplvm", "latent_dim": 2, "max_iters": 60}),
         json!({"kind": "cgplvm", "latent_dim": 2, "max_iters": 60}),
+        json!({"kind": "vtae", "latent_dim": 2, "epochs": 30}),
     ] {
         let kind = body["kind"].clone();
         let model = ready_model(&server, task, body).await;
@@ -116,13 +117,19 @@ async fn every_kind_that_can_encode_maps_a_demonstration_back_to_its_latent_poin
             .json;
         let latent = vector(&from_trajectory["latent"]);
         assert_eq!(latent.len(), 2, "{kind}: {from_trajectory}");
-        // The trajectory is encoded to the stored weights first: the same point.
         let other = vector(&from_weights["latent"]);
+        assert_eq!(other.len(), 2, "{kind}: {from_weights}");
+        let fitted = vector(&model["latent"][0]);
+        if kind == "vtae" {
+            // μ of the encoder for the demonstration's own trajectory: its fitted point.
+            assert!(distance(&latent, &fitted) < 1e-9, "{latent:?} {fitted:?}");
+            continue;
+        }
+        // The trajectory is encoded to the stored weights first: the same point.
         assert!(
             distance(&latent, &other) < 1e-9,
             "{kind}: {latent:?} {other:?}"
         );
-        let fitted = vector(&model["latent"][0]);
         let spread = vector(&model["summary"]["latent_box"]["upper"])
             .iter()
             .zip(vector(&model["summary"]["latent_box"]["lower"]))

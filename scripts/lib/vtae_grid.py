@@ -198,13 +198,15 @@ def report(url, task, runs, out, seeds, optimizers, models):
     print()
     print(f"### 12 x 12 latent grid, decoded at the mean context ({len(demos)} demonstrations)")
     print("| model | trajectory_rmse (mm) | mean sq. 2nd difference (µm²) | demonstrations' (µm²) "
-          "| grid → nearest demonstration, RMS (mm) | demonstration → nearest other (mm) | grid trajectories farther than any demonstration |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+          "| grid → nearest demonstration, RMS (mm) | demonstration → nearest other (mm) | grid trajectories farther than any demonstration "
+          "| latent box of the fitted points |")
+    print("|---|---:|---:|---:|---:|---:|---:|---|")
     for kind, mid in models:
         g = grid_check(url, task, kind, mid, demos, out)
         rmse = "–" if g["rmse"] is None else f"{1e3 * g['rmse']:.2f}"
         print(f"| {kind} | {rmse} | {1e12 * g['smooth']:.3f} | {1e12 * g['demo_smooth']:.3f} "
-              f"| {1e3 * g['nearest']:.2f} | {1e3 * g['loo']:.2f} | {g['outside']} / 144 |")
+              f"| {1e3 * g['nearest']:.2f} | {1e3 * g['loo']:.2f} | {g['outside']} / 144 "
+              f"| {' × '.join(f'[{l:.2f}, {h:.2f}]' for l, h in zip(*g['box']))} |")
 
 
 if __name__ == "__main__":

@@ -21,9 +21,12 @@ epochs="${VTAE_EPOCHS:-500}"
 dtypes="${VTAE_TORCH_DTYPES:-float32}"
 data=/tmp/apprentice_vtae_data.json
 "$venv/bin/python" bench/vtae_train.py data "$data" "$n" "$t" 7
+# The machine may be shared: the 1-minute load average before each side is printed.
+cut -d' ' -f1 /proc/loadavg >/tmp/apprentice_vtae_load
 VTAE_DATA="$data" VTAE_EPOCHS="$epochs" BENCH_JSON=/tmp/apprentice_vtae_train.json \
-  CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-1}" cargo bench --quiet --bench vtae_train
+  CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-1}" cargo bench --quiet -p apprentice-core --bench vtae_train
 for dtype in $dtypes; do
+  cut -d' ' -f1 /proc/loadavg >"/tmp/torch_vtae_load_$dtype"
   "$venv/bin/python" bench/vtae_train.py torch "$data" "/tmp/torch_vtae_train_$dtype.json" "$epochs" 7 "$dtype"
 done
 "$venv/bin/python" - "$dtypes" "$n" "$t" "$epochs" <<'PY'
@@ -40,13 +43,15 @@ def reached(trace, target):
 dtypes, n, t, epochs = sys.argv[1].split(), sys.argv[2], sys.argv[3], sys.argv[4]
 print()
 print(f"N = {n}, T = {t}, D = 3, {epochs} epochs")
-print("| peer | peer s (all epochs) | ours s (all epochs) | loss level | peer s to it | ours s to it | speed-up at equal loss |")
-print("|---|---:|---:|---:|---:|---:|---:|")
+print("| peer | peer s (all epochs) | ours s (all epochs) | loss level | peer s to it | ours s to it | speed-up at equal loss | load before peer / ours |")
+print("|---|---:|---:|---:|---:|---:|---:|---:|")
+ours_load = open("/tmp/apprentice_vtae_load").read().strip()
 for dtype in dtypes:
     peer = json.load(open(f"/tmp/torch_vtae_train_{dtype}.json"))
     trace = peer["trace"]
     target = max(smoothed(trace)[-1][1], smoothed(ours)[-1][1])
     tp, to = reached(trace, target), reached(ours, target)
     print(f"| PyTorch {peer['torch']} {dtype}, 2 threads | {trace[-1][0]:.2f} | {ours[-1][0]:.2f} | "
-          f"{target:.1f} | {tp:.2f} | {to:.2f} | {tp / to:.1f}x |")
+          f"{target:.1f} | {tp:.2f} | {to:.2f} | {tp / to:.1f}x | "
+          f"{open(f'/tmp/torch_vtae_load_{dtype}').read().strip()} / {ours_load} |")
 PY

@@ -49,6 +49,7 @@ pub async fn serve_until(
         Limits {
             default_lease_seconds: config.lease_seconds,
             concurrent_fits: config.concurrent_fits,
+            budget: config.budget(),
         },
     );
     app.recover_models().await?;
@@ -79,6 +80,7 @@ pub async fn serve_until(
         tracing::info!(per_second, burst = limit.burst, "rate limit on");
         Arc::new(RateLimiter::new(limit))
     });
+    let fits = app.clone();
     let router = http::router(
         app,
         BodyLimits {
@@ -90,6 +92,7 @@ pub async fn serve_until(
             rate_limiter,
         },
         (config.request_timeout_ms > 0).then_some(Duration::from_millis(config.request_timeout_ms)),
+        config.fault_injection,
     );
     on_listening(address)?;
     // Graceful shutdown stops accepting, lets every in-flight request run to
@@ -101,6 +104,8 @@ pub async fn serve_until(
     .with_graceful_shutdown(shutdown)
     .await?;
     tracing::info!("shutting down: in-flight requests finished");
+    fits.stop_fits().await;
+    tracing::info!("latent-model fits stopped");
     stop_tx.send_replace(true);
     reaper.await?;
     store.close().await;

@@ -306,7 +306,7 @@ fn vtae_request(variant: &str, epochs: u32) -> Value {
 
 #[tokio::test]
 async fn vtae_models_fit_trajectories_decode_through_the_encoding_and_host_runs() {
-    let server = Server::start();
+    let mut server = Server::start();
     let task = create_task(&server, reaching_task()).await;
     upload(&server, task, 30).await;
     for variant in ["vtae", "vae"] {
@@ -383,12 +383,66 @@ async fn vtae_models_fit_trajectories_decode_through_the_encoding_and_host_runs(
             "{model}"
         );
         if model["iterations"].as_i64().unwrap() > 0 {
-            assert!(model["log_likelihood"].as_f64().unwrap() < 0.0, "{model}");
+            let loss = model["loss"].as_f64().unwrap();
+            assert!(loss > 0.0, "{model}");
+            assert_eq!(model["log_likelihood"].as_f64().unwrap(), -loss, "{model}");
+            let kl = model["kl"].as_f64().unwrap();
+            assert!(kl.is_finite() && kl >= 0.0 && kl < loss / 0.1, "{model}");
             break;
         }
         assert!(started.elapsed() < Duration::from_secs(60), "{model}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    // A graceful shutdown stops the fit (100000 epochs would take many minutes)
+    // and records it failed, rather than leaving it for the next start.
+    let status = server.stop();
+    assert!(status.success(), "{status:?}: {}", server.log());
+    let server = Server::start_with(server.dir(), &[]);
+    let model = server
+        .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+        .await;
+    assert_eq!(model["status"], "failed", "{model}");
+    assert_eq!(
+        model["error"], "the server shut down during the fit",
+        "{model}"
+    );
+}
+
+#[tokio::test]
+async fn vtae_fits_are_bit_reproducible_given_their_seed() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 30).await;
+    let mut fits = Vec::new();
+    for seed in [4, 4, 5] {
+        let mut body = vtae_request("vtae", 30);
+        body["seed"] = json!(seed);
+        let created = server
+            .post(&format!("/v1/tasks/{task}/models"), body)
+            .await
+            .expect(202)
+            .json;
+        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        assert_eq!(model["status"], "ready", "{model}");
+        let decoded = server
+            .post(
+                &format!("/v1/tasks/{task}/models/{}/decode", model["id"]),
+                json!({"latent": [0.3, -0.2], "context": [0.0, 0.0]}),
+            )
+            .await
+            .expect(200)
+            .json;
+        fits.push((
+            model["latent"].clone(),
+            model["log_likelihood"].clone(),
+            decoded["weights"].clone(),
+        ));
+    }
+    // Same seed: the same bits (JSON numbers round-trip f64 exactly).
+    assert_eq!(fits[0], fits[1]);
+    // Another seed: another network.
+    assert_ne!(fits[0].0, fits[2].0);
+    assert_ne!(fits[0].2, fits[2].2);
 }
 
 #[tokio::test]
@@ -426,6 +480,7 @@ async fn bad_vtae_requests_are_refused_and_change_nothing() {
         (task, vtae(json!({"variant": "gan"})), "variant"),
         (task, vtae(json!({"max_iters": 50})), "max_iters"),
         (task, json!({"kind": "vtae", "latent_dim": 2}), "batch_size"),
+        (task, vtae(json!({"latent_dim": 91})), "latent_dim"),
         (
             task,
             json!({"kind": "pca", "latent_dim": 2, "beta": 0.1}),
@@ -439,5 +494,23 @@ async fn bad_vtae_requests_are_refused_and_change_nothing() {
             .expect_problem(422);
         assert!(fields.iter().any(|f| f == field), "{body}: {fields:?}");
     }
+    // A trajectory with a value that is not a finite f64 never reaches a fit.
+    let mut bad = demonstrations(1);
+    bad[0]["trajectory"][3][1] = json!("__NONFINITE__");
+    let body = serde_json::to_string(&json!({ "demonstrations": bad }))
+        .unwrap()
+        .replace("\"__NONFINITE__\"", "1e999");
+    let fields = server
+        .post_raw(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            "application/json",
+            body,
+        )
+        .await
+        .expect_problem(422);
+    assert!(
+        fields.iter().any(|f| f.starts_with("demonstrations")),
+        "{fields:?}"
+    );
     assert_eq!(server.row_counts().await, before);
 }

@@ -8,6 +8,8 @@
 //! lives in memory and shows in `GET` while fitting; the outcome — `ready` with the
 //! fitted state, or `failed` with the reason — is one write. A server that stops
 //! mid-fit leaves the row unfinished; the next start fails it ([`App::recover_models`]).
+//! A graceful shutdown stops the fits in flight after their current iteration or
+//! epoch and records them `failed` ([`App::stop_fits`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -24,8 +26,8 @@ use crate::api::{
     NewModel, Page, Task,
 };
 use crate::core::latent::{
-    resample_trajectory, LatentError, LatentKind, LatentModel, ModelSettings, TrajectoryData,
-    STATE_FORMAT_VERSION,
+    resample_trajectory, FitShape, FitStep, LatentError, LatentKind, LatentModel, ModelSettings,
+    TrajectoryData, STATE_FORMAT_VERSION,
 };
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
@@ -56,8 +58,10 @@ impl StoredModel {
 pub(super) struct FitProgress {
     /// Optimiser iterations so far.
     pub iterations: i64,
-    /// Current log-likelihood.
+    /// Current log-likelihood (−loss for `vtae`).
     pub log_likelihood: Option<f64>,
+    /// The `vtae` KL term of the last epoch.
+    pub kl: Option<f64>,
 }
 
 impl App {
@@ -70,6 +74,19 @@ impl App {
             tracing::warn!(failed, "failed latent-model fits interrupted by a restart");
         }
         Ok(failed)
+    }
+
+    /// Stops the latent-model fits at shutdown: fits in flight stop after their
+    /// current iteration or epoch and are recorded `failed`, queued ones fail
+    /// without starting. Returns once every fit slot is free, so no fit writes
+    /// after the store closes.
+    pub async fn stop_fits(&self) {
+        self.stop_fits.cancel();
+        let slots = u32::try_from(self.limits.concurrent_fits.max(1)).unwrap_or(u32::MAX);
+        if let Ok(all) = self.fit_slots.acquire_many(slots).await {
+            all.forget();
+        }
+        self.fit_slots.close();
     }
 
     /// Validates a model request, stores it `queued` and starts fitting it in the background.
@@ -98,15 +115,22 @@ impl App {
         let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
         let mut errors = FieldErrors::default();
         if let Err(LatentError::InvalidSetting { field, message }) = settings.check_data(
-            demonstrations.len(),
-            task.parameter_dim as usize,
-            task.context.len(),
+            FitShape {
+                demonstrations: demonstrations.len(),
+                weight_dim: task.parameter_dim as usize,
+                context_dim: task.context.len(),
+                trajectory: task
+                    .trajectory
+                    .as_ref()
+                    .map(|shape| (shape.steps as usize, shape.dof as usize)),
+            },
+            &self.limits.budget,
         ) {
             errors.push(field, message);
         }
         errors.into_result()?;
         let trajectories = if request.kind.needs_trajectories() {
-            Some(trajectory_data(&mut tx, &task, &settings, demonstrations.len()).await?)
+            Some(trajectory_data(&mut tx, &task, demonstrations.len()).await?)
         } else {
             None
         };
@@ -154,19 +178,20 @@ impl App {
             demonstrations,
             trajectories,
         } = data;
+        // The slot is held until the outcome is recorded, so a shutdown waiting
+        // for every slot ([`App::stop_fits`]) waits for that write too.
+        let slot = self.fit_slots.clone().acquire_owned().await;
         let outcome = async {
-            let _slot = self
-                .fit_slots
-                .clone()
-                .acquire_owned()
-                .await
-                .map_err(|_| "the server is shutting down".to_owned())?;
+            if slot.is_err() || self.stop_fits.is_cancelled() {
+                return Err("the server is shutting down".to_owned());
+            }
             let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
             store::models::set_fitting(&mut tx, id, Timestamp::now())
                 .await
                 .map_err(|e| e.to_string())?;
             tx.commit().await.map_err(|e| e.to_string())?;
             let progress = self.model_progress.clone();
+            let stop = self.stop_fits.clone();
             let started = Instant::now();
             let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
             let fit = tokio::task::spawn_blocking(move || {
@@ -176,19 +201,27 @@ impl App {
                     seed,
                     &demonstrations,
                     trajectories.as_ref(),
-                    |iterations, ll| {
+                    |step| {
                         progress.write().unwrap_or_else(|e| e.into_inner()).insert(
                             id,
                             FitProgress {
-                                iterations: iterations as i64,
-                                log_likelihood: ll.is_finite().then_some(ll),
+                                iterations: step.step as i64,
+                                log_likelihood: step
+                                    .objective
+                                    .is_finite()
+                                    .then_some(step.objective),
+                                kl: step.kl.filter(|kl| kl.is_finite()),
                             },
                         );
+                        !stop.is_cancelled()
                     },
                 )
             })
             .await
             .map_err(|e| format!("the fit panicked: {e}"))??;
+            if self.stop_fits.is_cancelled() {
+                return Err("the server shut down during the fit".to_owned());
+            }
             let mut fitted = fit.stored;
             fitted.summary.trajectory_rmse = self
                 .trajectory_rmse(&task, &fit.reconstructed, &weights)
@@ -236,6 +269,7 @@ impl App {
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .remove(&id);
+        drop(slot);
     }
 
     /// RMSE between the trajectories of `reconstructed` and of `original` weights
@@ -305,6 +339,11 @@ impl App {
                 if let Some(progress) = progress {
                     model.iterations = progress.iterations;
                     model.log_likelihood = progress.log_likelihood;
+                    model.kl = progress.kl;
+                    model.loss = progress
+                        .kl
+                        .and(progress.log_likelihood)
+                        .map(|objective| -objective);
                 }
             }
             ModelStatus::Ready => {
@@ -509,7 +548,7 @@ fn fit_model(
     seed: u64,
     demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
     trajectories: Option<&TrajectoryData>,
-    mut progress: impl FnMut(usize, f64),
+    mut progress: impl FnMut(FitStep) -> bool,
 ) -> Result<Fit, String> {
     let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
     let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
@@ -520,10 +559,7 @@ fn fit_model(
         &contexts,
         trajectories,
         &mut rng,
-        &mut |iteration, ll| {
-            progress(iteration, ll);
-            true
-        },
+        &mut progress,
     )
     .map_err(|e| format!("the fit failed: {e}"))?;
     let mut reconstructed = Vec::with_capacity(weights.len());
@@ -553,33 +589,18 @@ fn fit_model(
 
 /// The demonstrations' trajectories for a kind that fits trajectories, in id
 /// order: each uploaded trajectory resampled to the task's steps, or the
-/// trajectory its weights decode to (weights-only uploads). A task without
-/// trajectories (`raw`) is refused naming `kind`; settings that do not fit the
-/// data (e.g. a batch larger than the demonstrations) name their field.
+/// trajectory its weights decode to (weights-only uploads). The settings were
+/// checked against the task's trajectory shape ([`ModelSettings::check_data`]:
+/// a `raw` task is refused naming `kind`).
 async fn trajectory_data(
     conn: &mut store::Connection,
     task: &Task,
-    settings: &ModelSettings,
     count: usize,
 ) -> ServiceResult<TrajectoryData> {
-    let mut errors = FieldErrors::default();
-    let Some(shape) = task.trajectory.as_ref() else {
-        errors.push(
-            "kind",
-            format!(
-                "{} models fit trajectories: the task needs a trajectory shape and a promp or dmp encoding, it is raw",
-                settings.kind
-            ),
-        );
-        return Err(errors.into_result().expect_err("an error was pushed"));
-    };
+    let shape = task.trajectory.as_ref().ok_or_else(|| {
+        ServiceError::Internal("a trajectory kind passed its checks on a raw task".into())
+    })?;
     let (steps, dof) = (shape.steps as usize, shape.dof as usize);
-    if let Err(LatentError::InvalidSetting { field, message }) =
-        settings.check_trajectories(count, steps, dof)
-    {
-        errors.push(field, message);
-    }
-    errors.into_result()?;
     let Some(codec) = super::motion::trajectory_codec(conn, task).await? else {
         let mut errors = FieldErrors::default();
         errors.push(

@@ -34,6 +34,8 @@ fn model_from_row(row: &SqliteRow) -> StoreResult<Model> {
         status: text_enum(row, "status", "models.status")?,
         log_likelihood: row.try_get("log_likelihood")?,
         iterations: row.try_get("iterations")?,
+        loss: None,
+        kl: None,
         fit_ms: row.try_get("fit_ms")?,
         error: row.try_get("error")?,
         created_at: row.try_get("created_at")?,

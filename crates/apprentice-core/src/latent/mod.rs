@@ -37,6 +37,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use thiserror::Error;
 
+use crate::budget::{Budget, Cost};
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
 use crate::primitives::{Dmp, Promp};
@@ -174,15 +175,18 @@ trait Family: Sync {
         latent_dim: usize,
         options: &Map<String, Value>,
     ) -> Result<Map<String, Value>, SettingError>;
+    /// The estimated cost of a fit of `settings` to data of this shape and of
+    /// the model it stores (see [`crate::budget`]), checked before the fit is queued.
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError>;
     /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
-    /// a context when the kind needs one). `progress(step, objective)` after
-    /// every optimiser step or epoch; `false` stops the fit early.
+    /// a context when the kind needs one). `progress` after every optimiser
+    /// step or epoch; `false` stops the fit early.
     fn fit(
         &self,
         settings: &ModelSettings,
         training: Training<'_>,
         rng: &mut dyn RngCore,
-        progress: &mut dyn FnMut(usize, f64) -> bool,
+        progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError>;
     /// Restores a fitted body from its [`FittedLatent::to_json`] form.
     fn restore(&self, body: Value) -> Result<Arc<dyn FittedLatent>, serde_json::Error>;
@@ -220,6 +224,32 @@ trait FittedLatent: Debug + Send + Sync {
     }
     /// The stored form (restored by the kind's [`Family::restore`]).
     fn to_json(&self) -> Value;
+}
+
+/// One step of a fit, as its progress callback sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitStep {
+    /// Optimiser iterations (GPLVM kinds) or epochs (VTAE) so far.
+    pub step: usize,
+    /// The objective so far: the log-likelihood of the GPLVM kinds, −loss of the VTAE.
+    pub objective: f64,
+    /// The VTAE's KL term of the last epoch (summed over demonstrations and latent
+    /// dimensions); `None` for the other kinds.
+    pub kl: Option<f64>,
+}
+
+/// The sizes of a fit's training data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FitShape {
+    /// Demonstrations N.
+    pub demonstrations: usize,
+    /// Weights per demonstration D.
+    pub weight_dim: usize,
+    /// Context dimension C.
+    pub context_dim: usize,
+    /// Steps × dof of the demonstrations' trajectories, for the kinds that fit
+    /// trajectories (`None` for a task without trajectories, or when not needed).
+    pub trajectory: Option<(usize, usize)>,
 }
 
 /// The checked training data a kind fits.
@@ -386,7 +416,7 @@ pub struct ModelSettings {
     /// The model kind.
     pub kind: LatentKind,
     /// Latent dimension Q (at least 1, below the number of demonstrations and at
-    /// most the weight dimension; see [`ModelSettings::check_data`]).
+    /// most the weight dimension; see [`ModelSettings::check_shape`]).
     pub latent_dim: usize,
     /// The kind's options.
     #[serde(flatten)]
@@ -395,14 +425,17 @@ pub struct ModelSettings {
 
 impl ModelSettings {
     /// Checks the settings against the training data's shape: the one place
-    /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights) and a
-    /// context is required of the kinds that need one. Errors name the field.
-    pub fn check_data(
-        &self,
-        demonstrations: usize,
-        weight_dim: usize,
-        context_dim: usize,
-    ) -> Result<(), LatentError> {
+    /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights), a
+    /// context is required of the kinds that need one and trajectories (checked
+    /// by [`ModelSettings::check_trajectories`]) of the kinds that fit them.
+    /// Errors name the field.
+    pub fn check_shape(&self, shape: FitShape) -> Result<(), LatentError> {
+        let FitShape {
+            demonstrations,
+            weight_dim,
+            context_dim,
+            trajectory,
+        } = shape;
         let q = self.latent_dim;
         if q == 0 || q >= demonstrations || q > weight_dim {
             return Err(LatentError::InvalidSetting {
@@ -417,6 +450,18 @@ impl ModelSettings {
                 field: "kind",
                 message: format!("{} needs at least one context column", self.kind),
             });
+        }
+        if self.kind.needs_trajectories() {
+            let Some((steps, dof)) = trajectory else {
+                return Err(LatentError::InvalidSetting {
+                    field: "kind",
+                    message: format!(
+                        "{} models fit the demonstrations' trajectories (a promp or dmp task)",
+                        self.kind
+                    ),
+                });
+            };
+            self.check_trajectories(demonstrations, steps, dof)?;
         }
         Ok(())
     }
@@ -433,6 +478,19 @@ impl ModelSettings {
         self.kind
             .family()
             .check_trajectories(self, demonstrations, steps, dof)
+    }
+
+    /// [`ModelSettings::check_shape`], then the fit's estimated cost held
+    /// against `budget` (memory, stored size, the whole fit's time).
+    pub fn check_data(&self, shape: FitShape, budget: &Budget) -> Result<(), LatentError> {
+        self.check_shape(shape)?;
+        let cost = self.kind.family().cost(self, shape)?;
+        budget
+            .check(&cost)
+            .map_err(|e| LatentError::InvalidSetting {
+                field: cost.field,
+                message: e.message,
+            })
     }
 
     /// The options as the kind's settings type `T`, which sees `kind` and
@@ -544,7 +602,7 @@ impl LatentSettings {
     }
 
     /// Checks each option on its own; errors name the field (`latent_dim` is
-    /// checked against the data by [`ModelSettings::check_data`]).
+    /// checked against the data by [`ModelSettings::check_shape`]).
     pub fn validate(&self) -> Result<(), LatentError> {
         let invalid = |field: &'static str, message: String| {
             Err(LatentError::InvalidSetting { field, message })
@@ -834,21 +892,24 @@ impl LatentModel {
         rng: &mut dyn RngCore,
         progress: &mut dyn FnMut(usize, f64) -> bool,
     ) -> Result<LatentModel, LatentError> {
-        LatentModel::fit_with_trajectories(settings, weights, contexts, None, rng, progress)
+        LatentModel::fit_with_trajectories(settings, weights, contexts, None, rng, &mut |step| {
+            progress(step.step, step.objective)
+        })
     }
 
     /// [`LatentModel::fit`] with the demonstrations' trajectories, which the
     /// kinds that need trajectories ([`LatentKind::needs_trajectories`]) fit
     /// (in demonstration order, one per weights row; checked against the
     /// settings by [`ModelSettings::check_trajectories`]). Other kinds ignore
-    /// them. A VTAE fit reports every epoch to `progress` with −loss.
+    /// them. `progress` sees every [`FitStep`]: a VTAE fit reports every epoch
+    /// with −loss as the objective and the epoch's KL term.
     pub fn fit_with_trajectories(
         settings: impl Into<ModelSettings>,
         weights: &[Vec<f64>],
         contexts: &[Vec<f64>],
         trajectories: Option<&TrajectoryData>,
         rng: &mut dyn RngCore,
-        progress: &mut dyn FnMut(usize, f64) -> bool,
+        progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<LatentModel, LatentError> {
         let settings = settings.into();
         let n = weights.len();
@@ -871,7 +932,6 @@ impl LatentModel {
         }
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
-        settings.check_data(n, d, c)?;
         let trajectories = match trajectories {
             Some(data) if settings.kind.needs_trajectories() => {
                 if data.trajectories.len() != n {
@@ -880,23 +940,19 @@ impl LatentModel {
                         format!("{} for {n} demonstrations", data.trajectories.len()),
                     ));
                 }
-                let steps = data.trajectories[0].len();
-                let dof = data.trajectories[0].first().map_or(0, Vec::len);
-                settings.check_trajectories(n, steps, dof)?;
                 Some(data)
             }
-            Some(_) => None,
-            None if settings.kind.needs_trajectories() => {
-                return Err(LatentError::InvalidSetting {
-                    field: "kind",
-                    message: format!(
-                        "{} models fit the demonstrations' trajectories (a promp or dmp task)",
-                        settings.kind
-                    ),
-                })
-            }
-            None => None,
+            _ => None,
         };
+        settings.check_shape(FitShape {
+            demonstrations: n,
+            weight_dim: d,
+            context_dim: c,
+            trajectory: trajectories.map(|data| {
+                let steps = data.trajectories[0].len();
+                (steps, data.trajectories[0].first().map_or(0, Vec::len))
+            }),
+        })?;
         let training = Training {
             weights,
             contexts,

@@ -36,9 +36,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::{
-    tagged, untagged, Family, FittedLatent, KindFit, LatentError, LatentKind, ModelSettings,
-    Scaler, Training, TrajectoryCodec,
+    tagged, untagged, Family, FitShape, FitStep, FittedLatent, KindFit, LatentError, LatentKind,
+    ModelSettings, Scaler, Training, TrajectoryCodec,
 };
+use crate::budget::{Cost, StepKind};
 use crate::nn::{backward_chain, forward_chain, Activation, Adam, Dense};
 use crate::settings::{from_value_strict, SettingError};
 
@@ -64,6 +65,16 @@ pub enum Variant {
     Vtae,
     /// Without: the ε-path's output is the trajectory.
     Vae,
+}
+
+impl Variant {
+    /// The setting's value, `vtae` or `vae`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Vtae => "vtae",
+            Variant::Vae => "vae",
+        }
+    }
 }
 
 macro_rules! defaults {
@@ -234,12 +245,54 @@ impl Family for VtaeFamily {
         Ok(())
     }
 
+    fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {
+        let s: VtaeSettings = settings.parse()?;
+        let (steps, dof) = shape.trajectory.unwrap_or((0, 0));
+        let net = Shape {
+            steps,
+            dof,
+            latent_dim: s.latent_dim,
+            variant: s.variant,
+            dt: 1.0,
+        };
+        let (groups, parameters) = Prepared::layout(&net);
+        let p = parameters as f64;
+        let (n, t, f) = (
+            shape.demonstrations as f64,
+            steps as f64,
+            (steps * dof) as f64,
+        );
+        let batch = s.batch_size.min(shape.demonstrations) as f64;
+        // Every layer's output, its pre-activation and its gradient for one batch.
+        let widths: f64 = groups.iter().flatten().map(|l| l.n_out as f64).sum();
+        // Parameters, gradient and Adam's two moments; the trajectories and a
+        // batch copy; one batch's activations; (AᵀA)⁻¹ of 2T steps and L.
+        let working = 4.0 * p + (n + batch) * f + 3.0 * widths * batch + 9.0 * t * t;
+        // A sample's forward and backward pass through the dense layers is about
+        // 6 flops per parameter; the trajectory layer 6·T·F; the (2T)³ factorizations
+        // once.
+        let per_sample = 6.0 * p + 6.0 * t * f + 10.0 * widths;
+        Ok(Cost {
+            subject: format!(
+                "a {} fit of {} trajectories of {steps} × {dof} ({parameters} parameters)",
+                s.variant.name(),
+                shape.demonstrations
+            ),
+            field: "epochs",
+            working_numbers: working,
+            stored_numbers: p + n * s.latent_dim as f64 + shape.weight_dim as f64 + 16.0,
+            flops: s.epochs as f64 * n * per_sample + 30.0 * t.powi(3),
+            step: StepKind::Fit,
+            way_out: "use fewer epochs, fewer demonstrations or a task with fewer steps",
+        })
+    }
+
     fn fit(
         &self,
         settings: &ModelSettings,
         training: Training<'_>,
         rng: &mut dyn RngCore,
-        progress: &mut dyn FnMut(usize, f64) -> bool,
+        progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError> {
         let settings: VtaeSettings = settings.parse()?;
         settings
@@ -266,7 +319,11 @@ impl Family for VtaeFamily {
         };
         let x = flatten(&data.trajectories, steps, dof)?;
         let trained = train(&shape, &settings, x.as_ref(), rng, &mut |epoch, loss| {
-            progress(epoch, -loss.total)
+            progress(FitStep {
+                step: epoch,
+                objective: -loss.total,
+                kl: Some(loss.kl),
+            })
         })?;
         let net = Prepared::new(&shape)?;
         let (mu, log_var) = net.encode(&trained.params, x.as_ref());
@@ -955,7 +1012,7 @@ mod tests {
             &vec![vec![]; weights.len()],
             Some(data),
             &mut ChaCha8Rng::seed_from_u64(seed),
-            &mut |_, _| true,
+            &mut |_| true,
         )
         .unwrap()
     }
@@ -1114,5 +1171,42 @@ mod tests {
         )
         .unwrap_err();
         assert_eq!(err.field(), "kind");
+    }
+
+    #[test]
+    fn the_paper_sized_fit_is_within_the_default_budget_and_epochs_drive_the_cost() {
+        let shape = |trajectory| FitShape {
+            demonstrations: 249,
+            weight_dim: 30,
+            context_dim: 1,
+            trajectory,
+        };
+        let paper = shape(Some((76, 3)));
+        let settings = |epochs: usize| {
+            LatentKind::Vtae
+                .settings(
+                    2,
+                    serde_json::json!({"epochs": epochs}).as_object().unwrap(),
+                )
+                .unwrap()
+        };
+        let budget = crate::budget::Budget::default();
+        let cost = VtaeFamily.cost(&settings(500), paper).unwrap();
+        assert_eq!(cost.field, "epochs");
+        // F = 228: about 0.94 F² parameters (15F²/16), stored with the model.
+        assert!(
+            (0.9 * 228.0f64.powi(2)..228.0f64.powi(2))
+                .contains(&(cost.stored_numbers - 249.0 * 2.0)),
+            "{cost:?}"
+        );
+        settings(500).check_data(paper, &budget).unwrap();
+        let long = settings(100_000).check_data(paper, &budget).unwrap_err();
+        assert_eq!(long.field(), "epochs", "{long}");
+        // Ten times the epochs, about ten times the operations.
+        let ratio = VtaeFamily.cost(&settings(5000), paper).unwrap().flops / cost.flops;
+        assert!((9.0..10.1).contains(&ratio), "{ratio}");
+        // Data without trajectories (a raw task) is refused naming the kind.
+        let raw = settings(500).check_data(shape(None), &budget).unwrap_err();
+        assert_eq!(raw.field(), "kind");
     }
 }

@@ -8,8 +8,8 @@
 
 use std::time::Instant;
 
-use apprentice::core::latent::{LatentKind, LatentModel, TrajectoryCodec, TrajectoryData};
-use apprentice::core::primitives::Promp;
+use apprentice_core::latent::{LatentKind, LatentModel, TrajectoryCodec, TrajectoryData};
+use apprentice_core::primitives::Promp;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
@@ -55,8 +55,8 @@ fn main() {
         &vec![vec![]; n],
         Some(&training),
         &mut ChaCha8Rng::seed_from_u64(7),
-        &mut |_, objective| {
-            trace.push((start.elapsed().as_secs_f64(), -objective));
+        &mut |step| {
+            trace.push((start.elapsed().as_secs_f64(), -step.objective));
             true
         },
     )

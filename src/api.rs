@@ -327,6 +327,30 @@ pub struct NewModel {
     /// Subtract the mean forcing term before the SVD (`eigenforce`; default true).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub center: Option<bool>,
+    /// `vtae` (default) or `vae`: the VTAE with or without its trajectory layer
+    /// (vtae only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(pattern = "^(vtae|vae)$")]
+    pub variant: Option<String>,
+    /// Weight β ≥ 0 of the KL term (vtae only; default 0.1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beta: Option<f64>,
+    /// Training epochs, 1..=100000 (vtae only; default 500).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<u32>,
+    /// Demonstrations per Adam step, at most the number of demonstrations
+    /// (vtae only; default 16).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<u32>,
+    /// Adam step size in (0, 1] (vtae only; default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    /// Adam's first-moment decay in [0, 1) (vtae only; default 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adam_beta1: Option<f64>,
+    /// Adam's second-moment decay in [0, 1) (vtae only; default 0.999).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adam_beta2: Option<f64>,
     /// Widening of each side of the latent search box, as a fraction of the fitted
     /// points' extent (default 0.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -394,8 +418,16 @@ pub struct Model {
     /// Log-likelihood of the fit so far.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub log_likelihood: Option<f64>,
-    /// Optimiser iterations so far.
+    /// Optimiser iterations so far (epochs for `vtae`).
     pub iterations: i64,
+    /// The `vtae` loss of the last epoch (reconstruction + β·KL, summed over the
+    /// demonstrations; −`log_likelihood`), while fitting.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// The `vtae` KL term of the last epoch (summed over the demonstrations and
+    /// latent dimensions), while fitting.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kl: Option<f64>,
     /// Fit time in milliseconds, once ready.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fit_ms: Option<i64>,
@@ -470,6 +502,30 @@ pub struct Decoded {
     /// Decoded trajectory (absent for `raw` tasks).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trajectory: Option<Vec<Vec<f64>>>,
+}
+
+/// Body of `POST .../models/{model_id}/encode`: exactly one of `trajectory` and
+/// `weights`, and the context.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EncodeRequest {
+    /// A trajectory of the task's shape (`steps` rows of `dof` values); encoded
+    /// to weights by the task's encoding first (not for `raw` tasks).
+    #[serde(default)]
+    pub trajectory: Option<Vec<Vec<f64>>>,
+    /// Parameters (length D).
+    #[serde(default)]
+    pub weights: Option<Vec<f64>>,
+    /// Context (length C).
+    #[serde(default)]
+    pub context: Vec<f64>,
+}
+
+/// Answer of `POST .../models/{model_id}/encode`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Encoded {
+    /// The latent point (length Q) the model assigns to the input.
+    pub latent: Vec<f64>,
 }
 
 /// Where a run searches.

@@ -80,6 +80,7 @@ pub async fn serve_until(
         tracing::info!(per_second, burst = limit.burst, "rate limit on");
         Arc::new(RateLimiter::new(limit))
     });
+    let fits = app.clone();
     let router = http::router(
         app,
         BodyLimits {
@@ -103,6 +104,8 @@ pub async fn serve_until(
     .with_graceful_shutdown(shutdown)
     .await?;
     tracing::info!("shutting down: in-flight requests finished");
+    fits.stop_fits().await;
+    tracing::info!("latent-model fits stopped");
     stop_tx.send_replace(true);
     reaper.await?;
     store.close().await;

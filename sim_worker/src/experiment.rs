@@ -50,14 +50,14 @@ pub async fn setup(
 /// A latent model to fit: kind and latent dimension, written `kind:Q`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LatentSpec {
-    /// `pca`, `gplvm`, `cgplvm` or `eigenforce`.
+    /// `pca`, `gplvm`, `cgplvm`, `eigenforce` or `vtae`.
     pub kind: String,
     /// Latent dimension Q.
     pub dim: u32,
 }
 
 /// The latent kinds a [`LatentSpec`] may name.
-const LATENT_KINDS: [&str; 4] = ["pca", "gplvm", "cgplvm", "eigenforce"];
+const LATENT_KINDS: [&str; 5] = ["pca", "gplvm", "cgplvm", "eigenforce", "vtae"];
 
 impl std::str::FromStr for LatentSpec {
     type Err = String;

@@ -63,6 +63,8 @@ pub struct App {
     latent_models: Arc<RwLock<HashMap<i64, Arc<models::StoredModel>>>>,
     /// Concurrent latent-model fits allowed (each uses one core of the blocking pool).
     fit_slots: Arc<tokio::sync::Semaphore>,
+    /// Raised at shutdown: fits in flight stop ([`App::stop_fits`]).
+    stop_fits: Cancel,
     /// The model-based optimisers' hooks, ask locks and background refits.
     model_based: Arc<model_based::ModelBasedRuns>,
 }
@@ -118,6 +120,7 @@ impl App {
             model_progress: Arc::default(),
             latent_models: Arc::default(),
             fit_slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrent_fits.max(1))),
+            stop_fits: Cancel::new(),
             model_based: Arc::default(),
         }
     }

@@ -8,6 +8,8 @@
 //! lives in memory and shows in `GET` while fitting; the outcome — `ready` with the
 //! fitted state, or `failed` with the reason — is one write. A server that stops
 //! mid-fit leaves the row unfinished; the next start fails it ([`App::recover_models`]).
+//! A graceful shutdown stops the fits in flight after their current iteration or
+//! epoch and records them `failed` ([`App::stop_fits`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -17,13 +19,15 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
+use super::{motion, page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
 use crate::api::{
-    Bounds, DecodeRequest, Decoded, Model, ModelSummary, NewModel, Page, SpectrumSummary, Task,
+    Bounds, DecodeRequest, Decoded, EncodeRequest, Encoded, Encoding, Model, ModelSummary,
+    NewModel, Page, SpectrumSummary, Task,
 };
 use crate::core::latent::{
-    FitShape, LatentError, LatentModel, ModelSettings, STATE_FORMAT_VERSION,
+    resample_trajectory, FitShape, FitStep, LatentError, LatentKind, LatentModel, ModelSettings,
+    TrajectoryData, STATE_FORMAT_VERSION,
 };
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
@@ -54,8 +58,10 @@ impl StoredModel {
 pub(super) struct FitProgress {
     /// Optimiser iterations so far.
     pub iterations: i64,
-    /// Current log-likelihood.
+    /// Current log-likelihood (−loss for `vtae`).
     pub log_likelihood: Option<f64>,
+    /// The `vtae` KL term of the last epoch.
+    pub kl: Option<f64>,
 }
 
 impl App {
@@ -68,6 +74,19 @@ impl App {
             tracing::warn!(failed, "failed latent-model fits interrupted by a restart");
         }
         Ok(failed)
+    }
+
+    /// Stops the latent-model fits at shutdown: fits in flight stop after their
+    /// current iteration or epoch and are recorded `failed`, queued ones fail
+    /// without starting. Returns once every fit slot is free, so no fit writes
+    /// after the store closes.
+    pub async fn stop_fits(&self) {
+        self.stop_fits.cancel();
+        let slots = u32::try_from(self.limits.concurrent_fits.max(1)).unwrap_or(u32::MAX);
+        if let Ok(all) = self.fit_slots.acquire_many(slots).await {
+            all.forget();
+        }
+        self.fit_slots.close();
     }
 
     /// Validates a model request, stores it `queued` and starts fitting it in the background.
@@ -103,6 +122,10 @@ impl App {
                     demonstrations: demonstrations.len(),
                     weight_dim: task.parameter_dim as usize,
                     context_dim: task.context.len(),
+                    trajectory: task
+                        .trajectory
+                        .as_ref()
+                        .map(|shape| (shape.steps as usize, shape.dof as usize)),
                 },
                 &self.limits.budget,
             )
@@ -111,6 +134,11 @@ impl App {
             errors.push(field, message);
         }
         errors.into_result()?;
+        let trajectories = if request.kind.needs_trajectories() {
+            Some(trajectory_data(&mut tx, &task, demonstrations.len()).await?)
+        } else {
+            None
+        };
         let id = store::models::insert(
             &mut tx,
             task_id,
@@ -131,7 +159,11 @@ impl App {
         let queued = self.model(task_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
-            app.fit_in_background(id, task, settings, margin, seed, demonstrations)
+            let data = FitData {
+                demonstrations,
+                trajectories,
+            };
+            app.fit_in_background(id, task, settings, margin, seed, data)
                 .await
         });
         Ok(queued)
@@ -145,21 +177,26 @@ impl App {
         settings: ModelSettings,
         margin: f64,
         seed: u64,
-        demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+        data: FitData,
     ) {
+        let FitData {
+            demonstrations,
+            trajectories,
+        } = data;
+        // The slot is held until the outcome is recorded, so a shutdown waiting
+        // for every slot ([`App::stop_fits`]) waits for that write too.
+        let slot = self.fit_slots.clone().acquire_owned().await;
         let outcome = async {
-            let _slot = self
-                .fit_slots
-                .clone()
-                .acquire_owned()
-                .await
-                .map_err(|_| "the server is shutting down".to_owned())?;
+            if slot.is_err() || self.stop_fits.is_cancelled() {
+                return Err("the server is shutting down".to_owned());
+            }
             let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
             store::models::set_fitting(&mut tx, id, Timestamp::now())
                 .await
                 .map_err(|e| e.to_string())?;
             tx.commit().await.map_err(|e| e.to_string())?;
             let progress = self.model_progress.clone();
+            let stop = self.stop_fits.clone();
             let started = Instant::now();
             let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
             let fit = tokio::task::spawn_blocking(move || {
@@ -168,19 +205,28 @@ impl App {
                     margin,
                     seed,
                     &demonstrations,
-                    |iterations, ll| {
+                    trajectories.as_ref(),
+                    |step| {
                         progress.write().unwrap_or_else(|e| e.into_inner()).insert(
                             id,
                             FitProgress {
-                                iterations: iterations as i64,
-                                log_likelihood: ll.is_finite().then_some(ll),
+                                iterations: step.step as i64,
+                                log_likelihood: step
+                                    .objective
+                                    .is_finite()
+                                    .then_some(step.objective),
+                                kl: step.kl.filter(|kl| kl.is_finite()),
                             },
                         );
+                        !stop.is_cancelled()
                     },
                 )
             })
             .await
             .map_err(|e| format!("the fit panicked: {e}"))??;
+            if self.stop_fits.is_cancelled() {
+                return Err("the server shut down during the fit".to_owned());
+            }
             let mut fitted = fit.stored;
             fitted.summary.trajectory_rmse = self
                 .trajectory_rmse(&task, &fit.reconstructed, &weights)
@@ -228,6 +274,7 @@ impl App {
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .remove(&id);
+        drop(slot);
     }
 
     /// RMSE between the trajectories of `reconstructed` and of `original` weights
@@ -297,6 +344,11 @@ impl App {
                 if let Some(progress) = progress {
                     model.iterations = progress.iterations;
                     model.log_likelihood = progress.log_likelihood;
+                    model.kl = progress.kl;
+                    model.loss = progress
+                        .kl
+                        .and(progress.log_likelihood)
+                        .map(|objective| -objective);
                 }
             }
             ModelStatus::Ready => {
@@ -369,6 +421,123 @@ impl App {
     }
 }
 
+impl App {
+    /// Encodes a trajectory (through the task's encoding) or weights at a
+    /// context to the model's latent point. 409 unless the model is ready and
+    /// its kind has an encoder; 422 naming the field for a bad body.
+    pub async fn encode(
+        &self,
+        task_id: i64,
+        model_id: i64,
+        request: EncodeRequest,
+    ) -> ServiceResult<Encoded> {
+        let model = self.model(task_id, model_id).await?;
+        if model.status != ModelStatus::Ready {
+            return Err(ServiceError::Conflict(format!(
+                "model {model_id} is {}, not ready",
+                model.status
+            )));
+        }
+        if !model.kind.has_encoder() {
+            return Err(ServiceError::Conflict(format!(
+                "model {model_id} is a {} model, which cannot encode (kinds that can: {})",
+                model.kind,
+                encoding_kinds()
+            )));
+        }
+        let task = self.task(task_id).await?;
+        let mut errors = FieldErrors::default();
+        errors.context("context", &request.context, &task.context);
+        let weights = match (&request.trajectory, &request.weights) {
+            (Some(_), Some(_)) | (None, None) => {
+                errors.push("trajectory", "needs exactly one of trajectory and weights");
+                None
+            }
+            (None, Some(weights)) => {
+                errors.vector("weights", weights, task.parameter_dim as usize);
+                Some(weights.clone())
+            }
+            (Some(trajectory), None) => trajectory_weights(&task, trajectory, &mut errors),
+        };
+        errors.into_result()?;
+        let weights = weights.expect("input errors were returned above");
+        let stored = self.stored_model(model_id).await?;
+        // Trajectory kinds encode the trajectory itself (μ of the VTAE's
+        // encoder); the others, and every weights input, encode the weights.
+        let direct = request
+            .trajectory
+            .as_deref()
+            .and_then(|t| stored.model.encode_trajectory(t));
+        let latent = match direct {
+            Some(latent) => latent,
+            None => stored.model.encode(&weights, &request.context),
+        }
+        .map_err(|e| ServiceError::Internal(format!("model {model_id} cannot encode: {e}")))?;
+        Ok(Encoded { latent })
+    }
+}
+
+/// The task's weights of an encode request's trajectory, checked for the task's
+/// shape (`steps` rows of `dof` finite values); `None` with the errors noted.
+fn trajectory_weights(
+    task: &Task,
+    trajectory: &[Vec<f64>],
+    errors: &mut FieldErrors,
+) -> Option<Vec<f64>> {
+    let shape = match (&task.encoding, &task.trajectory) {
+        (Encoding::Raw { .. }, _) | (_, None) => {
+            errors.push("trajectory", "raw tasks take weights, not trajectories");
+            return None;
+        }
+        (_, Some(shape)) => shape,
+    };
+    let mut shaped = true;
+    if trajectory.len() != shape.steps as usize {
+        shaped = false;
+        errors.push(
+            "trajectory",
+            format!(
+                "has {} rows, expected steps = {}",
+                trajectory.len(),
+                shape.steps
+            ),
+        );
+    }
+    for (row, values) in trajectory.iter().enumerate() {
+        if values.len() != shape.dof as usize || values.iter().any(|v| !v.is_finite()) {
+            shaped = false;
+            errors.vector(&format!("trajectory[{row}]"), values, shape.dof as usize);
+        }
+    }
+    if !shaped {
+        return None;
+    }
+    match motion::encode(task, trajectory) {
+        Ok(encoded) => Some(encoded.weights),
+        Err(e) => {
+            errors.push("trajectory", e.to_string());
+            None
+        }
+    }
+}
+
+/// The kinds that can encode, for the 409 of a kind that cannot.
+fn encoding_kinds() -> String {
+    LatentKind::ALL
+        .iter()
+        .filter(|k| k.has_encoder())
+        .map(|k| k.name())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// What a fit learns from: the demonstrations (id, context, weights) and, for
+/// the kinds that need them, their trajectories.
+struct FitData {
+    demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+    trajectories: Option<TrajectoryData>,
+}
+
 /// A fitted model with its summary, before the trajectory error is added.
 struct Fit {
     stored: StoredModel,
@@ -383,20 +552,19 @@ fn fit_model(
     margin: f64,
     seed: u64,
     demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
-    mut progress: impl FnMut(usize, f64),
+    trajectories: Option<&TrajectoryData>,
+    mut progress: impl FnMut(FitStep) -> bool,
 ) -> Result<Fit, String> {
     let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
     let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let model = LatentModel::fit(
+    let model = LatentModel::fit_with_trajectories(
         settings,
         &weights,
         &contexts,
+        trajectories,
         &mut rng,
-        &mut |iteration, ll| {
-            progress(iteration, ll);
-            true
-        },
+        &mut progress,
     )
     .map_err(|e| format!("the fit failed: {e}"))?;
     let mut reconstructed = Vec::with_capacity(weights.len());
@@ -432,6 +600,48 @@ fn fit_model(
             demonstration_ids: demonstrations.iter().map(|d| d.0).collect(),
         },
         reconstructed,
+    })
+}
+
+/// The demonstrations' trajectories for a kind that fits trajectories, in id
+/// order: each uploaded trajectory resampled to the task's steps, or the
+/// trajectory its weights decode to (weights-only uploads). The settings were
+/// checked against the task's trajectory shape ([`ModelSettings::check_data`]:
+/// a `raw` task is refused naming `kind`).
+async fn trajectory_data(
+    conn: &mut store::Connection,
+    task: &Task,
+    count: usize,
+) -> ServiceResult<TrajectoryData> {
+    let shape = task.trajectory.as_ref().ok_or_else(|| {
+        ServiceError::Internal("a trajectory kind passed its checks on a raw task".into())
+    })?;
+    let (steps, dof) = (shape.steps as usize, shape.dof as usize);
+    let Some(codec) = super::motion::trajectory_codec(conn, task).await? else {
+        let mut errors = FieldErrors::default();
+        errors.push(
+            "demonstrations",
+            "the task's DMP has no start and goal and no demonstration carries them, so weights-only demonstrations have no trajectory",
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    };
+    let mut trajectories = Vec::with_capacity(count);
+    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX).await? {
+        let trajectory = match demo.trajectory {
+            Some(uploaded) => resample_trajectory(&uploaded, steps),
+            None => codec.trajectory(&demo.weights, dof, steps).map_err(|e| {
+                ServiceError::Internal(format!(
+                    "stored weights of demonstration {} do not decode: {e}",
+                    demo.id
+                ))
+            })?,
+        };
+        trajectories.push(trajectory);
+    }
+    Ok(TrajectoryData {
+        trajectories,
+        dt: shape.dt,
+        codec,
     })
 }
 

@@ -15,6 +15,7 @@ pub mod kind;
 pub mod latent;
 mod lbfgs;
 pub mod linalg;
+pub mod nn;
 pub mod optimizer;
 pub mod power;
 pub mod primitives;

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::{
-    tagged, untagged, Family, FitShape, FittedLatent, KindFit, LatentError, LatentKind,
+    tagged, untagged, Family, FitShape, FitStep, FittedLatent, KindFit, LatentError, LatentKind,
     ModelSettings, Scaler, Spectrum, Training, WeightLayout,
 };
 use crate::budget::{Cost, StepKind};
@@ -365,7 +365,7 @@ impl Family for EigenforceFamily {
         settings: &ModelSettings,
         training: Training<'_>,
         _rng: &mut dyn RngCore,
-        _progress: &mut dyn FnMut(usize, f64) -> bool,
+        _progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError> {
         let settings: EigenforceSettings = settings.parse()?;
         let (weights_scaler, y) = centred(&settings, training.weights)?;
@@ -1080,6 +1080,7 @@ mod tests {
             demonstrations,
             weight_dim: 120,
             context_dim: 0,
+            trajectory: None,
         };
         let lay = layout(12, 10);
         let joint = settings(12, json!({}), &lay);

@@ -56,8 +56,8 @@ use serde_json::{Map, Value};
 
 use super::pca::principal_axes;
 use super::{
-    tagged, untagged, Family, FitShape, FittedLatent, KernelStructure, KindFit, LatentError,
-    LatentKind, LatentSettings, ModelSettings, Scaler, Training, WeightLayout,
+    tagged, untagged, Family, FitShape, FitStep, FittedLatent, KernelStructure, KindFit,
+    LatentError, LatentKind, LatentSettings, ModelSettings, Scaler, Training, WeightLayout,
 };
 use crate::budget::{Cost, StepKind};
 use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
@@ -397,7 +397,7 @@ impl Family for GpFamily {
         settings: &ModelSettings,
         training: Training<'_>,
         rng: &mut dyn RngCore,
-        progress: &mut dyn FnMut(usize, f64) -> bool,
+        progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError> {
         let settings: LatentSettings = settings.parse()?;
         settings.validate()?;
@@ -407,7 +407,13 @@ impl Family for GpFamily {
         } else {
             &[]
         };
-        let fit = GpLatent::fit(&settings, y, contexts, rng, progress)?;
+        let fit = GpLatent::fit(&settings, y, contexts, rng, &mut |step, objective| {
+            progress(FitStep {
+                step,
+                objective,
+                kl: None,
+            })
+        })?;
         Ok(KindFit {
             weights_scaler,
             latent: fit.model.latent_points(),

@@ -13,7 +13,11 @@
 //!   points and kernel fitted jointly by L-BFGS on the exact marginal likelihood;
 //!   has an encoder (L-BFGS on the predictive density);
 //! * **c-GPLVM**: as the GPLVM, with the inputs (x, s) and the context columns s
-//!   fixed to each demonstration's context (see [`gplvm`]); has an encoder.
+//!   fixed to each demonstration's context (see [`gplvm`]); has an encoder;
+//! * **VTAE** (Fabisch et al.): a variational autoencoder of the demonstration
+//!   *trajectories* whose decoder ends in a smoothing trajectory layer, trained
+//!   by Adam (see [`vtae`]); decodes through the task's encoding
+//!   ([`TrajectoryCodec`]); has an encoder (μ of a trajectory).
 //!
 //! A fitted model is plain serde data (it is stored as JSON and must decode the
 //! same numbers after a restart; [`STATE_FORMAT_VERSION`] names its layout); the
@@ -22,6 +26,9 @@
 mod eigenforce;
 mod gplvm;
 mod pca;
+mod vtae;
+
+pub use vtae::{Variant as VtaeVariant, VtaeSettings};
 
 use std::fmt::Debug;
 use std::sync::Arc;
@@ -34,7 +41,7 @@ use thiserror::Error;
 use crate::budget::{Budget, Cost};
 use crate::gp::kernel::KernelError;
 use crate::linalg::LinalgError;
-use crate::primitives::Dmp;
+use crate::primitives::{Dmp, Promp};
 use crate::settings::{from_value_strict, SettingError};
 
 /// Version of the serialized form of [`LatentModel`]; bump it when the stored
@@ -93,6 +100,8 @@ latent_kinds! {
         "Covariate GPLVM: inputs (x, s) with s fixed to the demonstrations' contexts (needs a context; has an encoder).";
     Eigenforce => "eigenforce", eigenforce::EigenforceFamily,
         "Dynamic motion library: SVD of the demonstrations' DMP forcing terms, joint, per dof or per group of dofs (dmp tasks only; has an encoder).";
+    Vtae => "vtae", vtae::VtaeFamily,
+        "Variational trajectory autoencoder of the demonstration trajectories, with the smoothing trajectory layer or (`variant: vae`) without (trajectory tasks only; ignores the contexts; has an encoder).";
 }
 
 /// What a task's weights parameterize, as the kinds that depend on it see it
@@ -126,6 +135,12 @@ impl LatentKind {
         self.family().needs_context()
     }
 
+    /// Whether the kind learns from the demonstrations' trajectories
+    /// ([`LatentModel::fit_with_trajectories`]) rather than their weights.
+    pub fn needs_trajectories(self) -> bool {
+        self.family().needs_trajectories()
+    }
+
     /// Resolves a model request: `options` are the request's keys besides `kind`
     /// and `latent_dim`, parsed strictly by the kind (unknown keys are refused
     /// with the key named) and completed with its defaults; `layout` is what the
@@ -156,6 +171,22 @@ trait Family: Sync {
     fn has_encoder(&self) -> bool;
     /// Whether the kind needs at least one context column.
     fn needs_context(&self) -> bool;
+    /// Whether the kind fits the demonstrations' trajectories (given in
+    /// [`Training::trajectories`]) rather than their weights.
+    fn needs_trajectories(&self) -> bool {
+        false
+    }
+    /// Checks the resolved settings against the trajectory data's shape (N
+    /// demonstrations of `steps` × `dof`), for the kinds that need trajectories.
+    fn check_trajectories(
+        &self,
+        _settings: &ModelSettings,
+        _demonstrations: usize,
+        _steps: usize,
+        _dof: usize,
+    ) -> Result<(), LatentError> {
+        Ok(())
+    }
     /// Strictly parses the request options of `kind` into the kind's resolved
     /// options (defaults filled in, each checked with its field named) for a
     /// task whose weights have `layout`.
@@ -190,14 +221,14 @@ trait Family: Sync {
         Ok(None)
     }
     /// Fits to checked training data (N ≥ 2 finite rows, latent_dim < N and ≤ D,
-    /// a context when the kind needs one). `progress(step, objective)` after
-    /// every optimiser step or epoch; `false` stops the fit early.
+    /// a context when the kind needs one). `progress` after every optimiser
+    /// step or epoch; `false` stops the fit early.
     fn fit(
         &self,
         settings: &ModelSettings,
         training: Training<'_>,
         rng: &mut dyn RngCore,
-        progress: &mut dyn FnMut(usize, f64) -> bool,
+        progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError>;
     /// Restores a fitted body from its [`FittedLatent::to_json`] form.
     fn restore(&self, body: Value) -> Result<Arc<dyn FittedLatent>, serde_json::Error>;
@@ -211,6 +242,16 @@ trait FittedLatent: Debug + Send + Sync {
     /// The latent point of standardized weights at a context; `None` when the
     /// kind has no encoder.
     fn encode(&self, weights: &[f64], context: &[f64]) -> Option<Result<Vec<f64>, LatentError>>;
+    /// The trajectory a latent point decodes to directly, for kinds that model
+    /// trajectories (`None` otherwise).
+    fn decode_trajectory(&self, _latent: &[f64]) -> Option<Result<Vec<Vec<f64>>, LatentError>> {
+        None
+    }
+    /// The latent point of a trajectory of the model's shape, for kinds that
+    /// model trajectories (`None` otherwise).
+    fn encode_trajectory(&self, _trajectory: &[Vec<f64>]) -> Option<Result<Vec<f64>, LatentError>> {
+        None
+    }
     /// Relevance of each latent dimension, as the model summary shows it.
     fn relevance(&self) -> Vec<f64>;
     /// Noise variance of the standardized weights.
@@ -244,6 +285,18 @@ pub struct Spectrum {
     pub components: usize,
 }
 
+/// One step of a fit, as its progress callback sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitStep {
+    /// Optimiser iterations (GPLVM kinds) or epochs (VTAE) so far.
+    pub step: usize,
+    /// The objective so far: the log-likelihood of the GPLVM kinds, −loss of the VTAE.
+    pub objective: f64,
+    /// The VTAE's KL term of the last epoch (summed over demonstrations and latent
+    /// dimensions); `None` for the other kinds.
+    pub kl: Option<f64>,
+}
+
 /// The sizes of a fit's training data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FitShape {
@@ -253,6 +306,9 @@ pub struct FitShape {
     pub weight_dim: usize,
     /// Context dimension C.
     pub context_dim: usize,
+    /// Steps × dof of the demonstrations' trajectories, for the kinds that fit
+    /// trajectories (`None` for a task without trajectories, or when not needed).
+    pub trajectory: Option<(usize, usize)>,
 }
 
 /// The checked training data a kind fits.
@@ -262,6 +318,101 @@ struct Training<'a> {
     weights: &'a [Vec<f64>],
     /// N rows of C contexts (C may be 0 unless the kind needs a context).
     contexts: &'a [Vec<f64>],
+    /// The N demonstrations' trajectories, for the kinds that need them.
+    trajectories: Option<&'a TrajectoryData>,
+}
+
+/// How a task's trajectories and weights map to each other, for kinds that
+/// model trajectories: decoding a latent point gives a trajectory, which the
+/// codec encodes to the task's weights (so optimisers and workers see weights
+/// as with every kind); encoding weights decodes them to a trajectory first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "encoding", rename_all = "lowercase", deny_unknown_fields)]
+pub enum TrajectoryCodec {
+    /// A ProMP task: ridge least squares on the basis, evaluation of the basis.
+    Promp {
+        /// The task's basis.
+        promp: Promp,
+    },
+    /// A DMP task: imitation at `dt`; rollouts from `start` to `goal` (the
+    /// task's fixed ones or the demonstrations' mean, as its decoding uses).
+    Dmp {
+        /// The task's DMP.
+        dmp: Dmp,
+        /// Time step (seconds).
+        dt: f64,
+        /// Start of decoded weights' rollouts.
+        start: Vec<f64>,
+        /// Goal of decoded weights' rollouts.
+        goal: Vec<f64>,
+    },
+}
+
+impl TrajectoryCodec {
+    /// The task's weights of a trajectory (T rows of D).
+    pub fn weights(&self, trajectory: &[Vec<f64>]) -> Result<Vec<f64>, LatentError> {
+        let encoded = match self {
+            TrajectoryCodec::Promp { promp } => promp.encode(trajectory),
+            TrajectoryCodec::Dmp { dmp, dt, .. } => dmp.encode(trajectory, *dt).map(|e| e.weights),
+        };
+        encoded.map_err(|e| invalid_data("trajectory", e.to_string()))
+    }
+
+    /// The trajectory (`steps` rows of `dof`) of the task's weights.
+    pub fn trajectory(
+        &self,
+        weights: &[f64],
+        dof: usize,
+        steps: usize,
+    ) -> Result<Vec<Vec<f64>>, LatentError> {
+        let decoded = match self {
+            TrajectoryCodec::Promp { promp } => promp.decode(weights, dof, steps),
+            TrajectoryCodec::Dmp {
+                dmp,
+                dt,
+                start,
+                goal,
+            } => dmp.decode(weights, start, goal, steps, *dt),
+        };
+        decoded.map_err(|e| invalid_data("weights", e.to_string()))
+    }
+}
+
+/// The demonstrations' trajectories a trajectory kind fits: N trajectories of
+/// the task's shape (T rows of D; see [`resample_trajectory`]), their time step
+/// and the task's codec.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryData {
+    /// N trajectories, each `steps` rows of `dof` values.
+    pub trajectories: Vec<Vec<Vec<f64>>>,
+    /// Time step Δt (seconds).
+    pub dt: f64,
+    /// The map to the task's weights.
+    pub codec: TrajectoryCodec,
+}
+
+/// A trajectory of ≥ 1 rows resampled to `steps` ≥ 2 rows, linearly
+/// interpolated at evenly spaced normalized times (the rows are taken to be
+/// evenly spaced over [0, 1], as the task encodings take them).
+pub fn resample_trajectory(trajectory: &[Vec<f64>], steps: usize) -> Vec<Vec<f64>> {
+    let n = trajectory.len();
+    if n == steps || n < 2 {
+        return (0..steps)
+            .map(|j| trajectory[j.min(n.saturating_sub(1))].clone())
+            .collect();
+    }
+    (0..steps)
+        .map(|j| {
+            let pos = j as f64 * (n - 1) as f64 / (steps - 1).max(1) as f64;
+            let i = (pos.floor() as usize).min(n - 2);
+            let w = pos - i as f64;
+            trajectory[i]
+                .iter()
+                .zip(&trajectory[i + 1])
+                .map(|(a, b)| a + w * (b - a))
+                .collect()
+        })
+        .collect()
 }
 
 impl Training<'_> {
@@ -333,13 +484,16 @@ pub struct ModelSettings {
 
 impl ModelSettings {
     /// Checks the settings against the training data's shape: the one place
-    /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights) and a
-    /// context is required of the kinds that need one. Errors name the field.
+    /// `latent_dim` is validated (1 ≤ Q < N demonstrations, Q ≤ D weights), a
+    /// context is required of the kinds that need one and trajectories (checked
+    /// by [`ModelSettings::check_trajectories`]) of the kinds that fit them.
+    /// Errors name the field.
     pub fn check_shape(&self, shape: FitShape) -> Result<(), LatentError> {
         let FitShape {
             demonstrations,
             weight_dim,
             context_dim,
+            trajectory,
         } = shape;
         let q = self.latent_dim;
         if q == 0 || q >= demonstrations || q > weight_dim {
@@ -356,6 +510,18 @@ impl ModelSettings {
                 message: format!("{} needs at least one context column", self.kind),
             });
         }
+        if self.kind.needs_trajectories() {
+            let Some((steps, dof)) = trajectory else {
+                return Err(LatentError::InvalidSetting {
+                    field: "kind",
+                    message: format!(
+                        "{} models fit the demonstrations' trajectories (a promp or dmp task)",
+                        self.kind
+                    ),
+                });
+            };
+            self.check_trajectories(demonstrations, steps, dof)?;
+        }
         Ok(())
     }
 
@@ -363,6 +529,20 @@ impl ModelSettings {
     /// [`ModelSettings::check_shape`], e.g. `latent_dim` against their rank.
     pub fn check_weights(&self, weights: &[Vec<f64>]) -> Result<(), LatentError> {
         self.kind.family().check_weights(self, weights)
+    }
+
+    /// Checks the settings against the trajectories of a trajectory kind (N
+    /// demonstrations of `steps` × `dof`): e.g. the VTAE's `latent_dim` ≤ F and
+    /// `batch_size` ≤ N. No check for the other kinds. Errors name the field.
+    pub fn check_trajectories(
+        &self,
+        demonstrations: usize,
+        steps: usize,
+        dof: usize,
+    ) -> Result<(), LatentError> {
+        self.kind
+            .family()
+            .check_trajectories(self, demonstrations, steps, dof)
     }
 
     /// [`ModelSettings::check_shape`], then the estimated costs of the fit
@@ -785,6 +965,25 @@ impl LatentModel {
         rng: &mut dyn RngCore,
         progress: &mut dyn FnMut(usize, f64) -> bool,
     ) -> Result<LatentModel, LatentError> {
+        LatentModel::fit_with_trajectories(settings, weights, contexts, None, rng, &mut |step| {
+            progress(step.step, step.objective)
+        })
+    }
+
+    /// [`LatentModel::fit`] with the demonstrations' trajectories, which the
+    /// kinds that need trajectories ([`LatentKind::needs_trajectories`]) fit
+    /// (in demonstration order, one per weights row; checked against the
+    /// settings by [`ModelSettings::check_trajectories`]). Other kinds ignore
+    /// them. `progress` sees every [`FitStep`]: a VTAE fit reports every epoch
+    /// with −loss as the objective and the epoch's KL term.
+    pub fn fit_with_trajectories(
+        settings: impl Into<ModelSettings>,
+        weights: &[Vec<f64>],
+        contexts: &[Vec<f64>],
+        trajectories: Option<&TrajectoryData>,
+        rng: &mut dyn RngCore,
+        progress: &mut dyn FnMut(FitStep) -> bool,
+    ) -> Result<LatentModel, LatentError> {
         let settings = settings.into();
         let n = weights.len();
         if n < 2 {
@@ -806,17 +1005,37 @@ impl LatentModel {
         }
         let c = contexts[0].len();
         check_rows("contexts", contexts, c)?;
+        let trajectories = match trajectories {
+            Some(data) if settings.kind.needs_trajectories() => {
+                if data.trajectories.len() != n {
+                    return Err(invalid_data(
+                        "trajectories",
+                        format!("{} for {n} demonstrations", data.trajectories.len()),
+                    ));
+                }
+                Some(data)
+            }
+            _ => None,
+        };
         settings.check_shape(FitShape {
             demonstrations: n,
             weight_dim: d,
             context_dim: c,
+            trajectory: trajectories.map(|data| {
+                let steps = data.trajectories[0].len();
+                (steps, data.trajectories[0].first().map_or(0, Vec::len))
+            }),
         })?;
         settings.check_weights(weights)?;
-        let fit =
-            settings
-                .kind
-                .family()
-                .fit(&settings, Training { weights, contexts }, rng, progress)?;
+        let training = Training {
+            weights,
+            contexts,
+            trajectories,
+        };
+        let fit = settings
+            .kind
+            .family()
+            .fit(&settings, training, rng, progress)?;
         let mut model = LatentModel {
             settings,
             weight_dim: d,
@@ -898,6 +1117,26 @@ impl LatentModel {
             .unwrap_or(Err(LatentError::NoEncoder {
                 kind: self.settings.kind,
             }))
+    }
+
+    /// The trajectory a latent point decodes to directly (trajectory kinds:
+    /// the network's output, before the task's encoding), or `None` for kinds
+    /// that model weights.
+    pub fn decode_trajectory(&self, latent: &[f64]) -> Option<Result<Vec<Vec<f64>>, LatentError>> {
+        if let Err(e) = check_vector("latent", latent, self.latent_dim()) {
+            return Some(Err(e));
+        }
+        self.body.decode_trajectory(latent)
+    }
+
+    /// The latent point (μ) of a trajectory of the model's shape (trajectory
+    /// kinds), or `None` for kinds that model weights (encode the trajectory's
+    /// weights with [`LatentModel::encode`] instead).
+    pub fn encode_trajectory(
+        &self,
+        trajectory: &[Vec<f64>],
+    ) -> Option<Result<Vec<f64>, LatentError>> {
+        self.body.encode_trajectory(trajectory)
     }
 
     /// The fitted latent point of each demonstration, in demonstration order.

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::{
-    tagged, untagged, Family, FitShape, FittedLatent, KindFit, LatentError, LatentKind,
+    tagged, untagged, Family, FitShape, FitStep, FittedLatent, KindFit, LatentError, LatentKind,
     LatentSettings, ModelSettings, Training, WeightLayout,
 };
 use crate::budget::{Cost, StepKind};
@@ -67,7 +67,7 @@ impl Family for PcaFamily {
         settings: &ModelSettings,
         training: Training<'_>,
         _rng: &mut dyn RngCore,
-        _progress: &mut dyn FnMut(usize, f64) -> bool,
+        _progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<KindFit, LatentError> {
         let settings: LatentSettings = settings.parse()?;
         settings.validate()?;

@@ -96,17 +96,25 @@ impl App {
         let mut tx = self.store.begin_write().await?;
         let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
         let mut errors = FieldErrors::default();
-        let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
-        let checked = settings
-            .check_data(
-                FitShape {
-                    demonstrations: demonstrations.len(),
-                    weight_dim: task.parameter_dim as usize,
-                    context_dim: task.context.len(),
-                },
-                &self.limits.budget,
-            )
-            .and_then(|()| settings.check_weights(&weights));
+        let mut checked = settings.check_data(
+            FitShape {
+                demonstrations: demonstrations.len(),
+                weight_dim: task.parameter_dim as usize,
+                context_dim: task.context.len(),
+            },
+            &self.limits.budget,
+        );
+        if checked.is_ok() {
+            // The kind's checks of the weights (an eigenforce library's rank:
+            // SVDs, within the step budget just checked) off the async runtime.
+            let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
+            let check = settings.clone();
+            checked = self
+                .on_blocking_pool("the model's weight checks", move || {
+                    check.check_weights(&weights)
+                })
+                .await?;
+        }
         if let Err(LatentError::InvalidSetting { field, message }) = checked {
             errors.push(field, message);
         }

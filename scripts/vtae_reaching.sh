@@ -9,9 +9,11 @@
 # Defaults are the paper's protocol (249 demonstrations, 20 seeds, 250
 # episodes, kinds vtae vae pca cgplvm). Usage:
 #   [SEEDS=20] [EPISODES=250] [DEMOS=249] [KINDS="vtae vae pca cgplvm"] \
-#   [OPTIMIZERS="bo-ucb creps ccmaes"] [OUT=docs/sim/vtae] scripts/vtae_reaching.sh
+#   [OPTIMIZERS="bo-ucb creps ccmaes"] [OUT=docs/sim/vtae] [VTAE_OPTIONS='{"beta": 0.01}'] \
+#   scripts/vtae_reaching.sh
 # Kinds: pca:Q, cgplvm:Q, vtae:Q (the VTAE) and vae:Q (the `vtae` kind without
-# its trajectory layer); Q = 2 unless given. Tables are printed as markdown;
+# its trajectory layer); Q = 2 unless given; VTAE_OPTIONS (a JSON object) adds
+# settings to the vtae and vae models (default none: the kind's defaults). Tables are printed as markdown;
 # curves (mean ± standard error, SVG) and CSVs go to OUT.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -60,6 +62,12 @@ print(json.dumps(s))
 PY
 }
 
+# The vtae body of variant $2 with latent dimension $1 and VTAE_OPTIONS merged in.
+vtae_body() {
+    python3 -c 'import json, sys; print(json.dumps({"kind": "vtae", "latent_dim": int(sys.argv[1]), "variant": sys.argv[2], **json.loads(sys.argv[3])}))' \
+        "$1" "$2" "${VTAE_OPTIONS:-"{}"}"
+}
+
 # Fits every model once (one fitting slot, so one at a time) and records the ids.
 declare -A model_of
 for spec in $kinds; do
@@ -67,8 +75,8 @@ for spec in $kinds; do
     q="${spec#*:}"
     [ "$q" = "$spec" ] && q=2
     case "$kind" in
-        vtae) body="{\"kind\": \"vtae\", \"latent_dim\": $q}" ;;
-        vae) body="{\"kind\": \"vtae\", \"latent_dim\": $q, \"variant\": \"vae\"}" ;;
+        vtae) body=$(vtae_body "$q" vtae) ;;
+        vae) body=$(vtae_body "$q" vae) ;;
         *) body="{\"kind\": \"$kind\", \"latent_dim\": $q}" ;;
     esac
     model_of[$spec]=$(python3 scripts/lib/vtae_grid.py fit "$url" "$task" "$body")

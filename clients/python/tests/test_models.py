@@ -58,6 +58,12 @@ def test_a_model_is_fitted_listed_and_decoded(
     first = demonstrated.list_demonstrations().items[0]
     again = model.decode(model.latent[0], first.context)
     assert sum((a - b) ** 2 for a, b in zip(again.weights, first.weights, strict=True)) < 1.0
+    # Encoding the demonstration gives back (about) its latent point, from its
+    # weights and from its decoded trajectory alike.
+    encoded = model.encode(weights=first.weights, context=first.context)
+    assert sum((a - b) ** 2 for a, b in zip(encoded, model.latent[0], strict=True)) < 0.1
+    via_trajectory = model.encode(trajectory=again.trajectory, context=first.context)
+    assert len(via_trajectory) == 2
 
 
 def test_demonstrations_model_latent_run_loop(client: Client, demonstrated: Task) -> None:

@@ -13,7 +13,7 @@ from typing import Any, TypeAlias, TypeVar
 
 import httpx
 
-from ._convert import VectorLike, drop_none, number, plain, timestamp, vector
+from ._convert import MatrixLike, VectorLike, drop_none, matrix, number, plain, timestamp, vector
 from ._operations import Operation
 from ._version import __version__
 from .errors import ServiceUnavailable, TransportError, error_for, retry_after_seconds
@@ -352,6 +352,31 @@ class Client:
             Operation.DECODE, {"task_id": task_id, "model_id": model_id}, json=body
         )
         return Decoded.from_json(response.json())
+
+    def encode(
+        self,
+        task_id: int,
+        model_id: int,
+        *,
+        weights: VectorLike | None = None,
+        trajectory: MatrixLike | None = None,
+        context: VectorLike | float = (),
+    ) -> list[float]:
+        """Map parameters (length D) or a trajectory (steps × dof) and a context to the
+        model's latent point (length Q); exactly one of ``weights`` and ``trajectory``.
+
+        Raises:
+            Conflict: the model is not ready, or its kind cannot encode.
+        """
+        body: dict[str, Any] = {"context": vector(context)}
+        if weights is not None:
+            body["weights"] = vector(weights)
+        if trajectory is not None:
+            body["trajectory"] = matrix(trajectory)
+        response = self._call(
+            Operation.ENCODE, {"task_id": task_id, "model_id": model_id}, json=body
+        )
+        return vector(response.json()["latent"])
 
     # ------------------------------------------------------------------ runs
 

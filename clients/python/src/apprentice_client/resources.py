@@ -453,6 +453,18 @@ class Model(_Resource):
         """Map a latent point (and context) to parameters and a trajectory."""
         return self.client.decode(self.task_id, self.id, latent, context)
 
+    def encode(
+        self,
+        *,
+        weights: VectorLike | None = None,
+        trajectory: MatrixLike | None = None,
+        context: VectorLike | float = (),
+    ) -> list[float]:
+        """Map parameters or a trajectory (and context) to this model's latent point."""
+        return self.client.encode(
+            self.task_id, self.id, weights=weights, trajectory=trajectory, context=context
+        )
+
 
 @dataclass
 class Run(_Resource):

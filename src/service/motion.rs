@@ -134,35 +134,10 @@ impl App {
         let Some(shape) = task.trajectory.as_ref() else {
             return Ok(None);
         };
-        let steps = shape.steps as usize;
-        let decoded = match &task.encoding {
-            Encoding::Promp { basis } => Promp {
-                n_basis: *basis as usize,
-            }
-            .decode(weights, shape.dof as usize, steps),
-            encoding @ Encoding::Dmp { start, goal, .. } => {
-                let dmp = dmp_of(encoding).expect("a dmp encoding has a DMP");
-                let demonstrated = if start.is_none() || goal.is_none() {
-                    store::demonstrations::mean_start_goal(&mut *self.store.read().await?, task.id)
-                        .await?
-                } else {
-                    None
-                };
-                let start = start
-                    .clone()
-                    .or_else(|| demonstrated.as_ref().map(|d| d.0.clone()));
-                let goal = goal
-                    .clone()
-                    .or_else(|| demonstrated.as_ref().map(|d| d.1.clone()));
-                match (start, goal) {
-                    (Some(start), Some(goal)) => {
-                        dmp.decode(weights, &start, &goal, steps, shape.dt)
-                    }
-                    _ => return Ok(None),
-                }
-            }
-            Encoding::Raw { .. } => return Ok(None),
+        let Some(codec) = trajectory_codec(&mut *self.store.read().await?, task).await? else {
+            return Ok(None);
         };
+        let decoded = codec.trajectory(weights, shape.dof as usize, shape.steps as usize);
         // Weights are validated against the task before they are stored, so a
         // decoding failure here is a broken invariant, not a client error.
         decoded.map(Some).map_err(|e| {

@@ -205,14 +205,14 @@ impl Family for EigenforceFamily {
         layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
         let request: Request = from_value_strict(Value::Object(options.clone()))?;
-        let WeightLayout::Dmp { dmp, dof } = layout else {
-            let WeightLayout::Other(name) = layout else {
-                unreachable!("two layouts")
-            };
-            return Err(SettingError::new(
-                "kind",
-                format!("{kind} needs a dmp task (a library of forcing terms); this task's encoding is {name}"),
-            ));
+        let (dmp, dof) = match layout {
+            WeightLayout::Dmp { dmp, dof } => (dmp, dof),
+            WeightLayout::Other(name) => {
+                return Err(SettingError::new(
+                    "kind",
+                    format!("{kind} needs a dmp task (a library of forcing terms); this task's encoding is {name}"),
+                ))
+            }
         };
         let settings = EigenforceSettings {
             kind,

@@ -6,10 +6,10 @@
 
 use std::time::Instant;
 
+mod support;
+
 use apprentice::core::es::{Sample, SamplePool};
-use apprentice::core::optimizer::{
-    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
-};
+use apprentice::core::optimizer::{Cancel, OptimizerSettings, OptimizerState};
 use serde_json::json;
 
 /// A context-free run of `kind` on `n` parameters starting at 3·1 with σ = 1.
@@ -17,23 +17,7 @@ fn start(kind: &str, n: usize) -> OptimizerState {
     let settings =
         OptimizerSettings::parse(&json!({"kind": kind, "mean": vec![3.0; n], "sigma": 1.0}))
             .expect("valid settings");
-    let context_box = SearchBox {
-        lower: Vec::new(),
-        upper: Vec::new(),
-    };
-    OptimizerState::start(
-        &settings,
-        &StartData {
-            parameter_dim: n,
-            context_dim: 0,
-            bounds: None,
-            context_box: &context_box,
-            demonstrations: &[],
-            start_from: None,
-            seed: 1,
-        },
-    )
-    .expect("start")
+    support::context_free_start(&settings, n)
 }
 
 /// Mean milliseconds per update over `generations` generations on the sphere.

@@ -8,10 +8,10 @@
 
 use std::time::Instant;
 
+mod support;
+
 use apprentice::core::es::Sample;
-use apprentice::core::optimizer::{
-    Cancel, OptimizerSettings, OptimizerState, SearchBox, StartData,
-};
+use apprentice::core::optimizer::{Cancel, OptimizerSettings, OptimizerState};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -26,23 +26,7 @@ fn start(n: usize) -> OptimizerState {
         "reward_transform": {"kind": "exp", "scale": 1.0},
     }))
     .expect("valid settings");
-    let context_box = SearchBox {
-        lower: Vec::new(),
-        upper: Vec::new(),
-    };
-    OptimizerState::start(
-        &settings,
-        &StartData {
-            parameter_dim: n,
-            context_dim: 0,
-            bounds: None,
-            context_box: &context_box,
-            demonstrations: &[],
-            start_from: None,
-            seed: 1,
-        },
-    )
-    .expect("start")
+    support::context_free_start(&settings, n)
 }
 
 /// Mean milliseconds per update over `updates` updates from one random pool.

@@ -4,8 +4,6 @@
 
 mod common;
 
-use std::time::{Duration, Instant};
-
 use common::{create_task, raw_task, Server};
 use serde_json::{json, Value};
 
@@ -39,20 +37,11 @@ async fn ready_model(server: &Server, task: i64, body: Value) -> Value {
         .await
         .expect(202)
         .json;
-    let id = created["id"].as_i64().unwrap();
-    let started = Instant::now();
-    loop {
-        let model = server
-            .get_json(&format!("/v1/tasks/{task}/models/{id}"))
-            .await;
-        match model["status"].as_str().unwrap() {
-            "queued" | "fitting" => {}
-            "ready" => return model,
-            _ => panic!("fit failed: {model}"),
-        }
-        assert!(started.elapsed() < Duration::from_secs(300), "{model}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let model = server
+        .finished_model(task, created["id"].as_i64().unwrap())
+        .await;
+    assert_eq!(model["status"], "ready", "fit failed: {model}");
+    model
 }
 
 fn vector(v: &Value) -> Vec<f64> {

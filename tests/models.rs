@@ -50,25 +50,6 @@ async fn upload(server: &Server, task: i64, n: usize) {
         .expect(201);
 }
 
-/// Polls a model until it leaves `queued`/`fitting`.
-async fn wait_for(server: &Server, task: i64, model: i64) -> Value {
-    let started = Instant::now();
-    loop {
-        let model = server
-            .get_json(&format!("/v1/tasks/{task}/models/{model}"))
-            .await;
-        match model["status"].as_str().unwrap() {
-            "queued" | "fitting" => {}
-            _ => return model,
-        }
-        assert!(
-            started.elapsed() < Duration::from_secs(300),
-            "fit too slow: {model}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
 #[tokio::test]
 async fn models_fit_in_the_background_and_latent_runs_work_end_to_end() {
     let server = Server::start();
@@ -91,7 +72,9 @@ async fn models_fit_in_the_background_and_latent_runs_work_end_to_end() {
             .expect(202)
             .json;
         assert!(created["status"] == "queued", "{created}");
-        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        let model = server
+            .finished_model(task, created["id"].as_i64().unwrap())
+            .await;
         assert_eq!(model["status"], "ready", "{kind}: {model}");
         assert!(model["log_likelihood"].is_f64(), "{kind}: {model}");
         let latent = model["latent"].as_array().expect("latent points");
@@ -266,7 +249,7 @@ async fn a_stored_state_of_an_unknown_format_version_is_refused_as_an_internal_e
         .expect(202)
         .json;
     let id = created["id"].as_i64().unwrap();
-    assert_eq!(wait_for(&server, task, id).await["status"], "ready");
+    assert_eq!(server.finished_model(task, id).await["status"], "ready");
     server.stop();
     let db = server.db.clone();
     let pool =
@@ -356,7 +339,7 @@ async fn eigenforce_libraries_fit_summarize_decode_and_run() {
             .expect(202)
             .json;
         let id = created["id"].as_i64().unwrap();
-        let model = wait_for(&server, task, id).await;
+        let model = server.finished_model(task, id).await;
         assert_eq!(model["status"], "ready", "{body}: {model}");
         let q = body["latent_dim"].as_u64().unwrap() as usize;
         let summary = &model["summary"];
@@ -563,7 +546,9 @@ async fn vtae_models_fit_trajectories_decode_through_the_encoding_and_host_runs(
             .await
             .expect(202)
             .json;
-        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        let model = server
+            .finished_model(task, created["id"].as_i64().unwrap())
+            .await;
         assert_eq!(model["status"], "ready", "{variant}: {model}");
         assert_eq!(model["kind"], "vtae");
         assert_eq!(model["iterations"], 150, "one step per epoch: {model}");
@@ -667,7 +652,9 @@ async fn vtae_fits_are_bit_reproducible_given_their_seed() {
             .await
             .expect(202)
             .json;
-        let model = wait_for(&server, task, created["id"].as_i64().unwrap()).await;
+        let model = server
+            .finished_model(task, created["id"].as_i64().unwrap())
+            .await;
         assert_eq!(model["status"], "ready", "{model}");
         let decoded = server
             .post(

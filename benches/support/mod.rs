@@ -1,5 +1,6 @@
-//! What the HTTP benchmarks share: the server binary, starting it on a free
-//! port with a temporary database, JSON calls and percentiles.
+//! What the benchmarks share: the server binary, starting it on a free port
+//! with a temporary database, JSON calls and percentiles; a context-free
+//! optimiser start for the update benchmarks.
 
 // Each benchmark includes this module and uses a part of it.
 #![allow(dead_code)]
@@ -9,6 +10,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::Duration;
 
+use apprentice::core::optimizer::{OptimizerSettings, OptimizerState, SearchBox, StartData};
 use serde_json::Value;
 
 /// The server binary: `APPRENTICE_BIN`, cargo's bench-time path, `target/release`, or built.
@@ -146,4 +148,26 @@ pub async fn create_raw_task(http: &reqwest::Client, base: &str, name: &str, dim
     call(http, &format!("{base}/v1/tasks"), body)
         .await
         .expect("create task")
+}
+
+/// The start of a context-free run of `settings` on `n` parameters, without
+/// bounds or demonstrations (seed 1).
+pub fn context_free_start(settings: &OptimizerSettings, n: usize) -> OptimizerState {
+    let context_box = SearchBox {
+        lower: Vec::new(),
+        upper: Vec::new(),
+    };
+    OptimizerState::start(
+        settings,
+        &StartData {
+            parameter_dim: n,
+            context_dim: 0,
+            bounds: None,
+            context_box: &context_box,
+            demonstrations: &[],
+            start_from: None,
+            seed: 1,
+        },
+    )
+    .expect("start")
 }

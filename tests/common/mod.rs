@@ -206,6 +206,25 @@ impl Server {
         }
     }
 
+    /// Polls a model until its fit has ended (ready or failed; a 300 s deadline)
+    /// and returns it.
+    pub async fn finished_model(&self, task: i64, model: i64) -> Value {
+        let deadline = std::time::Instant::now() + Duration::from_secs(300);
+        loop {
+            let model = self
+                .get_json(&format!("/v1/tasks/{task}/models/{model}"))
+                .await;
+            if !matches!(model["status"].as_str(), Some("queued" | "fitting")) {
+                return model;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "fit too slow: {model}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await; // poll interval
+        }
+    }
+
     /// Row counts of every table, to check that a rejected request stored nothing.
     pub async fn row_counts(&self) -> Vec<(String, i64)> {
         let options = sqlx::sqlite::SqliteConnectOptions::new()

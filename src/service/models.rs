@@ -625,7 +625,10 @@ async fn trajectory_data(
         ServiceError::Internal("a trajectory kind passed its checks on a raw task".into())
     })?;
     let (steps, dof) = (shape.steps as usize, shape.dof as usize);
-    let Some(codec) = super::motion::trajectory_codec(conn, task).await? else {
+    let reader = &mut *conn;
+    let read =
+        move || async move { Ok(store::demonstrations::mean_start_goal(reader, task.id).await?) };
+    let Some(codec) = super::motion::trajectory_codec(task, read).await? else {
         let mut errors = FieldErrors::default();
         errors.push(
             "demonstrations",

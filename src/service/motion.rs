@@ -1,11 +1,13 @@
 //! Between a task's encoding and `core::primitives`: encode uploaded
 //! trajectories, decode weights into trajectories.
 
+use std::future::Future;
+
 use super::{App, ServiceResult};
 use crate::api::{Encoding, Task};
 use crate::core::latent::{TrajectoryCodec, WeightLayout};
 use crate::core::primitives::{Dmp, PrimitiveError, Promp};
-use crate::store::{self, Connection};
+use crate::store;
 
 /// A demonstration trajectory encoded by the task's primitive.
 pub(super) struct Encoded {
@@ -84,11 +86,17 @@ pub(super) fn encode(task: &Task, trajectory: &[Vec<f64>]) -> Result<Encoded, Pr
 /// kinds decode through: the ProMP basis, or the DMP with the start and goal
 /// its decoding uses (the task's, else the demonstrations' mean; see
 /// [`App::trajectory_of`]). `None` for `raw` tasks and for DMP tasks with
-/// neither.
-pub(super) async fn trajectory_codec(
-    conn: &mut Connection,
+/// neither. `mean_start_goal` reads the demonstrations' mean start and goal;
+/// it is called only for a DMP task without a fixed start or goal, so ProMP
+/// and fixed-DMP tasks touch no connection.
+pub(super) async fn trajectory_codec<Read, Reading>(
     task: &Task,
-) -> ServiceResult<Option<TrajectoryCodec>> {
+    mean_start_goal: Read,
+) -> ServiceResult<Option<TrajectoryCodec>>
+where
+    Read: FnOnce() -> Reading,
+    Reading: Future<Output = ServiceResult<Option<(Vec<f64>, Vec<f64>)>>>,
+{
     let dt = task.trajectory.as_ref().map_or(1.0, |t| t.dt);
     Ok(match &task.encoding {
         Encoding::Promp { basis } => Some(TrajectoryCodec::Promp {
@@ -99,7 +107,7 @@ pub(super) async fn trajectory_codec(
         encoding @ Encoding::Dmp { start, goal, .. } => {
             let dmp = dmp_of(encoding).expect("a dmp encoding has a DMP");
             let demonstrated = if start.is_none() || goal.is_none() {
-                store::demonstrations::mean_start_goal(conn, task.id).await?
+                mean_start_goal().await?
             } else {
                 None
             };
@@ -134,7 +142,11 @@ impl App {
         let Some(shape) = task.trajectory.as_ref() else {
             return Ok(None);
         };
-        let Some(codec) = trajectory_codec(&mut *self.store.read().await?, task).await? else {
+        let read = || async {
+            let mut conn = self.store.read().await?;
+            Ok(store::demonstrations::mean_start_goal(&mut conn, task.id).await?)
+        };
+        let Some(codec) = trajectory_codec(task, read).await? else {
             return Ok(None);
         };
         let decoded = codec.trajectory(weights, shape.dof as usize, shape.steps as usize);

@@ -111,9 +111,10 @@ impl App {
         errors.into_result()?;
         let settings = settings.expect("settings errors were returned above");
         let seed = request.seed.unwrap_or(0);
-        let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
-        let demonstrations = store::demonstrations::all_points(&mut tx, task_id).await?;
+        // Checked and read on a reader: the kind's weight checks (an eigenforce
+        // library's rank SVDs) must not hold the one writer.
+        let mut reader = self.store.read().await?;
+        let demonstrations = store::demonstrations::all_points(&mut reader, task_id).await?;
         let mut errors = FieldErrors::default();
         let mut checked = settings.check_data(
             FitShape {
@@ -143,10 +144,13 @@ impl App {
         }
         errors.into_result()?;
         let trajectories = if request.kind.needs_trajectories() {
-            Some(trajectory_data(&mut tx, &task, demonstrations.len()).await?)
+            Some(trajectory_data(&mut reader, &task, demonstrations.len()).await?)
         } else {
             None
         };
+        drop(reader);
+        let now = Timestamp::now();
+        let mut tx = self.store.begin_write().await?;
         let id = store::models::insert(
             &mut tx,
             task_id,

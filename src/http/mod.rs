@@ -4,6 +4,7 @@
 //! extractors reject with them, and [`problems_only`] rewrites any other error
 //! response (axum's 405, a body-limit 413, ...) into one. [`auth::guard`]
 //! authenticates and rate-limits `/v1`; [`limits::timeout`] bounds every request.
+//! [`ui`] is the dashboard under `/ui`, with its own sign-in.
 
 pub mod auth;
 pub mod error;
@@ -15,6 +16,7 @@ pub mod openapi;
 mod runs;
 mod tasks;
 mod trials;
+pub mod ui;
 
 use std::panic::AssertUnwindSafe;
 use std::time::{Duration, Instant};
@@ -55,7 +57,8 @@ pub fn router(
         .merge(health::router())
         .merge(tasks::router(limits.demonstrations))
         .merge(runs::router())
-        .merge(trials::router());
+        .merge(trials::router())
+        .merge(ui::router(app.clone(), guard.clone()));
     if fault_injection {
         routes = routes.merge(faults::router());
     }
@@ -91,14 +94,17 @@ async fn catch_panics(State(app): State<App>, request: Request, next: Next) -> R
     }
 }
 
-/// Turns every error response that is not problem+json yet into one.
+/// Turns every error response that is not problem+json yet into one; the
+/// dashboard's HTML pages (the login form's 401) keep their own body.
 async fn problems_only(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
     let status = response.status();
     let is_problem = response
         .headers()
         .get(header::CONTENT_TYPE)
-        .is_some_and(|v| v.as_bytes() == error::PROBLEM_JSON.as_bytes());
+        .is_some_and(|v| {
+            v.as_bytes() == error::PROBLEM_JSON.as_bytes() || v.as_bytes().starts_with(b"text/html")
+        });
     if (status.is_client_error() || status.is_server_error()) && !is_problem {
         let mut replaced = Problem::for_status(status).into_response();
         if let Some(allow) = response.headers().get(header::ALLOW) {

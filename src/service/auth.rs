@@ -141,6 +141,19 @@ impl Authenticator {
         })
     }
 
+    /// The principal of the active token `token_id` (`None` once it is revoked):
+    /// how a dashboard session, which remembers the token's id and not the
+    /// token, stays valid exactly as long as its token.
+    pub async fn active_principal(&self, token_id: i64) -> ServiceResult<Option<Principal>> {
+        Ok(self
+            .current()
+            .await?
+            .entries
+            .iter()
+            .find(|e| e.principal.token_id == token_id)
+            .map(|e| e.principal))
+    }
+
     /// The cached tokens, reloaded first when older than the cache lifetime.
     async fn current(&self) -> ServiceResult<Arc<Snapshot>> {
         if let Some(snapshot) = self.fresh() {

@@ -5,6 +5,7 @@
 //! request either changes everything it should or nothing at all.
 
 pub mod auth;
+pub mod dashboard;
 pub mod metrics;
 mod model_based;
 mod models;

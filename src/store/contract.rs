@@ -29,6 +29,7 @@ macro_rules! contract_suite {
             optimizer_state_snapshots_are_append_only,
             tokens_are_listed_and_revoked_once,
             an_uncommitted_write_rolls_back,
+            dashboard_reads_follow_tells_and_thin_history,
         );
     };
     (@tests $backend:ident, $factory:path; $($check:ident,)+) => {
@@ -595,4 +596,63 @@ async fn an_uncommitted_write_rolls_back(store: &Store) {
     tx.commit().await.unwrap();
     let mut conn = store.read().await.unwrap();
     assert!(tasks::get(&mut conn, task_id).await.unwrap().is_some());
+}
+
+async fn dashboard_reads_follow_tells_and_thin_history(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let later = Timestamp::now().plus_seconds(60);
+    let a = lease(store, run_id, later).await;
+    let b = lease(store, run_id, later).await;
+    lease(store, run_id, later).await; // stays leased
+    tell(store, b, -2.0, Some(false)).await;
+    tell(store, a, -1.0, Some(true)).await;
+    let mut conn = store.read().await.unwrap();
+    let curve = trials::curve(&mut conn, run_id, None, 10).await.unwrap();
+    let told: Vec<_> = curve.iter().map(|p| (p.id, p.reward, p.success)).collect();
+    assert_eq!(told, vec![(b, -2.0, Some(false)), (a, -1.0, Some(true))]);
+    let last = &curve[1];
+    let after = Some((last.completed_at.as_str(), last.id));
+    assert!(trials::curve(&mut conn, run_id, after, 10)
+        .await
+        .unwrap()
+        .is_empty());
+    let first = Some((curve[0].completed_at.as_str(), curve[0].id));
+    let rest = trials::curve(&mut conn, run_id, first, 10).await.unwrap();
+    assert_eq!(rest.iter().map(|p| p.id).collect::<Vec<_>>(), vec![a]);
+    assert!(trials::late_tells(&mut conn, run_id, 5)
+        .await
+        .unwrap()
+        .is_empty());
+
+    let overview = runs::overview(&mut conn, None, 10).await.unwrap();
+    assert_eq!(overview.len(), 1);
+    let run = &overview[0];
+    assert_eq!(run.id, run_id);
+    assert_eq!(
+        (run.counts.leased, run.counts.completed, run.best_reward),
+        (1, 2, Some(-1.0))
+    );
+    assert!(runs::overview(&mut conn, Some(run.task_id + 1), 10)
+        .await
+        .unwrap()
+        .is_empty());
+    drop(conn);
+
+    let mut tx = store.begin_write().await.unwrap();
+    for generation in 0..10 {
+        optimizer_states::insert(&mut tx, run_id, generation, 1, "{}", Timestamp::now())
+            .await
+            .unwrap();
+    }
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    let generations = |h: Vec<(i64, i64, String)>| h.iter().map(|s| s.0).collect::<Vec<_>>();
+    let all = optimizer_states::history(&mut conn, run_id, 20)
+        .await
+        .unwrap();
+    assert_eq!(generations(all), (0..10).collect::<Vec<_>>());
+    let thinned = optimizer_states::history(&mut conn, run_id, 4)
+        .await
+        .unwrap();
+    assert_eq!(generations(thinned), vec![0, 3, 6, 9]);
 }

@@ -47,3 +47,34 @@ pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<(i64, Str
     row.map(|r| Ok((r.try_get("format_version")?, r.try_get("state_json")?)))
         .transpose()
 }
+
+/// At most `max_points` snapshots of a run, evenly thinned over its history
+/// (always with the newest), oldest first, as (generation, format version, state JSON).
+pub async fn history(
+    conn: &mut Connection,
+    run_id: i64,
+    max_points: i64,
+) -> StoreResult<Vec<(i64, i64, String)>> {
+    let rows = sqlx::query(
+        "SELECT generation, format_version, state_json FROM optimizer_states
+         WHERE id IN (
+             SELECT id FROM (
+                 SELECT id, row_number() OVER (ORDER BY id) AS rn, count(*) OVER () AS n
+                 FROM optimizer_states WHERE run_id = ?1)
+             WHERE (rn - 1) % max(1, (n + ?2 - 1) / ?2) = 0 OR rn = n)
+         ORDER BY id",
+    )
+    .bind(run_id)
+    .bind(max_points.max(1))
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            Ok((
+                r.try_get("generation")?,
+                r.try_get("format_version")?,
+                r.try_get("state_json")?,
+            ))
+        })
+        .collect()
+}

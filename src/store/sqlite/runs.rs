@@ -183,3 +183,77 @@ pub async fn set_progress(
         .await?;
     Ok(())
 }
+
+/// A run with its trial counts and best reward, as the dashboard lists runs.
+#[derive(Debug, Clone)]
+pub struct RunOverview {
+    /// Run id.
+    pub id: i64,
+    /// Task id.
+    pub task_id: i64,
+    /// The task's name.
+    pub task_name: String,
+    /// The latent model it searches, for latent-space runs.
+    pub model_id: Option<i64>,
+    /// Optimiser kind.
+    pub optimizer_kind: String,
+    /// Where the run is.
+    pub state: RunState,
+    /// Current optimiser generation.
+    pub generation: i64,
+    /// Trials per state.
+    pub counts: TrialCounts,
+    /// Best reward of its completed trials.
+    pub best_reward: Option<f64>,
+    /// Creation time.
+    pub created_at: String,
+}
+
+/// The newest `limit` runs of every task (of `task_id` only, if given), newest
+/// first, with their counts and best reward: one query, each count answered
+/// from the `(run_id, state, id)` index.
+pub async fn overview(
+    conn: &mut Connection,
+    task_id: Option<i64>,
+    limit: i64,
+) -> StoreResult<Vec<RunOverview>> {
+    let rows = sqlx::query(
+        "SELECT r.id, r.task_id, t.name AS task_name, r.model_id, r.optimizer_kind, r.state, r.generation,
+                r.created_at,
+                (SELECT count(*) FROM trials WHERE run_id = r.id AND state = 'leased') AS leased,
+                (SELECT count(*) FROM trials WHERE run_id = r.id AND state = 'completed')
+                    AS completed,
+                (SELECT count(*) FROM trials WHERE run_id = r.id AND state = 'failed') AS failed,
+                (SELECT count(*) FROM trials WHERE run_id = r.id AND state = 'expired') AS expired,
+                (SELECT max(reward) FROM trials WHERE run_id = r.id AND state = 'completed')
+                    AS best_reward
+         FROM runs r JOIN tasks t ON t.id = r.task_id
+         WHERE ?1 IS NULL OR r.task_id = ?1
+         ORDER BY r.id DESC LIMIT ?2",
+    )
+    .bind(task_id)
+    .bind(limit)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(RunOverview {
+                id: row.try_get("id")?,
+                task_id: row.try_get("task_id")?,
+                task_name: row.try_get("task_name")?,
+                model_id: row.try_get("model_id")?,
+                optimizer_kind: row.try_get("optimizer_kind")?,
+                state: text_enum(row, "state", "runs.state")?,
+                generation: row.try_get("generation")?,
+                counts: TrialCounts {
+                    leased: row.try_get("leased")?,
+                    completed: row.try_get("completed")?,
+                    failed: row.try_get("failed")?,
+                    expired: row.try_get("expired")?,
+                },
+                best_reward: row.try_get("best_reward")?,
+                created_at: row.try_get("created_at")?,
+            })
+        })
+        .collect()
+}

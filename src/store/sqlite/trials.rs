@@ -457,6 +457,71 @@ pub struct CompletedPoint {
     pub reward: f64,
 }
 
+/// One completed trial on a learning curve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CurvePoint {
+    /// Trial id.
+    pub id: i64,
+    /// Ask number.
+    pub number: i64,
+    /// Reward.
+    pub reward: f64,
+    /// Success flag of the tell, if it carried one.
+    pub success: Option<bool>,
+    /// Whether the tell came after the lease lapsed.
+    pub late: bool,
+    /// Tell time.
+    pub completed_at: String,
+}
+
+/// Up to `limit` completed trials of a run in tell order (completion time, then
+/// id) after the tell `after` (its completion time and id; `None` from the
+/// start), read from the partial index of completed trials by completion time.
+pub async fn curve(
+    conn: &mut Connection,
+    run_id: i64,
+    after: Option<(&str, i64)>,
+    limit: i64,
+) -> StoreResult<Vec<CurvePoint>> {
+    let (at, id) = after.unwrap_or(("", 0));
+    let rows = sqlx::query(
+        "SELECT id, number, reward, success, late, completed_at FROM trials
+         WHERE run_id = ?1 AND state = 'completed' AND (completed_at, id) > (?2, ?3)
+         ORDER BY completed_at, id LIMIT ?4",
+    )
+    .bind(run_id)
+    .bind(at)
+    .bind(id)
+    .bind(limit)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(CurvePoint {
+                id: row.try_get("id")?,
+                number: row.try_get("number")?,
+                reward: row.try_get("reward")?,
+                success: row.try_get::<Option<i64>, _>("success")?.map(|s| s == 1),
+                late: row.try_get::<i64, _>("late")? == 1,
+                completed_at: row.try_get("completed_at")?,
+            })
+        })
+        .collect()
+}
+
+/// The `limit` most recent late tells of a run, newest first.
+pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> StoreResult<Vec<Trial>> {
+    let rows = sqlx::query(&format!(
+        "{SELECT_TRIAL} WHERE run_id = ? AND state = 'completed' AND late = 1
+         ORDER BY completed_at DESC, id DESC LIMIT ?"
+    ))
+    .bind(run_id)
+    .bind(limit)
+    .fetch_all(conn)
+    .await?;
+    rows.iter().map(trial_from_row).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -201,4 +201,7 @@ pub struct DemoConfig {
     /// The `apprentice-sim` binary (default: beside `apprentice`, else on PATH).
     #[arg(long, env = "APPRENTICE_SIM")]
     pub sim: Option<PathBuf>,
+    /// Keep serving (the dashboard and the API) after the experiment, until Ctrl-C.
+    #[arg(long)]
+    pub keep_serving: bool,
 }

@@ -1,5 +1,6 @@
 //! `apprentice demo`: an embedded server on a free port with a fresh database,
-//! an `apprentice-sim experiment` against it, then where to find the results.
+//! an `apprentice-sim experiment` against it, then where to find the results;
+//! the dashboard (`/ui`) is live meanwhile, and with `--keep-serving` afterwards.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -82,7 +83,8 @@ impl DemoPlan {
 }
 
 /// Runs the demo: serve a fresh database in `config.dir`, run the experiment,
-/// shut down cleanly (checkpointed WAL) and print the paths and a query.
+/// print the paths and a query, keep serving until Ctrl-C with `--keep-serving`,
+/// and shut down cleanly (checkpointed WAL).
 pub async fn demo(config: DemoConfig) -> anyhow::Result<()> {
     let plan = DemoPlan::new(&config);
     let sim = locate_sim(config.sim.as_deref())?;
@@ -130,6 +132,7 @@ pub async fn demo(config: DemoConfig) -> anyhow::Result<()> {
         plan.episodes
     );
     eprintln!("server {url}, database {}", db.display());
+    eprintln!("dashboard {url}/ui (live while the experiment runs)");
 
     // Ctrl-C reaches the experiment too (one process group): it finishes its
     // in-flight episodes and exits, and then the server stops here.
@@ -143,18 +146,28 @@ pub async fn demo(config: DemoConfig) -> anyhow::Result<()> {
         .await?
         .map_err(|e| anyhow::anyhow!("cannot start apprentice-sim: {e}"));
     interrupts.abort();
+    let outcome = status.and_then(|status| {
+        anyhow::ensure!(
+            status.success(),
+            "apprentice-sim experiment failed ({status}); the database so far is {}",
+            db.display()
+        );
+        print_results(&db, &plots)
+    });
+    if config.keep_serving && outcome.is_ok() {
+        println!("dashboard:      {url}/ui (still serving; Ctrl-C to stop)");
+        tokio::signal::ctrl_c().await?;
+    }
     let _ = stop.send(());
     server.await??;
-    let status = status?;
-    anyhow::ensure!(
-        status.success(),
-        "apprentice-sim experiment failed ({status}); the database so far is {}",
-        db.display()
-    );
+    outcome
+}
 
+/// Prints where the demo's database and plots are and how to query them.
+fn print_results(db: &Path, plots: &Path) -> anyhow::Result<()> {
     println!();
     println!("database:       {}", db.display());
-    for svg in files_with_extension(&plots, "svg")? {
+    for svg in files_with_extension(plots, "svg")? {
         println!("learning curve: {}", svg.display());
     }
     println!(

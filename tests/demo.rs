@@ -128,3 +128,69 @@ async fn demo_refuses_a_directory_that_holds_a_database() {
     let (curve, _) = stored(&cwd.path().join("here/apprentice.db")).await;
     assert_eq!(curve, 5, "the refused demo changed the database");
 }
+
+#[tokio::test]
+async fn demo_keeps_serving_the_dashboard_until_interrupted() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+
+    sim_binary();
+    let cwd = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
+        .args([
+            "demo",
+            "sphere:3x1",
+            "--optimizer",
+            "random",
+            "--episodes",
+            "6",
+        ])
+        .arg("--keep-serving")
+        .current_dir(cwd.path())
+        .env_remove("APPRENTICE_SIM")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run apprentice demo");
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut announced = String::new();
+    while !announced.starts_with("dashboard ") {
+        announced.clear();
+        assert!(
+            stderr.read_line(&mut announced).unwrap() > 0,
+            "no dashboard line"
+        );
+    }
+    // Drain the rest (the experiment's progress) so no pipe fills up.
+    std::thread::spawn(move || stderr.lines().map_while(Result::ok).for_each(drop));
+    let mut stdout = BufReader::new(child.stdout.take().unwrap()).lines();
+    let serving = stdout
+        .by_ref()
+        .map_while(Result::ok)
+        .find(|l| l.starts_with("dashboard:"))
+        .expect("a dashboard line after the experiment");
+    let url = serving["dashboard:".len()..]
+        .split_whitespace()
+        .next()
+        .unwrap();
+    assert_eq!(
+        url,
+        announced["dashboard ".len()..]
+            .split_whitespace()
+            .next()
+            .unwrap()
+    );
+
+    // The experiment is over and the dashboard still answers, with its 6 trials.
+    let page = reqwest::get(format!("{url}/runs/1")).await.unwrap();
+    assert_eq!(page.status(), 200);
+    let html = page.text().await.unwrap();
+    assert!(html.contains("<dd id=\"count-completed\">6</dd>"), "{html}");
+
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(child.wait().unwrap().success());
+}

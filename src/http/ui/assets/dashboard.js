@@ -358,6 +358,10 @@
     let progressChart = null;
     const finished = (s) => s === "ready" || s === "failed";
 
+    if (finished(data.status)) {
+      document.getElementById("fit-progress").textContent = "the fit had finished when this page loaded";
+    }
+
     async function pollFit() {
       const model = await getJson(`/ui/api/tasks/${task.id}/models/${data.model_id}`);
       setText("model-status", model.status);
@@ -365,7 +369,7 @@
       setText("model-ll", fmt(model.log_likelihood));
       setText("model-loss", fmt(model.loss));
       const value = model.log_likelihood !== undefined ? model.log_likelihood : model.loss;
-      if (value !== undefined && value !== null && progress.iterations[progress.iterations.length - 1] !== model.iterations) {
+      if (!finished(data.status) && value !== undefined && value !== null && progress.iterations[progress.iterations.length - 1] !== model.iterations) {
         progress.iterations.push(model.iterations);
         progress.value.push(value);
         const el = document.getElementById("fit-progress");

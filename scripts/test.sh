@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The whole test suite (the README's test command): the Rust unit and black-box
-# tests, the Python client's pytest suite against the real server binary, and
-# schemathesis against the served OpenAPI document. The Python parts create their
-# own venvs (clients/python/.venv, .venv-fuzz) on first use.
+# tests, the Python client's pytest suite against the real server binary,
+# schemathesis against the served OpenAPI document, and the dashboard in
+# Chromium (needs Debian's chromium package). The Python parts create their own
+# venvs (clients/python/.venv, .venv-fuzz, .venv-browser) on first use.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,3 +20,6 @@ APPRENTICE_BIN="$PWD/target/debug/apprentice" bash clients/python/run_tests.sh -
 
 echo "== API fuzzing (schemathesis against /openapi.json)"
 bash scripts/fuzz_api.sh
+
+echo "== Dashboard in Chromium (tests/browser, playwright)"
+bash scripts/browser_test.sh

@@ -61,9 +61,12 @@
     return best;
   }
 
+  // Every chart by its element's id, for the browser tests (and the curious).
+  window.apprenticeCharts = {};
+
   function lineChart(el, title, xLabel, series, columns, opts) {
     el.textContent = "";
-    return new uPlot(
+    return (window.apprenticeCharts[el.id] = new uPlot(
       Object.assign(
         {
           title: title,
@@ -77,7 +80,7 @@
       ),
       columns,
       el
-    );
+    ));
   }
 
   // ---- runs list: refresh counts ----

@@ -240,6 +240,11 @@ async fn pages_show_what_the_database_holds() {
         .await
         .expect_problem(422);
     server.get("/ui/runs/999").await.expect_problem(404);
+
+    // The dashboard's routes are not part of the public API document.
+    let document = server.get_json("/openapi.json").await;
+    let paths = document["paths"].as_object().unwrap();
+    assert!(paths.keys().all(|p| !p.starts_with("/ui")), "{:?}", paths.keys());
 }
 
 fn urlencode(text: &str) -> String {

@@ -14,7 +14,6 @@ Run it with scripts/browser_test.sh, which makes the venv and builds the server.
 import json
 import math
 import os
-import shutil
 import sqlite3
 import subprocess
 import sys
@@ -133,6 +132,8 @@ def main():
     directory = tempfile.mkdtemp(prefix="apprentice-browser-")
     shots = os.path.join(directory, "screenshots")
     os.makedirs(shots)
+    if os.environ.get("SCREENSHOTS"):
+        os.makedirs(os.environ["SCREENSHOTS"], exist_ok=True)
     server = Server(directory)
     failures = []
     try:
@@ -150,6 +151,8 @@ def main():
 
             def shot(name):
                 page.screenshot(path=os.path.join(shots, f"{name}.png"), full_page=True)
+                if os.environ.get("SCREENSHOTS"):  # the docs' copy: the first screenful
+                    page.screenshot(path=os.path.join(os.environ["SCREENSHOTS"], f"{name}.png"))
 
             # Tasks: the counts of the database.
             page.goto(server.base + "/ui")
@@ -300,11 +303,6 @@ def main():
         raise
     finally:
         server.stop()
-        target = os.environ.get("SCREENSHOTS")
-        if target:
-            os.makedirs(target, exist_ok=True)
-            for name in os.listdir(shots):
-                shutil.copy(os.path.join(shots, name), target)
         print(f"browser suite: {'FAILED' if failures else 'passed'}; screenshots in {shots}")
 
 

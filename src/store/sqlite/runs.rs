@@ -149,15 +149,22 @@ pub async fn stats(conn: &mut Connection, run_id: i64) -> StoreResult<RunStats> 
         };
         *count = n;
     }
-    let row = sqlx::query(
-        "SELECT sum(late) AS late, avg(success) AS success_rate FROM trials
-         WHERE run_id = ? AND state = 'completed'",
+    // The partial indexes of migration 0007, named: without statistics the
+    // planner would scan the `(run_id, state, id)` index and read every row.
+    stats.late_tells = sqlx::query_scalar(
+        "SELECT count(*) FROM trials INDEXED BY trials_late_by_time
+         WHERE run_id = ? AND state = 'completed' AND late = 1",
     )
     .bind(run_id)
     .fetch_one(&mut *conn)
     .await?;
-    stats.late_tells = row.try_get::<Option<i64>, _>("late")?.unwrap_or(0);
-    stats.success_rate = row.try_get("success_rate")?;
+    stats.success_rate = sqlx::query_scalar(
+        "SELECT avg(success) FROM trials INDEXED BY trials_completed_success
+         WHERE run_id = ? AND state = 'completed' AND success IS NOT NULL",
+    )
+    .bind(run_id)
+    .fetch_one(&mut *conn)
+    .await?;
     stats.best = sqlx::query_as(
         "SELECT id, reward FROM trials WHERE run_id = ? AND state = 'completed'
          ORDER BY reward DESC, id LIMIT 1",

@@ -151,16 +151,17 @@ pub async fn list(
     after: i64,
     limit: i64,
 ) -> StoreResult<Vec<Trial>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_TRIAL} WHERE run_id = ?1 AND (?2 IS NULL OR state = ?2) AND id > ?3
-         ORDER BY id LIMIT ?4"
-    ))
-    .bind(run_id)
-    .bind(state.map(TrialState::as_str))
-    .bind(after)
-    .bind(limit)
-    .fetch_all(&mut *conn)
-    .await?;
+    // Two statements, not `(?2 IS NULL OR state = ?2)`: with a state the
+    // `(run_id, state, id)` index yields the page in id order, without one the
+    // primary key does; the combined form sorted every trial of the run.
+    let by_state =
+        format!("{SELECT_TRIAL} WHERE run_id = ?1 AND state = ?2 AND id > ?3 ORDER BY id LIMIT ?4");
+    let any_state = format!("{SELECT_TRIAL} WHERE run_id = ?1 AND id > ?2 ORDER BY id LIMIT ?3");
+    let query = match state {
+        Some(state) => sqlx::query(&by_state).bind(run_id).bind(state.as_str()),
+        None => sqlx::query(&any_state).bind(run_id),
+    };
+    let rows = query.bind(after).bind(limit).fetch_all(&mut *conn).await?;
     rows.iter().map(trial_from_row).collect()
 }
 
@@ -512,7 +513,8 @@ pub async fn curve(
 /// The `limit` most recent late tells of a run, newest first.
 pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> StoreResult<Vec<Trial>> {
     let rows = sqlx::query(&format!(
-        "{SELECT_TRIAL} WHERE run_id = ? AND state = 'completed' AND late = 1
+        "{SELECT_TRIAL} INDEXED BY trials_late_by_time
+         WHERE run_id = ? AND state = 'completed' AND late = 1
          ORDER BY completed_at DESC, id DESC LIMIT ?"
     ))
     .bind(run_id)

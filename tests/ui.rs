@@ -244,7 +244,11 @@ async fn pages_show_what_the_database_holds() {
     // The dashboard's routes are not part of the public API document.
     let document = server.get_json("/openapi.json").await;
     let paths = document["paths"].as_object().unwrap();
-    assert!(paths.keys().all(|p| !p.starts_with("/ui")), "{:?}", paths.keys());
+    assert!(
+        paths.keys().all(|p| !p.starts_with("/ui")),
+        "{:?}",
+        paths.keys()
+    );
 }
 
 fn urlencode(text: &str) -> String {
@@ -398,4 +402,50 @@ async fn the_dashboard_needs_a_session_once_tokens_exist() {
     for token in [&admin, &worker, &scoped] {
         assert!(!log.contains(&token[4..]), "a token is in the log");
     }
+}
+
+#[tokio::test]
+async fn bo_ucb_telemetry_over_refits_shows_the_kernel_lml_and_n() {
+    let server = Server::start();
+    let task = create_task(&server, common::raw_task()).await;
+    let run = create_run(
+        &server,
+        task,
+        json!({"optimizer": {"kind": "bo-ucb"}, "seed": 3}),
+    )
+    .await;
+    for i in 0..8 {
+        // Each ask waits for the refit of the tells before it.
+        let trial = server.ask(run, json!({"context": [1.0 + i as f64 / 8.0]})).await;
+        let weights = trial["weights"].as_array().unwrap();
+        let reward = -weights.iter().map(|w| w.as_f64().unwrap().powi(2)).sum::<f64>();
+        server.tell(run, trial["id"].as_i64().unwrap(), reward).await;
+    }
+    server.ask(run, json!({"context": [1.5]})).await;
+    let summary = server.get_json(&format!("/v1/runs/{run}")).await;
+    let history = server
+        .get_json(&format!("/ui/api/runs/{run}/telemetry"))
+        .await;
+    let series = &history["series"];
+    let last = |name: &str| {
+        series[name]
+            .as_array()
+            .unwrap_or_else(|| panic!("no {name} in {history}"))
+            .last()
+            .cloned()
+            .unwrap()
+    };
+    assert_eq!(last("fitted_on"), json!(8));
+    assert_eq!(
+        last("log_marginal_likelihood"),
+        summary["telemetry"]["log_marginal_likelihood"]
+    );
+    let kernel: Vec<&String> = series
+        .as_object()
+        .unwrap()
+        .keys()
+        .filter(|k| k.starts_with("hyperparameters."))
+        .collect();
+    assert!(!kernel.is_empty(), "{history}");
+    assert!(series.get("observations").is_none(), "a value of now, not of the snapshot");
 }

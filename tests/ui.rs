@@ -416,10 +416,17 @@ async fn bo_ucb_telemetry_over_refits_shows_the_kernel_lml_and_n() {
     .await;
     for i in 0..8 {
         // Each ask waits for the refit of the tells before it.
-        let trial = server.ask(run, json!({"context": [1.0 + i as f64 / 8.0]})).await;
+        let trial = server
+            .ask(run, json!({"context": [1.0 + i as f64 / 8.0]}))
+            .await;
         let weights = trial["weights"].as_array().unwrap();
-        let reward = -weights.iter().map(|w| w.as_f64().unwrap().powi(2)).sum::<f64>();
-        server.tell(run, trial["id"].as_i64().unwrap(), reward).await;
+        let reward = -weights
+            .iter()
+            .map(|w| w.as_f64().unwrap().powi(2))
+            .sum::<f64>();
+        server
+            .tell(run, trial["id"].as_i64().unwrap(), reward)
+            .await;
     }
     server.ask(run, json!({"context": [1.5]})).await;
     let summary = server.get_json(&format!("/v1/runs/{run}")).await;
@@ -435,10 +442,10 @@ async fn bo_ucb_telemetry_over_refits_shows_the_kernel_lml_and_n() {
             .cloned()
             .unwrap()
     };
-    assert_eq!(last("fitted_on"), json!(8));
+    assert_eq!(last("fitted_on").as_f64(), Some(8.0));
     assert_eq!(
-        last("log_marginal_likelihood"),
-        summary["telemetry"]["log_marginal_likelihood"]
+        last("log_marginal_likelihood").as_f64(),
+        summary["telemetry"]["log_marginal_likelihood"].as_f64()
     );
     let kernel: Vec<&String> = series
         .as_object()
@@ -447,5 +454,8 @@ async fn bo_ucb_telemetry_over_refits_shows_the_kernel_lml_and_n() {
         .filter(|k| k.starts_with("hyperparameters."))
         .collect();
     assert!(!kernel.is_empty(), "{history}");
-    assert!(series.get("observations").is_none(), "a value of now, not of the snapshot");
+    assert!(
+        series.get("observations").is_none(),
+        "a value of now, not of the snapshot"
+    );
 }

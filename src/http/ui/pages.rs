@@ -683,6 +683,8 @@ pub async fn compare(
             .iter()
             .map(|c| ((c.lower + c.upper) / 2.0).to_string())
             .collect();
+        // A run without a policy yet (no completed trial) shows "—", as one
+        // whose optimiser predicts nothing.
         let greedy = ui.app.policy(id, Some(&centre.join(","))).await.ok();
         let greedy_reward = greedy
             .as_ref()

@@ -242,7 +242,20 @@
       }
     }
 
+    // One poll at a time: an overlapping one would read from the same cursor
+    // and append the same tells twice.
+    let polling = false;
     async function poll() {
+      if (polling) return;
+      polling = true;
+      try {
+        await readOn();
+      } finally {
+        polling = false;
+      }
+    }
+
+    async function readOn() {
       let more = true;
       while (more) {
         const live = await getJson(`/ui/api/runs/${runId}/live?cursor=${encodeURIComponent(curve.cursor)}`);

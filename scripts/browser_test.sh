@@ -8,7 +8,7 @@
 # free port.
 #
 #   scripts/browser_test.sh                          # debug build
-#   SCREENSHOTS=docs/screenshots scripts/browser_test.sh   # also copy the screenshots
+#   SCREENSHOTS="$PWD/docs/screenshots" scripts/browser_test.sh   # and the docs' screenshots
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -69,11 +69,11 @@ use crate::linalg::{
 use crate::settings::SettingError;
 
 /// Initial noise variance of the standardized weights (above the floor).
-const INITIAL_NOISE: f64 = 0.1;
+pub(super) const INITIAL_NOISE: f64 = 0.1;
 /// Starts of the plain GPLVM fit (rotations of the PCA plane by k·90°/starts).
 const GPLVM_STARTS: usize = 4;
 /// L-BFGS iterations of the warm phase (kernel and noise, latent points fixed).
-const WARM_ITERS: usize = 100;
+pub(super) const WARM_ITERS: usize = 100;
 /// A fit phase stops when its log-likelihood gained less than this (nats) over
 /// the last [`STALL_WINDOW`] iterations.
 const STALL_LOG_LIKELIHOOD: f64 = 1e-3;
@@ -300,12 +300,42 @@ impl<K: Covariance> Objective<'_, K> {
     }
 }
 
+/// What [`maximize`] and [`run_schedule`] need of an objective over
+/// p = [latent block, hyperparameters]: the GPLVM's [`Objective`] and the
+/// shared GPLVM's sum over views.
+pub(super) trait Maximand {
+    /// Number of observed values (N·D), the scale of the minimized cost.
+    fn observations(&self) -> usize;
+    /// Value at `p` and its gradient into `grad` when given; without
+    /// `latent_gradient` the latent block's entries are zero (the warm phase).
+    fn evaluate_with(
+        &self,
+        p: &[f64],
+        grad: Option<&mut [f64]>,
+        latent_gradient: bool,
+    ) -> Result<Evaluation, LatentError>;
+}
+
+impl<K: Covariance> Maximand for Objective<'_, K> {
+    fn observations(&self) -> usize {
+        self.y.nrows() * self.y.ncols()
+    }
+    fn evaluate_with(
+        &self,
+        p: &[f64],
+        grad: Option<&mut [f64]>,
+        latent_gradient: bool,
+    ) -> Result<Evaluation, LatentError> {
+        Objective::evaluate_with(self, p, grad, latent_gradient)
+    }
+}
+
 /// Maximizes the objective from `p0`; returns (best p, its log-likelihood,
 /// iterations, stopped by the callback). With `fix_latent` the latent
-/// coordinates' gradient is zeroed, so they stay at `p0`'s and only the
+/// block's gradient is zeroed, so it stays at `p0`'s and only the
 /// kernel and noise move.
-pub(super) fn maximize<K: Covariance>(
-    objective: &Objective<'_, K>,
+pub(super) fn maximize(
+    objective: &dyn Maximand,
     p0: Vec<f64>,
     max_iters: usize,
     fix_latent: bool,
@@ -313,7 +343,7 @@ pub(super) fn maximize<K: Covariance>(
 ) -> Result<(Vec<f64>, f64, usize, bool), LatentError> {
     // Minimize −objective / (N·D): O(1) values and small first steps (L-BFGS's
     // first step is the raw gradient, and its line search starts at step 1).
-    let scale = 1.0 / (objective.y.nrows() * objective.y.ncols()) as f64;
+    let scale = 1.0 / objective.observations() as f64;
     let f = |p: &[f64], g: &mut [f64]| {
         let e = objective.evaluate_with(p, Some(g), !fix_latent).ok()?;
         g.iter_mut().for_each(|v| *v *= -scale);
@@ -509,12 +539,12 @@ fn lbfgs_settings(max_iters: usize, stall_tolerance: f64) -> Lbfgs {
     }
 }
 
-fn to_mat(rows: &[Vec<f64>], cols: usize) -> Mat<f64> {
+pub(super) fn to_mat(rows: &[Vec<f64>], cols: usize) -> Mat<f64> {
     Mat::from_fn(rows.len(), cols, |i, j| rows[i][j])
 }
 
 /// The signal kernel for `q` latent and `c` context columns.
-fn build_kernel(q: usize, c: usize, structure: KernelStructure) -> Kernel {
+pub(super) fn build_kernel(q: usize, c: usize, structure: KernelStructure) -> Kernel {
     let se = |cols: std::ops::Range<usize>| {
         let len = cols.len();
         Kernel::SeArd(Ard {
@@ -539,7 +569,7 @@ fn build_kernel(q: usize, c: usize, structure: KernelStructure) -> Kernel {
 /// dimension scaled to unit sd (GPy's init); otherwise all are divided by the
 /// first one's sd, keeping the principal components' relative spread.
 /// Directions the data leaves empty are filled with N(0, 1) draws from `rng`.
-fn initial_latent<R: Rng + ?Sized>(
+pub(super) fn initial_latent<R: Rng + ?Sized>(
     y: MatRef<'_, f64>,
     s: MatRef<'_, f64>,
     q: usize,
@@ -602,8 +632,8 @@ fn rotate_plane(x: MatRef<'_, f64>, angle: f64) -> Mat<f64> {
 /// and the iterations and stop flag over all phases. `progress` sees the
 /// iterations counted across phases, and the log-likelihood at the current
 /// start's best point or the best finished start's if higher.
-fn run_schedule<K: Covariance>(
-    objective: &Objective<'_, K>,
+pub(super) fn run_schedule(
+    objective: &dyn Maximand,
     starts: Vec<Vec<f64>>,
     warm_iters: usize,
     max_iters: usize,
@@ -626,7 +656,7 @@ fn run_schedule<K: Covariance>(
                 break;
             }
         }
-        let e = objective.evaluate(&p, None)?;
+        let e = objective.evaluate_with(&p, None, true)?;
         if best.as_ref().is_none_or(|b| e.objective > b.0) {
             best = Some((e.objective, p, e.log_likelihood));
         }
@@ -702,6 +732,37 @@ impl GpLatent {
             iterations,
             stopped_early,
         })
+    }
+
+    /// A GPLVM body without contexts or prior from fitted parts: the signal
+    /// kernel, the noise variance, the latent points and the standardized
+    /// outputs (one row per point each), as the shared GPLVM keeps each view.
+    pub(super) fn from_parts(
+        kernel: Kernel,
+        noise_variance: f64,
+        latent: Vec<Vec<f64>>,
+        outputs: Vec<Vec<f64>>,
+    ) -> GpLatent {
+        GpLatent {
+            kernel,
+            noise_variance,
+            latent_dim: latent.first().map_or(0, Vec::len),
+            latent_prior: false,
+            context_scaler: Scaler::fit(&[], 0, false),
+            inputs: latent,
+            outputs,
+            factor: OnceLock::new(),
+        }
+    }
+
+    /// The signal kernel.
+    pub(super) fn kernel(&self) -> &Kernel {
+        &self.kernel
+    }
+
+    /// The standardized training outputs, one row per point.
+    pub(super) fn outputs(&self) -> &[Vec<f64>] {
+        &self.outputs
     }
 
     fn factor(&self) -> Result<&Factor, LatentError> {

@@ -17,7 +17,13 @@
 //! * **VTAE** (Fabisch et al.): a variational autoencoder of the demonstration
 //!   *trajectories* whose decoder ends in a smoothing trajectory layer, trained
 //!   by Adam (see [`vtae`]); decodes through the task's encoding
-//!   ([`TrajectoryCodec`]); has an encoder (μ of a trajectory).
+//!   ([`TrajectoryCodec`]); has an encoder (μ of a trajectory);
+//! * **shared GPLVM**: one latent space for several views of the same motions
+//!   (e.g. a human's and a robot's joint values, concatenated per row), one
+//!   GPLVM per view, optionally back-constrained to a kernel regression of one
+//!   view (see [`shared`]); maps one view to another
+//!   ([`LatentModel::map_view`]) and transfers to a new view with X fixed
+//!   ([`LatentModel::transfer`]).
 //!
 //! A fitted model is plain serde data (it is stored as JSON and must decode the
 //! same numbers after a restart; [`STATE_FORMAT_VERSION`] names its layout); the
@@ -26,8 +32,10 @@
 mod eigenforce;
 mod gplvm;
 mod pca;
+mod shared;
 mod vtae;
 
+pub use shared::{BackConstraint, SharedSettings, ViewKernel};
 pub use vtae::{Variant as VtaeVariant, VtaeSettings};
 
 use std::fmt::Debug;
@@ -102,6 +110,8 @@ latent_kinds! {
         "Dynamic motion library: SVD of the demonstrations' DMP forcing terms, joint, per dof or per group of dofs (dmp tasks only; has an encoder).";
     Vtae => "vtae", vtae::VtaeFamily,
         "Variational trajectory autoencoder of the demonstration trajectories, with the smoothing trajectory layer or (`variant: vae`) without (trajectory tasks only; ignores the contexts; has an encoder).";
+    SharedGplvm => "shared-gplvm", shared::SharedFamily,
+        "Shared GPLVM: one latent space for several views of paired demonstrations (weights rows concatenate the views), one SE-ARD GPLVM per view, optionally back-constrained to a kernel regression of one view (ignores the contexts; has an encoder; maps between views; transfers to a new view).";
 }
 
 /// What a task's weights parameterize, as the kinds that depend on it see it
@@ -270,6 +280,52 @@ trait FittedLatent: Debug + Send + Sync {
     }
     /// The stored form (restored by the kind's [`Family::restore`]).
     fn to_json(&self) -> Value;
+    /// The widths of the views, for multi-view kinds (`None` otherwise).
+    fn view_widths(&self) -> Option<Vec<usize>> {
+        None
+    }
+    /// The latent point of standardized values of one view, for multi-view kinds.
+    fn encode_view(&self, _view: usize, _values: &[f64]) -> Option<Result<Vec<f64>, LatentError>> {
+        None
+    }
+    /// The model with view `view` replaced by standardized values `values` (N
+    /// rows) and only that view's hyperparameters fitted, for multi-view kinds.
+    fn transfer(
+        &self,
+        _settings: &ModelSettings,
+        _view: usize,
+        _values: Vec<Vec<f64>>,
+        _progress: &mut dyn FnMut(FitStep) -> bool,
+    ) -> Option<Result<Transferred, LatentError>> {
+        None
+    }
+}
+
+/// What a multi-view body's [`FittedLatent::transfer`] returns.
+struct Transferred {
+    /// The settings with the new view's width.
+    settings: ModelSettings,
+    /// The new body.
+    body: Arc<dyn FittedLatent>,
+    /// The standardized training rows of all views, concatenated.
+    outputs: Vec<Vec<f64>>,
+    /// The objective (all views) at the end.
+    log_likelihood: f64,
+    /// L-BFGS iterations of the transfer.
+    iterations: usize,
+    /// Whether the progress callback stopped it.
+    stopped_early: bool,
+}
+
+/// A point of one view mapped to another ([`LatentModel::map_view`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Mapped {
+    /// The latent point of the source values.
+    pub latent: Vec<f64>,
+    /// The target view's predictive mean (original units).
+    pub mean: Vec<f64>,
+    /// The target view's predictive variance of the noise-free function (original units).
+    pub variance: Vec<f64>,
 }
 
 /// The singular spectrum of one SVD of a library kind (one group of dofs).
@@ -834,6 +890,14 @@ impl Scaler {
             .collect()
     }
 
+    /// The scaler of the columns `range`.
+    fn slice(&self, range: std::ops::Range<usize>) -> Scaler {
+        Scaler {
+            mean: self.mean[range.clone()].to_vec(),
+            scale: self.scale[range].to_vec(),
+        }
+    }
+
     fn invert(&self, row: &[f64]) -> Vec<f64> {
         row.iter()
             .zip(self.mean.iter().zip(&self.scale))
@@ -1048,16 +1112,140 @@ impl LatentModel {
             reconstruction_rmse: 0.0,
             body: fit.body,
         };
+        model.reconstruction_rmse = model.training_rmse(weights, contexts)?;
+        Ok(model)
+    }
+
+    /// RMS error of the decoded latent points against their `weights` (original units).
+    fn training_rmse(
+        &self,
+        weights: &[Vec<f64>],
+        contexts: &[Vec<f64>],
+    ) -> Result<f64, LatentError> {
         let mut sq = 0.0;
         for (i, w) in weights.iter().enumerate() {
-            let mean = model.decode(&model.latent[i], &contexts[i])?.mean;
+            let mean = self.decode(&self.latent[i], &contexts[i])?.mean;
             sq += mean
                 .iter()
                 .zip(w)
                 .map(|(a, b)| (a - b).powi(2))
                 .sum::<f64>();
         }
-        model.reconstruction_rmse = (sq / (n * d) as f64).sqrt();
+        Ok((sq / (weights.len() * self.weight_dim) as f64).sqrt())
+    }
+
+    /// The widths of the views of a multi-view kind (`shared-gplvm`), in the
+    /// order their values sit in a weights row; `None` for the other kinds.
+    pub fn view_widths(&self) -> Option<Vec<usize>> {
+        self.body.view_widths()
+    }
+
+    /// The views' widths and column ranges, or an error naming `field` for
+    /// kinds with a single view.
+    fn views(&self, field: &'static str) -> Result<Vec<std::ops::Range<usize>>, LatentError> {
+        self.body
+            .view_widths()
+            .map(|w| shared::view_ranges(&w))
+            .ok_or_else(|| {
+                invalid_data(field, format!("{} models have a single view", self.kind()))
+            })
+    }
+
+    /// Maps `values` of view `from` to view `to`: the latent point (through the
+    /// back constraint when it is on `from`, else by maximizing `from`'s
+    /// predictive density), then `to`'s predictive mean and variance, in
+    /// original units. Multi-view kinds only.
+    pub fn map_view(&self, from: usize, to: usize, values: &[f64]) -> Result<Mapped, LatentError> {
+        let ranges = self.views("from")?;
+        for (field, view) in [("from", from), ("to", to)] {
+            if view >= ranges.len() {
+                return Err(invalid_data(
+                    field,
+                    format!("view {view} of {} views", ranges.len()),
+                ));
+            }
+        }
+        check_vector("values", values, ranges[from].len())?;
+        let y = self
+            .weights_scaler
+            .slice(ranges[from].clone())
+            .apply(values);
+        let latent = self
+            .body
+            .encode_view(from, &y)
+            .expect("multi-view kinds encode views")?;
+        let decoded = self.decode(&latent, &vec![0.0; self.context_dim])?;
+        Ok(Mapped {
+            latent,
+            mean: decoded.mean[ranges[to].clone()].to_vec(),
+            variance: decoded.variance[ranges[to].clone()].to_vec(),
+        })
+    }
+
+    /// Transfers a multi-view model to new values of view `view` (N rows, one
+    /// per training point, in order, of any width): the latent points, the
+    /// back constraint and the other views are kept, and only the new view's
+    /// kernel and noise are fitted by L-BFGS (at most the model's `max_iters`;
+    /// `progress` as in a fit). The result's iterations are the transfer's.
+    pub fn transfer(
+        &self,
+        view: usize,
+        values: &[Vec<f64>],
+        progress: &mut dyn FnMut(FitStep) -> bool,
+    ) -> Result<LatentModel, LatentError> {
+        let ranges = self.views("view")?;
+        if view >= ranges.len() {
+            return Err(invalid_data(
+                "view",
+                format!("view {view} of {} views", ranges.len()),
+            ));
+        }
+        let n = self.latent.len();
+        if values.len() != n {
+            return Err(invalid_data(
+                "weights",
+                format!("{} rows for a model of {n} points", values.len()),
+            ));
+        }
+        let width = values[0].len();
+        if width == 0 {
+            return Err(invalid_data("weights", "rows are empty".into()));
+        }
+        check_rows("weights", values, width)?;
+        let scaler = Scaler::fit(values, width, true);
+        let y = values.iter().map(|r| scaler.apply(r)).collect();
+        let t = self
+            .body
+            .transfer(&self.settings, view, y, progress)
+            .expect("multi-view kinds transfer")?;
+        let mut weights_scaler = Scaler {
+            mean: Vec::new(),
+            scale: Vec::new(),
+        };
+        for (v, range) in ranges.iter().enumerate() {
+            let part = if v == view {
+                scaler.clone()
+            } else {
+                self.weights_scaler.slice(range.clone())
+            };
+            weights_scaler.mean.extend(part.mean);
+            weights_scaler.scale.extend(part.scale);
+        }
+        let weights: Vec<Vec<f64>> = t.outputs.iter().map(|r| weights_scaler.invert(r)).collect();
+        let mut model = LatentModel {
+            settings: t.settings,
+            weight_dim: weights_scaler.mean.len(),
+            context_dim: self.context_dim,
+            weights_scaler,
+            latent: self.latent.clone(),
+            log_likelihood: t.log_likelihood,
+            iterations: t.iterations,
+            stopped_early: t.stopped_early,
+            reconstruction_rmse: 0.0,
+            body: t.body,
+        };
+        let contexts = vec![vec![0.0; self.context_dim]; n];
+        model.reconstruction_rmse = model.training_rmse(&weights, &contexts)?;
         Ok(model)
     }
 

@@ -252,6 +252,11 @@ pub struct NewDemonstration {
     /// Free label, e.g. the instructor.
     #[serde(default)]
     pub label: Option<String>,
+    /// Id of the demonstration of another task (another embodiment, e.g. the
+    /// human's) that shows the same motion: the pair a `shared-gplvm` model
+    /// of this task learns from.
+    #[serde(default)]
+    pub source_demonstration: Option<i64>,
 }
 
 /// Body of `POST /v1/tasks/{task_id}/demonstrations` (all or nothing).
@@ -290,6 +295,9 @@ pub struct Demonstration {
     /// Label, if given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub label: Option<String>,
+    /// The paired demonstration of another task, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source_demonstration: Option<i64>,
     /// Creation time (RFC 3339 UTC).
     pub created_at: String,
 }
@@ -351,6 +359,32 @@ pub struct NewModel {
     /// Adam's second-moment decay in [0, 1) (vtae only; default 0.999).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adam_beta2: Option<f64>,
+    /// The task whose paired demonstrations are the source view of a
+    /// `shared-gplvm` model (e.g. the human's); every demonstration of this
+    /// task must name its `source_demonstration` in that task (shared-gplvm only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_task: Option<i64>,
+    /// Back constraint of a `shared-gplvm` model: the latent points are an RBF
+    /// kernel regression of the `source` or `target` view's standardized
+    /// values with this `lengthscale`; absent or null for free latent points.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub back_constraint: Option<BackConstraintRequest>,
+    /// Kernel settings of each view of a `shared-gplvm` model (SE-ARD + white;
+    /// each view's noise floor, default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<ViewKernels>,
+    /// L-BFGS iterations of the hyperparameters with the latent points fixed
+    /// before the joint fit (shared-gplvm only; default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_iters: Option<u32>,
+    /// Transfer (shared-gplvm only): a ready `shared-gplvm` model of another
+    /// task with the same source task; its latent points, back constraint and
+    /// source view are kept and only this task's view's hyperparameters are
+    /// fitted. This task's demonstrations must pair with the same source
+    /// demonstrations; `latent_dim` must be the base model's, and the base's
+    /// settings apply (`back_constraint`, `kernels`, `warm_iters` are refused).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfer_from: Option<i64>,
     /// Widening of each side of the latent search box, as a fraction of the fitted
     /// points' extent (default 0.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -358,6 +392,69 @@ pub struct NewModel {
     /// Seed of the fit (default 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+}
+
+/// One view of a `shared-gplvm` model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum View {
+    /// The source task's demonstrations (e.g. the human's).
+    Source,
+    /// This task's demonstrations (e.g. the robot's).
+    Target,
+}
+
+/// A kernel back constraint of a `shared-gplvm` model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BackConstraintRequest {
+    /// The view the latent points are a function of.
+    pub view: View,
+    /// RBF length-scale on the view's standardized values (positive).
+    pub lengthscale: f64,
+}
+
+/// The kernel settings of the two views of a `shared-gplvm` model.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ViewKernels {
+    /// The source view's kernel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<ViewKernel>,
+    /// The target view's kernel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<ViewKernel>,
+}
+
+/// One view's SE-ARD + white kernel.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ViewKernel {
+    /// Floor on the white noise variance of the view's standardized values, in
+    /// (0, 1) (default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_floor: Option<f64>,
+}
+
+/// Body of `POST .../models/{model_id}/map`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MapRequest {
+    /// Poses of the model's source task: rows of its weights (for a `raw`
+    /// task, its joint values), one per time step of a trajectory; 1 to 1000 rows.
+    #[schema(min_items = 1, max_items = 1000)]
+    pub poses: Vec<Vec<f64>>,
+}
+
+/// Answer of `POST .../models/{model_id}/map`: one row per pose.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct MappedPoses {
+    /// The latent point of each pose (length Q).
+    pub latent: Vec<Vec<f64>>,
+    /// This task's weights of each pose: the predictive mean (length D).
+    pub weights: Vec<Vec<f64>>,
+    /// The predictive variance of each weight (length D).
+    pub variance: Vec<Vec<f64>>,
 }
 
 /// The OpenAPI schema of a latent kind: the names of the core's table of kinds,

@@ -20,7 +20,7 @@ use crate::api;
         tasks::create_task, tasks::list_tasks, tasks::get_task,
         tasks::add_demonstrations, tasks::list_demonstrations,
         tasks::create_model, tasks::list_models, tasks::get_model, tasks::decode,
-        tasks::encode,
+        tasks::encode, tasks::map_poses,
         runs::create_run, runs::list_runs, runs::get_run, runs::policy,
         trials::ask, trials::tell, trials::fail, trials::heartbeat,
         trials::list_trials, trials::get_trial,

@@ -8,8 +8,9 @@ use axum::{Json, Router};
 use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
-    CreatedIds, DecodeRequest, Decoded, Demonstration, EncodeRequest, Encoded, Model,
-    NewDemonstrations, NewModel, NewTask, Page, PageQuery, ProblemDetails, Task,
+    CreatedIds, DecodeRequest, Decoded, Demonstration, EncodeRequest, Encoded, MapRequest,
+    MappedPoses, Model, NewDemonstrations, NewModel, NewTask, Page, PageQuery, ProblemDetails,
+    Task,
 };
 use crate::service::App;
 
@@ -30,6 +31,7 @@ pub(super) fn router(demonstration_body_limit: usize) -> Router<App> {
         .route("/v1/tasks/{task_id}/models/{model_id}", get(get_model))
         .route("/v1/tasks/{task_id}/models/{model_id}/decode", post(decode))
         .route("/v1/tasks/{task_id}/models/{model_id}/encode", post(encode))
+        .route("/v1/tasks/{task_id}/models/{model_id}/map", post(map_poses))
 }
 
 /// Create a task.
@@ -191,4 +193,24 @@ pub async fn encode(
     JsonBody(request): JsonBody<EncodeRequest>,
 ) -> Result<Json<Encoded>, Problem> {
     Ok(Json(app.encode(task_id, model_id, request).await?))
+}
+
+/// Map poses of a `shared-gplvm` model's source task (e.g. a human's joint
+/// values, one row per time step) to this task's weights with their predictive
+/// variance; 409 unless the model is a ready `shared-gplvm` model.
+#[utoipa::path(post, path = "/v1/tasks/{task_id}/models/{model_id}/map", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Model id")),
+    request_body = MapRequest,
+    responses(
+        (status = 200, body = MappedPoses),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn map_poses(
+    State(app): State<App>,
+    PathIds((task_id, model_id)): PathIds<(i64, i64)>,
+    JsonBody(request): JsonBody<MapRequest>,
+) -> Result<Json<MappedPoses>, Problem> {
+    Ok(Json(app.map_poses(task_id, model_id, request).await?))
 }

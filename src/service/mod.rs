@@ -10,6 +10,7 @@ mod model_based;
 mod models;
 mod motion;
 mod runs;
+mod shared;
 mod spaces;
 mod surrogate;
 mod tasks;

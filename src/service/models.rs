@@ -43,6 +43,21 @@ pub(super) struct StoredModel {
     pub summary: ModelSummary,
     /// Ids of the fitted demonstrations, in the order of the latent points.
     pub demonstration_ids: Vec<i64>,
+    /// The source task and demonstrations a `shared-gplvm` model pairs the
+    /// fitted demonstrations with (absent for the other kinds).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pairing: Option<Pairing>,
+}
+
+/// What a `shared-gplvm` model learnt from besides its task's demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(super) struct Pairing {
+    /// The task of the source view (view 0).
+    pub source_task: i64,
+    /// The source demonstration of each fitted demonstration, in the same order.
+    pub source_demonstration_ids: Vec<i64>,
+    /// Weights of the source task (the source view's width).
+    pub source_dim: usize,
 }
 
 impl StoredModel {
@@ -92,6 +107,9 @@ impl App {
     /// Validates a model request, stores it `queued` and starts fitting it in the background.
     pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
         let task = self.task(task_id).await?;
+        if request.kind == LatentKind::SharedGplvm {
+            return self.create_shared_model(task, request).await;
+        }
         let mut errors = FieldErrors::default();
         let settings = match request.kind.settings(
             request.latent_dim as usize,
@@ -149,13 +167,34 @@ impl App {
             None
         };
         drop(reader);
+        let data = FitData {
+            demonstrations,
+            trajectories,
+            pairing: None,
+            transfer: None,
+        };
+        self.queue_fit(task, request.latent_dim, settings, margin, seed, data)
+            .await
+    }
+
+    /// Stores a checked model request `queued` and fits it in the background.
+    pub(super) async fn queue_fit(
+        &self,
+        task: Task,
+        latent_dim: u32,
+        settings: ModelSettings,
+        margin: f64,
+        seed: u64,
+        data: FitData,
+    ) -> ServiceResult<Model> {
+        let (task_id, kind) = (task.id, settings.kind);
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
         let id = store::models::insert(
             &mut tx,
             task_id,
-            request.kind,
-            request.latent_dim,
+            kind,
+            latent_dim,
             &to_json(&settings),
             now,
         )
@@ -165,16 +204,12 @@ impl App {
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, FitProgress::default());
-        tracing::info!(task_id, model_id = id, kind = %request.kind, "latent model queued");
+        tracing::info!(task_id, model_id = id, %kind, "latent model queued");
         // Read before the fit starts, so the answer always shows the model
         // `queued` (a fast fit would otherwise be `ready` already).
         let queued = self.model(task_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
-            let data = FitData {
-                demonstrations,
-                trajectories,
-            };
             app.fit_in_background(id, task, settings, margin, seed, data)
                 .await
         });
@@ -191,10 +226,7 @@ impl App {
         seed: u64,
         data: FitData,
     ) {
-        let FitData {
-            demonstrations,
-            trajectories,
-        } = data;
+
         // The slot is held until the outcome is recorded, so a shutdown waiting
         // for every slot ([`App::stop_fits`]) waits for that write too.
         let slot = self.fit_slots.clone().acquire_owned().await;
@@ -210,14 +242,12 @@ impl App {
             let progress = self.model_progress.clone();
             let stop = self.stop_fits.clone();
             let started = Instant::now();
-            let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
             let fit = tokio::task::spawn_blocking(move || {
                 fit_model(
                     &settings,
                     margin,
                     seed,
-                    &demonstrations,
-                    trajectories.as_ref(),
+                    data,
                     |step| {
                         progress.write().unwrap_or_else(|e| e.into_inner()).insert(
                             id,
@@ -241,7 +271,7 @@ impl App {
             }
             let mut fitted = fit.stored;
             fitted.summary.trajectory_rmse = self
-                .trajectory_rmse(&task, &fit.reconstructed, &weights)
+                .trajectory_rmse(&task, &fit.reconstructed, &fit.original)
                 .await
                 .map_err(|e| e.to_string())?;
             let fit_ms = started.elapsed().as_millis() as i64;
@@ -414,6 +444,7 @@ impl App {
                 model.status
             )));
         }
+        refuse_shared(&model)?;
         let task = self.task(task_id).await?;
         let mut errors = FieldErrors::default();
         errors.vector("latent", &request.latent, model.latent_dim as usize);
@@ -450,6 +481,7 @@ impl App {
                 model.status
             )));
         }
+        refuse_shared(&model)?;
         if !model.kind.has_encoder() {
             return Err(ServiceError::Conflict(format!(
                 "model {model_id} is a {} model, which cannot encode (kinds that can: {})",
@@ -533,6 +565,18 @@ fn trajectory_weights(
     }
 }
 
+/// 409 for a `shared-gplvm` model: its points decode to every view at once, so
+/// it maps between views (`.../map`) instead of decoding, encoding or serving runs.
+pub(super) fn refuse_shared(model: &Model) -> ServiceResult<()> {
+    if model.kind == LatentKind::SharedGplvm {
+        return Err(ServiceError::Conflict(format!(
+            "model {} is a shared-gplvm model: it maps source poses to this task's weights (POST .../models/{}/map), it does not decode, encode or serve runs",
+            model.id, model.id
+        )));
+    }
+    Ok(())
+}
+
 /// The kinds that can encode, for the 409 of a kind that cannot.
 fn encoding_kinds() -> String {
     LatentKind::ALL
@@ -545,16 +589,26 @@ fn encoding_kinds() -> String {
 
 /// What a fit learns from: the demonstrations (id, context, weights) and, for
 /// the kinds that need them, their trajectories.
-struct FitData {
-    demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
-    trajectories: Option<TrajectoryData>,
+pub(super) struct FitData {
+    /// (id, context, weights); a `shared-gplvm`'s weights are the source
+    /// demonstration's followed by the task's.
+    pub demonstrations: Vec<(i64, Vec<f64>, Vec<f64>)>,
+    /// The trajectories, for the kinds that fit them.
+    pub trajectories: Option<TrajectoryData>,
+    /// The source demonstrations of a `shared-gplvm` fit.
+    pub pairing: Option<Pairing>,
+    /// The ready `shared-gplvm` model a transfer starts from (its target view
+    /// is replaced by the task's weights, whose hyperparameters alone are fitted).
+    pub transfer: Option<Arc<StoredModel>>,
 }
 
 /// A fitted model with its summary, before the trajectory error is added.
 struct Fit {
     stored: StoredModel,
-    /// The demonstrations' weights decoded from their fitted latent points.
+    /// The task's weights of each demonstration decoded from its fitted latent point.
     reconstructed: Vec<Vec<f64>>,
+    /// The task's weights of each demonstration.
+    original: Vec<Vec<f64>>,
 }
 
 /// Fits a latent model of the demonstrations and summarizes it: latent box with
@@ -563,28 +617,36 @@ fn fit_model(
     settings: &ModelSettings,
     margin: f64,
     seed: u64,
-    demonstrations: &[(i64, Vec<f64>, Vec<f64>)],
-    trajectories: Option<&TrajectoryData>,
+    data: FitData,
     mut progress: impl FnMut(FitStep) -> bool,
 ) -> Result<Fit, String> {
+    let demonstrations = &data.demonstrations;
     let contexts: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.1.clone()).collect();
     let weights: Vec<Vec<f64>> = demonstrations.iter().map(|d| d.2.clone()).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let model = LatentModel::fit_with_trajectories(
-        settings,
-        &weights,
-        &contexts,
-        trajectories,
-        &mut rng,
-        &mut progress,
-    )
+    // A shared model's task weights follow the source view's.
+    let own = data.pairing.as_ref().map_or(0, |p| p.source_dim);
+    let model = match &data.transfer {
+        Some(base) => {
+            let target: Vec<Vec<f64>> = weights.iter().map(|w| w[own..].to_vec()).collect();
+            base.model.transfer(1, &target, &mut progress)
+        }
+        None => LatentModel::fit_with_trajectories(
+            settings,
+            &weights,
+            &contexts,
+            data.trajectories.as_ref(),
+            &mut rng,
+            &mut progress,
+        ),
+    }
     .map_err(|e| format!("the fit failed: {e}"))?;
     let mut reconstructed = Vec::with_capacity(weights.len());
     for (context, point) in contexts.iter().zip(model.latent_points()) {
         let decoded = model
             .decode(point, context)
             .map_err(|e| format!("cannot decode a fitted point: {e}"))?;
-        reconstructed.push(decoded.mean);
+        reconstructed.push(decoded.mean[own..].to_vec());
     }
     let (lower, upper) = model.bounding_box(margin);
     let summary = ModelSummary {
@@ -610,8 +672,10 @@ fn fit_model(
             model,
             summary,
             demonstration_ids: demonstrations.iter().map(|d| d.0).collect(),
+            pairing: data.pairing,
         },
         reconstructed,
+        original: weights.iter().map(|w| w[own..].to_vec()).collect(),
     })
 }
 
@@ -662,7 +726,7 @@ async fn trajectory_data(
 
 /// The options a model request gives its kind: every field it sets besides
 /// `kind`, `latent_dim`, `margin` and `seed`.
-fn kind_options(request: &NewModel) -> Map<String, Value> {
+pub(super) fn kind_options(request: &NewModel) -> Map<String, Value> {
     let Ok(Value::Object(mut options)) = serde_json::to_value(request) else {
         unreachable!("NewModel serializes to an object")
     };

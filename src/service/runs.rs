@@ -62,7 +62,10 @@ impl App {
                         model.status
                     )))
                 }
-                Some(_) => latent_model = Some((model_id, self.stored_model(model_id).await?)),
+                Some(model) => {
+                    super::models::refuse_shared(&model)?;
+                    latent_model = Some((model_id, self.stored_model(model_id).await?))
+                }
             }
         }
         let seed = request.seed.unwrap_or_else(fresh_seed);

@@ -279,7 +279,30 @@ impl App {
                 goal: encoded.goal,
                 reward: demo.reward,
                 label: demo.label,
+                source_demonstration: demo.source_demonstration,
             });
+        }
+        // A source must be a demonstration of another task.
+        let sources: Vec<(usize, i64)> = records
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| r.source_demonstration.map(|s| (i, s)))
+            .collect();
+        if !sources.is_empty() {
+            let ids: Vec<i64> = sources.iter().map(|s| s.1).collect();
+            let found =
+                store::demonstrations::tasks_of(&mut *self.store.read().await?, &ids).await?;
+            for (i, source) in sources {
+                let field = format!("demonstrations[{i}].source_demonstration");
+                match found.iter().find(|f| f.0 == source) {
+                    None => errors.push(field, format!("no demonstration {source}")),
+                    Some(&(_, task)) if task == task_id => errors.push(
+                        field,
+                        format!("demonstration {source} is of this task; a source is of another"),
+                    ),
+                    Some(_) => {}
+                }
+            }
         }
         errors.into_result()?;
         let now = Timestamp::now();

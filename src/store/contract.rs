@@ -175,6 +175,7 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
         goal: Some(vec![start + 1.0]),
         reward,
         label: Some("l".into()),
+        source_demonstration: None,
     };
     let first = demonstrations::insert(&mut tx, task_id, &demo(None, 0.0), Timestamp::now())
         .await
@@ -211,6 +212,56 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
     );
     let task = tasks::get(&mut conn, task_id).await.unwrap().unwrap();
     assert_eq!(task.demonstrations, 2);
+    drop(conn);
+    demonstrations_pair_with_their_sources(store, task_id, [first, second]).await;
+}
+
+/// A task whose demonstrations name sources of `source_task`: one paired,
+/// one unpaired, one naming a demonstration of a third task.
+async fn demonstrations_pair_with_their_sources(store: &Store, source_task: i64, sources: [i64; 2]) {
+    let mut tx = store.begin_write().await.unwrap();
+    let target = insert_raw_task(&mut tx, 1).await;
+    let other = insert_raw_task(&mut tx, 1).await;
+    let record = |source: Option<i64>| demonstrations::NewDemonstrationRecord {
+        context: vec![],
+        weights: vec![7.0],
+        trajectory: None,
+        start: None,
+        goal: None,
+        reward: None,
+        label: None,
+        source_demonstration: source,
+    };
+    let now = Timestamp::now();
+    let foreign = demonstrations::insert(&mut tx, other, &record(None), now).await.unwrap();
+    let paired = demonstrations::insert(&mut tx, target, &record(Some(sources[1])), now)
+        .await
+        .unwrap();
+    let unpaired = demonstrations::insert(&mut tx, target, &record(None), now).await.unwrap();
+    let elsewhere = demonstrations::insert(&mut tx, target, &record(Some(foreign)), now)
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    assert_eq!(
+        demonstrations::source_weights(&mut conn, target, source_task)
+            .await
+            .unwrap(),
+        vec![
+            (paired, Some((sources[1], vec![2.0, 1.0]))),
+            (unpaired, None),
+            (elsewhere, None)
+        ]
+    );
+    assert_eq!(
+        demonstrations::tasks_of(&mut conn, &[foreign, sources[0], 1 << 40])
+            .await
+            .unwrap(),
+        vec![(foreign, other), (sources[0], source_task)]
+    );
+    let listed = demonstrations::list(&mut conn, target, 0, 10).await.unwrap();
+    assert_eq!(listed[0].source_demonstration, Some(sources[1]));
+    assert_eq!(listed[1].source_demonstration, None);
 }
 
 async fn models_move_through_their_statuses(store: &Store) {

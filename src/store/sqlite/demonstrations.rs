@@ -23,6 +23,8 @@ pub struct NewDemonstrationRecord {
     pub reward: Option<f64>,
     /// Label, if given.
     pub label: Option<String>,
+    /// The demonstration of another task this one pairs with, if any.
+    pub source_demonstration: Option<i64>,
 }
 
 /// Inserts one demonstration of `task_id` and returns its id.
@@ -34,8 +36,9 @@ pub async fn insert(
 ) -> StoreResult<i64> {
     let id = sqlx::query(
         "INSERT INTO demonstrations (task_id, context_json, weights_json, trajectory_json,
-                                     start_json, goal_json, reward, label, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                     start_json, goal_json, reward, label,
+                                     source_demonstration_id, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(task_id)
     .bind(to_json(&demo.context))
@@ -45,6 +48,7 @@ pub async fn insert(
     .bind(demo.goal.as_ref().map(to_json))
     .bind(demo.reward)
     .bind(&demo.label)
+    .bind(demo.source_demonstration)
     .bind(now.to_text())
     .execute(conn)
     .await?
@@ -64,6 +68,7 @@ fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
         )?,
         reward: row.try_get("reward")?,
         label: row.try_get("label")?,
+        source_demonstration: row.try_get("source_demonstration_id")?,
         created_at: row.try_get("created_at")?,
     })
 }
@@ -76,7 +81,8 @@ pub async fn list(
     limit: i64,
 ) -> StoreResult<Vec<Demonstration>> {
     let rows = sqlx::query(
-        "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label, created_at
+        "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label,
+                source_demonstration_id, created_at
          FROM demonstrations WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?",
     )
     .bind(task_id)
@@ -85,6 +91,51 @@ pub async fn list(
     .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(demonstration_from_row).collect()
+}
+
+/// The task of each of `ids` that exists, as (id, task id).
+pub async fn tasks_of(conn: &mut Connection, ids: &[i64]) -> StoreResult<Vec<(i64, i64)>> {
+    let mut found = Vec::with_capacity(ids.len());
+    for &id in ids {
+        let task: Option<i64> = sqlx::query_scalar("SELECT task_id FROM demonstrations WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *conn)
+            .await?;
+        found.extend(task.map(|t| (id, t)));
+    }
+    Ok(found)
+}
+
+/// (id, weights of its source demonstration of `source_task_id`) of every
+/// demonstration of `task_id`, in id order; `None` for a demonstration without
+/// a source in that task.
+pub async fn source_weights(
+    conn: &mut Connection,
+    task_id: i64,
+    source_task_id: i64,
+) -> StoreResult<Vec<(i64, Option<(i64, Vec<f64>)>)>> {
+    let rows = sqlx::query(
+        "SELECT d.id, s.id AS source_id, s.weights_json FROM demonstrations d
+         LEFT JOIN demonstrations s ON s.id = d.source_demonstration_id AND s.task_id = ?
+         WHERE d.task_id = ? ORDER BY d.id",
+    )
+    .bind(source_task_id)
+    .bind(task_id)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            let source: Option<i64> = row.try_get("source_id")?;
+            let weights = match source {
+                Some(id) => Some((
+                    id,
+                    from_json("demonstrations.weights_json", row.try_get("weights_json")?)?,
+                )),
+                None => None,
+            };
+            Ok((row.try_get("id")?, weights))
+        })
+        .collect()
 }
 
 /// Id, context and weights of every demonstration of a task, in id order.

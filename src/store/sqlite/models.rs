@@ -179,6 +179,15 @@ pub async fn get(conn: &mut Connection, task_id: i64, model_id: i64) -> StoreRes
     row.as_ref().map(model_from_row).transpose()
 }
 
+/// The model `model_id`, of any task.
+pub async fn by_id(conn: &mut Connection, model_id: i64) -> StoreResult<Option<Model>> {
+    let row = sqlx::query(&format!("{SELECT_MODEL} WHERE id = ?"))
+        .bind(model_id)
+        .fetch_optional(&mut *conn)
+        .await?;
+    row.as_ref().map(model_from_row).transpose()
+}
+
 /// Up to `limit` models of a task with ids greater than `after`.
 pub async fn list(
     conn: &mut Connection,

@@ -190,15 +190,9 @@ impl App {
         let (task_id, kind) = (task.id, settings.kind);
         let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
-        let id = store::models::insert(
-            &mut tx,
-            task_id,
-            kind,
-            latent_dim,
-            &to_json(&settings),
-            now,
-        )
-        .await?;
+        let id =
+            store::models::insert(&mut tx, task_id, kind, latent_dim, &to_json(&settings), now)
+                .await?;
         tx.commit().await?;
         self.model_progress
             .write()
@@ -226,7 +220,6 @@ impl App {
         seed: u64,
         data: FitData,
     ) {
-
         // The slot is held until the outcome is recorded, so a shutdown waiting
         // for every slot ([`App::stop_fits`]) waits for that write too.
         let slot = self.fit_slots.clone().acquire_owned().await;
@@ -243,26 +236,17 @@ impl App {
             let stop = self.stop_fits.clone();
             let started = Instant::now();
             let fit = tokio::task::spawn_blocking(move || {
-                fit_model(
-                    &settings,
-                    margin,
-                    seed,
-                    data,
-                    |step| {
-                        progress.write().unwrap_or_else(|e| e.into_inner()).insert(
-                            id,
-                            FitProgress {
-                                iterations: step.step as i64,
-                                log_likelihood: step
-                                    .objective
-                                    .is_finite()
-                                    .then_some(step.objective),
-                                kl: step.kl.filter(|kl| kl.is_finite()),
-                            },
-                        );
-                        !stop.is_cancelled()
-                    },
-                )
+                fit_model(&settings, margin, seed, data, |step| {
+                    progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                        id,
+                        FitProgress {
+                            iterations: step.step as i64,
+                            log_likelihood: step.objective.is_finite().then_some(step.objective),
+                            kl: step.kl.filter(|kl| kl.is_finite()),
+                        },
+                    );
+                    !stop.is_cancelled()
+                })
             })
             .await
             .map_err(|e| format!("the fit panicked: {e}"))??;

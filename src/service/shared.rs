@@ -135,10 +135,7 @@ impl App {
             (Some(id), Some(p)) if id != p.source_task => {
                 errors.push(
                     "source_task",
-                    format!(
-                        "the base model pairs with task {}, not {id}",
-                        p.source_task
-                    ),
+                    format!("the base model pairs with task {}, not {id}", p.source_task),
                 );
                 None
             }
@@ -202,7 +199,8 @@ impl App {
         std::mem::take(&mut errors).into_result()?;
         // The pairs, in the base model's order for a transfer.
         let points = store::demonstrations::all_points(&mut reader, task.id).await?;
-        let sources = store::demonstrations::source_weights(&mut reader, task.id, source.id).await?;
+        let sources =
+            store::demonstrations::source_weights(&mut reader, task.id, source.id).await?;
         drop(reader);
         let unpaired: Vec<i64> = sources
             .iter()
@@ -350,7 +348,6 @@ impl App {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -373,7 +370,11 @@ mod tests {
         assert_eq!(options["kernels"], json!([{}, {"noise_floor": 0.01}]));
         assert_eq!(options["warm_iters"], json!(3));
         let settings: ModelSettings = LatentKind::SharedGplvm
-            .settings(2, &options, &crate::core::latent::WeightLayout::Other("raw"))
+            .settings(
+                2,
+                &options,
+                &crate::core::latent::WeightLayout::Other("raw"),
+            )
             .unwrap();
         assert_eq!(settings.options["kernels"][1]["noise_floor"], json!(0.01));
     }

@@ -218,7 +218,11 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
 
 /// A task whose demonstrations name sources of `source_task`: one paired,
 /// one unpaired, one naming a demonstration of a third task.
-async fn demonstrations_pair_with_their_sources(store: &Store, source_task: i64, sources: [i64; 2]) {
+async fn demonstrations_pair_with_their_sources(
+    store: &Store,
+    source_task: i64,
+    sources: [i64; 2],
+) {
     let mut tx = store.begin_write().await.unwrap();
     let target = insert_raw_task(&mut tx, 1).await;
     let other = insert_raw_task(&mut tx, 1).await;
@@ -233,11 +237,15 @@ async fn demonstrations_pair_with_their_sources(store: &Store, source_task: i64,
         source_demonstration: source,
     };
     let now = Timestamp::now();
-    let foreign = demonstrations::insert(&mut tx, other, &record(None), now).await.unwrap();
+    let foreign = demonstrations::insert(&mut tx, other, &record(None), now)
+        .await
+        .unwrap();
     let paired = demonstrations::insert(&mut tx, target, &record(Some(sources[1])), now)
         .await
         .unwrap();
-    let unpaired = demonstrations::insert(&mut tx, target, &record(None), now).await.unwrap();
+    let unpaired = demonstrations::insert(&mut tx, target, &record(None), now)
+        .await
+        .unwrap();
     let elsewhere = demonstrations::insert(&mut tx, target, &record(Some(foreign)), now)
         .await
         .unwrap();
@@ -259,7 +267,9 @@ async fn demonstrations_pair_with_their_sources(store: &Store, source_task: i64,
             .unwrap(),
         vec![(foreign, other), (sources[0], source_task)]
     );
-    let listed = demonstrations::list(&mut conn, target, 0, 10).await.unwrap();
+    let listed = demonstrations::list(&mut conn, target, 0, 10)
+        .await
+        .unwrap();
     assert_eq!(listed[0].source_demonstration, Some(sources[1]));
     assert_eq!(listed[1].source_demonstration, None);
 }

@@ -97,10 +97,11 @@ pub async fn list(
 pub async fn tasks_of(conn: &mut Connection, ids: &[i64]) -> StoreResult<Vec<(i64, i64)>> {
     let mut found = Vec::with_capacity(ids.len());
     for &id in ids {
-        let task: Option<i64> = sqlx::query_scalar("SELECT task_id FROM demonstrations WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&mut *conn)
-            .await?;
+        let task: Option<i64> =
+            sqlx::query_scalar("SELECT task_id FROM demonstrations WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&mut *conn)
+                .await?;
         found.extend(task.map(|t| (id, t)));
     }
     Ok(found)

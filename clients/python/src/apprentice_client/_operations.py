@@ -27,6 +27,7 @@ class Operation(enum.Enum):
     GET_MODEL = ("GET", "/v1/tasks/{task_id}/models/{model_id}", True)
     DECODE = ("POST", "/v1/tasks/{task_id}/models/{model_id}/decode", False)
     ENCODE = ("POST", "/v1/tasks/{task_id}/models/{model_id}/encode", False)
+    MAP = ("POST", "/v1/tasks/{task_id}/models/{model_id}/map", False)
     CREATE_RUN = ("POST", "/v1/tasks/{task_id}/runs", False)
     LIST_RUNS = ("GET", "/v1/tasks/{task_id}/runs", True)
     GET_RUN = ("GET", "/v1/runs/{run_id}", True)

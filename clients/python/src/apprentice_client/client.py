@@ -22,6 +22,7 @@ from .resources import (
     ContextDim,
     Decoded,
     Demonstration,
+    MappedPoses,
     Model,
     NewDemonstration,
     Page,
@@ -309,14 +310,35 @@ class Client:
         *,
         kernel: str | None = None,
         max_iters: int | None = None,
+        source_task: int | None = None,
+        back_constraint: Mapping[str, Any] | None = None,
+        kernels: Mapping[str, Any] | None = None,
+        warm_iters: int | None = None,
+        transfer_from: int | None = None,
     ) -> Model:
-        """Start fitting a latent model (``pca``, ``gplvm``, ``cgplvm``) of a task's demonstrations.
+        """Start fitting a latent model (``pca``, ``gplvm``, ``cgplvm``, ``shared-gplvm``, ...)
+        of a task's demonstrations.
 
         Returns the model while ``queued`` or ``fitting``; :meth:`Model.wait` polls
         until it is ready. ``kernel`` (``additive`` or ``product``) is for c-GPLVM.
+        ``shared-gplvm`` takes ``source_task`` (the task of the paired source
+        demonstrations), ``back_constraint`` (``{"view": "source" | "target",
+        "lengthscale": ...}``), ``kernels`` (``{"source": {"noise_floor": ...},
+        "target": {...}}``), ``warm_iters``, or ``transfer_from`` (a ready shared
+        model whose latent space is kept; only this task's view is fitted).
         """
         body = drop_none(
-            {"kind": kind, "latent_dim": latent_dim, "kernel": kernel, "max_iters": max_iters}
+            {
+                "kind": kind,
+                "latent_dim": latent_dim,
+                "kernel": kernel,
+                "max_iters": max_iters,
+                "source_task": source_task,
+                "back_constraint": None if back_constraint is None else plain(back_constraint),
+                "kernels": None if kernels is None else plain(kernels),
+                "warm_iters": warm_iters,
+                "transfer_from": transfer_from,
+            }
         )
         response = self._call(Operation.CREATE_MODEL, {"task_id": task_id}, json=body)
         return Model.from_json(response.json(), self)
@@ -377,6 +399,20 @@ class Client:
             Operation.ENCODE, {"task_id": task_id, "model_id": model_id}, json=body
         )
         return vector(response.json()["latent"])
+
+    def map_poses(self, task_id: int, model_id: int, poses: MatrixLike) -> MappedPoses:
+        """Map poses of a ``shared-gplvm`` model's source task (rows of its weights,
+        e.g. a human trajectory) to this task's weights with their predictive variance.
+
+        Raises:
+            Conflict: the model is not ready, or not a ``shared-gplvm`` model.
+        """
+        response = self._call(
+            Operation.MAP,
+            {"task_id": task_id, "model_id": model_id},
+            json={"poses": matrix(poses)},
+        )
+        return MappedPoses.from_json(response.json())
 
     # ------------------------------------------------------------------ runs
 

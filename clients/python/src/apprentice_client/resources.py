@@ -115,10 +115,15 @@ class NewDemonstration:
     weights: VectorLike | None = None
     reward: float | None = None
     label: str | None = None
+    #: Id of the paired demonstration of another task (e.g. the human's), for
+    #: ``shared-gplvm`` models of this task.
+    source_demonstration: int | None = None
 
     def to_json(self) -> dict[str, Any]:
         """Return the API's JSON object."""
         body: dict[str, Any] = {"context": vector(self.context)}
+        if self.source_demonstration is not None:
+            body["source_demonstration"] = int(self.source_demonstration)
         if self.trajectory is not None:
             body["trajectory"] = matrix(self.trajectory)
         if self.weights is not None:
@@ -142,6 +147,7 @@ class Demonstration:
     trajectory: list[list[float]] | None = None
     reward: float | None = None
     label: str | None = None
+    source_demonstration: int | None = None
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> Demonstration:
@@ -156,7 +162,22 @@ class Demonstration:
             trajectory=None if trajectory is None else matrix(trajectory),
             reward=data.get("reward"),
             label=data.get("label"),
+            source_demonstration=data.get("source_demonstration"),
         )
+
+
+@dataclass(frozen=True)
+class MappedPoses:
+    """Source poses mapped by a ``shared-gplvm`` model: one row per pose."""
+
+    latent: list[list[float]]
+    weights: list[list[float]]
+    variance: list[list[float]]
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> MappedPoses:
+        """Parse the API's JSON object."""
+        return cls(matrix(data["latent"]), matrix(data["weights"]), matrix(data["variance"]))
 
 
 @dataclass(frozen=True)
@@ -309,10 +330,14 @@ class Task(_Resource):
         *,
         kernel: str | None = None,
         max_iters: int | None = None,
+        **shared: Any,
     ) -> Model:
-        """Start fitting a latent model of the task's demonstrations (see :meth:`Model.wait`)."""
+        """Start fitting a latent model of the task's demonstrations (see :meth:`Model.wait`).
+
+        ``shared`` takes the ``shared-gplvm`` options of :meth:`Client.create_model`.
+        """
         return self.client.create_model(
-            self.id, kind, latent_dim, kernel=kernel, max_iters=max_iters
+            self.id, kind, latent_dim, kernel=kernel, max_iters=max_iters, **shared
         )
 
     def get_model(self, model_id: int) -> Model:
@@ -464,6 +489,10 @@ class Model(_Resource):
         return self.client.encode(
             self.task_id, self.id, weights=weights, trajectory=trajectory, context=context
         )
+
+    def map(self, poses: MatrixLike) -> MappedPoses:
+        """Map source-task poses (rows) to this task's weights (``shared-gplvm``)."""
+        return self.client.map_poses(self.task_id, self.id, poses)
 
 
 @dataclass

@@ -2,6 +2,7 @@
 //! tetherball pendulum and trajectory generation (movement primitives come from `apprentice-core`, the server's own).
 
 pub mod dynamics;
+pub mod embodiment;
 pub mod kinematics;
 pub mod pendulum;
 pub mod trajectory;

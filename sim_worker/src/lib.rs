@@ -4,6 +4,7 @@
 pub mod adapt;
 pub mod client;
 pub mod experiment;
+pub mod shared_gplvm;
 pub mod sim;
 pub mod tasks;
 pub mod worker;

@@ -8,6 +8,7 @@ use std::time::Instant;
 use apprentice_sim::adapt;
 use apprentice_sim::client::Client;
 use apprentice_sim::experiment::{self, LatentSpec};
+use apprentice_sim::shared_gplvm;
 use apprentice_sim::tasks::{self, stream_rng, TaskModel};
 use apprentice_sim::worker::{self, WorkOptions, WorkSummary};
 use clap::{Args, Parser, Subcommand};
@@ -142,6 +143,39 @@ enum Command {
         /// Bearer token.
         #[arg(long)]
         token: Option<String>,
+    },
+    /// The shared-GPLVM experiments on simulated human and robot motions
+    /// (core only, no server): test MSE vs L-BFGS iterations for back
+    /// constraints on the human, the robot or none, full training vs transfer
+    /// vs joint training; prints a markdown table, writes every point as CSV.
+    SharedGplvm {
+        /// Runs (data seeds `seed..seed + runs`).
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        /// First data seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Every `stride`-th training frame is kept.
+        #[arg(long, default_value_t = 27)]
+        stride: usize,
+        /// Every `test_stride`-th test frame is kept.
+        #[arg(long, default_value_t = 9)]
+        test_stride: usize,
+        /// Latent dimension.
+        #[arg(long, default_value_t = 5)]
+        latent_dim: usize,
+        /// Iteration caps of the curves, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "10,30,50,70")]
+        checkpoints: Vec<usize>,
+        /// Iterations of the fully trained model a transfer starts from.
+        #[arg(long, default_value_t = 300)]
+        base_iters: usize,
+        /// CSV of every point.
+        #[arg(long, default_value = "shared_gplvm.csv")]
+        out: PathBuf,
+        /// Instead of the experiments, write the paired data of `seed` as CSV files here.
+        #[arg(long)]
+        dump: Option<PathBuf>,
     },
     /// Measure simulated episodes per second on one core, per task model.
     Bench {
@@ -399,6 +433,43 @@ async fn main() -> anyhow::Result<()> {
                 println!("| {} | {median:.2} | {reached} |", t + 1);
             }
             println!("plot: {}", svg.display());
+            Ok(())
+        }
+        Command::SharedGplvm {
+            runs,
+            seed,
+            stride,
+            test_stride,
+            latent_dim,
+            checkpoints,
+            base_iters,
+            out,
+            dump,
+        } => {
+            let options = shared_gplvm::Options {
+                runs,
+                seed,
+                stride,
+                test_stride,
+                latent_dim,
+                checkpoints,
+                base_iters,
+            };
+            if let Some(dir) = dump {
+                shared_gplvm::dump(&options, seed, &dir)?;
+                println!("paired data of seed {seed}: {}", dir.display());
+                return Ok(());
+            }
+            let started = Instant::now();
+            let points = shared_gplvm::run(&options, |done| {
+                eprintln!(
+                    "run {done}/{runs} done after {:.0} s",
+                    started.elapsed().as_secs_f64()
+                )
+            })?;
+            shared_gplvm::write_csv(&points, &out)?;
+            print!("{}", shared_gplvm::table(&points, &options.checkpoints));
+            println!("points: {}", out.display());
             Ok(())
         }
         Command::Bench { tasks, seconds } => bench(&tasks, seconds),

@@ -172,6 +172,7 @@ impl App {
             trajectories,
             pairing: None,
             transfer: None,
+            transfer_iters: None,
         };
         self.queue_fit(task, request.latent_dim, settings, margin, seed, data)
             .await
@@ -584,6 +585,8 @@ pub(super) struct FitData {
     /// The ready `shared-gplvm` model a transfer starts from (its target view
     /// is replaced by the task's weights, whose hyperparameters alone are fitted).
     pub transfer: Option<Arc<StoredModel>>,
+    /// The L-BFGS cap of a transfer.
+    pub transfer_iters: Option<usize>,
 }
 
 /// A fitted model with its summary, before the trajectory error is added.
@@ -613,7 +616,8 @@ fn fit_model(
     let model = match &data.transfer {
         Some(base) => {
             let target: Vec<Vec<f64>> = weights.iter().map(|w| w[own..].to_vec()).collect();
-            base.model.transfer(1, &target, &mut progress)
+            let max_iters = data.transfer_iters.unwrap_or(500);
+            base.model.transfer(1, &target, max_iters, &mut progress)
         }
         None => LatentModel::fit_with_trajectories(
             settings,

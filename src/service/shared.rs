@@ -163,6 +163,21 @@ impl App {
             },
             None => None,
         };
+        // A transfer's cap: the request's max_iters, or the base model's.
+        let transfer_iters = match (request.max_iters, &base) {
+            (Some(n), _) => n as usize,
+            (None, Some((_, stored))) => stored
+                .model
+                .settings()
+                .options
+                .get("max_iters")
+                .and_then(Value::as_u64)
+                .unwrap_or(500) as usize,
+            (None, None) => 0,
+        };
+        if base.is_some() && !(1..=100_000).contains(&transfer_iters) {
+            errors.push("max_iters", "must be in 1..=100000");
+        }
         std::mem::take(&mut errors).into_result()?;
         let source = source.expect("source errors were returned above");
         let (source_dim, target_dim) = (source.parameter_dim as usize, task.parameter_dim as usize);
@@ -273,6 +288,7 @@ impl App {
             }),
             demonstrations: rows.into_iter().map(|(id, _, c, w)| (id, c, w)).collect(),
             trajectories: None,
+            transfer_iters: base.as_ref().map(|_| transfer_iters),
             transfer: base.map(|(_, stored)| stored),
         };
         let seed = request.seed.unwrap_or(0);

@@ -289,12 +289,14 @@ trait FittedLatent: Debug + Send + Sync {
         None
     }
     /// The model with view `view` replaced by standardized values `values` (N
-    /// rows) and only that view's hyperparameters fitted, for multi-view kinds.
+    /// rows) and only that view's hyperparameters fitted (at most `max_iters`
+    /// L-BFGS iterations), for multi-view kinds.
     fn transfer(
         &self,
         _settings: &ModelSettings,
         _view: usize,
         _values: Vec<Vec<f64>>,
+        _max_iters: usize,
         _progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Option<Result<Transferred, LatentError>> {
         None
@@ -1185,12 +1187,14 @@ impl LatentModel {
     /// Transfers a multi-view model to new values of view `view` (N rows, one
     /// per training point, in order, of any width): the latent points, the
     /// back constraint and the other views are kept, and only the new view's
-    /// kernel and noise are fitted by L-BFGS (at most the model's `max_iters`;
-    /// `progress` as in a fit). The result's iterations are the transfer's.
+    /// kernel and noise are fitted by L-BFGS (at most `max_iters` iterations,
+    /// 1..=100000; `progress` as in a fit). The result's iterations are the
+    /// transfer's; its settings are the model's with the new view's width.
     pub fn transfer(
         &self,
         view: usize,
         values: &[Vec<f64>],
+        max_iters: usize,
         progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<LatentModel, LatentError> {
         let ranges = self.views("view")?;
@@ -1216,7 +1220,7 @@ impl LatentModel {
         let y = values.iter().map(|r| scaler.apply(r)).collect();
         let t = self
             .body
-            .transfer(&self.settings, view, y, progress)
+            .transfer(&self.settings, view, y, max_iters, progress)
             .expect("multi-view kinds transfer")?;
         let mut weights_scaler = Scaler {
             mean: Vec::new(),

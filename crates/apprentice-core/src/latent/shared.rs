@@ -90,7 +90,7 @@ pub struct SharedSettings {
     #[serde(default = "default_max_iters")]
     pub max_iters: usize,
     /// L-BFGS iterations of the hyperparameters with X fixed before the joint
-    /// fit (default 0, as GPy's BCGPLVM); also the cap of a transfer is `max_iters`.
+    /// fit (default 0, as GPy's BCGPLVM).
     #[serde(default)]
     pub warm_iters: usize,
 }
@@ -663,9 +663,10 @@ impl FittedLatent for SharedLatent {
         settings: &ModelSettings,
         view: usize,
         y: Vec<Vec<f64>>,
+        max_iters: usize,
         progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Option<Result<Transferred, LatentError>> {
-        Some(self.transfer_view(settings, view, y, progress))
+        Some(self.transfer_view(settings, view, y, max_iters, progress))
     }
 
     /// The mean ARD relevance 1/ℓ² of each latent dimension over the views.
@@ -700,16 +701,23 @@ impl FittedLatent for SharedLatent {
 
 impl SharedLatent {
     /// A copy with view `view` replaced by standardized values `y` (N rows of
-    /// any width) whose hyperparameters alone are fitted, X and the other
-    /// views fixed.
+    /// any width) whose hyperparameters alone are fitted (at most `max_iters`),
+    /// X and the other views fixed.
     fn transfer_view(
         &self,
         settings: &ModelSettings,
         view: usize,
         y: Vec<Vec<f64>>,
+        max_iters: usize,
         progress: &mut dyn FnMut(FitStep) -> bool,
     ) -> Result<Transferred, LatentError> {
         let mut shared = SharedSettings::parse(settings)?;
+        if max_iters == 0 || max_iters > ITERS_LIMIT {
+            return Err(LatentError::InvalidSetting {
+                field: "max_iters",
+                message: format!("must be in 1..={ITERS_LIMIT}, got {max_iters}"),
+            });
+        }
         if view >= self.views.len() {
             return Err(invalid_data(
                 "view",
@@ -752,7 +760,7 @@ impl SharedLatent {
             })
         };
         let (p, new_ll, iterations, stopped_early) =
-            maximize(&objective, p0, shared.max_iters, true, &mut watch)?;
+            maximize(&objective, p0, max_iters, true, &mut watch)?;
         let (_, kernel, noise) = objective.unpack(&p)?;
         let mut views = self.views.clone();
         views[view] = GpLatent::from_parts(kernel, noise, latent, y);
@@ -774,6 +782,7 @@ impl SharedLatent {
         let mut widths = self.widths.clone();
         widths[view] = width;
         shared.views = widths.clone();
+        shared.max_iters = max_iters;
         let outputs = (0..n)
             .map(|i| views.iter().flat_map(|v| v.outputs()[i].clone()).collect())
             .collect();
@@ -1024,7 +1033,7 @@ mod tests {
         let robot: Vec<Vec<f64>> = other.iter().map(|r| r[6..].to_vec()).collect();
         let mut steps = 0;
         let t = base
-            .transfer(1, &robot, &mut |s| {
+            .transfer(1, &robot, 120, &mut |s| {
                 steps = s.step;
                 true
             })
@@ -1048,15 +1057,18 @@ mod tests {
         // Bad transfers name their field; the back-constrained view stays.
         let field = |e: LatentError| e.field();
         assert_eq!(
-            field(base.transfer(0, &robot, &mut |_| true).unwrap_err()),
+            field(base.transfer(0, &robot, 120, &mut |_| true).unwrap_err()),
             "view"
         );
         assert_eq!(
-            field(base.transfer(1, &robot[1..], &mut |_| true).unwrap_err()),
+            field(
+                base.transfer(1, &robot[1..], 120, &mut |_| true)
+                    .unwrap_err()
+            ),
             "weights"
         );
         assert_eq!(
-            field(base.transfer(2, &robot, &mut |_| true).unwrap_err()),
+            field(base.transfer(2, &robot, 120, &mut |_| true).unwrap_err()),
             "view"
         );
     }

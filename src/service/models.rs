@@ -107,7 +107,7 @@ impl App {
     /// Validates a model request, stores it `queued` and starts fitting it in the background.
     pub async fn create_model(&self, task_id: i64, request: NewModel) -> ServiceResult<Model> {
         let task = self.task(task_id).await?;
-        if request.kind == LatentKind::SharedGplvm {
+        if request.kind.pairs_views() {
             return self.create_shared_model(task, request).await;
         }
         let mut errors = FieldErrors::default();
@@ -550,13 +550,14 @@ fn trajectory_weights(
     }
 }
 
-/// 409 for a `shared-gplvm` model: its points decode to every view at once, so
-/// it maps between views (`.../map`) instead of decoding, encoding or serving runs.
+/// 409 for a model of paired views (`shared-gplvm`): its points decode to every
+/// view at once, so it maps between views (`.../map`) instead of decoding,
+/// encoding or serving runs.
 pub(super) fn refuse_shared(model: &Model) -> ServiceResult<()> {
-    if model.kind == LatentKind::SharedGplvm {
+    if model.kind.pairs_views() {
         return Err(ServiceError::Conflict(format!(
-            "model {} is a shared-gplvm model: it maps source poses to this task's weights (POST .../models/{}/map), it does not decode, encode or serve runs",
-            model.id, model.id
+            "model {} is a {} model: it maps source poses to this task's weights (POST .../models/{}/map), it does not decode, encode or serve runs",
+            model.id, model.kind, model.id
         )));
     }
     Ok(())

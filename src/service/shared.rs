@@ -17,7 +17,7 @@ use super::{App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{
     BackConstraintRequest, MapRequest, MappedPoses, Model, ModelStatus, NewModel, Task, View,
 };
-use crate::core::latent::{FitShape, LatentError, LatentKind};
+use crate::core::latent::{FitShape, LatentError};
 use crate::store;
 
 /// Most poses of one map request.
@@ -103,10 +103,10 @@ impl App {
                     errors.push("transfer_from", format!("no model {id}"));
                     None
                 }
-                Some(model) if model.kind != LatentKind::SharedGplvm => {
+                Some(model) if !model.kind.pairs_views() => {
                     errors.push(
                         "transfer_from",
-                        format!("model {id} is a {} model, not shared-gplvm", model.kind),
+                        format!("model {id} is a {} model, whose views cannot be transferred", model.kind),
                     );
                     None
                 }
@@ -198,7 +198,7 @@ impl App {
                 }
                 stored.model.settings().clone()
             }
-            None => match LatentKind::SharedGplvm.settings(
+            None => match request.kind.settings(
                 request.latent_dim as usize,
                 &core_options(&request, source_dim, target_dim),
                 &super::motion::weight_layout(&task),
@@ -306,9 +306,9 @@ impl App {
         request: MapRequest,
     ) -> ServiceResult<MappedPoses> {
         let model = self.model(task_id, model_id).await?;
-        if model.kind != LatentKind::SharedGplvm {
+        if !model.kind.pairs_views() {
             return Err(ServiceError::Conflict(format!(
-                "model {model_id} is a {} model; only shared-gplvm models map poses",
+                "model {model_id} is a {} model; only models of paired views (shared-gplvm) map poses",
                 model.kind
             )));
         }
@@ -367,7 +367,7 @@ impl App {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::latent::ModelSettings;
+    use crate::core::latent::{LatentKind, ModelSettings};
 
     #[test]
     fn core_options_name_views_by_index() {

@@ -14,7 +14,8 @@
 //!   COMAN-like). A robot's joint targets come from the human's *clean* motion:
 //!   its elbow and wrist positions relative to the shoulder, scaled by the
 //!   ratio of arm lengths, reached by damped-least-squares IK over the four
-//!   arm joints (warm-started from the previous frame); forearm yaw and wrist
+//!   arm joints (from the rest posture, with a weak pull to it, so a target is
+//!   a function of the pose and not of the path to it); forearm yaw and wrist
 //!   copy the human's forearm twist and wrist flexion, clamped to the limits.
 //! * The recorded human motion is the clean motion plus what a demonstrator
 //!   and a suit add: a smooth per-leg deviation (σ [`HUMAN_DEVIATION`] rad,
@@ -44,6 +45,11 @@ pub const ROBOT_ARM_DOF: usize = 7;
 pub const HUMAN_DEVIATION: f64 = 0.08;
 /// Sensor noise of the human recording (rad).
 pub const HUMAN_NOISE: f64 = 0.02;
+
+/// Iterations of the IK of one frame.
+const IK_ITERS: usize = 100;
+/// Weight μ of the IK's pull to the rest posture (m² per rad²).
+const POSTURE_WEIGHT: f64 = 1e-3;
 
 /// A human arm's lengths (m): upper arm and forearm.
 const HUMAN_ARM: (f64, f64) = (0.30, 0.27);
@@ -187,9 +193,10 @@ impl Robot {
             let (e, w) = arm_points(q[0], q[1], q[2], q[3], self.links);
             DVector::from_iterator(6, e.iter().chain(w.iter()).copied())
         };
+        let rest = &self.rest()[if sign < 0.0 { ROBOT_ARM_DOF } else { 0 }..];
         let mut q: Vec<f64> = previous[..4].to_vec();
         // Damped least squares with a finite-difference Jacobian (6 × 4).
-        for _ in 0..60 {
+        for _ in 0..IK_ITERS {
             let error = &target - points(&q);
             if error.norm() < 1e-6 {
                 break;
@@ -201,10 +208,13 @@ impl Robot {
                 dq[c] += h;
                 (points(&dq)[r] - base[r]) / h
             });
-            let lambda2 = 1e-4;
-            let jjt = &jac * jac.transpose() + DMatrix::identity(6, 6) * lambda2;
-            let Some(inv) = jjt.try_inverse() else { break };
-            let step = jac.transpose() * inv * error;
+            // min ‖J Δq − e‖² + μ‖q + Δq − q_rest‖²: the posture term makes the
+            // solution unique where the targets leave a joint free (the
+            // shoulder yaw of a straight arm), so targets do not depend on the path.
+            let jtj = jac.transpose() * &jac + DMatrix::identity(4, 4) * POSTURE_WEIGHT;
+            let Some(inv) = jtj.try_inverse() else { break };
+            let pull = DVector::from_iterator(4, (0..4).map(|j| rest[j] - q[j]));
+            let step = inv * (jac.transpose() * error + pull * POSTURE_WEIGHT);
             // Converged, or at the least-squares point of an unreachable target.
             if step.norm() < 1e-7 {
                 break;
@@ -283,14 +293,10 @@ pub fn record(a: usize, b: usize, robots: &[Robot], rng: &mut ChaCha8Rng) -> Mot
     let robot_frames = robots
         .iter()
         .map(|robot| {
-            let mut previous = robot.rest();
-            clean
-                .iter()
-                .map(|frame| {
-                    previous = robot.targets(frame, &previous);
-                    previous.clone()
-                })
-                .collect()
+            // Every frame's IK starts at the rest posture: the targets are a
+            // function of the human pose, not of the path to it.
+            let rest = robot.rest();
+            clean.iter().map(|frame| robot.targets(frame, &rest)).collect()
         })
         .collect();
     let steps = (LEG_SECONDS * RATE_HZ).round() as usize;

@@ -145,6 +145,14 @@ impl LatentKind {
         self.family().needs_context()
     }
 
+    /// Whether the kind learns from paired views (a weights row concatenates
+    /// a source demonstration's weights and the task's), maps between them
+    /// ([`LatentModel::map_view`]) and transfers ([`LatentModel::transfer`]),
+    /// instead of decoding to the task's weights.
+    pub fn pairs_views(self) -> bool {
+        self.family().pairs_views()
+    }
+
     /// Whether the kind learns from the demonstrations' trajectories
     /// ([`LatentModel::fit_with_trajectories`]) rather than their weights.
     pub fn needs_trajectories(self) -> bool {
@@ -181,6 +189,10 @@ trait Family: Sync {
     fn has_encoder(&self) -> bool;
     /// Whether the kind needs at least one context column.
     fn needs_context(&self) -> bool;
+    /// Whether the kind fits paired views (see [`LatentKind::pairs_views`]).
+    fn pairs_views(&self) -> bool {
+        false
+    }
     /// Whether the kind fits the demonstrations' trajectories (given in
     /// [`Training::trajectories`]) rather than their weights.
     fn needs_trajectories(&self) -> bool {

@@ -433,6 +433,10 @@ impl Family for SharedFamily {
         false
     }
 
+    fn pairs_views(&self) -> bool {
+        true
+    }
+
     fn resolve(
         &self,
         _kind: LatentKind,

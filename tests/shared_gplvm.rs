@@ -187,6 +187,15 @@ async fn shared_models_map_human_poses_to_robots_and_transfer() {
     );
     assert_eq!(mapped1["latent"], mapped["latent"]);
 
+    // A transfer's cap is the request's max_iters.
+    let capped = ready(
+        &server,
+        b,
+        json!({"kind": "shared-gplvm", "latent_dim": 2, "transfer_from": full_id, "max_iters": 3}),
+    )
+    .await;
+    assert!(capped["iterations"].as_i64().unwrap() <= 3, "{capped}");
+
     // The mapped robot motion seeds the robot task: it uploads as demonstrations.
     let seeds: Vec<Value> = rows(&mapped1["weights"])
         .into_iter()
@@ -255,6 +264,11 @@ async fn shared_models_map_human_poses_to_robots_and_transfer() {
         (
             json!({"kind": "shared-gplvm", "latent_dim": 2, "transfer_from": 1_000_000}),
             "transfer_from",
+            422,
+        ),
+        (
+            json!({"kind": "shared-gplvm", "latent_dim": 2, "transfer_from": full_id, "max_iters": 0}),
+            "max_iters",
             422,
         ),
         (

@@ -106,7 +106,10 @@ impl App {
                 Some(model) if !model.kind.pairs_views() => {
                     errors.push(
                         "transfer_from",
-                        format!("model {id} is a {} model, whose views cannot be transferred", model.kind),
+                        format!(
+                            "model {id} is a {} model, whose views cannot be transferred",
+                            model.kind
+                        ),
                     );
                     None
                 }

@@ -296,7 +296,10 @@ pub fn record(a: usize, b: usize, robots: &[Robot], rng: &mut ChaCha8Rng) -> Mot
             // Every frame's IK starts at the rest posture: the targets are a
             // function of the human pose, not of the path to it.
             let rest = robot.rest();
-            clean.iter().map(|frame| robot.targets(frame, &rest)).collect()
+            clean
+                .iter()
+                .map(|frame| robot.targets(frame, &rest))
+                .collect()
         })
         .collect();
     let steps = (LEG_SECONDS * RATE_HZ).round() as usize;

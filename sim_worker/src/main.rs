@@ -176,6 +176,14 @@ enum Command {
         /// Instead of the experiments, write the paired data of `seed` as CSV files here.
         #[arg(long)]
         dump: Option<PathBuf>,
+        /// Instead of the experiments, the peer check's fit: write the data of
+        /// `seed` here and fit the human-back-constrained model of the human
+        /// and the tall robot (result in `ours.json`).
+        #[arg(long)]
+        peer: Option<PathBuf>,
+        /// Iteration cap of the peer check's fit.
+        #[arg(long, default_value_t = 1000)]
+        peer_iters: usize,
     },
     /// Measure simulated episodes per second on one core, per task model.
     Bench {
@@ -445,6 +453,8 @@ async fn main() -> anyhow::Result<()> {
             base_iters,
             out,
             dump,
+            peer,
+            peer_iters,
         } => {
             let options = shared_gplvm::Options {
                 runs,
@@ -455,6 +465,12 @@ async fn main() -> anyhow::Result<()> {
                 checkpoints,
                 base_iters,
             };
+            if let Some(dir) = peer {
+                let (ll, iterations, seconds) =
+                    shared_gplvm::peer_fit(&options, seed, &dir, peer_iters)?;
+                println!("ours: log-likelihood {ll:.3}, {iterations} iterations, {seconds:.3} s");
+                return Ok(());
+            }
             if let Some(dir) = dump {
                 shared_gplvm::dump(&options, seed, &dir)?;
                 println!("paired data of seed {seed}: {}", dir.display());

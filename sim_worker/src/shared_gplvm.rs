@@ -313,3 +313,37 @@ mod tests {
         assert!(t.contains("| compact | transfer from tall |"), "{t}");
     }
 }
+
+/// The peer check's fit: the paired data of `seed` written to `dir` (as
+/// [`dump`]) and the human-back-constrained shared model of the human and the
+/// `tall` robot fitted on it (at most `max_iters`); returns (log-likelihood,
+/// iterations, seconds), also written to `dir/ours.json`.
+pub fn peer_fit(
+    options: &Options,
+    seed: u64,
+    dir: &Path,
+    max_iters: usize,
+) -> anyhow::Result<(f64, usize, f64)> {
+    dump(options, seed, dir)?;
+    let robots = [Robot::tall(), Robot::compact()];
+    let data = paired_data(&robots, options.stride, options.test_stride, seed);
+    let (dh, dr) = (data.train.human[0].len(), data.train.robots[0][0].len());
+    let (model, seconds) = fit(
+        settings(options.latent_dim, &[dh, dr], Some(0), max_iters),
+        &rows(&data.train, &[0]),
+    )?;
+    let result = serde_json::json!({
+        "log_likelihood": model.log_likelihood(),
+        "iterations": model.iterations(),
+        "seconds": seconds,
+        "latent_dim": options.latent_dim,
+        "iterations_cap": max_iters,
+        "lengthscale": (dh as f64).sqrt(),
+        "test_mse": test_mse(&model, &data.test, 1, 0)?,
+    });
+    std::fs::write(
+        dir.join("ours.json"),
+        serde_json::to_string_pretty(&result)?,
+    )?;
+    Ok((model.log_likelihood(), model.iterations(), seconds))
+}

@@ -282,38 +282,6 @@ pub fn dump(options: &Options, seed: u64, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_small_run_has_every_curve_and_back_constraints_on_the_human_beat_none() {
-        let options = Options {
-            runs: 1,
-            seed: 1,
-            stride: 60,
-            test_stride: 40,
-            latent_dim: 3,
-            checkpoints: vec![40],
-            base_iters: 60,
-        };
-        let points = run(&options, |_| {}).unwrap();
-        // 2 robots × (3 full + 1 transfer + joint) at one cap.
-        assert_eq!(points.len(), 10);
-        assert!(points.iter().all(|p| p.mse.is_finite() && p.mse >= 0.0));
-        let mse = |model: &str, robot: &str| {
-            points
-                .iter()
-                .find(|p| p.model == model && p.robot == robot)
-                .unwrap()
-                .mse
-        };
-        assert!(mse("bc-human", "tall") < mse("none", "tall"));
-        let t = table(&points, &options.checkpoints);
-        assert!(t.contains("| compact | transfer from tall |"), "{t}");
-    }
-}
-
 /// The peer check's fit: the paired data of `seed` written to `dir` (as
 /// [`dump`]) and the human-back-constrained shared model of the human and the
 /// `tall` robot fitted on it (at most `max_iters`); returns (log-likelihood,
@@ -346,4 +314,36 @@ pub fn peer_fit(
         serde_json::to_string_pretty(&result)?,
     )?;
     Ok((model.log_likelihood(), model.iterations(), seconds))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_small_run_has_every_curve_and_back_constraints_on_the_human_beat_none() {
+        let options = Options {
+            runs: 1,
+            seed: 1,
+            stride: 60,
+            test_stride: 40,
+            latent_dim: 3,
+            checkpoints: vec![40],
+            base_iters: 60,
+        };
+        let points = run(&options, |_| {}).unwrap();
+        // 2 robots × (3 full + 1 transfer + joint) at one cap.
+        assert_eq!(points.len(), 10);
+        assert!(points.iter().all(|p| p.mse.is_finite() && p.mse >= 0.0));
+        let mse = |model: &str, robot: &str| {
+            points
+                .iter()
+                .find(|p| p.model == model && p.robot == robot)
+                .unwrap()
+                .mse
+        };
+        assert!(mse("bc-human", "tall") < mse("none", "tall"));
+        let t = table(&points, &options.checkpoints);
+        assert!(t.contains("| compact | transfer from tall |"), "{t}");
+    }
 }

@@ -79,7 +79,7 @@ const ARM_POSES: [[f64; 4]; 16] = [
 /// The right arm takes arm pose k; the left arm the same (symmetric gestures)
 /// for even k and arm pose (k + 5) mod 15 + 1 for odd k (asymmetric ones).
 pub fn key_pose(k: usize) -> Vec<f64> {
-    let left = if k == 0 || k % 2 == 0 {
+    let left = if k.is_multiple_of(2) {
         k
     } else {
         (k + 5) % 15 + 1
@@ -269,7 +269,11 @@ fn clean_motion(a: usize, b: usize) -> Vec<Vec<f64>> {
     let steps = (LEG_SECONDS * RATE_HZ).round() as usize;
     let mut frames = Vec::new();
     for leg in 0..2 * REPETITIONS {
-        let (from, to) = if leg % 2 == 0 { (&pa, &pb) } else { (&pb, &pa) };
+        let (from, to) = if leg.is_multiple_of(2) {
+            (&pa, &pb)
+        } else {
+            (&pb, &pa)
+        };
         let segments: Vec<Quintic> = from
             .iter()
             .zip(to)

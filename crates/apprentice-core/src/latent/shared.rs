@@ -689,7 +689,7 @@ impl FittedLatent for SharedLatent {
     fn noise_variance(&self) -> f64 {
         self.views
             .iter()
-            .map(|v| FittedLatent::noise_variance(v))
+            .map(FittedLatent::noise_variance)
             .sum::<f64>()
             / self.views.len() as f64
     }

@@ -318,7 +318,8 @@ pub struct NewModel {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(pattern = "^(additive|product)$")]
     pub kernel: Option<String>,
-    /// Iteration cap of the fit (GPLVM kinds).
+    /// Iteration cap of the fit (GPLVM kinds; for a `shared-gplvm` transfer,
+    /// its cap, default the base model's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
     /// How an `eigenforce` library splits the dofs: `"joint"` (one SVD over

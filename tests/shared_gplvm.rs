@@ -196,6 +196,27 @@ async fn shared_models_map_human_poses_to_robots_and_transfer() {
     .await;
     assert!(capped["iterations"].as_i64().unwrap() <= 3, "{capped}");
 
+    // A robot of another width transfers too.
+    let narrow = create_task(&server, raw("robot of 3 joints", 3)).await;
+    let demos = (0..N)
+        .map(|i| json!({"weights": &robot(1, i)[..3], "source_demonstration": human_ids[i]}))
+        .collect();
+    upload(&server, narrow, demos).await;
+    let narrowed = ready(
+        &server,
+        narrow,
+        json!({"kind": "shared-gplvm", "latent_dim": 2, "transfer_from": full_id}),
+    )
+    .await;
+    let mapped3 = map(
+        &server,
+        narrow,
+        narrowed["id"].as_i64().unwrap(),
+        vec![human(5)],
+    )
+    .await;
+    assert_eq!(rows(&mapped3["weights"])[0].len(), 3, "{mapped3}");
+
     // The mapped robot motion seeds the robot task: it uploads as demonstrations.
     let seeds: Vec<Value> = rows(&mapped1["weights"])
         .into_iter()

@@ -199,7 +199,15 @@ impl App {
                         "the base model is back-constrained on its target view, which a transfer replaces",
                     );
                 }
-                stored.model.settings().clone()
+                // The base's settings with this task's view width and the transfer's cap.
+                let mut settings = stored.model.settings().clone();
+                settings
+                    .options
+                    .insert("views".into(), json!([source_dim, target_dim]));
+                settings
+                    .options
+                    .insert("max_iters".into(), json!(transfer_iters));
+                settings
             }
             None => match request.kind.settings(
                 request.latent_dim as usize,

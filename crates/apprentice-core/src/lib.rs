@@ -17,6 +17,7 @@ mod lbfgs;
 pub mod linalg;
 pub mod nn;
 pub mod optimizer;
+pub mod perception;
 pub mod power;
 pub mod primitives;
 pub mod random;

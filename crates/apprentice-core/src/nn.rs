@@ -261,6 +261,229 @@ pub fn backward_chain(
     Some(d)
 }
 
+/// A 2-D convolution with a square odd kernel, stride 1 and zero padding that
+/// keeps the image size, followed by the leaky ReLU. Samples are columns of
+/// `channels × height × width` values, channel-major then row-major
+/// (`index = (c·height + y)·width + x`). Its parameters, in the network's
+/// buffer from `offset`: the kernels `W[o][i][ky][kx]` (row-major), then `b[o]`.
+/// Initialization as PyTorch's `nn.Conv2d`: U(±1/√(c_in·k²)).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Conv2d {
+    /// Input channels.
+    pub channels_in: usize,
+    /// Output channels.
+    pub channels_out: usize,
+    /// Image height (input and output).
+    pub height: usize,
+    /// Image width (input and output).
+    pub width: usize,
+    /// Kernel side (odd).
+    pub kernel: usize,
+    offset: usize,
+}
+
+impl Conv2d {
+    /// A layer whose parameters start at `*offset`; advances `*offset` past them.
+    pub fn new(
+        channels_in: usize,
+        channels_out: usize,
+        (height, width): (usize, usize),
+        kernel: usize,
+        offset: &mut usize,
+    ) -> Conv2d {
+        assert!(kernel % 2 == 1, "the kernel side must be odd");
+        let layer = Conv2d {
+            channels_in,
+            channels_out,
+            height,
+            width,
+            kernel,
+            offset: *offset,
+        };
+        *offset += layer.n_params();
+        layer
+    }
+
+    /// Number of parameters: kernels and biases.
+    pub fn n_params(&self) -> usize {
+        self.channels_out * (self.channels_in * self.kernel * self.kernel + 1)
+    }
+
+    /// Values of one input sample.
+    pub fn n_in(&self) -> usize {
+        self.channels_in * self.height * self.width
+    }
+
+    /// Values of one output sample.
+    pub fn n_out(&self) -> usize {
+        self.channels_out * self.height * self.width
+    }
+
+    /// Multiply-adds of one sample's forward pass.
+    pub fn macs_per_sample(&self) -> usize {
+        self.n_out() * self.channels_in * self.kernel * self.kernel
+    }
+
+    fn w_len(&self) -> usize {
+        self.channels_out * self.channels_in * self.kernel * self.kernel
+    }
+
+    /// Writes the initial parameters into `params`.
+    pub fn init(&self, params: &mut [f64], rng: &mut dyn RngCore) {
+        let bound = 1.0 / ((self.channels_in * self.kernel * self.kernel) as f64).sqrt();
+        for v in &mut params[self.offset..self.offset + self.n_params()] {
+            *v = rng.random_range(-bound..bound);
+        }
+    }
+
+    /// Calls `f(weight_index, input_index, output_index)` for every kernel tap that lands inside the image: the one loop nest the forward
+    /// and backward passes share.
+    fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize)) {
+        let (h, w, k) = (self.height, self.width, self.kernel);
+        let r = k / 2;
+        for o in 0..self.channels_out {
+            for i in 0..self.channels_in {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let wi = ((o * self.channels_in + i) * k + ky) * k + kx;
+                        let ys = (r.saturating_sub(ky))..(h + r - ky).min(h);
+                        let xs = (r.saturating_sub(kx))..(w + r - kx).min(w);
+                        for y in ys {
+                            let iy = y + ky - r;
+                            let out_row = (o * h + y) * w;
+                            let in_row = (i * h + iy) * w;
+                            for x in xs.clone() {
+                                f(wi, in_row + x + kx - r, out_row + x);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Forward pass of a batch `x` (n_in × B): the affine output `pre` and the
+    /// leaky-ReLU output (both n_out × B).
+    pub fn forward(&self, params: &[f64], x: MatRef<'_, f64>) -> (Mat<f64>, Mat<f64>) {
+        let weights = &params[self.offset..self.offset + self.w_len()];
+        let bias = &params[self.offset + self.w_len()..self.offset + self.n_params()];
+        let plane = self.height * self.width;
+        let mut pre = Mat::from_fn(self.n_out(), x.ncols(), |i, _| bias[i / plane]);
+        for j in 0..x.ncols() {
+            let input = column(x, j);
+            let out = pre.col_as_slice_mut(j);
+            self.for_each_tap(|wi, ii, oi| out[oi] += weights[wi] * input[ii]);
+        }
+        let out = Mat::from_fn(pre.nrows(), pre.ncols(), |i, j| leaky(pre[(i, j)]));
+        (pre, out)
+    }
+
+    /// Backward pass: given the input `x`, `pre` and the gradient `d_out` by the
+    /// layer's output, adds the parameter gradients to `grad` and returns the
+    /// gradient by `x` when `need_input`.
+    pub fn backward(
+        &self,
+        params: &[f64],
+        x: MatRef<'_, f64>,
+        pre: MatRef<'_, f64>,
+        mut d_out: Mat<f64>,
+        grad: &mut [f64],
+        need_input: bool,
+    ) -> Option<Mat<f64>> {
+        let plane = self.height * self.width;
+        let (w_grad, b_grad) =
+            grad[self.offset..self.offset + self.n_params()].split_at_mut(self.w_len());
+        for j in 0..d_out.ncols() {
+            let p = column(pre, j);
+            let d = d_out.col_as_slice_mut(j);
+            for (k, g) in d.iter_mut().enumerate() {
+                if p[k] <= 0.0 {
+                    *g *= LEAKY_SLOPE;
+                }
+                b_grad[k / plane] += *g;
+            }
+            let input = column(x, j);
+            let d = &*d;
+            self.for_each_tap(|wi, ii, oi| w_grad[wi] += d[oi] * input[ii]);
+        }
+        need_input.then(|| {
+            let weights = &params[self.offset..self.offset + self.w_len()];
+            let mut dx = Mat::zeros(self.n_in(), d_out.ncols());
+            for j in 0..d_out.ncols() {
+                let d = column(d_out.as_ref(), j);
+                let out = dx.col_as_slice_mut(j);
+                self.for_each_tap(|wi, ii, oi| out[ii] += weights[wi] * d[oi]);
+            }
+            dx
+        })
+    }
+}
+
+/// Column `j` of a column-major matrix as a slice.
+fn column<'a>(m: MatRef<'a, f64>, j: usize) -> &'a [f64] {
+    m.col(j)
+        .try_as_col_major()
+        .expect("activations are contiguous columns")
+        .as_slice()
+}
+
+/// 2 × 2 max pooling with stride 2 of `channels` planes of `height × width`
+/// (an odd last row or column is dropped), in the layout of [`Conv2d`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MaxPool2 {
+    /// Planes.
+    pub channels: usize,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+}
+
+impl MaxPool2 {
+    /// Values of one output sample.
+    pub fn n_out(&self) -> usize {
+        self.channels * (self.height / 2) * (self.width / 2)
+    }
+
+    /// The pooled batch and, per output value, the input index it took.
+    pub fn forward(&self, x: MatRef<'_, f64>) -> (Mat<f64>, Vec<usize>) {
+        let (h2, w2) = (self.height / 2, self.width / 2);
+        let mut out = Mat::zeros(self.n_out(), x.ncols());
+        let mut taken = Vec::with_capacity(self.n_out() * x.ncols());
+        for j in 0..x.ncols() {
+            let input = column(x, j);
+            let col = out.col_as_slice_mut(j);
+            for c in 0..self.channels {
+                for y in 0..h2 {
+                    for xx in 0..w2 {
+                        let base = (c * self.height + 2 * y) * self.width + 2 * xx;
+                        let best = [base, base + 1, base + self.width, base + self.width + 1]
+                            .into_iter()
+                            .fold(base, |b, i| if input[i] > input[b] { i } else { b });
+                        col[(c * h2 + y) * w2 + xx] = input[best];
+                        taken.push(best);
+                    }
+                }
+            }
+        }
+        (out, taken)
+    }
+
+    /// The gradient by the input from the gradient by the output.
+    pub fn backward(&self, taken: &[usize], d_out: MatRef<'_, f64>) -> Mat<f64> {
+        let n_in = self.channels * self.height * self.width;
+        let mut dx = Mat::zeros(n_in, d_out.ncols());
+        for j in 0..d_out.ncols() {
+            let d = column(d_out, j);
+            let col = dx.col_as_slice_mut(j);
+            for (k, &g) in d.iter().enumerate() {
+                col[taken[j * d.len() + k]] += g;
+            }
+        }
+        dx
+    }
+}
+
 /// Adam (Kingma & Ba) with PyTorch's update: bias-corrected moments, ε added
 /// to the corrected root second moment.
 #[derive(Debug, Clone, PartialEq)]
@@ -382,5 +605,110 @@ mod tests {
         let v0 = 0.999 * 0.009 + 0.001 * 1.0;
         let want0 = before - 0.1 * (m0 / 0.75) / ((v0 / (1.0 - 0.999f64.powi(2))).sqrt() + 1e-8);
         assert!((p[0] - want0).abs() < 1e-12, "{} vs {want0}", p[0]);
+    }
+
+    /// Loss ½‖pool(conv₂(pool(conv₁(x))))‖-style chain against `y` and its
+    /// parameter and input gradients.
+    fn conv_loss(
+        layers: &[Conv2d; 2],
+        pools: &[MaxPool2; 2],
+        params: &[f64],
+        x: &Mat<f64>,
+        y: &Mat<f64>,
+    ) -> (f64, Vec<f64>, Mat<f64>) {
+        let (pre1, out1) = layers[0].forward(params, x.as_ref());
+        let (p1, t1) = pools[0].forward(out1.as_ref());
+        let (pre2, out2) = layers[1].forward(params, p1.as_ref());
+        let (p2, t2) = pools[1].forward(out2.as_ref());
+        let d = Mat::from_fn(p2.nrows(), p2.ncols(), |i, j| p2[(i, j)] - y[(i, j)]);
+        let l = 0.5
+            * d.col_iter()
+                .flat_map(|c| c.iter())
+                .map(|v| v * v)
+                .sum::<f64>();
+        let mut grad = vec![0.0; params.len()];
+        let d2 = pools[1].backward(&t2, d.as_ref());
+        let dp1 = layers[1]
+            .backward(params, p1.as_ref(), pre2.as_ref(), d2, &mut grad, true)
+            .expect("input gradient");
+        let d1 = pools[0].backward(&t1, dp1.as_ref());
+        let dx = layers[0]
+            .backward(params, x.as_ref(), pre1.as_ref(), d1, &mut grad, true)
+            .expect("input gradient");
+        (l, grad, dx)
+    }
+
+    #[test]
+    fn conv_pool_gradient_matches_finite_differences() {
+        let mut offset = 0;
+        let layers = [
+            Conv2d::new(2, 3, (6, 8), 3, &mut offset),
+            Conv2d::new(3, 2, (3, 4), 3, &mut offset),
+        ];
+        let pools = [
+            MaxPool2 {
+                channels: 3,
+                height: 6,
+                width: 8,
+            },
+            MaxPool2 {
+                channels: 2,
+                height: 3,
+                width: 4,
+            },
+        ];
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut params = vec![0.0; offset];
+        layers.iter().for_each(|l| l.init(&mut params, &mut rng));
+        // Distinct inputs, so no pooling window has a tie a step of h could flip.
+        let x = Mat::from_fn(layers[0].n_in(), 3, |i, j| {
+            ((i * 37 + j * 11) % 97) as f64 / 97.0 - 0.4
+        });
+        let y = Mat::from_fn(pools[1].n_out(), 3, |i, j| (i as f64 - j as f64) * 0.1);
+        let (_, grad, dx) = conv_loss(&layers, &pools, &params, &x, &y);
+        let h = 1e-6;
+        let check = |analytic: f64, up: f64, down: f64, what: String| {
+            let fd = (up - down) / (2.0 * h);
+            assert!(
+                (fd - analytic).abs() <= 1e-5 * (1.0 + fd.abs()),
+                "{what}: analytic {analytic} vs finite difference {fd}"
+            );
+        };
+        for k in 0..params.len() {
+            let mut p = params.clone();
+            p[k] += h;
+            let up = conv_loss(&layers, &pools, &p, &x, &y).0;
+            p[k] -= 2.0 * h;
+            let down = conv_loss(&layers, &pools, &p, &x, &y).0;
+            check(grad[k], up, down, format!("parameter {k}"));
+        }
+        for i in (0..x.nrows()).step_by(5) {
+            let mut xp = x.clone();
+            xp[(i, 1)] += h;
+            let up = conv_loss(&layers, &pools, &params, &xp, &y).0;
+            xp[(i, 1)] -= 2.0 * h;
+            let down = conv_loss(&layers, &pools, &params, &xp, &y).0;
+            check(dx[(i, 1)], up, down, format!("input {i}"));
+        }
+    }
+
+    #[test]
+    fn conv_of_a_centred_delta_kernel_is_the_identity() {
+        let mut offset = 0;
+        let conv = Conv2d::new(1, 1, (4, 5), 3, &mut offset);
+        let mut params = vec![0.0; offset];
+        params[4] = 1.0; // the centre tap; bias 0
+        let x = Mat::from_fn(20, 1, |i, _| i as f64 - 3.0);
+        let (pre, out) = conv.forward(&params, x.as_ref());
+        for i in 0..20 {
+            assert_eq!(pre[(i, 0)], x[(i, 0)]);
+            assert_eq!(out[(i, 0)], leaky(x[(i, 0)]));
+        }
+        // A right-shift kernel reads the left neighbour, zero at the border.
+        let mut params = vec![0.0; offset];
+        params[3] = 1.0;
+        let (pre, _) = conv.forward(&params, x.as_ref());
+        assert_eq!(pre[(0, 0)], 0.0);
+        assert_eq!(pre[(6, 0)], x[(5, 0)]);
     }
 }

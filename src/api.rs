@@ -252,6 +252,29 @@ pub struct NewDemonstration {
     /// Free label, e.g. the instructor.
     #[serde(default)]
     pub label: Option<String>,
+    /// An image of the motion (for perception models), at most 128 × 128 × 3.
+    #[serde(default)]
+    pub image: Option<Image>,
+}
+
+/// A small image: `height × width × channels` values in [0, 1], row-major with
+/// the channels innermost (`pixels[(y·width + x)·channels + c]`). Sides
+/// 4..=128 pixels, 1 (grayscale) or 3 (RGB) channels; a larger image is 413,
+/// a wrong length, channel count or a value outside [0, 1] is 422.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Image {
+    /// Rows, 4..=128.
+    #[schema(minimum = 4, maximum = 128)]
+    pub height: u32,
+    /// Columns, 4..=128.
+    #[schema(minimum = 4, maximum = 128)]
+    pub width: u32,
+    /// 1 (grayscale) or 3 (RGB).
+    #[schema(minimum = 1, maximum = 3)]
+    pub channels: u32,
+    /// The `height · width · channels` values, each in [0, 1].
+    pub pixels: Vec<f64>,
 }
 
 /// Body of `POST /v1/tasks/{task_id}/demonstrations` (all or nothing).
@@ -290,8 +313,181 @@ pub struct Demonstration {
     /// Label, if given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub label: Option<String>,
+    /// The uploaded image, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<Image>,
     /// Creation time (RFC 3339 UTC).
     pub created_at: String,
+}
+
+/// Body of `POST /v1/tasks/{task_id}/models/{model_id}/perception`: the
+/// perception model's settings (each optional, defaults in docs/MODELS.md) and seed.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewPerception {
+    /// Feature extractor: `trained` (a small CNN trained on the task's images,
+    /// then frozen; default) or `fixed` (the same CNN at its seeded random
+    /// initialization).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(pattern = "^(trained|fixed)$")]
+    pub features: Option<String>,
+    /// Head: `linear` (closed-form ridge; default) or `mlp` (one hidden layer, Adam).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(pattern = "^(linear|mlp)$")]
+    pub head: Option<String>,
+    /// Relative ridge λ ≥ 0 of the linear head (default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ridge: Option<f64>,
+    /// Epochs of the mlp head, 1..=10000 (default 100).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<u32>,
+    /// Epochs of the trained extractor, 1..=10000 (default 30).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_epochs: Option<u32>,
+    /// Hidden units of the mlp head, 1..=4096 (default 64).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hidden: Option<u32>,
+    /// Adam step size of the mlp head (default 1e-3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    /// Images per Adam step, 1..=4096 (default 32).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<u32>,
+    /// Fraction of the images held out for validation, in (0, 0.5) (default 0.05).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation_fraction: Option<f64>,
+    /// Fraction held out for the test, in (0, 0.5) (default 0.05).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_fraction: Option<f64>,
+    /// Seed of the split, the initialization and the batches (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0, maximum = 9007199254740991_u64)]
+    pub seed: Option<u64>,
+}
+
+/// A perception model: images of a task to the latent points (library weights)
+/// of one of its latent models.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Perception {
+    /// Perception model id.
+    pub id: i64,
+    /// Task id.
+    pub task_id: i64,
+    /// The latent model whose weights it predicts.
+    pub model_id: i64,
+    /// Where the fit is.
+    pub status: ModelStatus,
+    /// Every setting, defaults resolved.
+    #[schema(value_type = Object)]
+    pub settings: Value,
+    /// Seed.
+    pub seed: u64,
+    /// The phase and epoch of a fit in flight.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress: Option<PerceptionProgress>,
+    /// Fit time in milliseconds, once ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit_ms: Option<i64>,
+    /// Why the fit failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Creation time (RFC 3339 UTC).
+    pub created_at: String,
+    /// Errors of the fit, once ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub summary: Option<PerceptionSummary>,
+}
+
+/// Progress of a perception fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PerceptionProgress {
+    /// `features` (training the extractor), `extract` (computing features) or
+    /// `head` (training the mlp head).
+    pub phase: String,
+    /// Epochs done in the phase.
+    pub epoch: u64,
+    /// Epochs of the phase (0 for closed-form phases).
+    pub epochs: u64,
+    /// Mean squared standardized training error of the last epoch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+}
+
+/// Mean squared error of the predicted latent weights on each set.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SetMse {
+    /// Training set.
+    pub train: f64,
+    /// Validation set.
+    pub validation: f64,
+    /// Test set.
+    pub test: f64,
+}
+
+/// How well a ready perception model predicts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PerceptionSummary {
+    /// The shape every image has.
+    pub image_shape: ImageShape,
+    /// Images in the training, validation and test sets.
+    pub train: usize,
+    /// Validation images.
+    pub validation: usize,
+    /// Test images.
+    pub test: usize,
+    /// MSE of the predicted latent weights (mean over images and weights).
+    pub mse: SetMse,
+    /// MSE of predicting the training set's mean latent weights for every image.
+    pub mean_baseline_mse: SetMse,
+    /// RMSE between the trajectories decoded from the test images' predicted
+    /// weights and the demonstrations' own (absent for `raw` tasks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_trajectory_rmse: Option<f64>,
+    /// The same for the mean latent weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_baseline_test_trajectory_rmse: Option<f64>,
+    /// The demonstrations of the test set (never fitted on).
+    pub test_demonstrations: Vec<i64>,
+}
+
+/// The shape of an image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct ImageShape {
+    /// Rows.
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// Channels.
+    pub channels: u32,
+}
+
+/// Body of `POST .../perception/{perception_id}/predict`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictRequest {
+    /// The image, of the model's shape.
+    pub image: Image,
+    /// Context (length C) the weights are decoded at.
+    #[serde(default)]
+    pub context: Vec<f64>,
+}
+
+/// Answer of `POST .../perception/{perception_id}/predict`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Prediction {
+    /// Predicted latent point (library weights, length Q): the mean to start a
+    /// run of `space: {kind: latent, model_id}` from (`optimizer.mean`).
+    pub latent: Vec<f64>,
+    /// Expected squared error of each latent weight (its validation MSE).
+    pub variance: Vec<f64>,
+    /// In [0, 1]: the fraction of validation images whose features are at
+    /// least as far from the training images' as this image's.
+    pub confidence: f64,
+    /// The task's parameters the latent point decodes to (length D).
+    pub weights: Vec<f64>,
+    /// The decoded trajectory (absent for `raw` tasks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<Vec<Vec<f64>>>,
 }
 
 /// Body of `POST /v1/tasks/{task_id}/models` (latent model fitting).

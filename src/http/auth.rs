@@ -5,7 +5,7 @@
 //! - 401 (with `WWW-Authenticate: Bearer`) without a token or with an unknown or
 //!   revoked one;
 //! - 403 when a worker token calls an admin route: workers may read (every GET,
-//!   and the stateless decode POST) and ask, tell, heartbeat and fail; every other
+//!   and the stateless decode, encode and predict POSTs) and ask, tell, heartbeat and fail; every other
 //!   method or route (creating tasks, demonstrations, models and runs, and any
 //!   future delete) needs an admin token;
 //! - 403 when a run-scoped worker token leaves its run: it may use the routes
@@ -46,6 +46,7 @@ const WORKER_POSTS: &[&str] = &[
     "/v1/runs/{run_id}/trials/{trial_id}/heartbeat",
     "/v1/tasks/{task_id}/models/{model_id}/decode",
     "/v1/tasks/{task_id}/models/{model_id}/encode",
+    "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}/predict",
 ];
 
 /// Task routes a run-scoped token may not read although they name its task.

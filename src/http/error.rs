@@ -102,6 +102,16 @@ impl From<ServiceError> for Problem {
                     .join("; "),
                 errors,
             },
+            ServiceError::TooLarge(errors) => Problem {
+                status: StatusCode::PAYLOAD_TOO_LARGE,
+                slug: "payload-too-large",
+                detail: errors
+                    .iter()
+                    .map(|e| format!("{}: {}", e.field, e.message))
+                    .collect::<Vec<_>>()
+                    .join("; "),
+                errors,
+            },
             ServiceError::Conflict(detail) => {
                 Problem::new(StatusCode::CONFLICT, "conflict", detail)
             }

@@ -1,4 +1,4 @@
-//! `/v1/tasks`: tasks, demonstrations and latent models.
+//! `/v1/tasks`: tasks, demonstrations, latent models and their perception models.
 
 use axum::extract::{DefaultBodyLimit, State};
 use axum::http::StatusCode;
@@ -9,7 +9,8 @@ use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
     CreatedIds, DecodeRequest, Decoded, Demonstration, EncodeRequest, Encoded, Model,
-    NewDemonstrations, NewModel, NewTask, Page, PageQuery, ProblemDetails, Task,
+    NewDemonstrations, NewModel, NewPerception, NewTask, Page, PageQuery, Perception,
+    PredictRequest, Prediction, ProblemDetails, Task,
 };
 use crate::service::App;
 
@@ -30,6 +31,18 @@ pub(super) fn router(demonstration_body_limit: usize) -> Router<App> {
         .route("/v1/tasks/{task_id}/models/{model_id}", get(get_model))
         .route("/v1/tasks/{task_id}/models/{model_id}/decode", post(decode))
         .route("/v1/tasks/{task_id}/models/{model_id}/encode", post(encode))
+        .route(
+            "/v1/tasks/{task_id}/models/{model_id}/perception",
+            post(create_perception).get(list_perception),
+        )
+        .route(
+            "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}",
+            get(get_perception),
+        )
+        .route(
+            "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}/predict",
+            post(predict).layer(DefaultBodyLimit::max(demonstration_body_limit)),
+        )
 }
 
 /// Create a task.
@@ -191,4 +204,80 @@ pub async fn encode(
     JsonBody(request): JsonBody<EncodeRequest>,
 ) -> Result<Json<Encoded>, Problem> {
     Ok(Json(app.encode(task_id, model_id, request).await?))
+}
+
+/// Start fitting a perception model of a ready latent model in the background
+/// (202; poll it for its status): the task's images to the model's latent points.
+#[utoipa::path(post, path = "/v1/tasks/{task_id}/models/{model_id}/perception", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Latent model id")),
+    request_body = NewPerception,
+    responses(
+        (status = 202, body = Perception),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn create_perception(
+    State(app): State<App>,
+    PathIds((task_id, model_id)): PathIds<(i64, i64)>,
+    JsonBody(request): JsonBody<NewPerception>,
+) -> Result<(StatusCode, Json<Perception>), Problem> {
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(app.create_perception(task_id, model_id, request).await?),
+    ))
+}
+
+/// List a latent model's perception models.
+#[utoipa::path(get, path = "/v1/tasks/{task_id}/models/{model_id}/perception", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Latent model id"), PageQuery),
+    responses(
+        (status = 200, body = Page<Perception>),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn list_perception(
+    State(app): State<App>,
+    PathIds((task_id, model_id)): PathIds<(i64, i64)>,
+    QueryParams(query): QueryParams<PageQuery>,
+) -> Result<Json<Page<Perception>>, Problem> {
+    Ok(Json(
+        app.list_perception(task_id, model_id, query.limit, query.after)
+            .await?,
+    ))
+}
+
+/// A perception model: its status, progress and, once ready, its errors.
+#[utoipa::path(get, path = "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Latent model id"),
+           ("perception_id" = i64, Path, description = "Perception model id")),
+    responses(
+        (status = 200, body = Perception),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn get_perception(
+    State(app): State<App>,
+    PathIds((task_id, model_id, id)): PathIds<(i64, i64, i64)>,
+) -> Result<Json<Perception>, Problem> {
+    Ok(Json(app.perception(task_id, model_id, id).await?))
+}
+
+/// Predict the library weights of an image, with the decoded weights,
+/// trajectory and a confidence; 409 unless the perception model is `ready`.
+#[utoipa::path(post, path = "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}/predict", tag = "models",
+    params(("task_id" = i64, Path, description = "Task id"),
+           ("model_id" = i64, Path, description = "Latent model id"),
+           ("perception_id" = i64, Path, description = "Perception model id")),
+    request_body = PredictRequest,
+    responses(
+        (status = 200, body = Prediction),
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 409, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
+pub async fn predict(
+    State(app): State<App>,
+    PathIds((task_id, model_id, id)): PathIds<(i64, i64, i64)>,
+    JsonBody(request): JsonBody<PredictRequest>,
+) -> Result<Json<Prediction>, Problem> {
+    Ok(Json(app.predict(task_id, model_id, id, request).await?))
 }

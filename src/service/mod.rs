@@ -9,6 +9,7 @@ pub mod metrics;
 mod model_based;
 mod models;
 mod motion;
+mod perception;
 mod runs;
 mod spaces;
 mod surrogate;
@@ -61,6 +62,10 @@ pub struct App {
     model_progress: Arc<RwLock<HashMap<i64, models::FitProgress>>>,
     /// Fitted latent models, decoded once, by model id.
     latent_models: Arc<RwLock<HashMap<i64, Arc<models::StoredModel>>>>,
+    /// Progress of perception fits in flight, by perception model id.
+    perception_progress: Arc<RwLock<HashMap<i64, crate::api::PerceptionProgress>>>,
+    /// Fitted perception models, decoded once, by id.
+    perception_models: Arc<RwLock<HashMap<i64, Arc<crate::core::perception::PerceptionModel>>>>,
     /// Concurrent latent-model fits allowed (each uses one core of the blocking pool).
     fit_slots: Arc<tokio::sync::Semaphore>,
     /// Raised at shutdown: fits in flight stop ([`App::stop_fits`]).
@@ -94,6 +99,9 @@ pub enum ServiceError {
     /// The request is well-formed JSON but its values are unusable.
     #[error("invalid request: {0:?}")]
     Validation(Vec<FieldError>),
+    /// A field of the request is over its size limit (413).
+    #[error("too large: {0:?}")]
+    TooLarge(Vec<FieldError>),
     /// The request conflicts with the stored state.
     #[error("{0}")]
     Conflict(String),
@@ -119,6 +127,8 @@ impl App {
             states: Arc::default(),
             model_progress: Arc::default(),
             latent_models: Arc::default(),
+            perception_progress: Arc::default(),
+            perception_models: Arc::default(),
             fit_slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrent_fits.max(1))),
             stop_fits: Cancel::new(),
             model_based: Arc::default(),

@@ -65,7 +65,8 @@ pub(super) struct FitProgress {
 }
 
 impl App {
-    /// Fails the fits a previous server left `queued` or `fitting`; called at start-up.
+    /// Fails the fits (latent and perception models) a previous server left
+    /// `queued` or `fitting`; called at start-up.
     pub async fn recover_models(&self) -> ServiceResult<u64> {
         let mut tx = self.store.begin_write().await?;
         let failed = store::models::fail_unfinished(&mut tx, Timestamp::now()).await?;
@@ -73,7 +74,7 @@ impl App {
         if failed > 0 {
             tracing::warn!(failed, "failed latent-model fits interrupted by a restart");
         }
-        Ok(failed)
+        Ok(failed + self.recover_perception().await?)
     }
 
     /// Stops the latent-model fits at shutdown: fits in flight stop after their
@@ -291,7 +292,7 @@ impl App {
 
     /// RMSE between the trajectories of `reconstructed` and of `original` weights
     /// (`None` for tasks without trajectories).
-    async fn trajectory_rmse(
+    pub(super) async fn trajectory_rmse(
         &self,
         task: &Task,
         reconstructed: &[Vec<f64>],

@@ -231,6 +231,9 @@ impl App {
             if demo.reward.is_some_and(|r| !r.is_finite()) {
                 errors.push(format!("{field}.reward"), "must be a finite number");
             }
+            if let Some(image) = &demo.image {
+                super::perception::check_image(&mut errors, &format!("{field}.image"), image);
+            }
             let encoded = match (&demo.trajectory, &demo.weights, &task.encoding) {
                 (Some(_), Some(_), _) | (None, None, _) => {
                     errors.push(&field, "needs exactly one of trajectory and weights");
@@ -279,6 +282,7 @@ impl App {
                 goal: encoded.goal,
                 reward: demo.reward,
                 label: demo.label,
+                image: demo.image,
             });
         }
         errors.into_result()?;

@@ -3,9 +3,10 @@
 use super::{ServiceError, ServiceResult};
 use crate::api::{ContextDim, FieldError};
 
-/// Collects validation errors with the fields they concern.
+/// Collects validation errors with the fields they concern; a field that is
+/// too large (see [`FieldErrors::too_large`]) makes the whole error a 413.
 #[derive(Debug, Default)]
-pub struct FieldErrors(Vec<FieldError>);
+pub struct FieldErrors(Vec<FieldError>, bool);
 
 impl FieldErrors {
     /// Records a problem with `field`.
@@ -14,6 +15,13 @@ impl FieldErrors {
             field: field.into(),
             message: message.into(),
         });
+    }
+
+    /// Records a field over a size limit: the error becomes
+    /// [`ServiceError::TooLarge`].
+    pub fn too_large(&mut self, field: impl Into<String>, message: impl Into<String>) {
+        self.1 = true;
+        self.push(field, message);
     }
 
     /// True when nothing was recorded.
@@ -25,6 +33,8 @@ impl FieldErrors {
     pub fn into_result(self) -> ServiceResult<()> {
         if self.0.is_empty() {
             Ok(())
+        } else if self.1 {
+            Err(ServiceError::TooLarge(self.0))
         } else {
             Err(ServiceError::Validation(self.0))
         }

@@ -7,7 +7,8 @@
 //! factory. A second backend adds one `contract_suite!` line with its factory.
 
 use super::{
-    demonstrations, models, optimizer_states, runs, tasks, tokens, trials, Store, Timestamp,
+    demonstrations, models, optimizer_states, perception, runs, tasks, tokens, trials, Store,
+    Timestamp,
 };
 use crate::api::{LatentKind, ModelStatus, RunState, Space, TrialState};
 use crate::store::test_support::insert_raw_task;
@@ -22,6 +23,7 @@ macro_rules! contract_suite {
             tasks_are_stored_counted_and_paged,
             demonstrations_are_stored_and_aggregated,
             models_move_through_their_statuses,
+            perception_models_move_through_their_statuses,
             runs_are_stored_and_record_progress,
             trials_are_numbered_transitioned_and_listed,
             optimizer_samples_follow_the_selection,
@@ -167,6 +169,12 @@ async fn tasks_are_stored_counted_and_paged(store: &Store) {
 async fn demonstrations_are_stored_and_aggregated(store: &Store) {
     let mut tx = store.begin_write().await.unwrap();
     let task_id = insert_raw_task(&mut tx, 2).await;
+    let image = crate::api::Image {
+        height: 1,
+        width: 2,
+        channels: 1,
+        pixels: vec![0.25, 1.0],
+    };
     let demo = |reward: Option<f64>, start: f64| demonstrations::NewDemonstrationRecord {
         context: vec![],
         weights: vec![start, 1.0],
@@ -175,6 +183,7 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
         goal: Some(vec![start + 1.0]),
         reward,
         label: Some("l".into()),
+        image: (start > 1.0).then(|| image.clone()),
     };
     let first = demonstrations::insert(&mut tx, task_id, &demo(None, 0.0), Timestamp::now())
         .await
@@ -203,6 +212,11 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
     assert_eq!(listed.len(), 1);
     assert_eq!((listed[0].id, listed[0].reward), (second, Some(2.5)));
     assert_eq!(listed[0].label.as_deref(), Some("l"));
+    assert_eq!(listed[0].image.as_ref(), Some(&image));
+    assert_eq!(
+        demonstrations::images(&mut conn, task_id).await.unwrap(),
+        vec![(second, image.clone())]
+    );
     assert_eq!(
         demonstrations::mean_start_goal(&mut conn, task_id)
             .await
@@ -279,6 +293,66 @@ async fn models_move_through_their_statuses(store: &Store) {
         ]
     );
     assert!(models::get(&mut conn, task_id + 1, fitted)
+        .await
+        .unwrap()
+        .is_none());
+}
+
+async fn perception_models_move_through_their_statuses(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let now = Timestamp::now();
+    let model = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
+        .await
+        .unwrap();
+    let ready = perception::insert(&mut tx, task_id, model, r#"{"head":"linear"}"#, 7, now)
+        .await
+        .unwrap();
+    let failed = perception::insert(&mut tx, task_id, model, "{}", 1, now)
+        .await
+        .unwrap();
+    let queued = perception::insert(&mut tx, task_id, model, "{}", 2, now)
+        .await
+        .unwrap();
+    for id in [ready, failed] {
+        perception::set_fitting(&mut tx, id, now).await.unwrap();
+    }
+    perception::set_ready(&mut tx, ready, r#"{"s":1}"#, r#"{"m":2}"#, 5, now)
+        .await
+        .unwrap();
+    perception::set_failed(&mut tx, failed, "too few images", now)
+        .await
+        .unwrap();
+    assert_eq!(perception::fail_unfinished(&mut tx, now).await.unwrap(), 1);
+    tx.commit().await.unwrap();
+
+    let mut conn = store.read().await.unwrap();
+    let got = perception::get(&mut conn, task_id, model, ready)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((got.status, got.seed, got.fit_ms), (ModelStatus::Ready, 7, Some(5)));
+    assert_eq!(got.settings, serde_json::json!({"head": "linear"}));
+    assert_eq!(
+        perception::state_json(&mut conn, ready).await.unwrap(),
+        Some(r#"{"m":2}"#.to_owned())
+    );
+    assert_eq!(perception::state_json(&mut conn, failed).await.unwrap(), None);
+    let listed: Vec<(i64, ModelStatus, Option<String>)> =
+        perception::list(&mut conn, task_id, model, ready, 10)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|p| (p.id, p.status, p.error))
+            .collect();
+    assert_eq!(
+        listed,
+        vec![
+            (failed, ModelStatus::Failed, Some("too few images".into())),
+            (queued, ModelStatus::Failed, Some(models::INTERRUPTED.into())),
+        ]
+    );
+    assert!(perception::get(&mut conn, task_id, model + 1, ready)
         .await
         .unwrap()
         .is_none());

@@ -18,7 +18,9 @@ pub mod sqlite;
 
 use sqlite as backend;
 
-pub use backend::{demonstrations, models, optimizer_states, runs, tasks, tokens, trials};
+pub use backend::{
+    demonstrations, models, optimizer_states, perception, runs, tasks, tokens, trials,
+};
 
 use std::ops::{Deref, DerefMut};
 use std::path::Path;

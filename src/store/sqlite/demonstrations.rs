@@ -3,7 +3,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
-use crate::api::Demonstration;
+use crate::api::{Demonstration, Image};
 use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
 /// A validated, encoded demonstration ready to insert.
@@ -23,6 +23,8 @@ pub struct NewDemonstrationRecord {
     pub reward: Option<f64>,
     /// Label, if given.
     pub label: Option<String>,
+    /// Image, if given (checked by the service).
+    pub image: Option<Image>,
 }
 
 /// Inserts one demonstration of `task_id` and returns its id.
@@ -34,8 +36,9 @@ pub async fn insert(
 ) -> StoreResult<i64> {
     let id = sqlx::query(
         "INSERT INTO demonstrations (task_id, context_json, weights_json, trajectory_json,
-                                     start_json, goal_json, reward, label, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                     start_json, goal_json, reward, label, image_json,
+                                     created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(task_id)
     .bind(to_json(&demo.context))
@@ -45,6 +48,7 @@ pub async fn insert(
     .bind(demo.goal.as_ref().map(to_json))
     .bind(demo.reward)
     .bind(&demo.label)
+    .bind(demo.image.as_ref().map(to_json))
     .bind(now.to_text())
     .execute(conn)
     .await?
@@ -64,6 +68,7 @@ fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
         )?,
         reward: row.try_get("reward")?,
         label: row.try_get("label")?,
+        image: from_json_opt("demonstrations.image_json", row.try_get("image_json")?)?,
         created_at: row.try_get("created_at")?,
     })
 }
@@ -76,7 +81,8 @@ pub async fn list(
     limit: i64,
 ) -> StoreResult<Vec<Demonstration>> {
     let rows = sqlx::query(
-        "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label, created_at
+        "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label,
+                image_json, created_at
          FROM demonstrations WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?",
     )
     .bind(task_id)
@@ -85,6 +91,25 @@ pub async fn list(
     .fetch_all(&mut *conn)
     .await?;
     rows.iter().map(demonstration_from_row).collect()
+}
+
+/// Id and image of every demonstration of a task that carries an image, in id order.
+pub async fn images(conn: &mut Connection, task_id: i64) -> StoreResult<Vec<(i64, Image)>> {
+    let rows = sqlx::query(
+        "SELECT id, image_json FROM demonstrations
+         WHERE task_id = ? AND image_json IS NOT NULL ORDER BY id",
+    )
+    .bind(task_id)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok((
+                row.try_get("id")?,
+                from_json("demonstrations.image_json", row.try_get("image_json")?)?,
+            ))
+        })
+        .collect()
 }
 
 /// Id, context and weights of every demonstration of a task, in id order.

@@ -10,6 +10,7 @@
 pub mod demonstrations;
 pub mod models;
 pub mod optimizer_states;
+pub mod perception;
 pub mod runs;
 pub mod tasks;
 pub mod tokens;

@@ -317,7 +317,28 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
     for id in [ready, failed] {
         perception::set_fitting(&mut tx, id, now).await.unwrap();
     }
-    perception::set_ready(&mut tx, ready, r#"{"s":1}"#, r#"{"m":2}"#, 5, now)
+    let mse = crate::api::SetMse {
+        train: 0.1,
+        validation: 0.2,
+        test: 0.3,
+    };
+    let summary = crate::api::PerceptionSummary {
+        image_shape: crate::api::ImageShape {
+            height: 8,
+            width: 8,
+            channels: 1,
+        },
+        train: 18,
+        validation: 1,
+        test: 1,
+        mse,
+        mean_baseline_mse: mse,
+        test_trajectory_rmse: Some(0.5),
+        mean_baseline_test_trajectory_rmse: None,
+        test_demonstrations: vec![4],
+    };
+    let summary_json = serde_json::to_string(&summary).unwrap();
+    perception::set_ready(&mut tx, ready, &summary_json, r#"{"m":2}"#, 5, now)
         .await
         .unwrap();
     perception::set_failed(&mut tx, failed, "too few images", now)
@@ -333,6 +354,7 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         .unwrap();
     assert_eq!((got.status, got.seed, got.fit_ms), (ModelStatus::Ready, 7, Some(5)));
     assert_eq!(got.settings, serde_json::json!({"head": "linear"}));
+    assert_eq!(got.summary, Some(summary));
     assert_eq!(
         perception::state_json(&mut conn, ready).await.unwrap(),
         Some(r#"{"m":2}"#.to_owned())

@@ -22,8 +22,12 @@ const POLL_INTERVAL: Duration = Duration::from_millis(500);
 /// Longest wait for a model fit.
 const FIT_TIMEOUT: Duration = Duration::from_secs(3600);
 
-/// Creates the task on the server and uploads `demos` demonstrations; returns
-/// the task id.
+/// Demonstrations per upload request (images make them large; each request
+/// stays far below the server's default 64 MiB demonstration body limit).
+const UPLOAD_CHUNK: usize = 1000;
+
+/// Creates the task on the server and uploads `demos` demonstrations (in
+/// requests of at most [`UPLOAD_CHUNK`]); returns the task id.
 pub async fn setup(
     client: &Client,
     task: &dyn TaskModel,
@@ -33,12 +37,11 @@ pub async fn setup(
     let id = client.create_task(&task.definition(seed)).await?;
     if demos > 0 {
         let mut rng = stream_rng(seed, DEMO_STREAM);
-        let bodies = task
-            .demonstrations(demos, &mut rng)
-            .iter()
-            .map(|d| d.to_json())
-            .collect();
-        let stored = client.upload_demonstrations(id, bodies).await?;
+        let mut stored = 0;
+        for chunk in task.demonstrations(demos, &mut rng).chunks(UPLOAD_CHUNK) {
+            let bodies = chunk.iter().map(|d| d.to_json()).collect();
+            stored += client.upload_demonstrations(id, bodies).await?;
+        }
         anyhow::ensure!(
             stored == demos,
             "server stored {stored} of {demos} demonstrations"

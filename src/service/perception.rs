@@ -177,7 +177,12 @@ impl App {
         )
         .await?;
         tx.commit().await?;
-        tracing::info!(task_id, model_id, perception_id = id, "perception model queued");
+        tracing::info!(
+            task_id,
+            model_id,
+            perception_id = id,
+            "perception model queued"
+        );
         let queued = self.perception(task_id, model_id, id).await?;
         let app = self.clone();
         tokio::spawn(async move {
@@ -306,7 +311,12 @@ impl App {
             .await
             .map_err(|e| e.to_string())?;
             tx.commit().await.map_err(|e| e.to_string())?;
-            tracing::info!(perception_id = id, fit_ms, test_mse = summary.mse.test, "perception model ready");
+            tracing::info!(
+                perception_id = id,
+                fit_ms,
+                test_mse = summary.mse.test,
+                "perception model ready"
+            );
             Ok::<(), String>(())
         }
         .await;
@@ -358,7 +368,9 @@ impl App {
                 .model
                 .decode(latent, &data.contexts[i])
                 .map(|d| d.mean)
-                .map_err(|e| ServiceError::Internal(format!("a predicted point does not decode: {e}")))
+                .map_err(|e| {
+                    ServiceError::Internal(format!("a predicted point does not decode: {e}"))
+                })
         };
         let mut predicted = Vec::with_capacity(test.len());
         let mut baseline = Vec::with_capacity(test.len());
@@ -431,10 +443,7 @@ impl App {
             limit + 1,
         )
         .await?;
-        let items = records
-            .into_iter()
-            .map(|r| self.with_progress(r))
-            .collect();
+        let items = records.into_iter().map(|r| self.with_progress(r)).collect();
         Ok(page(items, limit, |p| p.id))
     }
 

@@ -352,14 +352,20 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         .await
         .unwrap()
         .unwrap();
-    assert_eq!((got.status, got.seed, got.fit_ms), (ModelStatus::Ready, 7, Some(5)));
+    assert_eq!(
+        (got.status, got.seed, got.fit_ms),
+        (ModelStatus::Ready, 7, Some(5))
+    );
     assert_eq!(got.settings, serde_json::json!({"head": "linear"}));
     assert_eq!(got.summary, Some(summary));
     assert_eq!(
         perception::state_json(&mut conn, ready).await.unwrap(),
         Some(r#"{"m":2}"#.to_owned())
     );
-    assert_eq!(perception::state_json(&mut conn, failed).await.unwrap(), None);
+    assert_eq!(
+        perception::state_json(&mut conn, failed).await.unwrap(),
+        None
+    );
     let listed: Vec<(i64, ModelStatus, Option<String>)> =
         perception::list(&mut conn, task_id, model, ready, 10)
             .await
@@ -371,7 +377,11 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         listed,
         vec![
             (failed, ModelStatus::Failed, Some("too few images".into())),
-            (queued, ModelStatus::Failed, Some(models::INTERRUPTED.into())),
+            (
+                queued,
+                ModelStatus::Failed,
+                Some(models::INTERRUPTED.into())
+            ),
         ]
     );
     assert!(perception::get(&mut conn, task_id, model + 1, ready)

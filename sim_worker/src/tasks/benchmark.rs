@@ -156,6 +156,7 @@ impl TaskModel for Benchmark {
                     context: s,
                     motion: Motion::Params(theta),
                     label: "optimum+noise".into(),
+                    image: None,
                 }
             })
             .collect()

@@ -154,6 +154,7 @@ impl TaskModel for Feeding {
                     context,
                     motion: Motion::Trajectory(path),
                     label: ["vertical-dip", "lateral-scoop"][style].into(),
+                    image: None,
                 }
             })
             .collect()

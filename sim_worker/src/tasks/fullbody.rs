@@ -276,6 +276,7 @@ impl TaskModel for Fullbody {
                     context,
                     motion: Motion::Trajectory(q),
                     label: action.label().into(),
+                    image: None,
                 }
             })
             .collect()

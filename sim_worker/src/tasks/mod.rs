@@ -13,6 +13,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
 
+use crate::sim::render::Image;
 use apprentice_core::primitives::{Dmp, Promp};
 
 /// One named context dimension with its bounds.
@@ -172,19 +173,25 @@ pub struct Demo {
     pub motion: Motion,
     /// Instructor or style label.
     pub label: String,
+    /// An image of the motion, for tasks that render one.
+    pub image: Option<Image>,
 }
 
 impl Demo {
     /// The demonstration as an element of the server's upload body.
     pub fn to_json(&self) -> Value {
-        match &self.motion {
+        let mut body = match &self.motion {
             Motion::Params(w) => {
                 json!({"context": self.context, "weights": w, "label": self.label})
             }
             Motion::Trajectory(t) => {
                 json!({"context": self.context, "trajectory": t, "label": self.label})
             }
+        };
+        if let Some(image) = &self.image {
+            body["image"] = image.to_json();
         }
+        body
     }
 }
 

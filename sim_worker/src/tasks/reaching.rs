@@ -153,6 +153,7 @@ impl TaskModel for Reaching {
                     context,
                     motion: Motion::Trajectory(path),
                     label: label.into(),
+                    image: None,
                 }
             })
             .collect()

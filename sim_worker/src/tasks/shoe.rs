@@ -249,6 +249,7 @@ impl TaskModel for Shoe {
                             motion: Motion::Trajectory(path),
                             context,
                             label: ["elbow-in", "elbow-out"][style].into(),
+                            image: None,
                         };
                     }
                 }

@@ -9,12 +9,19 @@
 //! goal (the DMP's endpoints come from the context, as in the thesis, where
 //! the DMP is given the target's endpoints); a trajectory the server sends is
 //! not used.
+//!
+//! Every demonstration carries a 32 × 32 grayscale image of its stroke (the
+//! thesis' perception coupling): the stroke at a fixed scale, centred, drawn
+//! with a random pen width and position jitter; [`Strokes::target_image`]
+//! draws a target stroke the same way. The image shows the shape, not where on
+//! the paper it was written: the trajectory starts at the origin anyway.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::Normal;
 
 use super::{episode_rng, stream_rng, ContextDim, Demo, Encoding, Motion, Outcome, TaskModel};
+use crate::sim::render::{draw_path, Frame, Image};
 use crate::sim::trajectory::{min_jerk_via, ViaPoint};
 use apprentice_core::primitives::Dmp;
 
@@ -47,6 +54,18 @@ const WRITER_VIA_SD: f64 = 0.04;
 const REPEAT_JITTER: (f64, f64) = (0.015, 0.015);
 /// Stream offset of the writers' styles in the task seed.
 const STYLE_STREAM: u64 = 0x5_7_0_0_0_0;
+/// Stream offset of the demonstrations' image jitter in the task seed (apart
+/// from the demonstrations' own stream, so images leave the strokes unchanged).
+const IMAGE_STREAM: u64 = 0x1_3_a_9_e_0_0_0;
+/// Side of a stroke's image in pixels (ours).
+pub const IMAGE_SIDE: usize = 32;
+/// Side of the square of paper an image shows, centred on the stroke, in
+/// letter heights: the widest of 3000 strokes (a sheared `w`) spans 2.62 (ours).
+const PAPER_SIDE: f64 = 3.0;
+/// Pen width range in pixels (ours).
+const PEN_WIDTH: (f64, f64) = (1.0, 2.5);
+/// Half-range of the image's position jitter in pixels (ours).
+const IMAGE_SHIFT: f64 = 2.0;
 
 /// Letter-like single-stroke templates: polylines in the unit box, drawn in
 /// order (first point = pen down, last = pen up).
@@ -417,6 +436,36 @@ impl Strokes {
         let (template, writer) = Self::ids(context);
         self.stroke(template, writer, None)
     }
+
+    /// An image of the target stroke of a context, with pen width and position
+    /// jitter drawn from `rng`.
+    pub fn target_image(&self, context: &[f64], rng: &mut ChaCha8Rng) -> Image {
+        let (template, writer) = Self::ids(context);
+        render(&self.stroke(template, writer, None), rng)
+    }
+}
+
+/// A stroke drawn centred on its bounding box at the fixed scale, with a pen
+/// width and a shift drawn from `rng`.
+fn render(stroke: &[Vec<f64>], rng: &mut ChaCha8Rng) -> Image {
+    let centre = |k: usize| {
+        let lo = stroke.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
+        let hi = stroke
+            .iter()
+            .map(|p| p[k])
+            .fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + hi)
+    };
+    let frame = Frame {
+        lower: [centre(0) - 0.5 * PAPER_SIDE, centre(1) - 0.5 * PAPER_SIDE],
+        extent: PAPER_SIDE,
+        side: IMAGE_SIDE,
+        shift: [
+            rng.random_range(-IMAGE_SHIFT..=IMAGE_SHIFT),
+            rng.random_range(-IMAGE_SHIFT..=IMAGE_SHIFT),
+        ],
+    };
+    draw_path(stroke, frame, rng.random_range(PEN_WIDTH.0..=PEN_WIDTH.1))
 }
 
 impl TaskModel for Strokes {
@@ -475,9 +524,12 @@ impl TaskModel for Strokes {
             .map(|i| {
                 let template = i % TEMPLATE_COUNT;
                 let writer = rng.random_range(0..WRITERS);
+                let stroke = self.stroke(template, writer, Some(rng));
+                let mut pen = stream_rng(self.seed.wrapping_add(IMAGE_STREAM), i as u64);
                 Demo {
                     context: vec![template as f64, writer as f64],
-                    motion: Motion::Trajectory(self.stroke(template, writer, Some(rng))),
+                    image: Some(render(&stroke, &mut pen)),
+                    motion: Motion::Trajectory(stroke),
                     label: TEMPLATES[template].0.into(),
                 }
             })
@@ -549,6 +601,30 @@ mod tests {
             );
         }
         assert!(seen.iter().all(|&c| c >= 1000 / TEMPLATE_COUNT));
+        // Every stroke has its image, inked and inside the frame (ink on the
+        // border rows and columns in at most 1 % of them: the widest writers).
+        let mut touching = 0;
+        for d in &demos {
+            let image = d.image.as_ref().expect("strokes carry images");
+            assert_eq!(image.pixels.len(), IMAGE_SIDE * IMAGE_SIDE);
+            assert!(image.pixels.iter().sum::<f64>() > 10.0);
+            let border = (0..IMAGE_SIDE).flat_map(|k| {
+                [
+                    k,
+                    (IMAGE_SIDE - 1) * IMAGE_SIDE + k,
+                    k * IMAGE_SIDE,
+                    k * IMAGE_SIDE + IMAGE_SIDE - 1,
+                ]
+            });
+            let edge_ink: f64 = border.map(|i| image.pixels[i]).sum();
+            touching += usize::from(edge_ink > 0.0);
+        }
+        assert!(touching <= 10, "{touching} images touch the border");
+        // Images of one target differ by the pen and the position only.
+        let a = task.target_image(&[3.0, 5.0], &mut stream_rng(1, 0));
+        let b = task.target_image(&[3.0, 5.0], &mut stream_rng(1, 1));
+        assert_ne!(a, b);
+        assert_eq!(a, task.target_image(&[3.0, 5.0], &mut stream_rng(1, 0)));
         // The 25-kernel DMP of a jittered repetition is close to its writer's
         // target (the repetition jitter plus the fit error).
         let outcomes = demo_outcomes(&task, &demos[..60]);

@@ -393,6 +393,7 @@ impl TaskModel for Tetherball {
                     motion: Motion::Trajectory(self.play(&self.plan(&estimate))),
                     context,
                     label: "programmed-player".into(),
+                    image: None,
                 }
             })
             .collect()

@@ -238,6 +238,7 @@ impl Server {
             "tasks",
             "demonstrations",
             "models",
+            "perception_models",
             "runs",
             "trials",
             "trial_events",

@@ -27,6 +27,18 @@ class Operation(enum.Enum):
     GET_MODEL = ("GET", "/v1/tasks/{task_id}/models/{model_id}", True)
     DECODE = ("POST", "/v1/tasks/{task_id}/models/{model_id}/decode", False)
     ENCODE = ("POST", "/v1/tasks/{task_id}/models/{model_id}/encode", False)
+    CREATE_PERCEPTION = ("POST", "/v1/tasks/{task_id}/models/{model_id}/perception", False)
+    LIST_PERCEPTION = ("GET", "/v1/tasks/{task_id}/models/{model_id}/perception", True)
+    GET_PERCEPTION = (
+        "GET",
+        "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}",
+        True,
+    )
+    PREDICT = (
+        "POST",
+        "/v1/tasks/{task_id}/models/{model_id}/perception/{perception_id}/predict",
+        False,
+    )
     CREATE_RUN = ("POST", "/v1/tasks/{task_id}/runs", False)
     LIST_RUNS = ("GET", "/v1/tasks/{task_id}/runs", True)
     GET_RUN = ("GET", "/v1/runs/{run_id}", True)

@@ -16,21 +16,31 @@ import httpx
 from ._convert import MatrixLike, VectorLike, drop_none, matrix, number, plain, timestamp, vector
 from ._operations import Operation
 from ._version import __version__
-from .errors import ServiceUnavailable, TransportError, error_for, retry_after_seconds
+from .errors import (
+    ModelFitFailed,
+    ServiceUnavailable,
+    TransportError,
+    error_for,
+    retry_after_seconds,
+)
 from .resources import (
     Bounds,
     ContextDim,
     Decoded,
     Demonstration,
+    ImageLike,
     Model,
     NewDemonstration,
     Page,
+    Perception,
     Policy,
+    Prediction,
     Run,
     Task,
     TrajectoryShape,
     Trial,
 )
+from .resources import image as image_json
 
 T = TypeVar("T")
 
@@ -377,6 +387,97 @@ class Client:
             Operation.ENCODE, {"task_id": task_id, "model_id": model_id}, json=body
         )
         return vector(response.json()["latent"])
+
+    # ------------------------------------------------------------------ perception
+
+    def create_perception(
+        self, task_id: int, model_id: int, *, seed: int | None = None, **settings: Any
+    ) -> Perception:
+        """Start fitting a perception model of a ready latent model: the task's
+        demonstration images to the model's latent points (library weights).
+
+        ``settings`` are the perception settings (``features``, ``head``, ``ridge``,
+        ``epochs``, ``feature_epochs``, ``hidden``, ``learning_rate``, ``batch_size``,
+        ``validation_fraction``, ``test_fraction``; docs/MODELS.md). Returns it
+        ``queued``; :meth:`wait_perception` polls until it is ready.
+
+        Raises:
+            Conflict: the latent model is not ready.
+        """
+        body = drop_none({"seed": seed, **settings})
+        response = self._call(
+            Operation.CREATE_PERCEPTION, {"task_id": task_id, "model_id": model_id}, json=body
+        )
+        return Perception.from_json(response.json())
+
+    def get_perception(self, task_id: int, model_id: int, perception_id: int) -> Perception:
+        """One perception model: status, progress, and once ready its summary."""
+        ids = {"task_id": task_id, "model_id": model_id, "perception_id": perception_id}
+        return Perception.from_json(self._call(Operation.GET_PERCEPTION, ids).json())
+
+    def list_perception(
+        self, task_id: int, model_id: int, *, limit: int | None = None, after: int | None = None
+    ) -> Page[Perception]:
+        """One page of a latent model's perception models."""
+        response = self._call(
+            Operation.LIST_PERCEPTION,
+            {"task_id": task_id, "model_id": model_id},
+            params={"limit": limit, "after": after},
+        )
+        return self._page(
+            response,
+            Perception.from_json,
+            lambda cursor: self.list_perception(task_id, model_id, limit=limit, after=cursor),
+        )
+
+    def wait_perception(
+        self,
+        task_id: int,
+        model_id: int,
+        perception_id: int,
+        *,
+        timeout: float | None = None,
+        poll_interval: float = 0.5,
+    ) -> Perception:
+        """Poll a perception model until it is ``ready``.
+
+        Raises:
+            ModelFitFailed: the fit ended ``failed``.
+            TimeoutError: it did not end within ``timeout`` seconds.
+        """
+        started = time.monotonic()
+        while True:
+            current = self.get_perception(task_id, model_id, perception_id)
+            if current.status == "ready":
+                return current
+            if current.status == "failed":
+                raise ModelFitFailed(perception_id, current.error)
+            elapsed = time.monotonic() - started
+            if timeout is not None and elapsed >= timeout:
+                raise TimeoutError(
+                    f"perception model {perception_id} still {current.status} after {timeout:g} s"
+                )
+            time.sleep(poll_interval)
+
+    def predict(
+        self,
+        task_id: int,
+        model_id: int,
+        perception_id: int,
+        image: ImageLike,
+        context: VectorLike | float = (),
+    ) -> Prediction:
+        """Predict the library weights of an image, decoded at ``context``.
+
+        Start a run from it with ``space=model`` (the latent model) and
+        ``{"kind": "power", "mean": prediction.latent, ...}`` as the optimizer.
+
+        Raises:
+            Conflict: the perception model is not ready.
+        """
+        ids = {"task_id": task_id, "model_id": model_id, "perception_id": perception_id}
+        body = {"image": image_json(image), "context": vector(context)}
+        return Prediction.from_json(self._call(Operation.PREDICT, ids, json=body).json())
 
     # ------------------------------------------------------------------ runs
 

@@ -12,13 +12,22 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from datetime import datetime
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Generic, TextIO, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TextIO, TypeAlias, TypeVar
 
-from ._convert import MatrixLike, VectorLike, matrix, optional_timestamp, timestamp, vector
+from ._convert import (
+    MatrixLike,
+    VectorLike,
+    matrix,
+    optional_timestamp,
+    SupportsToList,
+    plain,
+    timestamp,
+    vector,
+)
 from .errors import ApprenticeError, ModelFitFailed
 
 if TYPE_CHECKING:
@@ -115,10 +124,14 @@ class NewDemonstration:
     weights: VectorLike | None = None
     reward: float | None = None
     label: str | None = None
+    image: ImageLike | None = None
+    """An image of the motion: see :func:`image`."""
 
     def to_json(self) -> dict[str, Any]:
         """Return the API's JSON object."""
         body: dict[str, Any] = {"context": vector(self.context)}
+        if self.image is not None:
+            body["image"] = image(self.image)
         if self.trajectory is not None:
             body["trajectory"] = matrix(self.trajectory)
         if self.weights is not None:
@@ -142,6 +155,7 @@ class Demonstration:
     trajectory: list[list[float]] | None = None
     reward: float | None = None
     label: str | None = None
+    image: dict[str, Any] | None = None
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> Demonstration:
@@ -156,7 +170,96 @@ class Demonstration:
             trajectory=None if trajectory is None else matrix(trajectory),
             reward=data.get("reward"),
             label=data.get("label"),
+            image=data.get("image"),
         )
+
+
+ImageLike: TypeAlias = "Mapping[str, Any] | Iterable[Any] | SupportsToList"
+"""An image: the API's ``{height, width, channels, pixels}`` object, or a
+height × width (grayscale) or height × width × 3 (RGB) array of values in [0, 1]."""
+
+
+def image(value: ImageLike) -> dict[str, Any]:
+    """The API's image object of ``value`` (see :data:`ImageLike`)."""
+    if isinstance(value, Mapping):
+        return dict(value)
+    rows = [[plain(px) for px in plain(row)] for row in plain(value)]
+    height, width = len(rows), len(rows[0]) if rows else 0
+    if width and not isinstance(rows[0][0], (int, float)):
+        channels = len(rows[0][0])
+        pixels = [float(v) for row in rows for px in row for v in px]
+    else:
+        channels = 1
+        pixels = [float(v) for row in rows for v in row]
+    return {"height": height, "width": width, "channels": channels, "pixels": pixels}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A perception model's prediction for an image: the latent point (library
+    weights, the mean to start a latent run from), its expected squared error per
+    weight, a confidence in [0, 1] and what the point decodes to."""
+
+    latent: list[float]
+    variance: list[float]
+    confidence: float
+    weights: list[float]
+    trajectory: list[list[float]] | None = None
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Prediction:
+        """Parse the API's JSON object."""
+        trajectory = data.get("trajectory")
+        return cls(
+            latent=vector(data["latent"]),
+            variance=vector(data["variance"]),
+            confidence=float(data["confidence"]),
+            weights=vector(data["weights"]),
+            trajectory=None if trajectory is None else matrix(trajectory),
+        )
+
+
+@dataclass(frozen=True)
+class Perception:
+    """A perception model of a latent model: images to its latent points.
+
+    ``status`` is queued, fitting, ready or failed; ``summary`` (once ready) holds
+    the train/validation/test MSE, the mean baseline and the test trajectory RMSE.
+    """
+
+    id: int
+    task_id: int
+    model_id: int
+    status: str
+    settings: dict[str, Any]
+    seed: int
+    created_at: datetime
+    progress: dict[str, Any] | None = None
+    fit_ms: int | None = None
+    error: str | None = None
+    summary: dict[str, Any] | None = None
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Perception:
+        """Parse the API's JSON object."""
+        return cls(
+            id=int(data["id"]),
+            task_id=int(data["task_id"]),
+            model_id=int(data["model_id"]),
+            status=data["status"],
+            settings=dict(data["settings"]),
+            seed=int(data["seed"]),
+            created_at=timestamp(data["created_at"]),
+            progress=data.get("progress"),
+            fit_ms=data.get("fit_ms"),
+            error=data.get("error"),
+            summary=data.get("summary"),
+        )
+
+    @property
+    def done(self) -> bool:
+        """True once the fit has ended (``ready`` or ``failed``)."""
+        return self.status in ("ready", "failed")
 
 
 @dataclass(frozen=True)

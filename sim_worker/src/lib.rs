@@ -4,6 +4,7 @@
 pub mod adapt;
 pub mod client;
 pub mod experiment;
+pub mod perceive;
 pub mod sim;
 pub mod tasks;
 pub mod worker;

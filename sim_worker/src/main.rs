@@ -8,6 +8,7 @@ use std::time::Instant;
 use apprentice_sim::adapt;
 use apprentice_sim::client::Client;
 use apprentice_sim::experiment::{self, LatentSpec};
+use apprentice_sim::perceive;
 use apprentice_sim::tasks::{self, stream_rng, TaskModel};
 use apprentice_sim::worker::{self, WorkOptions, WorkSummary};
 use clap::{Args, Parser, Subcommand};
@@ -134,6 +135,55 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Output directory.
+        #[arg(long, default_value = "experiments")]
+        out: PathBuf,
+        /// Server base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Bearer token.
+        #[arg(long)]
+        token: Option<String>,
+    },
+    /// The perception coupling on `strokes` (docs/RESULTS.md): an eigenforce
+    /// library, perception models of the demonstrations' images, then PoWER
+    /// on held-out target images started from the prediction, a random
+    /// demonstration or the demonstrations' mean.
+    Perceive {
+        /// Task spec (`strokes` or `strokes:B`).
+        #[arg(default_value = "strokes")]
+        task: String,
+        /// Demonstrations to upload (each with its image).
+        #[arg(long, default_value_t = 1000)]
+        demos: usize,
+        /// Components of the joint eigenforce library.
+        #[arg(long, default_value_t = 10)]
+        library_dim: u32,
+        /// Perception settings to fit, each a JSON object (repeatable; default:
+        /// fixed and trained features, each with a linear and an mlp head).
+        #[arg(long)]
+        perception: Vec<String>,
+        /// Held-out target strokes.
+        #[arg(long, default_value_t = 20)]
+        contexts: usize,
+        /// PoWER runs per target and start.
+        #[arg(long, default_value_t = 2)]
+        inits: usize,
+        /// PoWER trials per run.
+        #[arg(long, default_value_t = 200)]
+        trials: usize,
+        /// Reward a run must reach.
+        #[arg(long, default_value_t = 0.8)]
+        target_reward: f64,
+        /// Start σ = SCALE × the demonstrations' latent spread, for every start.
+        #[arg(long, default_value_t = 0.5)]
+        start_scale: f64,
+        /// PoWER settings besides `mean` and `sigma` (JSON object).
+        #[arg(long, default_value = r#"{"best": 10, "samples_per_update": 1}"#)]
+        power: String,
+        /// Seed of task, demonstrations, fits, targets and runs.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory (CSV files).
         #[arg(long, default_value = "experiments")]
         out: PathBuf,
         /// Server base URL.
@@ -400,6 +450,60 @@ async fn main() -> anyhow::Result<()> {
             }
             println!("plot: {}", svg.display());
             Ok(())
+        }
+        Command::Perceive {
+            task,
+            demos,
+            library_dim,
+            perception,
+            contexts,
+            inits,
+            trials,
+            target_reward,
+            start_scale,
+            power,
+            seed,
+            out,
+            server,
+            token,
+        } => {
+            let client = Client::new(&server, token)?;
+            let args = task
+                .strip_prefix("strokes")
+                .and_then(|rest| rest.strip_prefix(':').or(rest.is_empty().then_some("")));
+            let Some(args) = args else {
+                anyhow::bail!("perceive runs on strokes or strokes:B, not {task}");
+            };
+            let strokes = tasks::strokes::Strokes::parse(args, seed)?;
+            let perception = if perception.is_empty() {
+                [
+                    ("fixed", "linear"),
+                    ("fixed", "mlp"),
+                    ("trained", "linear"),
+                    ("trained", "mlp"),
+                ]
+                .iter()
+                .map(|(f, h)| serde_json::json!({"features": f, "head": h}))
+                .collect()
+            } else {
+                perception
+                    .iter()
+                    .map(|p| serde_json::from_str(p))
+                    .collect::<Result<Vec<_>, _>>()?
+            };
+            let config = perceive::PerceiveConfig {
+                demos,
+                library_dim,
+                perception,
+                contexts,
+                inits,
+                trials,
+                target_reward,
+                start_scale,
+                power: serde_json::from_str(&power)?,
+                seed,
+            };
+            perceive::perceive(&client, &strokes, &config, &out).await
         }
         Command::Bench { tasks, seconds } => bench(&tasks, seconds),
     }

@@ -335,7 +335,8 @@ pub struct NewPerception {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(pattern = "^(linear|mlp)$")]
     pub head: Option<String>,
-    /// Relative ridge λ ≥ 0 of the linear head (default 1e-3).
+    /// Relative ridge λ ≥ 0 of the linear head (default: the one of 1e-3,
+    /// 1e-2, 0.1, 1, 10, 100 with the lowest validation MSE).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ridge: Option<f64>,
     /// Epochs of the mlp head, 1..=10000 (default 100).
@@ -347,7 +348,7 @@ pub struct NewPerception {
     /// Hidden units of the mlp head, 1..=4096 (default 64).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hidden: Option<u32>,
-    /// Adam step size of the mlp head (default 1e-3).
+    /// Adam step size of the trained extractor and the mlp head (default 1e-3).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learning_rate: Option<f64>,
     /// Images per Adam step, 1..=4096 (default 32).

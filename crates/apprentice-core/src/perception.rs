@@ -15,7 +15,8 @@
 //!   `feature_epochs`), then frozen.
 //!
 //! The head is `linear` (closed-form ridge on the standardized features,
-//! `W_NN = (EᵀE + λI)⁻¹EᵀW_X` with an intercept) or `mlp` (one hidden
+//! `W_NN = (EᵀE + λI)⁻¹EᵀW_X` with an intercept, λ given or chosen from
+//! [`RIDGE_GRID`] by validation MSE) or `mlp` (one hidden
 //! leaky-ReLU layer, Adam, batch `batch_size`, `epochs`; the epoch with the
 //! lowest validation MSE is kept). The data are split at random (seeded) into
 //! training, validation and test sets, by default 90/5/5 as in the thesis.
@@ -45,8 +46,9 @@ pub const MIN_IMAGE_SIDE: usize = 4;
 const CHANNELS: [usize; 2] = [8, 16];
 /// Kernel side of the convolutions.
 const KERNEL: usize = 3;
-/// Adam step size of the feature extractor's training.
-const FEATURE_LEARNING_RATE: f64 = 1e-3;
+/// The relative ridges a linear head without `ridge` chooses from by
+/// validation MSE.
+pub const RIDGE_GRID: [f64; 6] = [1e-3, 1e-2, 0.1, 1.0, 10.0, 100.0];
 
 /// The shape of a task's images: `height × width × channels` values, row-major
 /// with the channels innermost, each in [0, 1].
@@ -111,9 +113,10 @@ pub struct PerceptionSettings {
     /// The head (default `linear`).
     #[serde(default = "default_head")]
     pub head: HeadKind,
-    /// Relative ridge λ of the linear head (λ = ridge · trace(EᵀE)/p).
-    #[serde(default = "default_ridge")]
-    pub ridge: f64,
+    /// Relative ridge λ of the linear head (λ = ridge · trace(EᵀE)/p); by
+    /// default (`None`) the one of [`RIDGE_GRID`] with the lowest validation MSE.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ridge: Option<f64>,
     /// Epochs of the `mlp` head (the thesis: 100).
     #[serde(default = "default_epochs")]
     pub epochs: usize,
@@ -123,7 +126,7 @@ pub struct PerceptionSettings {
     /// Hidden units of the `mlp` head.
     #[serde(default = "default_hidden")]
     pub hidden: usize,
-    /// Adam step size of the `mlp` head.
+    /// Adam step size of the `trained` extractor and the `mlp` head.
     #[serde(default = "default_learning_rate")]
     pub learning_rate: f64,
     /// Images per Adam step (the thesis: 32).
@@ -142,9 +145,6 @@ fn default_features() -> Features {
 }
 fn default_head() -> HeadKind {
     HeadKind::Linear
-}
-fn default_ridge() -> f64 {
-    1e-3
 }
 fn default_epochs() -> usize {
     100
@@ -174,7 +174,7 @@ impl Default for PerceptionSettings {
 impl PerceptionSettings {
     /// Checks every setting, naming the first offending field.
     pub fn validate(&self) -> Result<(), SettingError> {
-        if !(self.ridge.is_finite() && self.ridge >= 0.0) {
+        if self.ridge.is_some_and(|r| !(r.is_finite() && r >= 0.0)) {
             return Err(SettingError::new("ridge", "must be a finite number ≥ 0"));
         }
         for (field, value, max) in [
@@ -217,7 +217,7 @@ impl PerceptionSettings {
 
     /// The cost of a fit on `n` images of `shape` to `k` weights: the
     /// extractor's forward passes (and, trained, `feature_epochs` passes with
-    /// backward at 3× the forward), the head (ridge: p²·n + p³/3; mlp:
+    /// backward at 3× the forward), the head (ridge: per λ tried 2p²n + p³/3; mlp:
     /// `epochs`·n·6·(p·hidden + hidden·k)); memory: the features of every image
     /// and one batch's activations; stored: the extractor, the head, the
     /// feature statistics.
@@ -236,7 +236,14 @@ impl PerceptionSettings {
         };
         let hidden = self.hidden as f64;
         let head_flops = match self.head {
-            HeadKind::Linear => 2.0 * p * p * n + p * p * p / 3.0 + 2.0 * p * n * k,
+            HeadKind::Linear => {
+                let solves = if self.ridge.is_some() {
+                    1.0
+                } else {
+                    RIDGE_GRID.len() as f64
+                };
+                solves * (2.0 * p * p * n + p * p * p / 3.0 + 2.0 * p * n * k)
+            }
             HeadKind::Mlp => 6.0 * self.epochs as f64 * n * (p * hidden + hidden * k),
         };
         let head_params = match self.head {
@@ -680,7 +687,7 @@ pub fn fit(
         .map(|f| feature_stats.apply(f))
         .collect();
     let head = match settings.head {
-        HeadKind::Linear => fit_linear(settings.ridge, &features, &z_targets, &train)?,
+        HeadKind::Linear => fit_linear(settings.ridge, &features, &z_targets, &train, &validation)?,
         HeadKind::Mlp => fit_mlp(
             settings,
             &features,
@@ -846,7 +853,7 @@ fn train_extractor(
     let mut params = conv_params.to_vec();
     params.resize(offset, 0.0);
     readout.init(&mut params, rng);
-    let mut adam = Adam::new(offset, FEATURE_LEARNING_RATE, 0.9, 0.999);
+    let mut adam = Adam::new(offset, settings.learning_rate, 0.9, 0.999);
     let layers = [readout];
     for epoch in 0..settings.feature_epochs {
         let mut epoch_loss = 0.0;
@@ -882,27 +889,44 @@ fn train_extractor(
 }
 
 /// Ridge regression of the standardized targets on the standardized features
-/// (both centred on the training set, so no intercept column is needed).
+/// (both centred on the training set, so no intercept column is needed), with
+/// `ridge`, or the one of [`RIDGE_GRID`] with the lowest validation MSE.
 fn fit_linear(
-    ridge: f64,
+    ridge: Option<f64>,
     features: &[Vec<f64>],
     z_targets: &[Vec<f64>],
     train: &[usize],
+    validation: &[usize],
 ) -> Result<Head, PerceptionError> {
     let p = features[0].len();
     let k = z_targets[0].len();
     let x = Mat::from_fn(train.len(), p, |i, j| features[train[i]][j]);
     let y = Mat::from_fn(train.len(), k, |i, j| z_targets[train[i]][j]);
-    let w = ridge_least_squares(x.as_ref(), y.as_ref(), ridge)
-        .map_err(|e| PerceptionError::Numerics(format!("the ridge fit failed: {e}")))?;
-    Ok(Head::Linear {
-        p,
-        k,
-        w: (0..k)
-            .flat_map(|j| (0..p).map(move |i| (i, j)))
-            .map(|(i, j)| w[(i, j)])
-            .collect(),
-    })
+    let candidates = match ridge {
+        Some(r) => vec![r],
+        None => RIDGE_GRID.to_vec(),
+    };
+    let mut best: Option<(f64, Head)> = None;
+    for lambda in candidates {
+        let w = ridge_least_squares(x.as_ref(), y.as_ref(), lambda)
+            .map_err(|e| PerceptionError::Numerics(format!("the ridge fit failed: {e}")))?;
+        let head = Head::Linear {
+            p,
+            k,
+            w: (0..k)
+                .flat_map(|j| (0..p).map(move |i| (i, j)))
+                .map(|(i, j)| w[(i, j)])
+                .collect(),
+        };
+        let error: f64 = validation
+            .iter()
+            .map(|&i| squared_error(&head.predict(&features[i]), &z_targets[i]))
+            .sum();
+        if best.as_ref().is_none_or(|(e, _)| error < *e) {
+            best = Some((error, head));
+        }
+    }
+    Ok(best.expect("at least one ridge").1)
 }
 
 /// The MLP head: Adam on the training set, the epoch with the lowest

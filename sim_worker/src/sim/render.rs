@@ -37,7 +37,7 @@ pub struct Frame {
 
 impl Frame {
     /// Pixel coordinates (column, row) of a plane point.
-    fn to_pixel(&self, p: &[f64]) -> [f64; 2] {
+    fn pixel_of(self, p: &[f64]) -> [f64; 2] {
         let scale = self.side as f64 / self.extent;
         [
             (p[0] - self.lower[0]) * scale + self.shift[0],
@@ -61,7 +61,7 @@ fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Draws `path` (rows of at least 2 coordinates: x, y) in `frame` with a pen
 /// `pen_width` pixels wide.
 pub fn draw_path(path: &[Vec<f64>], frame: Frame, pen_width: f64) -> Image {
-    let points: Vec<[f64; 2]> = path.iter().map(|p| frame.to_pixel(p)).collect();
+    let points: Vec<[f64; 2]> = path.iter().map(|p| frame.pixel_of(p)).collect();
     let segments: Vec<([f64; 2], [f64; 2])> = match points.len() {
         1 => vec![(points[0], points[0])],
         _ => points.windows(2).map(|w| (w[0], w[1])).collect(),

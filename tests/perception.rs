@@ -338,6 +338,23 @@ async fn bad_perception_requests_are_refused_and_store_nothing() {
         )
         .await
         .expect_problem(409);
+    // Its progress shows the extractor's epochs while it trains.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let p = server.get_json(&slow_path).await;
+        if p["progress"]["phase"] == "features" {
+            assert_eq!(p["status"], "fitting", "{p}");
+            assert_eq!(p["progress"]["epochs"], 500, "{p}");
+            assert!(p["progress"]["loss"].as_f64().unwrap() >= 0.0, "{p}");
+            break;
+        }
+        assert!(
+            matches!(p["status"].as_str(), Some("queued" | "fitting")),
+            "ended before any progress was seen: {p}"
+        );
+        assert!(Instant::now() < deadline, "no progress within 120 s: {p}");
+        tokio::time::sleep(Duration::from_millis(10)).await; // poll interval
+    }
     let ready = server
         .post(&base, json!({"features": "fixed"}))
         .await

@@ -287,7 +287,16 @@ async fn migrate_prepares_a_database_file() {
         .output()
         .unwrap();
     assert!(output.status.success(), "{output:?}");
-    assert!(String::from_utf8_lossy(&output.stdout).contains("4 migrations applied"));
+    // One per file of migrations/ (so a branch adding one needs no edit here).
+    let migrations = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension() == Some("sql".as_ref()))
+        .count();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains(&format!("{migrations} migrations applied")),
+        "{stdout}"
+    );
     let again = std::process::Command::new(env!("CARGO_BIN_EXE_apprentice"))
         .args(["migrate", "--db"])
         .arg(&db)

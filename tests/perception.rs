@@ -298,6 +298,7 @@ async fn bad_perception_requests_are_refused_and_store_nothing() {
         (json!({"ridge": -1.0}), "ridge"),
         (json!({"test_fraction": 0.7}), "test_fraction"),
         (json!({"bogus": 1}), "bogus"),
+        (json!({"seed": 9007199254740992_u64}), "seed"),
         (
             json!({"feature_epochs": 10000, "features": "trained", "batch_size": 1}),
             "feature_epochs",

@@ -150,6 +150,9 @@ impl App {
             })?;
         let data = self.perception_data(&task, model_id).await?;
         let mut errors = FieldErrors::default();
+        if seed > super::runs::MAX_SEED {
+            errors.push("seed", format!("must be at most {}", super::runs::MAX_SEED));
+        }
         let (train, _, _) = settings.split_sizes(data.images.len());
         if train < 2 {
             errors.push(

@@ -449,6 +449,10 @@ pub struct PerceptionSummary {
     pub mean_baseline_test_trajectory_rmse: Option<f64>,
     /// The demonstrations of the test set (never fitted on).
     pub test_demonstrations: Vec<i64>,
+    /// The relative ridge the linear head used (the given `ridge`, or the one
+    /// validation chose); absent for `mlp`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ridge: Option<f64>,
 }
 
 /// The shape of an image.

@@ -126,6 +126,8 @@ async fn perception_predicts_library_weights_and_starts_a_run() {
             (Some(90), Some(5), Some(5)),
             "{s}"
         );
+        // The linear head reports the ridge validation chose; the mlp none.
+        assert_eq!(s["ridge"].is_f64(), body["head"] == "linear", "{s}");
         let (mse, mean) = (&s["mse"], &s["mean_baseline_mse"]);
         assert!(
             mse["test"].as_f64().unwrap() < 0.5 * mean["test"].as_f64().unwrap(),

@@ -395,6 +395,7 @@ impl App {
                 .trajectory_rmse(task, &baseline, &original)
                 .await?,
             test_demonstrations: test.iter().map(|&i| data.ids[i]).collect(),
+            ridge: report.ridge,
         })
     }
 

@@ -336,6 +336,7 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         test_trajectory_rmse: Some(0.5),
         mean_baseline_test_trajectory_rmse: None,
         test_demonstrations: vec![4],
+        ridge: Some(0.1),
     };
     let summary_json = serde_json::to_string(&summary).unwrap();
     perception::set_ready(&mut tx, ready, &summary_json, r#"{"m":2}"#, 5, now)

@@ -559,6 +559,8 @@ pub struct PerceptionReport {
     pub splits: Vec<Split>,
     /// The prediction of each image, in input order.
     pub predictions: Vec<Vec<f64>>,
+    /// The relative ridge the linear head used (given or chosen); `None` for `mlp`.
+    pub ridge: Option<f64>,
 }
 
 /// One step of a fit, for progress.
@@ -686,17 +688,24 @@ pub fn fit(
         .iter()
         .map(|f| feature_stats.apply(f))
         .collect();
-    let head = match settings.head {
-        HeadKind::Linear => fit_linear(settings.ridge, &features, &z_targets, &train, &validation)?,
-        HeadKind::Mlp => fit_mlp(
-            settings,
-            &features,
-            &z_targets,
-            &train,
-            &validation,
-            &mut rng,
-            &mut progress,
-        )?,
+    let (head, ridge) = match settings.head {
+        HeadKind::Linear => {
+            let (head, ridge) =
+                fit_linear(settings.ridge, &features, &z_targets, &train, &validation)?;
+            (head, Some(ridge))
+        }
+        HeadKind::Mlp => (
+            fit_mlp(
+                settings,
+                &features,
+                &z_targets,
+                &train,
+                &validation,
+                &mut rng,
+                &mut progress,
+            )?,
+            None,
+        ),
     };
     let predictions: Vec<Vec<f64>> = features
         .iter()
@@ -746,6 +755,7 @@ pub fn fit(
             mean_baseline_mse,
             splits,
             predictions,
+            ridge,
         },
     ))
 }
@@ -890,14 +900,15 @@ fn train_extractor(
 
 /// Ridge regression of the standardized targets on the standardized features
 /// (both centred on the training set, so no intercept column is needed), with
-/// `ridge`, or the one of [`RIDGE_GRID`] with the lowest validation MSE.
+/// `ridge`, or the one of [`RIDGE_GRID`] with the lowest validation MSE; the
+/// head and the ridge it used.
 fn fit_linear(
     ridge: Option<f64>,
     features: &[Vec<f64>],
     z_targets: &[Vec<f64>],
     train: &[usize],
     validation: &[usize],
-) -> Result<Head, PerceptionError> {
+) -> Result<(Head, f64), PerceptionError> {
     let p = features[0].len();
     let k = z_targets[0].len();
     let x = Mat::from_fn(train.len(), p, |i, j| features[train[i]][j]);
@@ -906,7 +917,7 @@ fn fit_linear(
         Some(r) => vec![r],
         None => RIDGE_GRID.to_vec(),
     };
-    let mut best: Option<(f64, Head)> = None;
+    let mut best: Option<(f64, Head, f64)> = None;
     for lambda in candidates {
         let w = ridge_least_squares(x.as_ref(), y.as_ref(), lambda)
             .map_err(|e| PerceptionError::Numerics(format!("the ridge fit failed: {e}")))?;
@@ -922,11 +933,12 @@ fn fit_linear(
             .iter()
             .map(|&i| squared_error(&head.predict(&features[i]), &z_targets[i]))
             .sum();
-        if best.as_ref().is_none_or(|(e, _)| error < *e) {
-            best = Some((error, head));
+        if best.as_ref().is_none_or(|(e, _, _)| error < *e) {
+            best = Some((error, head, lambda));
         }
     }
-    Ok(best.expect("at least one ridge").1)
+    let (_, head, lambda) = best.expect("at least one ridge");
+    Ok((head, lambda))
 }
 
 /// The MLP head: Adam on the training set, the epoch with the lowest

@@ -287,6 +287,7 @@ async fn migrate_prepares_a_database_file() {
         .output()
         .unwrap();
     assert!(output.status.success(), "{output:?}");
+    // One per file of migrations/ (so a branch adding one needs no edit here).
     let migrations = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations"))
         .unwrap()
         .filter(|e| e.as_ref().unwrap().path().extension() == Some("sql".as_ref()))

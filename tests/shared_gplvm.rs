@@ -316,7 +316,15 @@ async fn shared_models_map_human_poses_to_robots_and_transfer() {
         .await
         .expect_problem(422);
     assert_eq!(fields, ["poses"]);
-    // A shared model maps; it does not decode, encode or serve runs.
+    // A shared model maps; it does not decode, encode, serve runs or carry
+    // perception models (they predict points to decode).
+    server
+        .post(
+            &format!("/v1/tasks/{a}/models/{full_id}/perception"),
+            json!({}),
+        )
+        .await
+        .expect_problem(409);
     server
         .post(
             &format!("/v1/tasks/{a}/models/{full_id}/decode"),

@@ -1,8 +1,9 @@
 //! Hand-written, deterministic simulation on nalgebra: kinematics, dynamics, the
-//! tetherball pendulum and trajectory generation (movement primitives come from `apprentice-core`, the server's own).
+//! tetherball pendulum, trajectory generation and the rendering of pen paths as images (movement primitives come from `apprentice-core`, the server's own).
 
 pub mod dynamics;
 pub mod embodiment;
 pub mod kinematics;
 pub mod pendulum;
+pub mod render;
 pub mod trajectory;

@@ -3,7 +3,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
-use crate::api::Demonstration;
+use crate::api::{Demonstration, Image};
 use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
 /// A validated, encoded demonstration ready to insert.
@@ -25,6 +25,8 @@ pub struct NewDemonstrationRecord {
     pub label: Option<String>,
     /// The demonstration of another task this one pairs with, if any.
     pub source_demonstration: Option<i64>,
+    /// Image, if given (checked by the service).
+    pub image: Option<Image>,
 }
 
 /// Inserts one demonstration of `task_id` and returns its id.
@@ -37,7 +39,7 @@ pub async fn insert(
     let id = sqlx::query(
         "INSERT INTO demonstrations (task_id, context_json, weights_json, trajectory_json,
                                      start_json, goal_json, reward, label,
-                                     source_demonstration_id, created_at)
+                                     source_demonstration_id, image_json, created_at)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(task_id)
@@ -49,6 +51,7 @@ pub async fn insert(
     .bind(demo.reward)
     .bind(&demo.label)
     .bind(demo.source_demonstration)
+    .bind(demo.image.as_ref().map(to_json))
     .bind(now.to_text())
     .execute(conn)
     .await?
@@ -69,6 +72,7 @@ fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
         reward: row.try_get("reward")?,
         label: row.try_get("label")?,
         source_demonstration: row.try_get("source_demonstration_id")?,
+        image: from_json_opt("demonstrations.image_json", row.try_get("image_json")?)?,
         created_at: row.try_get("created_at")?,
     })
 }
@@ -82,7 +86,7 @@ pub async fn list(
 ) -> StoreResult<Vec<Demonstration>> {
     let rows = sqlx::query(
         "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label,
-                source_demonstration_id, created_at
+                source_demonstration_id, image_json, created_at
          FROM demonstrations WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?",
     )
     .bind(task_id)
@@ -135,6 +139,25 @@ pub async fn source_weights(
                 None => None,
             };
             Ok((row.try_get("id")?, weights))
+        })
+        .collect()
+}
+
+/// Id and image of every demonstration of a task that carries an image, in id order.
+pub async fn images(conn: &mut Connection, task_id: i64) -> StoreResult<Vec<(i64, Image)>> {
+    let rows = sqlx::query(
+        "SELECT id, image_json FROM demonstrations
+         WHERE task_id = ? AND image_json IS NOT NULL ORDER BY id",
+    )
+    .bind(task_id)
+    .fetch_all(conn)
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok((
+                row.try_get("id")?,
+                from_json("demonstrations.image_json", row.try_get("image_json")?)?,
+            ))
         })
         .collect()
 }

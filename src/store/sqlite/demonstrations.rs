@@ -40,7 +40,7 @@ pub async fn insert(
         "INSERT INTO demonstrations (task_id, context_json, weights_json, trajectory_json,
                                      start_json, goal_json, reward, label,
                                      source_demonstration_id, image_json, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(task_id)
     .bind(to_json(&demo.context))

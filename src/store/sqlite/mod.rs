@@ -8,6 +8,7 @@
 //! missing or mistyped column is a [`StoreError`], never a panic.
 
 pub mod demonstrations;
+pub mod fit_status;
 pub mod models;
 pub mod optimizer_states;
 pub mod perception;

@@ -5,6 +5,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
+use super::fit_status::{self, FitTable};
 use super::text_enum;
 use crate::api::{LatentKind, Model, ModelStatus};
 use crate::store::{Connection, StoreError, StoreResult, Timestamp};
@@ -12,8 +13,7 @@ use crate::store::{Connection, StoreError, StoreResult, Timestamp};
 const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error, log_likelihood,
         iterations, fit_ms, created_at FROM models";
 
-/// Why unfinished fits are failed when the server starts.
-pub const INTERRUPTED: &str = "the server stopped during the fit; create the model again";
+pub use super::fit_status::INTERRUPTED;
 
 /// The kind named in the `kind` column; a name the table does not know is a
 /// decoding error.
@@ -72,14 +72,7 @@ pub async fn insert(
 
 /// Marks a queued model as fitting.
 pub async fn set_fitting(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<()> {
-    sqlx::query("UPDATE models SET status = ?, updated_at = ? WHERE id = ? AND status = ?")
-        .bind(ModelStatus::Fitting.as_str())
-        .bind(now.to_text())
-        .bind(id)
-        .bind(ModelStatus::Queued.as_str())
-        .execute(conn)
-        .await?;
-    Ok(())
+    fit_status::set_fitting(conn, FitTable::Models, id, now).await
 }
 
 /// What a finished fit stores.
@@ -129,30 +122,13 @@ pub async fn set_failed(
     error: &str,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query("UPDATE models SET status = ?, error = ?, updated_at = ? WHERE id = ?")
-        .bind(ModelStatus::Failed.as_str())
-        .bind(error)
-        .bind(now.to_text())
-        .bind(id)
-        .execute(conn)
-        .await?;
-    Ok(())
+    fit_status::set_failed(conn, FitTable::Models, id, error, now).await
 }
 
-/// Fails every model left `queued` or `fitting` (by a server that stopped mid-fit);
-/// returns how many.
+/// Fails every model left `queued` or `fitting` (by a server that stopped
+/// mid-fit); returns how many.
 pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
-    let done = sqlx::query(
-        "UPDATE models SET status = ?, error = ?, updated_at = ? WHERE status IN (?, ?)",
-    )
-    .bind(ModelStatus::Failed.as_str())
-    .bind(INTERRUPTED)
-    .bind(now.to_text())
-    .bind(ModelStatus::Queued.as_str())
-    .bind(ModelStatus::Fitting.as_str())
-    .execute(conn)
-    .await?;
-    Ok(done.rows_affected())
+    fit_status::fail_unfinished(conn, FitTable::Models, now).await
 }
 
 /// The format version and fitted state (JSON) of a ready model.

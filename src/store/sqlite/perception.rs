@@ -5,6 +5,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
+use super::fit_status::{self, FitTable};
 use super::text_enum;
 use crate::api::{ModelStatus, Perception};
 use crate::store::{from_json, from_json_opt, Connection, StoreResult, Timestamp};
@@ -63,16 +64,7 @@ pub async fn insert(
 
 /// Marks a queued perception model as fitting.
 pub async fn set_fitting(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<()> {
-    sqlx::query(
-        "UPDATE perception_models SET status = ?, updated_at = ? WHERE id = ? AND status = ?",
-    )
-    .bind(ModelStatus::Fitting.as_str())
-    .bind(now.to_text())
-    .bind(id)
-    .bind(ModelStatus::Queued.as_str())
-    .execute(conn)
-    .await?;
-    Ok(())
+    fit_status::set_fitting(conn, FitTable::PerceptionModels, id, now).await
 }
 
 /// Stores a finished fit (summary and state, JSON) and marks it ready.
@@ -107,30 +99,13 @@ pub async fn set_failed(
     error: &str,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query("UPDATE perception_models SET status = ?, error = ?, updated_at = ? WHERE id = ?")
-        .bind(ModelStatus::Failed.as_str())
-        .bind(error)
-        .bind(now.to_text())
-        .bind(id)
-        .execute(conn)
-        .await?;
-    Ok(())
+    fit_status::set_failed(conn, FitTable::PerceptionModels, id, error, now).await
 }
 
-/// Fails every perception model left `queued` or `fitting`; returns how many.
+/// Fails every perception model left `queued` or `fitting` (by a server that stopped
+/// mid-fit); returns how many.
 pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
-    let done = sqlx::query(
-        "UPDATE perception_models SET status = ?, error = ?, updated_at = ?
-         WHERE status IN (?, ?)",
-    )
-    .bind(ModelStatus::Failed.as_str())
-    .bind(super::models::INTERRUPTED)
-    .bind(now.to_text())
-    .bind(ModelStatus::Queued.as_str())
-    .bind(ModelStatus::Fitting.as_str())
-    .execute(conn)
-    .await?;
-    Ok(done.rows_affected())
+    fit_status::fail_unfinished(conn, FitTable::PerceptionModels, now).await
 }
 
 /// The fitted state (JSON) of a ready perception model.

@@ -657,14 +657,26 @@ impl From<&ModelSettings> for ModelSettings {
 
 impl From<&LatentSettings> for ModelSettings {
     fn from(settings: &LatentSettings) -> ModelSettings {
-        let Ok(Value::Object(mut options)) = serde_json::to_value(settings) else {
-            unreachable!("LatentSettings serializes to an object")
+        ModelSettings::of_resolved(settings.kind, settings.latent_dim, settings)
+    }
+}
+
+impl ModelSettings {
+    /// The settings of a kind's resolved settings struct: its serialized
+    /// fields but `kind` and `latent_dim` as the options.
+    pub(super) fn of_resolved(
+        kind: LatentKind,
+        latent_dim: usize,
+        resolved: &impl Serialize,
+    ) -> ModelSettings {
+        let Ok(Value::Object(mut options)) = serde_json::to_value(resolved) else {
+            unreachable!("resolved latent settings serialize to an object")
         };
         options.remove("kind");
         options.remove("latent_dim");
         ModelSettings {
-            kind: settings.kind,
-            latent_dim: settings.latent_dim,
+            kind,
+            latent_dim,
             options,
         }
     }

@@ -807,16 +807,7 @@ impl SharedLatent {
 
 impl From<&SharedSettings> for ModelSettings {
     fn from(settings: &SharedSettings) -> ModelSettings {
-        let Ok(Value::Object(mut options)) = serde_json::to_value(settings) else {
-            unreachable!("SharedSettings serializes to an object")
-        };
-        options.remove("kind");
-        options.remove("latent_dim");
-        ModelSettings {
-            kind: settings.kind,
-            latent_dim: settings.latent_dim,
-            options,
-        }
+        ModelSettings::of_resolved(settings.kind, settings.latent_dim, settings)
     }
 }
 

@@ -300,6 +300,17 @@ async fn the_dashboard_needs_a_session_once_tokens_exist() {
             .form(&[("token", token)])
             .send()
     };
+    // A sign-in posted from another site is refused (login CSRF), even with
+    // a valid token.
+    let foreign = http
+        .post(format!("{}/ui/login", server.base))
+        .header("origin", "https://elsewhere.example")
+        .form(&[("token", admin.clone())])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(foreign.status(), 403);
+    assert!(foreign.headers().get("set-cookie").is_none());
     let wrong = login(format!("{admin}x")).await.unwrap();
     assert_eq!(wrong.status(), 401);
     assert!(wrong.headers().get("set-cookie").is_none());

@@ -15,8 +15,10 @@ pub const RUN_OVERVIEW_LIMIT: i64 = 500;
 pub const CURVE_CHUNK: i64 = 50_000;
 /// Snapshots the telemetry history is thinned to.
 pub const TELEMETRY_POINTS: i64 = 200;
-/// Demonstrations the task page plots at most.
+/// Demonstrations the dashboard reads at most (the model page's latent points).
 pub const DEMONSTRATION_LIMIT: usize = 2_000;
+/// Demonstrations the task page plots (and decodes) at most.
+pub const PLOTTED_DEMONSTRATIONS: usize = 200;
 
 /// Completed trials after a cursor, in tell order, and the cursor to read on from.
 #[derive(Debug, Clone, Serialize)]
@@ -150,19 +152,33 @@ impl App {
         Ok(history)
     }
 
-    /// Up to [`DEMONSTRATION_LIMIT`] demonstrations of a task with their
-    /// trajectories (decoded from the weights when none was uploaded).
+    /// How many demonstrations a task has (counted up to
+    /// [`DEMONSTRATION_LIMIT`]) and the first [`PLOTTED_DEMONSTRATIONS`] with
+    /// their trajectories (decoded from the weights when none was uploaded).
     pub async fn demonstration_motions(
         &self,
         task_id: i64,
-    ) -> ServiceResult<Vec<DemonstrationMotion>> {
+    ) -> ServiceResult<(usize, Vec<DemonstrationMotion>)> {
         let task = self.task(task_id).await?;
-        let demonstrations = self.all_demonstrations(task_id).await?;
+        let mut demonstrations = self.all_demonstrations(task_id).await?;
+        let count = demonstrations.len();
+        demonstrations.truncate(PLOTTED_DEMONSTRATIONS);
+        // One codec for the page (a DMP task's mean start/goal is one read).
+        let codec = if demonstrations.iter().any(|d| d.trajectory.is_none()) {
+            self.codec_of(&task).await?
+        } else {
+            None
+        };
         let mut motions = Vec::with_capacity(demonstrations.len());
         for demonstration in demonstrations {
-            let trajectory = match demonstration.trajectory {
-                Some(trajectory) => Some(trajectory),
-                None => self.trajectory_of(&task, &demonstration.weights).await?,
+            let trajectory = match (demonstration.trajectory, &codec) {
+                (Some(trajectory), _) => Some(trajectory),
+                (None, Some(codec)) => Some(super::motion::decode_trajectory(
+                    &task,
+                    codec,
+                    &demonstration.weights,
+                )?),
+                (None, None) => None,
             };
             motions.push(DemonstrationMotion {
                 id: demonstration.id,
@@ -171,7 +187,7 @@ impl App {
                 trajectory,
             });
         }
-        Ok(motions)
+        Ok((count, motions))
     }
 
     /// Up to [`DEMONSTRATION_LIMIT`] demonstrations of a task, in id order (the

@@ -132,31 +132,55 @@ where
 }
 
 impl App {
-    /// The trajectory that `weights` decode to for `task`, or `None` for `raw` tasks
-    /// and for DMP tasks that have neither a fixed start/goal nor demonstrations.
+    /// The task's trajectory codec, or `None` for `raw` tasks, tasks without a
+    /// trajectory shape and DMP tasks that have neither a fixed start/goal nor
+    /// demonstrations (reads the demonstrations' mean start/goal only when the
+    /// task needs it).
+    pub(super) async fn codec_of(&self, task: &Task) -> ServiceResult<Option<TrajectoryCodec>> {
+        if task.trajectory.is_none() {
+            return Ok(None);
+        }
+        let read = || async {
+            let mut conn = self.store.read().await?;
+            Ok(store::demonstrations::mean_start_goal(&mut conn, task.id).await?)
+        };
+        trajectory_codec(task, read).await
+    }
+
+    /// The trajectory that `weights` decode to for `task`, or `None` when the
+    /// task has no codec ([`App::codec_of`]).
     pub(super) async fn trajectory_of(
         &self,
         task: &Task,
         weights: &[f64],
     ) -> ServiceResult<Option<Vec<Vec<f64>>>> {
-        let Some(shape) = task.trajectory.as_ref() else {
-            return Ok(None);
-        };
-        let read = || async {
-            let mut conn = self.store.read().await?;
-            Ok(store::demonstrations::mean_start_goal(&mut conn, task.id).await?)
-        };
-        let Some(codec) = trajectory_codec(task, read).await? else {
-            return Ok(None);
-        };
-        let decoded = codec.trajectory(weights, shape.dof as usize, shape.steps as usize);
-        // Weights are validated against the task before they are stored, so a
-        // decoding failure here is a broken invariant, not a client error.
-        decoded.map(Some).map_err(|e| {
+        match self.codec_of(task).await? {
+            Some(codec) => decode_trajectory(task, &codec, weights).map(Some),
+            None => Ok(None),
+        }
+    }
+}
+
+/// The trajectory `weights` decode to through `codec` at the task's shape.
+pub(super) fn decode_trajectory(
+    task: &Task,
+    codec: &TrajectoryCodec,
+    weights: &[f64],
+) -> ServiceResult<Vec<Vec<f64>>> {
+    let Some(shape) = task.trajectory.as_ref() else {
+        return Err(super::ServiceError::Internal(format!(
+            "task {} has no trajectory shape to decode at",
+            task.id
+        )));
+    };
+    // Weights are validated against the task before they are stored, so a
+    // decoding failure here is a broken invariant, not a client error.
+    codec
+        .trajectory(weights, shape.dof as usize, shape.steps as usize)
+        .map_err(|e| {
             super::ServiceError::Internal(format!(
                 "stored weights of task {} do not decode: {e}",
                 task.id
             ))
         })
-    }
 }

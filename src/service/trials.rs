@@ -124,8 +124,10 @@ impl App {
             errors.into_result()?;
         }
         let run = self.run_spec(run_id).await?;
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        // Taken under the writer, so completion times follow commit order and
+        // a reader's (completed_at, id) cursor never skips a later commit.
+        let now = Timestamp::now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         if let Some(message) = self
             .optimizer_state(&mut tx, run_id)

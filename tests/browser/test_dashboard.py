@@ -244,17 +244,27 @@ def main():
             # Runs list and its live counts.
             page.goto(server.base + "/ui/runs")
             expect(page.locator(f'[data-run="{run}"][data-field="completed"]')).to_have_text(str(completed + 1))
+            # A tell through the API reaches the open list by its polling.
+            latent_completed = server.query(
+                "SELECT count(*) FROM trials WHERE run_id = ? AND state = 'completed'", latent_run)[0]
+            extra = server.call("POST", f"/v1/runs/{latent_run}/ask", {"context": [0.5]})
+            server.call("POST", f"/v1/runs/{latent_run}/trials/{extra['id']}/tell", {"reward": -1.0})
+            expect(page.locator(f'[data-run="{latent_run}"][data-field="completed"]')).to_have_text(
+                str(latent_completed + 1))
             shot("runs")
 
             # Model: ready, latent points drawn, a latent run's trials overlaid.
             page.goto(f"{server.base}/ui/tasks/{task}/models/{model}")
             expect(page.locator("#model-status")).to_have_text("ready")
             expect(page.locator("#relevance tbody tr")).to_have_count(2)
-            page.select_option("#latent-run", str(latent_run))
-            page.wait_for_function(
-                """() => { const c = document.getElementById('latent').getContext('2d');
+            drawn = """() => { const c = document.getElementById('latent').getContext('2d');
                            const d = c.getImageData(0, 0, 640, 420).data; let n = 0;
-                           for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n > 2000; }""")
+                           for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; }"""
+            page.wait_for_function(f"() => ({drawn})() > 0")
+            demonstrations_only = page.evaluate(drawn)
+            page.select_option("#latent-run", str(latent_run))
+            # The overlay adds the run's trials (squares) to the demonstrations' points.
+            page.wait_for_function(f"() => ({drawn})() > {demonstrations_only}")
             shot("model")
 
             # Compare: pick both runs on the task page.

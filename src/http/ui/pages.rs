@@ -183,7 +183,7 @@ pub async fn task(
     PathIds(task_id): PathIds<i64>,
 ) -> Result<Response, Problem> {
     let task = ui.app.task(task_id).await?;
-    let demonstrations = ui.app.demonstration_motions(task_id).await?;
+    let (demonstration_count, demonstrations) = ui.app.demonstration_motions(task_id).await?;
     let models = ui.app.list_models(task_id, Some(1000), None).await?;
     let runs = ui.app.run_overview(Some(task_id)).await?;
     let mut body = Html::default();
@@ -204,9 +204,9 @@ pub async fn task(
     ));
     body.fmt(format_args!(
         "<h2>demonstrations (<span id=\"demo-count\">{}</span>)</h2>\
-         <p class=\"hint\">coloured by the first context dimension (blue: lower bound, red: upper)</p>\
+         <p class=\"hint\">the first 200 plotted, coloured by the first context dimension (blue: lower bound, red: upper)</p>\
          <label>dof <select id=\"demo-dof\"></select></label><div id=\"demo-plot\" class=\"chart\"></div>",
-        demonstrations.len()
+        demonstration_count
     ));
     body.push("<h2>latent models</h2>");
     let model_rows: Vec<Vec<String>> = models

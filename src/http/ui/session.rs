@@ -105,6 +105,23 @@ impl Sessions {
     }
 }
 
+/// Whether a form post comes from another site (login CSRF: a foreign page
+/// signing the browser in with the attacker's token): the browser says so in
+/// `Sec-Fetch-Site`, or an `Origin` names another host than `Host`.
+fn is_cross_site(headers: &HeaderMap) -> bool {
+    let header = |name: &str| headers.get(name).and_then(|v| v.to_str().ok());
+    if let Some(site) = header("sec-fetch-site") {
+        return !matches!(site, "same-origin" | "none");
+    }
+    match (header("origin"), header("host")) {
+        (Some(origin), Some(host)) => {
+            origin.split_once("://").map(|(_, authority)| authority) != Some(host)
+        }
+        (Some(_), None) => true,
+        (None, _) => false,
+    }
+}
+
 /// The session id of the request's cookie.
 fn session_cookie(headers: &HeaderMap) -> Option<&str> {
     headers
@@ -186,8 +203,15 @@ pub struct LoginForm {
 pub async fn login(
     State(ui): State<UiState>,
     peer: Option<Extension<ConnectInfo<SocketAddr>>>,
+    headers: HeaderMap,
     Form(form): Form<LoginForm>,
 ) -> Result<Response, Problem> {
+    if is_cross_site(&headers) {
+        return Ok(login_page(
+            StatusCode::FORBIDDEN,
+            Some("sign in from this dashboard's own form (a cross-site sign-in is refused)"),
+        ));
+    }
     if let (Some(limiter), Some(peer)) = (&ui.guard.rate_limiter, peer) {
         if let Err(retry_after) = limiter.take(Client::Address(peer.0 .0.ip()), Instant::now()) {
             return Ok(too_many_requests(limiter.limit(), retry_after));
@@ -280,6 +304,30 @@ mod tests {
             HeaderValue::from_static("a=1; apprentice_session=abc ; b=2"),
         );
         assert_eq!(session_cookie(&headers), Some("abc"));
+    }
+
+    #[test]
+    fn cross_site_sign_ins_are_told_apart() {
+        let with = |pairs: &[(&'static str, &'static str)]| {
+            let mut headers = HeaderMap::new();
+            for (name, value) in pairs {
+                headers.insert(*name, HeaderValue::from_static(value));
+            }
+            is_cross_site(&headers)
+        };
+        assert!(!with(&[]));
+        assert!(!with(&[("sec-fetch-site", "same-origin")]));
+        assert!(with(&[("sec-fetch-site", "cross-site")]));
+        assert!(with(&[("sec-fetch-site", "same-site")]));
+        assert!(!with(&[
+            ("origin", "http://127.0.0.1:8080"),
+            ("host", "127.0.0.1:8080")
+        ]));
+        assert!(with(&[
+            ("origin", "https://evil.example"),
+            ("host", "127.0.0.1:8080")
+        ]));
+        assert!(with(&[("origin", "null"), ("host", "127.0.0.1:8080")]));
     }
 
     #[test]

@@ -101,7 +101,7 @@
   // ---- task: demonstrations coloured by context ----
   function taskPage() {
     const task = data.task;
-    const demos = data.demonstrations.slice(0, 200);
+    const demos = data.demonstrations; // the server sends the first 200
     const el = document.getElementById("demo-plot");
     const select = document.getElementById("demo-dof");
     if (!demos.length) {

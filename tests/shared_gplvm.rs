@@ -355,6 +355,21 @@ async fn shared_models_map_human_poses_to_robots_and_transfer() {
             .expect_problem(422);
         assert_eq!(fields, ["demonstrations[1].source_demonstration"]);
     }
+    // The field names the upload's index, also behind a refused item.
+    let fields = server
+        .post(
+            &demos,
+            json!({"demonstrations": [{"weights": [0.0]}, {"weights": [0.0, 0.0, 0.0, 0.0], "source_demonstration": own}]}),
+        )
+        .await
+        .expect_problem(422);
+    assert_eq!(
+        fields,
+        [
+            "demonstrations[0].weights",
+            "demonstrations[1].source_demonstration"
+        ]
+    );
     assert_eq!(server.row_counts().await, before);
     upload(&server, a, vec![json!({"weights": [0.0, 0.0, 0.0, 0.0]})]).await;
     let fields = server.post(&models, body).await.expect_problem(422);

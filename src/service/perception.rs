@@ -513,9 +513,13 @@ impl App {
         }
         errors.context("context", &request.context, &task.context);
         errors.into_result()?;
-        let predicted = model.predict(&request.image.pixels).map_err(|e| {
-            ServiceError::Internal(format!("perception model {id} cannot predict: {e}"))
-        })?;
+        let pixels = request.image.pixels;
+        let predicted = self
+            .on_blocking_pool("a perception prediction", move || model.predict(&pixels))
+            .await?
+            .map_err(|e| {
+                ServiceError::Internal(format!("perception model {id} cannot predict: {e}"))
+            })?;
         let library = self.stored_model(model_id).await?;
         let decoded = library
             .model

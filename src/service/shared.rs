@@ -95,10 +95,18 @@ impl App {
         if !(margin.is_finite() && margin >= 0.0) {
             errors.push("margin", "must be a finite number ≥ 0");
         }
-        let mut reader = self.store.read().await?;
-        let base = match request.transfer_from {
+        // The base's row on a reader of its own, dropped before the fitted base
+        // is read (`stored_model` takes a connection too).
+        let base_row = match request.transfer_from {
             None => None,
-            Some(id) => match store::models::by_id(&mut reader, id).await? {
+            Some(id) => Some((
+                id,
+                store::models::by_id(&mut *self.store.read().await?, id).await?,
+            )),
+        };
+        let base = match base_row {
+            None => None,
+            Some((id, row)) => match row {
                 None => {
                     errors.push("transfer_from", format!("no model {id}"));
                     None
@@ -122,6 +130,7 @@ impl App {
                 Some(model) => Some((model, self.stored_model(id).await?)),
             },
         };
+        let mut reader = self.store.read().await?;
         if base.is_some() {
             for (field, given) in [
                 ("back_constraint", request.back_constraint.is_some()),

@@ -220,8 +220,11 @@ impl App {
             );
         }
         let mut records = Vec::with_capacity(upload.demonstrations.len());
+        // (upload index, source id): checked below, also for items refused earlier.
+        let mut sources: Vec<(usize, i64)> = Vec::new();
         for (i, demo) in upload.demonstrations.into_iter().enumerate() {
             let field = format!("demonstrations[{i}]");
+            sources.extend(demo.source_demonstration.map(|s| (i, s)));
             errors.context(&format!("{field}.context"), &demo.context, &task.context);
             errors.text(
                 &format!("{field}.label"),
@@ -287,11 +290,6 @@ impl App {
             });
         }
         // A source must be a demonstration of another task.
-        let sources: Vec<(usize, i64)> = records
-            .iter()
-            .enumerate()
-            .filter_map(|(i, r)| r.source_demonstration.map(|s| (i, s)))
-            .collect();
         if !sources.is_empty() {
             let ids: Vec<i64> = sources.iter().map(|s| s.1).collect();
             let found =

@@ -1123,6 +1123,21 @@ pub struct PageQuery {
     pub after: Option<i64>,
 }
 
+/// Query of `GET /v1/tasks/{task_id}/demonstrations`.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct DemonstrationQuery {
+    /// Items per page (1..=1000, default 100; at most 20 with `include_images`).
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<i64>,
+    /// Return items with ids greater than this.
+    #[param(minimum = 0)]
+    pub after: Option<i64>,
+    /// Include each demonstration's image (default false: listings leave them out).
+    pub include_images: Option<bool>,
+}
+
 /// Query of `GET /v1/runs/{run_id}/trials`.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]

@@ -103,6 +103,24 @@ async fn perception_predicts_library_weights_and_starts_a_run() {
         .get_json(&format!("/v1/tasks/{task}/models/{model}"))
         .await;
     let latents: Vec<Vec<f64>> = serde_json::from_value(library["latent"].clone()).unwrap();
+    // Listings leave images out unless asked, and then hold at most 20.
+    let demos = format!("/v1/tasks/{task}/demonstrations");
+    let plain = server.get_json(&format!("{demos}?limit=2")).await;
+    assert!(plain["items"][0].get("image").is_none(), "{plain}");
+    let with = server
+        .get_json(&format!("{demos}?limit=20&include_images=true"))
+        .await;
+    assert_eq!(with["items"].as_array().unwrap().len(), 20);
+    assert_eq!(
+        with["items"][0]["image"]["height"], SIDE,
+        "{}",
+        with["items"][0]
+    );
+    let fields = server
+        .get(&format!("{demos}?limit=21&include_images=true"))
+        .await
+        .expect_problem(422);
+    assert_eq!(fields, ["limit"]);
     for body in [
         json!({"features": "fixed", "head": "linear", "seed": 3}),
         json!({"features": "trained", "head": "linear", "feature_epochs": 10, "seed": 3}),

@@ -8,9 +8,9 @@ use axum::{Json, Router};
 use super::extract::{JsonBody, PathIds, QueryParams};
 use super::Problem;
 use crate::api::{
-    CreatedIds, DecodeRequest, Decoded, Demonstration, EncodeRequest, Encoded, MapRequest,
-    MappedPoses, Model, NewDemonstrations, NewModel, NewPerception, NewTask, Page, PageQuery,
-    Perception, PredictRequest, Prediction, ProblemDetails, Task,
+    CreatedIds, DecodeRequest, Decoded, Demonstration, DemonstrationQuery, EncodeRequest, Encoded,
+    MapRequest, MappedPoses, Model, NewDemonstrations, NewModel, NewPerception, NewTask, Page,
+    PageQuery, Perception, PredictRequest, Prediction, ProblemDetails, Task,
 };
 use crate::service::App;
 
@@ -104,20 +104,27 @@ pub async fn add_demonstrations(
     ))
 }
 
-/// List a task's demonstrations with their encoded weights.
+/// List a task's demonstrations with their encoded weights (and, with
+/// `include_images`, their images: at most 20 per page).
 #[utoipa::path(get, path = "/v1/tasks/{task_id}/demonstrations", tag = "tasks",
-    params(("task_id" = i64, Path, description = "Task id"), PageQuery),
+    params(("task_id" = i64, Path, description = "Task id"), DemonstrationQuery),
     responses(
         (status = 200, body = Page<Demonstration>),
-        (status = 404, body = ProblemDetails, content_type = "application/problem+json")))]
+        (status = 404, body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, body = ProblemDetails, content_type = "application/problem+json")))]
 pub async fn list_demonstrations(
     State(app): State<App>,
     PathIds(task_id): PathIds<i64>,
-    QueryParams(query): QueryParams<PageQuery>,
+    QueryParams(query): QueryParams<DemonstrationQuery>,
 ) -> Result<Json<Page<Demonstration>>, Problem> {
     Ok(Json(
-        app.list_demonstrations(task_id, query.limit, query.after)
-            .await?,
+        app.list_demonstrations(
+            task_id,
+            query.limit,
+            query.after,
+            query.include_images.unwrap_or(false),
+        )
+        .await?,
     ))
 }
 

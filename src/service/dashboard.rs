@@ -196,7 +196,9 @@ impl App {
         let mut all = Vec::new();
         let mut after = None;
         loop {
-            let page = self.list_demonstrations(task_id, Some(1000), after).await?;
+            let page = self
+                .list_demonstrations(task_id, Some(1000), after, false)
+                .await?;
             all.extend(page.items);
             match page.next_after {
                 Some(next) if all.len() < DEMONSTRATION_LIMIT => after = Some(next),

@@ -695,7 +695,7 @@ async fn trajectory_data(
         return Err(errors.into_result().expect_err("an error was pushed"));
     };
     let mut trajectories = Vec::with_capacity(count);
-    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX).await? {
+    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX, false).await? {
         let trajectory = match demo.trajectory {
             Some(uploaded) => resample_trajectory(&uploaded, steps),
             None => codec.trajectory(&demo.weights, dof, steps).map_err(|e| {

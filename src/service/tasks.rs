@@ -157,6 +157,9 @@ fn validate_task(task: &NewTask, budget: &Budget) -> ServiceResult<(Encoding, u6
     Ok((encoding, parameter_dim))
 }
 
+/// Demonstrations a page holds at most when it carries their images.
+pub const MAX_IMAGE_PAGE: i64 = 20;
+
 impl App {
     /// Creates a task.
     pub async fn create_task(&self, task: NewTask) -> ServiceResult<Task> {
@@ -324,12 +327,26 @@ impl App {
         task_id: i64,
         limit: Option<i64>,
         after: Option<i64>,
+        include_images: bool,
     ) -> ServiceResult<Page<Demonstration>> {
         let (after, limit) = page_bounds(limit, after)?;
+        if include_images && limit > MAX_IMAGE_PAGE {
+            let mut errors = FieldErrors::default();
+            errors.push(
+                "limit",
+                format!("must be at most {MAX_IMAGE_PAGE} with include_images (an image may hold 49,152 numbers)"),
+            );
+            errors.into_result()?;
+        }
         self.task(task_id).await?;
-        let items =
-            store::demonstrations::list(&mut *self.store.read().await?, task_id, after, limit + 1)
-                .await?;
+        let items = store::demonstrations::list(
+            &mut *self.store.read().await?,
+            task_id,
+            after,
+            limit + 1,
+            include_images,
+        )
+        .await?;
         Ok(page(items, limit, |d| d.id))
     }
 }

@@ -208,13 +208,17 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
     );
     tx.commit().await.unwrap();
     let mut conn = store.read().await.unwrap();
-    let listed = demonstrations::list(&mut conn, task_id, first, 10)
+    let listed = demonstrations::list(&mut conn, task_id, first, 10, true)
         .await
         .unwrap();
     assert_eq!(listed.len(), 1);
     assert_eq!((listed[0].id, listed[0].reward), (second, Some(2.5)));
     assert_eq!(listed[0].label.as_deref(), Some("l"));
     assert_eq!(listed[0].image.as_ref(), Some(&image));
+    let without = demonstrations::list(&mut conn, task_id, first, 10, false)
+        .await
+        .unwrap();
+    assert_eq!((without[0].id, without[0].image.as_ref()), (second, None));
     assert_eq!(
         demonstrations::images(&mut conn, task_id).await.unwrap(),
         vec![(second, image.clone())]
@@ -283,7 +287,7 @@ async fn demonstrations_pair_with_their_sources(
             .unwrap(),
         vec![(foreign, other), (sources[0], source_task)]
     );
-    let listed = demonstrations::list(&mut conn, target, 0, 10)
+    let listed = demonstrations::list(&mut conn, target, 0, 10, false)
         .await
         .unwrap();
     assert_eq!(listed[0].source_demonstration, Some(sources[1]));

@@ -50,7 +50,8 @@ def test_perception_predicts_and_starts_a_run(client: Client) -> None:
         trajectory={"dof": 2, "steps": 30, "dt": 0.02},
     )
     task.add_demonstrations([demonstration(i) for i in range(100)])
-    stored = client.list_demonstrations(task.id, limit=1).items[0]
+    assert client.list_demonstrations(task.id, limit=1).items[0].image is None
+    stored = client.list_demonstrations(task.id, limit=1, include_images=True).items[0]
     assert stored.image is not None and stored.image["height"] == SIDE
     model = client.create_model(task.id, "eigenforce", 2).wait(timeout=120, progress=False)
 

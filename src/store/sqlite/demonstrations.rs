@@ -77,18 +77,22 @@ fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
     })
 }
 
-/// Up to `limit` demonstrations of a task with ids greater than `after`.
+/// Up to `limit` demonstrations of a task with ids greater than `after`, with
+/// their images only when `with_images` (an image may be 49,152 numbers).
 pub async fn list(
     conn: &mut Connection,
     task_id: i64,
     after: i64,
     limit: i64,
+    with_images: bool,
 ) -> StoreResult<Vec<Demonstration>> {
     let rows = sqlx::query(
         "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label,
-                source_demonstration_id, image_json, created_at
+                source_demonstration_id, CASE WHEN ? THEN image_json END AS image_json,
+                created_at
          FROM demonstrations WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?",
     )
+    .bind(with_images)
     .bind(task_id)
     .bind(after)
     .bind(limit)

@@ -296,18 +296,30 @@ class Client:
         return [int(item) for item in response.json()["ids"]]
 
     def list_demonstrations(
-        self, task_id: int, *, limit: int | None = None, after: int | None = None
+        self,
+        task_id: int,
+        *,
+        limit: int | None = None,
+        after: int | None = None,
+        include_images: bool = False,
     ) -> Page[Demonstration]:
-        """One page of a task's demonstrations, each with its encoded ``weights``."""
+        """One page of a task's demonstrations, each with its encoded ``weights``
+        (and its ``image`` with ``include_images``: then at most 20 per page)."""
         response = self._call(
             Operation.LIST_DEMONSTRATIONS,
             {"task_id": task_id},
-            params={"limit": limit, "after": after},
+            params={
+                "limit": limit,
+                "after": after,
+                "include_images": "true" if include_images else None,
+            },
         )
         return self._page(
             response,
             Demonstration.from_json,
-            lambda cursor: self.list_demonstrations(task_id, limit=limit, after=cursor),
+            lambda cursor: self.list_demonstrations(
+                task_id, limit=limit, after=cursor, include_images=include_images
+            ),
         )
 
     # ------------------------------------------------------------------ latent models

@@ -421,10 +421,12 @@ class Task(_Resource):
         return self.client.add_demonstrations(self.id, demonstrations)
 
     def list_demonstrations(
-        self, *, limit: int | None = None, after: int | None = None
+        self, *, limit: int | None = None, after: int | None = None, include_images: bool = False
     ) -> Page[Demonstration]:
-        """One page of the task's demonstrations."""
-        return self.client.list_demonstrations(self.id, limit=limit, after=after)
+        """One page of the task's demonstrations (with their images on request)."""
+        return self.client.list_demonstrations(
+            self.id, limit=limit, after=after, include_images=include_images
+        )
 
     def create_model(
         self,

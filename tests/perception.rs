@@ -53,8 +53,13 @@ fn square(row: usize, col: usize) -> Value {
 }
 
 async fn library(server: &Server, demos: usize) -> (i64, i64) {
+    library_of(server, (0..demos).map(demonstration).collect()).await
+}
+
+/// A new task with `demonstrations` and its ready 2-component eigenforce
+/// library: (task id, model id).
+async fn library_of(server: &Server, demonstrations: Vec<Value>) -> (i64, i64) {
     let task = create_task(server, perceive_task()).await;
-    let demonstrations: Vec<Value> = (0..demos).map(demonstration).collect();
     server
         .post(
             &format!("/v1/tasks/{task}/demonstrations"),
@@ -281,7 +286,6 @@ async fn bad_perception_requests_are_refused_and_store_nothing() {
     let server = Server::start_with(dir, &["--max-fit-seconds", "20"]);
     let (task, model) = library(&server, 40).await;
     // A library of a task whose demonstrations carry no image.
-    let bare = create_task(&server, perceive_task()).await;
     let demos: Vec<Value> = (0..20)
         .map(|i| {
             let mut d = demonstration(i);
@@ -289,26 +293,7 @@ async fn bad_perception_requests_are_refused_and_store_nothing() {
             d
         })
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{bare}/demonstrations"),
-            json!({ "demonstrations": demos }),
-        )
-        .await
-        .expect(201);
-    let created = server
-        .post(
-            &format!("/v1/tasks/{bare}/models"),
-            json!({"kind": "eigenforce", "latent_dim": 2}),
-        )
-        .await
-        .expect(202)
-        .json;
-    let bare_model = server
-        .finished_model(bare, created["id"].as_i64().unwrap())
-        .await["id"]
-        .as_i64()
-        .unwrap();
+    let (bare, bare_model) = library_of(&server, demos).await;
     let before = server.row_counts().await;
     let base = format!("/v1/tasks/{task}/models/{model}/perception");
     for (body, field) in [

@@ -203,7 +203,13 @@ impl App {
         let stored = self.stored_model(model_id).await?;
         let mut reader = self.store.read().await?;
         let images = store::demonstrations::images(&mut reader, task.id).await?;
-        let points = store::demonstrations::all_points(&mut reader, task.id).await?;
+        // By id, so each image finds its row in one lookup (not a scan per image).
+        let mut points: std::collections::HashMap<i64, (Vec<f64>, Vec<f64>)> =
+            store::demonstrations::all_points(&mut reader, task.id)
+                .await?
+                .into_iter()
+                .map(|(id, context, weights)| (id, (context, weights)))
+                .collect();
         drop(reader);
         let mut data = PerceptionData {
             model_id,
@@ -237,15 +243,14 @@ impl App {
                 );
                 return Err(errors.into_result().expect_err("an error was pushed"));
             }
-            let (_, context, weights) = points
-                .iter()
-                .find(|p| p.0 == id)
+            let (context, weights) = points
+                .remove(&id)
                 .ok_or_else(|| ServiceError::Internal(format!("demonstration {id} has no row")))?;
             data.ids.push(id);
             data.images.push(image.pixels);
             data.latents.push(latent.to_vec());
-            data.contexts.push(context.clone());
-            data.weights.push(weights.clone());
+            data.contexts.push(context);
+            data.weights.push(weights);
         }
         if data.ids.is_empty() {
             errors.push(

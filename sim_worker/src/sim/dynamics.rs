@@ -1,6 +1,6 @@
 //! Recursive Newton–Euler inverse dynamics of a DH chain.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use super::kinematics::Chain;
 
@@ -96,6 +96,43 @@ pub fn inverse_dynamics(
     tau
 }
 
+/// The joint-space mass matrix M(q), column j = the torques of unit q̈_j
+/// without gravity or velocity.
+pub fn mass_matrix(chain: &Chain, inertia: &[LinkInertia], q: &[f64]) -> DMatrix<f64> {
+    let n = chain.dof();
+    let zero = vec![0.0; n];
+    let mut m = DMatrix::zeros(n, n);
+    for j in 0..n {
+        let mut unit = zero.clone();
+        unit[j] = 1.0;
+        let column = inverse_dynamics(chain, inertia, q, &zero, &unit, Vector3::zeros());
+        m.set_column(j, &DVector::from_vec(column));
+    }
+    m
+}
+
+/// Joint accelerations q̈ = M(q)⁻¹(τ − C(q, q̇)q̇ − g(q)) under torques `tau`, with
+/// the mass matrix `m` = [`mass_matrix`] at `q` (the caller reuses it).
+pub fn forward_dynamics(
+    chain: &Chain,
+    inertia: &[LinkInertia],
+    m: &DMatrix<f64>,
+    q: &[f64],
+    qd: &[f64],
+    tau: &[f64],
+    gravity: Vector3<f64>,
+) -> Vec<f64> {
+    let n = chain.dof();
+    let bias = inverse_dynamics(chain, inertia, q, qd, &vec![0.0; n], gravity);
+    let rhs = DVector::from_iterator(n, tau.iter().zip(&bias).map(|(t, b)| t - b));
+    let qdd = m
+        .clone()
+        .cholesky()
+        .expect("a mass matrix is positive definite")
+        .solve(&rhs);
+    qdd.iter().copied().collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,5 +226,19 @@ mod tests {
         let t2 = d12 * qdd[0] + d22 * qdd[1] - hh * qd[0] * qd[0] + g2;
         assert!((tau[0] - t1).abs() < 1e-10, "{} vs {t1}", tau[0]);
         assert!((tau[1] - t2).abs() < 1e-10, "{} vs {t2}", tau[1]);
+    }
+
+    #[test]
+    fn forward_dynamics_inverts_inverse_dynamics() {
+        let (chain, inertia) = planar_two_link();
+        let (q, qd, qdd) = ([0.4, -0.9], [1.3, -0.7], [0.5, 2.0]);
+        let g = base_gravity(&chain);
+        let tau = inverse_dynamics(&chain, &inertia, &q, &qd, &qdd, g);
+        let m = mass_matrix(&chain, &inertia, &q);
+        assert!((&m - m.transpose()).norm() < 1e-12, "symmetric");
+        let back = forward_dynamics(&chain, &inertia, &m, &q, &qd, &tau, g);
+        for (a, b) in back.iter().zip(qdd) {
+            assert!((a - b).abs() < 1e-10, "{a} vs {b}");
+        }
     }
 }

@@ -4,6 +4,6 @@
 pub mod dynamics;
 pub mod embodiment;
 pub mod kinematics;
-pub mod pendulum;
 pub mod render;
+pub mod tether;
 pub mod trajectory;

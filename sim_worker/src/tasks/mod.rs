@@ -317,7 +317,7 @@ pub const TASKS: &[(&str, &str)] = &[
     ("shoe", "WAM shoe fitting in joint space (c-GPLVM)"),
     (
         "tetherball",
-        "BioRob tetherball with a 4-joint DMP (CPS thesis)",
+        "BioRob tetherball with a 4-joint DMP, spec tetherball:B (default 5 basis functions; CPS thesis)",
     ),
     (
         "strokes",
@@ -337,7 +337,7 @@ pub fn from_spec(spec: &str, seed: u64) -> anyhow::Result<Box<dyn TaskModel>> {
         "reaching" if args.is_empty() => Box::new(reaching::Reaching::new()),
         "feeding" if args.is_empty() => Box::new(feeding::Feeding),
         "shoe" if args.is_empty() => Box::new(shoe::Shoe::new()),
-        "tetherball" if args.is_empty() => Box::new(tetherball::Tetherball::new()),
+        "tetherball" => Box::new(tetherball::Tetherball::parse(args)?),
         "strokes" => Box::new(strokes::Strokes::parse(args, seed)?),
         "fullbody" => Box::new(fullbody::Fullbody::parse(args)?),
         _ => anyhow::bail!("unknown task {spec:?}; `apprentice-sim tasks` lists them"),

@@ -7,6 +7,14 @@
 //! of 50 test contexts. Writes `docs/es_<problem>.svg` learning curves and prints
 //! a markdown table. Run: `cargo bench --bench es_functions` (env `ES_EVALUATIONS`
 //! sets the budget per run, default 40000).
+//!
+//! `ES_PROTOCOL=thesis` runs the thesis' own settings instead (its §5.1.6, the
+//! "optimum performance" experiment): 200 samples per iteration for every method
+//! (C-CMA-ES λ = 200), ε = 0.5, quadratic value features, Σ₀ = 1000 I for C-REPS
+//! and CREPS-CMA, Σ₀ = I with H₀ = −150 and γ = 0.8 for C-MORE (quadratic policy
+//! features, φ(s) = ϕ(s)), σ₀ = 1 for C-CMA-ES, mean 0, 5 trials; the table gives
+//! the mean (what the thesis plots) and the median, curves go to
+//! `docs/es_thesis_<problem>.svg`.
 
 use apprentice::core::es::Sample;
 use apprentice::core::optimizer::{
@@ -68,17 +76,68 @@ impl Problem {
     }
 }
 
-fn settings(kind: &str, n: usize) -> OptimizerSettings {
+/// Whose settings a benchmark run uses.
+#[derive(Clone, Copy, PartialEq)]
+enum Protocol {
+    /// Ours: σ = 1 for every method, C-CMA-ES at its default population.
+    Ours,
+    /// The thesis' §5.1.6 settings.
+    Thesis,
+}
+
+impl Protocol {
+    fn kinds(self) -> &'static [&'static str] {
+        match self {
+            Protocol::Ours => &["creps", "creps-cma", "cecer", "ccmaes", "cmore"],
+            Protocol::Thesis => &["creps", "creps-cma", "ccmaes", "cmore"],
+        }
+    }
+
+    fn trials(self) -> u64 {
+        match self {
+            Protocol::Ours => 3,
+            Protocol::Thesis => 5,
+        }
+    }
+}
+
+fn settings(kind: &str, n: usize, protocol: Protocol) -> OptimizerSettings {
     let mut object = json!({"kind": kind, "mean": vec![0.0; n], "sigma": 1.0});
     if kind != "ccmaes" {
         object["samples_per_update"] = json!(200);
         object["pool_size"] = json!(200);
     }
+    if protocol == Protocol::Thesis {
+        let quadratic = json!({"kind": "quadratic"});
+        match kind {
+            "creps" | "creps-cma" => {
+                object["sigma"] = json!(1000f64.sqrt());
+                object["epsilon"] = json!(0.5);
+                object["baseline_features"] = quadratic;
+            }
+            "cmore" => {
+                object["epsilon"] = json!(0.5);
+                object["gamma"] = json!(0.8);
+                object["min_entropy"] = json!(-150.0);
+                object["policy_features"] = quadratic;
+            }
+            _ => {
+                object["population"] = json!(200);
+                object["baseline_features"] = quadratic;
+            }
+        }
+    }
     OptimizerSettings::parse(&object).expect("benchmark settings are valid")
 }
 
 /// Runs one optimiser for `evaluations` episodes; returns (evaluations, greedy regret) points.
-fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64, f64)> {
+fn run(
+    problem: &Problem,
+    kind: &str,
+    evaluations: usize,
+    seed: u64,
+    protocol: Protocol,
+) -> Vec<(f64, f64)> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let test_contexts: Vec<Vec<f64>> = (0..50)
         .map(|_| (0..problem.c).map(|_| rng.random_range(1.0..2.0)).collect())
@@ -88,7 +147,7 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
         upper: vec![2.0; problem.c],
     };
     let mut state = OptimizerState::start(
-        &settings(kind, problem.n),
+        &settings(kind, problem.n, protocol),
         &StartData {
             parameter_dim: problem.n,
             context_dim: problem.c,
@@ -146,9 +205,14 @@ fn run(problem: &Problem, kind: &str, evaluations: usize, seed: u64) -> Vec<(f64
 fn plot(
     problem: &Problem,
     curves: &[(&str, Vec<(f64, f64)>)],
+    protocol: Protocol,
 ) -> Result<(), Box<dyn std::error::Error>> {
+    let prefix = match protocol {
+        Protocol::Ours => "es",
+        Protocol::Thesis => "es_thesis",
+    };
     let path = format!(
-        "{}/docs/es_{}.svg",
+        "{}/docs/{prefix}_{}.svg",
         env!("CARGO_MANIFEST_DIR"),
         problem.name
     );
@@ -210,27 +274,43 @@ fn main() {
         Problem::new(Function::Sphere, 15, 1, 3),
         Problem::new(Function::Rosenbrock, 15, 1, 4),
     ];
-    let kinds = ["creps", "creps-cma", "cecer", "ccmaes", "cmore"];
-    println!("greedy regret after {evaluations} evaluations (median of 3 seeds)\n");
+    let protocol = match std::env::var("ES_PROTOCOL").as_deref() {
+        Ok("thesis") => Protocol::Thesis,
+        Ok("ours") | Err(_) => Protocol::Ours,
+        Ok(other) => panic!("ES_PROTOCOL is `ours` or `thesis`, not {other:?}"),
+    };
+    let kinds = protocol.kinds();
+    let trials = protocol.trials();
+    println!(
+        "greedy regret after {evaluations} evaluations, {trials} trials: {}\n",
+        match protocol {
+            Protocol::Ours => "median",
+            Protocol::Thesis => "mean (median)",
+        }
+    );
     println!("| problem | {} |", kinds.join(" | "));
     println!("|---|{}", "---|".repeat(kinds.len()));
     for problem in &problems {
         let mut row = Vec::new();
         let mut curves = Vec::new();
-        for kind in kinds {
-            let mut finals: Vec<(f64, Vec<(f64, f64)>)> = (0..3)
+        for &kind in kinds {
+            let mut finals: Vec<(f64, Vec<(f64, f64)>)> = (0..trials)
                 .map(|seed| {
-                    let curve = run(problem, kind, evaluations, 10 + seed);
+                    let curve = run(problem, kind, evaluations, 10 + seed, protocol);
                     (curve.last().map_or(f64::NAN, |p| p.1), curve)
                 })
                 .collect();
             finals.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let (median, curve) = finals.swap_remove(1);
-            row.push(format!("{median:.2e}"));
+            let mean = finals.iter().map(|f| f.0).sum::<f64>() / finals.len() as f64;
+            let (median, curve) = finals.swap_remove(finals.len() / 2);
+            row.push(match protocol {
+                Protocol::Ours => format!("{median:.2e}"),
+                Protocol::Thesis => format!("{mean:.2e} ({median:.2e})"),
+            });
             curves.push((kind, curve));
         }
         println!("| {} | {} |", problem.name, row.join(" | "));
-        if let Err(error) = plot(problem, &curves) {
+        if let Err(error) = plot(problem, &curves, protocol) {
             eprintln!("plot of {} failed: {error}", problem.name);
         }
     }

@@ -14,10 +14,12 @@
 # none) is ours. The four optimisers run side by side against one server
 # (APPRENTICE_BIN, default target/release/apprentice) with a fresh temporary
 # database; apprentice-sim is built (release) unless SIM_BIN is given. Prints a
-# markdown table of the hit rate per iteration (mean ± s.e. over seeds) beside
-# the best iteration so far, and the greedy policy on 100 held-out contexts;
-# writes OUT/tetherball_thesis_<optimiser>.csv (per-iteration mean, s.e., best
-# so far), every run's curve and the plots of seed 1 to OUT (default docs/sim).
+# markdown table (scripts/tetherball_summary.py) of the hit rate and mean reward
+# per iteration (mean ± s.e. over seeds) beside the best iteration so far, and
+# the greedy policy on 100 held-out contexts; writes
+# OUT/tetherball_thesis_<optimiser>.csv (per-iteration mean, s.e., best so far),
+# every run's curve and summary line and the plots of seed 1 to OUT (default
+# docs/sim).
 # Usage: scripts/tetherball_results.sh [OPTIMIZER...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -64,6 +66,7 @@ run_optimizer() {
             --local-decode --quiet --out "$dir" --server "$url" >"$dir.txt" 2>"$dir.err"
         echo "$optimizer seed $seed: $(grep -o 'held-out contexts.*' "$dir.txt")" >&2
         cp "$dir/"*_curve.csv "$out/tetherball_thesis_${optimizer}_seed${seed}_curve.csv"
+        cp "$dir.txt" "$out/tetherball_thesis_${optimizer}_seed${seed}.txt"
     done
 }
 pids=()
@@ -76,49 +79,4 @@ for optimizer in "${optimizers[@]}"; do
     cp "$tmp/$optimizer/1/"*.svg "$out/tetherball_thesis_${optimizer}_seed1.svg"
 done
 
-python3 - "$tmp" "$seeds" "$iterations" "$out" "${optimizers[@]}" <<'PY'
-import csv, math, re, sys
-from pathlib import Path
-
-root, seeds, iterations, out = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
-optimizers = sys.argv[5:]
-thesis = {"creps": 80, "creps-cma": 80, "cmore": 75, "ccmaes": 62}
-
-def mean_se(values):
-    m = sum(values) / len(values)
-    var = sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1)
-    return m, math.sqrt(var / len(values))
-
-rates, greedy = {}, {}
-for optimizer in optimizers:
-    runs, finals = [], []
-    for seed in range(1, seeds + 1):
-        curve = next((root / optimizer / str(seed)).glob("*_curve.csv"))
-        runs.append([100 * float(r["success_rate"]) for r in csv.DictReader(open(curve))])
-        text = (root / optimizer / f"{seed}.txt").read_text()
-        finals.append(float(re.search(r"held-out contexts: .*success (\S+) %", text).group(1)))
-    rates[optimizer], greedy[optimizer] = runs, mean_se(finals)
-    with open(out / f"tetherball_thesis_{optimizer}.csv", "w") as f:
-        f.write("iteration,hit_rate_mean,hit_rate_se,best_so_far_mean\n")
-        for i in range(iterations):
-            m, se = mean_se([r[i] for r in runs])
-            best = sum(max(r[: i + 1]) for r in runs) / len(runs)
-            f.write(f"{i + 1},{m:.2f},{se:.2f},{best:.2f}\n")
-
-shown = sorted({1, 2, 5, 10, 20, 30, 50, 75, 100, iterations} & set(range(1, iterations + 1)))
-print(f"### tetherball, thesis protocol: 250 samples per iteration, {iterations} iterations, "
-      f"{seeds} seeds (hit rate of the iteration's samples, mean ± s.e.; best iteration so far in brackets)")
-print("| iteration | " + " | ".join(f"`{o}`" for o in optimizers) + " |")
-print("|---:|" + "---:|" * len(optimizers))
-for i in shown:
-    cells = []
-    for o in optimizers:
-        m, se = mean_se([r[i - 1] for r in rates[o]])
-        best = sum(max(r[:i]) for r in rates[o]) / len(rates[o])
-        cells.append(f"{m:.1f} ± {se:.1f} % ({best:.1f})")
-    print(f"| {i} | " + " | ".join(cells) + " |")
-print("| greedy policy, 100 held-out contexts | " + " | ".join(
-    f"{greedy[o][0]:.1f} ± {greedy[o][1]:.1f} %" for o in optimizers) + " |")
-print("| thesis, converged (Fig. 5.15) | " + " | ".join(
-    f"{thesis[o]} %" if o in thesis else "—" for o in optimizers) + " |")
-PY
+python3 scripts/tetherball_summary.py "$out" "$seeds" "$iterations" "${optimizers[@]}"

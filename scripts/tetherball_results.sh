@@ -2,7 +2,7 @@
 # Reproduces the tetherball experiment of docs/RESULTS.md at the CPS thesis'
 # protocol (its §5.2.3): 10 programmed-player demonstrations, 250 samples per
 # iteration, ITERATIONS iterations (default 100; the thesis does not print its
-# count), seeds 1..SEEDS (default 3, the thesis' 3 trials), weight space:
+# count), seeds FIRST_SEED..SEEDS (default 1..3, the thesis' 3 trials), weight space:
 #   creps, creps-cma: ε = 0.5, pool 250, Σ₀ and K₀ from the demonstrations,
 #                     policy φ(s) = [1, s], baseline 50 random Fourier features
 #   cmore:            4 DMP basis functions (tetherball:4), ε = 0.5, γ = 0.99,
@@ -57,13 +57,14 @@ settings_of() {
 
 run_optimizer() {
     local optimizer=$1 seed dir
-    for seed in $(seq "$seeds"); do
+    for seed in $(seq "${FIRST_SEED:-1}" "$seeds"); do
         dir="$tmp/$optimizer/$seed"
         mkdir -p "$dir"
         "$SIM_BIN" experiment "$(task_of "$optimizer")" --optimizer "$optimizer" \
             --settings "$(settings_of "$optimizer")" --episodes $((iterations * 250)) \
             --demos 10 --seed "$seed" --context-seed "$seed" --bin 250 \
-            --local-decode --quiet --out "$dir" --server "$url" >"$dir.txt" 2>"$dir.err"
+            --local-decode --quiet --out "$dir" --server "$url" >"$dir.txt" 2>"$dir.err" ||
+            { cp "$dir.err" "$out/tetherball_thesis_${optimizer}_seed${seed}.err"; return 1; }
         echo "$optimizer seed $seed: $(grep -o 'held-out contexts.*' "$dir.txt")" >&2
         cp "$dir/"*_curve.csv "$out/tetherball_thesis_${optimizer}_seed${seed}_curve.csv"
         cp "$dir.txt" "$out/tetherball_thesis_${optimizer}_seed${seed}.txt"
@@ -76,7 +77,7 @@ for optimizer in "${optimizers[@]}"; do
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
 for optimizer in "${optimizers[@]}"; do
-    cp "$tmp/$optimizer/1/"*.svg "$out/tetherball_thesis_${optimizer}_seed1.svg"
+    [ -d "$tmp/$optimizer/1" ] && cp "$tmp/$optimizer/1/"*.svg "$out/tetherball_thesis_${optimizer}_seed1.svg"
 done
 
 python3 scripts/tetherball_summary.py "$out" "$seeds" "$iterations" "${optimizers[@]}"

@@ -232,6 +232,17 @@ fn setup_and_work_a_tetherball_run_with_ccmaes() {
 }
 
 #[test]
+fn tetherball_variants_set_up_their_own_dmp_and_start_at_the_goal() {
+    let server = Server::start("127.0.0.1:0");
+    let task = setup(&server, "tetherball:4", 2);
+    let t = server.get(&format!("/v1/tasks/{task}"));
+    assert_eq!(t["parameter_dim"].as_i64(), Some(16), "{t}");
+    let encoding = &t["encoding"];
+    assert_eq!(encoding["basis"], 4, "{t}");
+    assert_eq!(encoding["start"], encoding["goal"], "start pose = goal pose: {t}");
+}
+
+#[test]
 fn random_search_on_feeding_with_local_decoding() {
     let server = Server::start("127.0.0.1:0");
     let task = setup(&server, "feeding", 6);

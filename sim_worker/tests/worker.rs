@@ -239,7 +239,10 @@ fn tetherball_variants_set_up_their_own_dmp_and_start_at_the_goal() {
     assert_eq!(t["parameter_dim"].as_i64(), Some(16), "{t}");
     let encoding = &t["encoding"];
     assert_eq!(encoding["basis"], 4, "{t}");
-    assert_eq!(encoding["start"], encoding["goal"], "start pose = goal pose: {t}");
+    assert_eq!(
+        encoding["start"], encoding["goal"],
+        "start pose = goal pose: {t}"
+    );
 }
 
 #[test]

@@ -383,7 +383,9 @@ mod tests {
                 );
             }
         }
-        assert!(from_spec("tetherball:3", 1).is_err());
+        assert!(from_spec("tetherball:1", 1).is_err());
+        assert!(from_spec("tetherball:3,rope", 1).is_err());
+        assert_eq!(from_spec("tetherball:3", 1).unwrap().spec(), "tetherball:3");
         assert!(from_spec("juggling", 1).is_err());
     }
 

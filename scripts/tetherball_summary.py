@@ -44,26 +44,25 @@ print(f"### tetherball, thesis protocol: 250 samples per iteration, {iterations}
       f"{seeds} seeds")
 print("Hit rate of the iteration's sampled trials, mean ± s.e. over seeds "
       "(best iteration so far in brackets):\n")
-print("| iteration | " + " | ".join(f"`{o}`" for o in optimizers) + " |")
-print("|---:|" + "---:|" * len(optimizers))
-for i in shown:
-    cells = []
-    for o in optimizers:
-        m, se = mean_se([r[i - 1] for r in rates[o]])
-        best = sum(max(r[:i]) for r in rates[o]) / seeds
-        cells.append(f"{m:.1f} ± {se:.1f} % ({best:.1f})")
-    print(f"| {i} | " + " | ".join(cells) + " |")
+
+
+def per_iteration(runs, unit):
+    """Prints a row per shown iteration: mean ± s.e. over seeds (best so far)."""
+    print("| iteration | " + " | ".join(f"`{o}`" for o in optimizers) + " |")
+    print("|---:|" + "---:|" * len(optimizers))
+    for i in shown:
+        cells = []
+        for o in optimizers:
+            m, se = mean_se([r[i - 1] for r in runs[o]])
+            best = sum(max(r[:i]) for r in runs[o]) / seeds
+            cells.append(f"{m:.1f} ± {se:.1f}{unit} ({best:.1f})")
+        print(f"| {i} | " + " | ".join(cells) + " |")
+
+
+per_iteration(rates, " %")
 print("| greedy policy, held-out contexts | " + " | ".join(
     f"{greedy[o][0]:.1f} ± {greedy[o][1]:.1f} %" for o in optimizers) + " |")
 print("| thesis, converged (Fig. 5.15) | " + " | ".join(
     f"{thesis[o]} %" if o in thesis else "—" for o in optimizers) + " |")
 print("\nMean reward of the iteration's sampled trials (best iteration so far in brackets):\n")
-print("| iteration | " + " | ".join(f"`{o}`" for o in optimizers) + " |")
-print("|---:|" + "---:|" * len(optimizers))
-for i in shown:
-    cells = []
-    for o in optimizers:
-        m, se = mean_se([r[i - 1] for r in rewards[o]])
-        best = sum(max(r[:i]) for r in rewards[o]) / seeds
-        cells.append(f"{m:.1f} ± {se:.1f} ({best:.1f})")
-    print(f"| {i} | " + " | ".join(cells) + " |")
+per_iteration(rewards, "")

@@ -1,8 +1,8 @@
 //! Use cases: the operations of the API, owning transactions and validation.
 //!
 //! Each public method of [`App`] is one use case. Reads go to the read pool; every
-//! change runs in one `BEGIN IMMEDIATE` transaction on the writer connection, so a
-//! request either changes everything it should or nothing at all.
+//! change runs in one write transaction on the writer connection, so a request
+//! either changes everything it should or nothing at all.
 
 pub mod auth;
 pub mod dashboard;

@@ -6,8 +6,8 @@
 //! column helpers. The repositories themselves (`tasks`, `trials`, …: plain async
 //! functions per aggregate, knowing nothing of HTTP or numerics) and the
 //! connection handling live in one backend module, today [`sqlite`]: one SQLite
-//! file with one writer connection (every read-modify-write runs in
-//! `BEGIN IMMEDIATE` on it) and a small pool of read connections. A second
+//! file with one writer connection (every read-modify-write runs on it, and
+//! concurrent ones share one commit) and a small pool of read connections. A second
 //! backend is a sibling module with the same items (see docs/ARCHITECTURE.md,
 //! "Storage"); the contract suite in `contract.rs` runs against each one.
 //! Nothing outside `store` names a sqlx type.

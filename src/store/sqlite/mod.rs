@@ -1,7 +1,8 @@
 //! The SQLite backend: sqlx over one SQLite file.
 //!
-//! One writer connection (every read-modify-write runs in `BEGIN IMMEDIATE` on it)
-//! and a small pool of read connections, all in WAL mode with `busy_timeout`,
+//! One writer connection (every read-modify-write runs on it, concurrent ones
+//! sharing one `BEGIN IMMEDIATE … COMMIT` with a savepoint each: see
+//! [`group_commit`]) and a small pool of read connections, all in WAL mode with `busy_timeout`,
 //! foreign keys on and, by default, `synchronous = FULL`, so an acknowledged
 //! commit survives a crash of the process or the machine (see [`Durability`]).
 //! The repository modules hold the SQL; rows are read with `try_get`, so a
@@ -9,6 +10,7 @@
 
 pub mod demonstrations;
 pub mod fit_status;
+mod group_commit;
 pub mod models;
 pub mod optimizer_states;
 pub mod perception;
@@ -27,7 +29,7 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::{Row, Sqlite};
 
 use super::{Durability, StoreResult};
 
@@ -40,13 +42,14 @@ pub type Connection = sqlx::SqliteConnection;
 /// A connection borrowed from the read pool.
 pub type ReadConnection = PoolConnection<Sqlite>;
 
-/// A `BEGIN IMMEDIATE` transaction on the writer connection.
-pub type WriteTransaction = Transaction<'static, Sqlite>;
+pub use group_commit::WriteTransaction;
 
-/// An open SQLite database: the writer connection and the read pool.
+/// An open SQLite database: the writer connection (its one-connection pool,
+/// and the group committer holding it) and the read pool.
 #[derive(Clone, Debug)]
 pub struct Database {
-    writer: SqlitePool,
+    writer_pool: SqlitePool,
+    writer: group_commit::GroupWriter,
     reader: SqlitePool,
 }
 
@@ -80,13 +83,18 @@ impl Database {
             .connect_with(connect_options(path, durability))
             .await?;
         MIGRATOR.run(&writer).await?;
+        let group_writer = group_commit::GroupWriter::new(writer.acquire().await?);
         let reader = SqlitePoolOptions::new()
             .max_connections(read_connections.max(1))
             .test_before_acquire(false)
             .acquire_timeout(Duration::from_secs(30))
             .connect_with(connect_options(path, durability).read_only(true))
             .await?;
-        Ok(Database { writer, reader })
+        Ok(Database {
+            writer_pool: writer,
+            writer: group_writer,
+            reader,
+        })
     }
 
     /// How many migrations the database has applied.
@@ -98,9 +106,10 @@ impl Database {
         Ok(applied as usize)
     }
 
-    /// Starts a write transaction with `BEGIN IMMEDIATE` on the single writer connection.
+    /// Starts a write transaction on the single writer connection: a group's
+    /// `BEGIN IMMEDIATE`, or a savepoint in the group already open.
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
-        Ok(self.writer.begin_with("BEGIN IMMEDIATE").await?)
+        Ok(self.writer.begin().await?)
     }
 
     /// A connection from the read pool.
@@ -113,14 +122,16 @@ impl Database {
         matches!(self.applied_migrations().await, Ok(n) if n == MIGRATOR.iter().count())
     }
 
-    /// Closes the read pool, checkpoints the WAL into the main file
-    /// (`PRAGMA wal_checkpoint(TRUNCATE)`, which also empties the `-wal` file),
-    /// logs the outcome and closes the writer.
+    /// Closes the read pool, commits the open group, checkpoints the WAL into
+    /// the main file (`PRAGMA wal_checkpoint(TRUNCATE)`, which also empties the
+    /// `-wal` file), logs the outcome and closes the writer.
     pub async fn close(&self) {
         self.reader.close().await;
+        // Dropped back into its pool, which the checkpoint then borrows it from.
+        drop(self.writer.close().await);
         let checkpoint: Result<(i64, i64, i64), _> =
             sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
-                .fetch_one(&self.writer)
+                .fetch_one(&self.writer_pool)
                 .await;
         match checkpoint {
             Ok((0, frames, checkpointed)) => {
@@ -133,7 +144,7 @@ impl Database {
             ),
             Err(error) => tracing::warn!(%error, "WAL checkpoint on close failed"),
         }
-        self.writer.close().await;
+        self.writer_pool.close().await;
     }
 }
 

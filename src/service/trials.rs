@@ -129,11 +129,8 @@ impl App {
         // a reader's (completed_at, id) cursor never skips a later commit.
         let now = Timestamp::now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
-        if let Some(message) = self
-            .optimizer_state(&mut tx, run_id)
-            .await?
-            .reward_error(request.reward)
-        {
+        let state = self.optimizer_state(&mut tx, run_id).await?;
+        if let Some(message) = state.reward_error(request.reward) {
             let mut errors = FieldErrors::default();
             errors.push("reward", message);
             errors.into_result()?;
@@ -166,7 +163,7 @@ impl App {
             late,
         };
         store::trials::transition(&mut tx, trial_id, trial.state, &outcome, now).await?;
-        update_if_due(self, &mut tx, run_id, now).await?;
+        update_if_due(self, &mut tx, run_id, &state, now).await?;
         tx.commit().await?;
         if run.model.is_some() {
             self.schedule_refit(run_id);
@@ -365,16 +362,17 @@ fn finite_snapshot(state: &OptimizerState) -> Option<String> {
 }
 
 /// Runs the optimiser's update when the current generation has enough tells,
-/// in the caller's transaction, and snapshots the new state. The samples come
-/// from the trials table, the source of truth, so a crash between tell and
-/// update cannot lose or double-count one.
+/// in the caller's transaction, and snapshots the new state. `current` is the
+/// run's newest state, read in that transaction. The samples come from the
+/// trials table, the source of truth, so a crash between tell and update
+/// cannot lose or double-count one.
 async fn update_if_due(
     app: &App,
     tx: &mut store::Connection,
     run_id: i64,
+    current: &OptimizerState,
     now: Timestamp,
 ) -> ServiceResult<()> {
-    let current = app.optimizer_state(tx, run_id).await?;
     let Some(rule) = current.update_rule() else {
         return Ok(());
     };
@@ -401,7 +399,7 @@ async fn update_if_due(
             generation,
         })
         .collect();
-    let mut state = OptimizerState::clone(&current);
+    let mut state = current.clone();
     let (state, telemetry) = app
         .cancellable_on_blocking_pool("an update", move |cancel| {
             let telemetry = state.update(&samples, cancel)?.unwrap_or_default();

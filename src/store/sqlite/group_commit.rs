@@ -216,10 +216,6 @@ impl GroupWriter {
         conn
     }
 
-    /// Groups and members committed so far.
-    pub async fn tally(&self) -> Tally {
-        self.0.group.lock().await.committed
-    }
 }
 
 impl Drop for Shared {
@@ -325,6 +321,10 @@ mod tests {
         &store.0.writer
     }
 
+    async fn tally(store: &Store) -> Tally {
+        writer(store).0.group.lock().await.committed
+    }
+
     async fn rows(store: &Store, table: &str) -> Vec<i64> {
         let sql = format!("SELECT id FROM {table} ORDER BY id");
         sqlx::query_scalar(sql.as_str())
@@ -389,7 +389,7 @@ mod tests {
     async fn queued_writers_share_one_commit_and_a_failed_one_rolls_back_alone() {
         let (store, _dir) = fresh_store().await;
         scratch_tables(&store).await;
-        let before = writer(&store).tally().await;
+        let before = tally(&store).await;
         let outcomes = as_one_group(
             &store,
             vec![
@@ -410,7 +410,7 @@ mod tests {
         );
         // Acknowledged means visible to every read connection.
         assert_eq!(rows(&store, "t").await, vec![1, 3]);
-        let after = writer(&store).tally().await;
+        let after = tally(&store).await;
         assert_eq!(
             after,
             Tally {

@@ -19,8 +19,7 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::{Mat, MatMut, MatRef, Par};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
@@ -434,7 +433,8 @@ impl CcmaesState {
             .iter()
             .map(|&i| self.features.eval(&samples[i].context))
             .collect();
-        let mut steps = Mat::<f64>::zeros(n, st.mu);
+        // Column j (contiguous) is the step y_j.
+        let mut steps = vec![0.0; n * st.mu];
         let mut gram = Mat::<f64>::zeros(f, f);
         let mut rhs = Mat::<f64>::zeros(f, n);
         for (j, (&i, phi)) in order[..st.mu].iter().zip(&phis).enumerate() {
@@ -443,7 +443,7 @@ impl CcmaesState {
                 let row = &self.gain[r * f..(r + 1) * f];
                 let mean: f64 = row.iter().zip(phi).map(|(k, p)| k * p).sum();
                 let delta = samples[i].theta[r] - mean;
-                steps[(r, j)] = delta / self.sigma;
+                steps[j * n + r] = delta / self.sigma;
                 for a in 0..f {
                     rhs[(a, r)] += w * phi[a] * delta;
                 }
@@ -498,26 +498,28 @@ impl CcmaesState {
         if cancel.is_cancelled() {
             return self.refuse("cancelled".into());
         }
-        // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ.
+        // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ,
+        // column by column on the lower triangle (axpys over contiguous columns),
+        // then mirrored: C is symmetric, so its row-major and column-major
+        // layouts are the same array.
         let delta_h = (1.0 - h) * st.c_c * (2.0 - st.c_c);
         let decay = 1.0 - st.c_1 - st.c_mu + st.c_1 * delta_h;
-        for (row, pi) in self.cov.chunks_exact_mut(n).zip(&self.path_c) {
-            for (c, pj) in row.iter_mut().zip(&self.path_c) {
-                *c = decay * *c + st.c_1 * pi * pj;
+        for col in 0..n {
+            let lower = &mut self.cov[col * n + col..(col + 1) * n];
+            let scale = st.c_1 * self.path_c[col];
+            for (c, p) in lower.iter_mut().zip(&self.path_c[col..]) {
+                *c = decay * *c + scale * p;
+            }
+            for (w, y) in st.weights.iter().zip(steps.chunks_exact(n)) {
+                let scale = st.c_mu * w * y[col];
+                for (c, yi) in lower.iter_mut().zip(&y[col..]) {
+                    *c += scale * yi;
+                }
             }
         }
-        let weighted = Mat::from_fn(n, st.mu, |r, j| st.weights[j] * steps[(r, j)]);
-        matmul(
-            MatMut::from_column_major_slice_mut(&mut self.cov, n, n),
-            Accum::Add,
-            weighted.as_ref(),
-            steps.transpose(),
-            st.c_mu,
-            Par::Seq,
-        );
-        for i in 0..n {
-            for j in 0..i {
-                self.cov[j * n + i] = self.cov[i * n + j];
+        for col in 0..n {
+            for row in col + 1..n {
+                self.cov[row * n + col] = self.cov[col * n + row];
             }
         }
         if let Err(e) = cholesky_into(&self.cov, n, &mut self.chol) {
@@ -586,14 +588,10 @@ impl CcmaesState {
         let c = &self.cov;
         let mut top = 0.0;
         for _ in 0..CONDITION_ITERATIONS {
-            for (i, b) in buf.iter_mut().enumerate() {
-                *b = c[i * n..(i + 1) * n]
-                    .iter()
-                    .zip(&self.top_eigvec)
-                    .map(|(a, v)| a * v)
-                    .sum();
+            for (b, row) in buf.iter_mut().zip(c.chunks_exact(n)) {
+                *b = linalg::dot(row, &self.top_eigvec);
             }
-            top = buf.iter().zip(&self.top_eigvec).map(|(a, v)| a * v).sum();
+            top = linalg::dot(buf, &self.top_eigvec);
             self.top_eigvec.copy_from_slice(buf);
             normalize(&mut self.top_eigvec);
         }

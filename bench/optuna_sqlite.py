@@ -3,7 +3,7 @@
 One study per sampler, RandomSampler(seed=1) and CmaEsSampler(seed=1) (the
 peer of our `random` and `ccmaes` runs; BENCH_SAMPLERS, default "random,cmaes"),
 10 float params in [-1, 1], objective -sum(x^2) (maximize); K in [1, 8, 32]
-threads each loop study.ask()/study.tell() on one shared RDBStorage for
+threads (BENCH_LEVELS, default "1,8,32") each loop study.ask()/study.tell() on one shared RDBStorage for
 BENCH_SECONDS (default 5) after a 1 s warm-up. Rows: the default SQLite journal
 (rollback/DELETE) and WAL (set by a SQLAlchemy connect event). Prints a markdown
 table; writes JSON to argv[1] if given.
@@ -22,7 +22,7 @@ import sqlalchemy
 from optuna.distributions import FloatDistribution
 
 DIM = 10
-LEVELS = [1, 8, 32]
+LEVELS = [int(k) for k in os.environ.get("BENCH_LEVELS", "1,8,32").split(",")]
 SPACE = {f"x{i}": FloatDistribution(-1.0, 1.0) for i in range(DIM)}
 WAL_FILES = set()  # database files whose new connections get journal_mode=WAL
 

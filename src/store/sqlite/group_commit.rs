@@ -215,7 +215,6 @@ impl GroupWriter {
         self.0.commit_due.notify_one();
         conn
     }
-
 }
 
 impl Drop for Shared {

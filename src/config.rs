@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::core::budget::Budget;
+use crate::store::Location;
 
 /// `--durability`: when a commit is acknowledged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -21,9 +22,10 @@ pub struct ServeConfig {
     /// Address to listen on (port 0 picks a free port; the bound address is printed).
     #[arg(long, env = "APPRENTICE_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
-    /// SQLite database file (created and migrated if needed).
+    /// Database: a SQLite file (created and migrated if needed) or a
+    /// `postgres://user:password@host/database` URL (migrated if needed).
     #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
-    pub db: PathBuf,
+    pub db: Location,
     /// `full` fsyncs every commit before acknowledging it; `normal` survives process
     /// crashes but may lose the last commits on power loss.
     #[arg(
@@ -152,23 +154,23 @@ pub enum TokenCommand {
         /// A label, e.g. the machine the token is for.
         #[arg(long)]
         name: Option<String>,
-        /// SQLite database file (created and migrated if needed).
+        /// Database: a SQLite file (created and migrated if needed) or a `postgres://` URL.
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
-        db: PathBuf,
+        db: Location,
     },
     /// List the tokens (ids, roles, scopes, names; never the tokens).
     List {
-        /// SQLite database file.
+        /// Database: a SQLite file or a `postgres://` URL.
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
-        db: PathBuf,
+        db: Location,
     },
     /// Revoke a token by id.
     Revoke {
         /// The token's id, as printed by `create` and `list`.
         id: i64,
-        /// SQLite database file.
+        /// Database: a SQLite file or a `postgres://` URL.
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
-        db: PathBuf,
+        db: Location,
     },
 }
 

@@ -3,14 +3,13 @@
 //! on an embedded server.
 
 use std::io::IsTerminal;
-use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
 use apprentice::config::{DemoConfig, RoleFlag, ServeConfig, TokenCommand};
 use apprentice::service::auth::{self, Role};
-use apprentice::store::{Durability, Store};
+use apprentice::store::{Durability, Location, Store};
 
 /// Apprentice: contextual robot policy search over HTTP.
 #[derive(Debug, Parser)]
@@ -24,11 +23,11 @@ struct Cli {
 enum Command {
     /// Run the HTTP service (creates and migrates the database if needed).
     Serve(ServeConfig),
-    /// Apply pending migrations to a database file and exit.
+    /// Apply pending migrations to a database and exit.
     Migrate {
-        /// SQLite database file.
+        /// Database: a SQLite file or a `postgres://` URL.
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
-        db: PathBuf,
+        db: Location,
     },
     /// Create, list or revoke bearer tokens (with any active token, `/v1` needs one).
     #[command(subcommand)]
@@ -62,7 +61,7 @@ fn main() -> anyhow::Result<()> {
             Command::Serve(config) => apprentice::server::serve(config).await,
             Command::Migrate { db } => {
                 let applied = apprentice::store::Store::migrate(&db).await?;
-                println!("{}: {applied} migrations applied", db.display());
+                println!("{db}: {applied} migrations applied");
                 Ok(())
             }
             Command::Token(command) => token(command).await,

@@ -55,7 +55,7 @@ pub async fn serve_until(
     app.recover_models().await?;
     let listener = TcpListener::bind(&config.bind).await?;
     let address = listener.local_addr()?;
-    tracing::info!(%address, db = %config.db.display(), "apprentice listening");
+    tracing::info!(%address, db = %config.db, "apprentice listening");
 
     let (stop_tx, stop_rx) = watch::channel(false);
     let reaper = tokio::spawn(reap_leases(

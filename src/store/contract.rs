@@ -16,7 +16,8 @@ use trials::{NewTrialRecord, Outcome, SampleSelection};
 
 /// Instantiates every contract check as a test against the backend that
 /// `$factory().await` opens (it returns the store and a guard that keeps the
-/// database alive).
+/// database alive, or `None`, after saying why, when the backend is not
+/// available: the test then passes without checking anything).
 macro_rules! contract_suite {
     ($backend:ident, $factory:path) => {
         contract_suite!(@tests $backend, $factory;
@@ -39,15 +40,19 @@ macro_rules! contract_suite {
             $(
                 #[tokio::test]
                 async fn $check() {
-                    let (store, _guard) = $factory().await;
+                    let Some((store, _guard)) = $factory().await else {
+                        return;
+                    };
                     super::$check(&store).await;
+                    store.close().await;
                 }
             )+
         }
     };
 }
 
-contract_suite!(sqlite, crate::store::test_support::fresh_store);
+contract_suite!(sqlite, crate::store::test_support::fresh_sqlite_store);
+contract_suite!(postgres, crate::store::test_support::fresh_postgres_store);
 
 /// Inserts a context-free raw task with two parameters and a random-search run
 /// on it; returns the run id.

@@ -5,26 +5,38 @@
 //! every repository function takes, [`StoreError`], [`Timestamp`] and the JSON
 //! column helpers. The repositories themselves (`tasks`, `trials`, …: plain async
 //! functions per aggregate, knowing nothing of HTTP or numerics) and the
-//! connection handling live in one backend module, today [`sqlite`]: one SQLite
+//! connection handling: the repositories are shared by both backends (their SQL
+//! goes through [`sql`], which dispatches to the connection's native driver),
+//! and each backend module holds its connection handling. [`sqlite`]: one SQLite
 //! file with one writer connection (every read-modify-write runs in
-//! `BEGIN IMMEDIATE` on it) and a small pool of read connections. A second
-//! backend is a sibling module with the same items (see docs/ARCHITECTURE.md,
-//! "Storage"); the contract suite in `contract.rs` runs against each one.
-//! Nothing outside `store` names a sqlx type.
+//! `BEGIN IMMEDIATE` on it) and a small pool of read connections. [`postgres`]:
+//! a pool on a PostgreSQL database shared by any number of server instances,
+//! whose write transactions serialize on one advisory lock. [`Location`] picks
+//! the backend at run time (see docs/ARCHITECTURE.md, "Storage"); the contract
+//! suite in `contract.rs` runs against each one. Nothing outside `store` names a
+//! sqlx type.
 
 #[cfg(test)]
 pub(crate) mod contract;
+pub mod demonstrations;
+pub mod fit_status;
+pub mod models;
+pub mod optimizer_states;
+pub mod perception;
+pub mod postgres;
+pub mod runs;
+pub mod sql;
 pub mod sqlite;
+pub mod tasks;
+pub mod tokens;
+pub mod trials;
 
-use sqlite as backend;
-
-pub use backend::{
-    demonstrations, models, optimizer_states, perception, runs, tasks, tokens, trials,
-};
-
+use std::fmt;
 use std::ops::{Deref, DerefMut};
-use std::path::Path;
+use std::path::PathBuf;
 use std::str::FromStr;
+
+use sql::Dialect;
 
 use time::format_description::well_known::Rfc3339;
 use time::OffsetDateTime;
@@ -39,6 +51,10 @@ pub enum StoreError {
     /// Applying the migrations failed.
     #[error("migration error: {0}")]
     Migration(#[from] sqlx::migrate::MigrateError),
+    /// The database has a migration this binary does not know: a newer
+    /// version of the service migrated it.
+    #[error("the database has migration {0}, which this binary does not know: it was migrated by a newer apprentice; run that version (or a newer one) instead")]
+    NewerSchema(i64),
     /// A stored JSON column did not decode.
     #[error("corrupt stored JSON in {column}: {source}")]
     CorruptJson {
@@ -60,21 +76,102 @@ pub enum StoreError {
 /// Result of a store operation.
 pub type StoreResult<T> = Result<T, StoreError>;
 
-/// A connection of the backend, as every repository function takes it; a
-/// [`ReadConnection`] and a [`WriteTransaction`] dereference to one.
-pub type Connection = backend::Connection;
+/// Where the database is: a SQLite file or a PostgreSQL server.
+///
+/// `postgres://…` or `postgresql://…` is a PostgreSQL connection URL; `sqlite:PATH`
+/// or any other text is the path of a SQLite file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Location {
+    /// A SQLite database file.
+    Sqlite(PathBuf),
+    /// A PostgreSQL connection URL.
+    Postgres(String),
+}
+
+impl FromStr for Location {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        if text.starts_with("postgres://") || text.starts_with("postgresql://") {
+            postgres::check_url(text)?;
+            return Ok(Location::Postgres(text.to_owned()));
+        }
+        let path = text
+            .strip_prefix("sqlite://")
+            .or_else(|| text.strip_prefix("sqlite:"))
+            .unwrap_or(text);
+        if path.is_empty() {
+            return Err("the database path is empty".into());
+        }
+        Ok(Location::Sqlite(PathBuf::from(path)))
+    }
+}
+
+impl fmt::Display for Location {
+    /// The file path, or the URL without its password.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Location::Sqlite(path) => write!(f, "{}", path.display()),
+            Location::Postgres(url) => f.write_str(&postgres::redacted(url)),
+        }
+    }
+}
+
+/// A connection, as every repository function takes it; a [`ReadConnection`]
+/// and a [`WriteTransaction`] dereference to one.
+#[derive(Debug)]
+pub struct Connection(Handle);
+
+/// The backend's handle behind a [`Connection`].
+#[derive(Debug)]
+enum Handle {
+    SqliteRead(sqlite::ReadConnection),
+    SqliteWrite(sqlite::WriteTransaction),
+    PostgresRead(postgres::ReadConnection),
+    PostgresWrite(postgres::WriteTransaction),
+}
+
+/// The native connection a statement runs on (see [`sql`]).
+enum Native<'c> {
+    Sqlite(&'c mut sqlx::SqliteConnection),
+    Postgres(&'c mut sqlx::PgConnection),
+}
+
+impl Connection {
+    /// The SQL dialect of this connection's backend.
+    pub fn dialect(&self) -> Dialect {
+        match self.0 {
+            Handle::SqliteRead(_) | Handle::SqliteWrite(_) => Dialect::Sqlite,
+            Handle::PostgresRead(_) | Handle::PostgresWrite(_) => Dialect::Postgres,
+        }
+    }
+
+    fn native(&mut self) -> Native<'_> {
+        match &mut self.0 {
+            Handle::SqliteRead(c) => Native::Sqlite(c),
+            Handle::SqliteWrite(c) => Native::Sqlite(c),
+            Handle::PostgresRead(c) => Native::Postgres(c),
+            Handle::PostgresWrite(c) => Native::Postgres(c),
+        }
+    }
+}
 
 /// An open database.
 #[derive(Clone, Debug)]
-pub struct Store(backend::Database);
+pub struct Store(Database);
+
+#[derive(Clone, Debug)]
+enum Database {
+    Sqlite(sqlite::Database),
+    Postgres(postgres::Database),
+}
 
 /// A connection for reads outside a write transaction; dropping it returns it.
 #[derive(Debug)]
-pub struct ReadConnection(backend::ReadConnection);
+pub struct ReadConnection(Connection);
 
 /// A write transaction; [`WriteTransaction::commit`] ends it, and dropping it rolls back.
 #[derive(Debug)]
-pub struct WriteTransaction(backend::WriteTransaction);
+pub struct WriteTransaction(Connection);
 
 /// When a commit reaches the disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -89,53 +186,95 @@ pub enum Durability {
 }
 
 impl Store {
-    /// Opens (creating if missing) the database at `path` with up to
-    /// `read_connections` read connections, and applies pending migrations.
+    /// Opens the database at `location` (a SQLite file is created if missing)
+    /// with up to `read_connections` read connections, and applies pending
+    /// migrations. A database with migrations newer than this binary is refused.
     pub async fn open(
-        path: &Path,
+        location: &Location,
         read_connections: u32,
         durability: Durability,
     ) -> StoreResult<Store> {
-        Ok(Store(
-            backend::Database::open(path, read_connections, durability).await?,
-        ))
+        let opened = match location {
+            Location::Sqlite(path) => sqlite::Database::open(path, read_connections, durability)
+                .await
+                .map(Database::Sqlite),
+            Location::Postgres(url) => postgres::Database::open(url, read_connections, durability)
+                .await
+                .map(Database::Postgres),
+        };
+        match opened {
+            Ok(database) => Ok(Store(database)),
+            Err(StoreError::Migration(sqlx::migrate::MigrateError::VersionMissing(version))) => {
+                Err(StoreError::NewerSchema(version))
+            }
+            Err(error) => Err(error),
+        }
     }
 
-    /// Applies pending migrations to the database at `path` and closes it;
+    /// Applies pending migrations to the database at `location` and closes it;
     /// returns how many migrations the database has applied.
-    pub async fn migrate(path: &Path) -> StoreResult<usize> {
-        let store = Store::open(path, 1, Durability::Full).await?;
-        let applied = store.0.applied_migrations().await;
+    pub async fn migrate(location: &Location) -> StoreResult<usize> {
+        let store = Store::open(location, 1, Durability::Full).await?;
+        let applied = match &store.0 {
+            Database::Sqlite(db) => db.applied_migrations().await,
+            Database::Postgres(db) => db.applied_migrations().await,
+        };
         store.close().await;
         applied
     }
 
-    /// Starts a write transaction; writes are serialised, one transaction at a time.
+    /// Starts a write transaction; writes are serialised, one transaction at a
+    /// time (on PostgreSQL across every instance on the database).
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
-        Ok(WriteTransaction(self.0.begin_write().await?))
+        Ok(WriteTransaction(Connection(match &self.0 {
+            Database::Sqlite(db) => Handle::SqliteWrite(db.begin_write().await?),
+            Database::Postgres(db) => Handle::PostgresWrite(db.begin_write().await?),
+        })))
     }
 
     /// A read connection, for queries outside write transactions.
     pub async fn read(&self) -> StoreResult<ReadConnection> {
-        Ok(ReadConnection(self.0.read().await?))
+        Ok(ReadConnection(Connection(match &self.0 {
+            Database::Sqlite(db) => Handle::SqliteRead(db.read().await?),
+            Database::Postgres(db) => Handle::PostgresRead(db.read().await?),
+        })))
     }
 
     /// True when the database answers and every embedded migration is applied.
     pub async fn is_ready(&self) -> bool {
-        self.0.is_ready().await
+        match &self.0 {
+            Database::Sqlite(db) => db.is_ready().await,
+            Database::Postgres(db) => db.is_ready().await,
+        }
+    }
+
+    /// Whether several server instances may share this database (PostgreSQL),
+    /// so start-up must leave other instances' work alone.
+    pub fn is_shared(&self) -> bool {
+        matches!(self.0, Database::Postgres(_))
     }
 
     /// Flushes what the backend buffers (SQLite: checkpoints the WAL), logs the
     /// outcome and closes every connection.
     pub async fn close(&self) {
-        self.0.close().await
+        match &self.0 {
+            Database::Sqlite(db) => db.close().await,
+            Database::Postgres(db) => db.close().await,
+        }
     }
 }
 
 impl WriteTransaction {
     /// Commits the transaction.
     pub async fn commit(self) -> StoreResult<()> {
-        Ok(self.0.commit().await?)
+        match (self.0).0 {
+            Handle::SqliteWrite(tx) => tx.commit().await?,
+            Handle::PostgresWrite(tx) => tx.commit().await?,
+            Handle::SqliteRead(_) | Handle::PostgresRead(_) => {
+                unreachable!("a write transaction holds a write handle")
+            }
+        }
+        Ok(())
     }
 }
 
@@ -246,7 +385,7 @@ pub fn parse_stored<T: FromStr>(column: &'static str, text: &str) -> StoreResult
 
 #[cfg(test)]
 pub(crate) mod test_support {
-    use super::{tasks, Connection, Durability, Store, Timestamp};
+    use super::{tasks, Connection, Durability, Location, Store, Timestamp};
 
     /// Inserts a context-free raw task with `dim` parameters; returns its id.
     pub async fn insert_raw_task(conn: &mut Connection, dim: i64) -> i64 {
@@ -269,10 +408,86 @@ pub(crate) mod test_support {
     /// A fresh database in a temporary directory (kept alive by the returned guard).
     pub async fn fresh_store() -> (Store, tempfile::TempDir) {
         let dir = tempfile::tempdir().expect("temp dir");
-        let store = Store::open(&dir.path().join("test.db"), 2, Durability::Full)
+        let location = Location::Sqlite(dir.path().join("test.db"));
+        let store = Store::open(&location, 2, Durability::Full)
             .await
             .expect("open store");
         (store, dir)
+    }
+
+    /// [`fresh_store`] for the contract suite, which skips backends it cannot reach.
+    pub async fn fresh_sqlite_store() -> Option<(Store, tempfile::TempDir)> {
+        Some(fresh_store().await)
+    }
+
+    /// The environment variable naming the test PostgreSQL server: a URL of a
+    /// role that may create databases (scripts/lib/postgres.sh sets it).
+    pub const TEST_POSTGRES: &str = "APPRENTICE_TEST_POSTGRES";
+
+    /// Drops its test database when dropped.
+    #[derive(Debug)]
+    pub struct DropDatabase {
+        admin_url: String,
+        name: String,
+    }
+
+    impl Drop for DropDatabase {
+        fn drop(&mut self) {
+            let (admin_url, name) = (self.admin_url.clone(), self.name.clone());
+            // Drop runs inside the test's runtime, which cannot block on its own
+            // futures: a thread with its own runtime drops the database.
+            let dropped = std::thread::spawn(move || {
+                tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .expect("a runtime")
+                    .block_on(admin_execute(
+                        &admin_url,
+                        &format!("DROP DATABASE {name} WITH (FORCE)"),
+                    ))
+            })
+            .join();
+            if !matches!(dropped, Ok(Ok(()))) {
+                eprintln!("could not drop test database {}", self.name);
+            }
+        }
+    }
+
+    async fn admin_execute(admin_url: &str, sql: &str) -> Result<(), sqlx::Error> {
+        use sqlx::Connection as _;
+        let mut admin = sqlx::PgConnection::connect(admin_url).await?;
+        sqlx::raw_sql(sql).execute(&mut admin).await?;
+        admin.close().await
+    }
+
+    /// The URL of a new, empty database on the test PostgreSQL server, with the
+    /// guard that drops it; `None` (saying so on stderr) when
+    /// [`TEST_POSTGRES`] is unset.
+    pub async fn fresh_postgres_database() -> Option<(String, DropDatabase)> {
+        let Ok(admin_url) = std::env::var(TEST_POSTGRES) else {
+            eprintln!("SKIPPED: PostgreSQL tests need {TEST_POSTGRES}=postgres://… (scripts/test.sh starts a server)");
+            return None;
+        };
+        let name = format!(
+            "apprentice_test_{:016x}",
+            getrandom::u64().expect("OS randomness")
+        );
+        admin_execute(&admin_url, &format!("CREATE DATABASE {name}"))
+            .await
+            .expect("create the test database");
+        let base = admin_url.split('?').next().unwrap_or(&admin_url);
+        let server = base.rsplit_once('/').map_or(base, |(server, _)| server);
+        Some((format!("{server}/{name}"), DropDatabase { admin_url, name }))
+    }
+
+    /// A fresh, migrated database on the test PostgreSQL server; `None` when
+    /// [`TEST_POSTGRES`] is unset.
+    pub async fn fresh_postgres_store() -> Option<(Store, DropDatabase)> {
+        let (url, guard) = fresh_postgres_database().await?;
+        let store = Store::open(&Location::Postgres(url), 2, Durability::Full)
+            .await
+            .expect("open the PostgreSQL store");
+        Some((store, guard))
     }
 }
 

@@ -4,38 +4,22 @@
 //! and a small pool of read connections, all in WAL mode with `busy_timeout`,
 //! foreign keys on and, by default, `synchronous = FULL`, so an acknowledged
 //! commit survives a crash of the process or the machine (see [`Durability`]).
-//! The repository modules hold the SQL; rows are read with `try_get`, so a
-//! missing or mistyped column is a [`StoreError`], never a panic.
-
-pub mod demonstrations;
-pub mod fit_status;
-pub mod models;
-pub mod optimizer_states;
-pub mod perception;
-pub mod runs;
-pub mod tasks;
-pub mod tokens;
-pub mod trials;
+//! The repositories (shared with PostgreSQL, in `store`) hold the SQL.
 
 use std::path::Path;
-use std::str::FromStr;
 use std::time::Duration;
 
 use sqlx::migrate::Migrator;
 use sqlx::pool::PoolConnection;
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::{Sqlite, Transaction};
 
 use super::{Durability, StoreResult};
 
 /// The schema migrations, embedded from `migrations/` at compile time.
 pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
-
-/// A connection of this backend.
-pub type Connection = sqlx::SqliteConnection;
 
 /// A connection borrowed from the read pool.
 pub type ReadConnection = PoolConnection<Sqlite>;
@@ -137,15 +121,9 @@ impl Database {
     }
 }
 
-/// Reads the text column `column` that holds one value of a closed set (a state);
-/// a value no variant spells is a [`super::StoreError::UnknownValue`] naming `qualified`
-/// (`table.column`).
-fn text_enum<T: FromStr>(row: &SqliteRow, column: &str, qualified: &'static str) -> StoreResult<T> {
-    super::parse_stored(qualified, row.try_get(column)?)
-}
-
 #[cfg(test)]
 mod tests {
+    use crate::store::sql::{query, query_scalar};
     use crate::store::test_support::{fresh_store, insert_raw_task};
 
     #[tokio::test]
@@ -153,13 +131,13 @@ mod tests {
         let (store, _dir) = fresh_store().await;
         let mut conn = store.read().await.unwrap();
         let views: Vec<String> =
-            sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'view' ORDER BY name")
-                .fetch_all(&mut *conn)
+            query_scalar("SELECT name FROM sqlite_master WHERE type = 'view' ORDER BY name")
+                .fetch_all(&mut conn)
                 .await
                 .unwrap();
         assert_eq!(views, vec!["learning_curve", "trial_summary"]);
-        let journal: String = sqlx::query_scalar("PRAGMA journal_mode")
-            .fetch_one(&mut *conn)
+        let journal: String = query_scalar("PRAGMA journal_mode")
+            .fetch_one(&mut conn)
             .await
             .unwrap();
         assert_eq!(journal, "wal");
@@ -170,13 +148,13 @@ mod tests {
         let (store, _dir) = fresh_store().await;
         let mut tx = store.begin_write().await.unwrap();
         let task_id = insert_raw_task(&mut tx, 1).await;
-        let result = sqlx::query(
+        let result = query(
             "INSERT INTO demonstrations (task_id, context_json, weights_json, reward, created_at)
-             VALUES (?, '[]', '[0]', ?, 'now')",
+             VALUES ($1, '[]', '[0]', $2, 'now')",
         )
         .bind(task_id)
         .bind(f64::INFINITY)
-        .execute(&mut *tx)
+        .execute(&mut tx)
         .await;
         let error = result.expect_err("an infinite reward must violate the CHECK");
         assert!(error.to_string().contains("CHECK"), "{error}");

@@ -1,7 +1,6 @@
 //! Demonstrations repository.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar, Row};
 
 use crate::api::{Demonstration, Image};
 use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
@@ -36,11 +35,11 @@ pub async fn insert(
     demo: &NewDemonstrationRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO demonstrations (task_id, context_json, weights_json, trajectory_json,
                                      start_json, goal_json, reward, label,
                                      source_demonstration_id, image_json, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11) RETURNING id",
     )
     .bind(task_id)
     .bind(to_json(&demo.context))
@@ -53,13 +52,12 @@ pub async fn insert(
     .bind(demo.source_demonstration)
     .bind(demo.image.as_ref().map(to_json))
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
-fn demonstration_from_row(row: &SqliteRow) -> StoreResult<Demonstration> {
+fn demonstration_from_row(row: &Row) -> StoreResult<Demonstration> {
     Ok(Demonstration {
         id: row.try_get("id")?,
         task_id: row.try_get("task_id")?,
@@ -86,11 +84,11 @@ pub async fn list(
     limit: i64,
     with_images: bool,
 ) -> StoreResult<Vec<Demonstration>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT id, task_id, context_json, weights_json, trajectory_json, reward, label,
-                source_demonstration_id, CASE WHEN ? THEN image_json END AS image_json,
+                source_demonstration_id, CASE WHEN $1 = 1 THEN image_json END AS image_json,
                 created_at
-         FROM demonstrations WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?",
+         FROM demonstrations WHERE task_id = $2 AND id > $3 ORDER BY id LIMIT $4",
     )
     .bind(with_images)
     .bind(task_id)
@@ -105,11 +103,10 @@ pub async fn list(
 pub async fn tasks_of(conn: &mut Connection, ids: &[i64]) -> StoreResult<Vec<(i64, i64)>> {
     let mut found = Vec::with_capacity(ids.len());
     for &id in ids {
-        let task: Option<i64> =
-            sqlx::query_scalar("SELECT task_id FROM demonstrations WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&mut *conn)
-                .await?;
+        let task: Option<i64> = query_scalar("SELECT task_id FROM demonstrations WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&mut *conn)
+            .await?;
         found.extend(task.map(|t| (id, t)));
     }
     Ok(found)
@@ -123,10 +120,10 @@ pub async fn source_weights(
     task_id: i64,
     source_task_id: i64,
 ) -> StoreResult<Vec<(i64, Option<(i64, Vec<f64>)>)>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT d.id, s.id AS source_id, s.weights_json FROM demonstrations d
-         LEFT JOIN demonstrations s ON s.id = d.source_demonstration_id AND s.task_id = ?
-         WHERE d.task_id = ? ORDER BY d.id",
+         LEFT JOIN demonstrations s ON s.id = d.source_demonstration_id AND s.task_id = $1
+         WHERE d.task_id = $2 ORDER BY d.id",
     )
     .bind(source_task_id)
     .bind(task_id)
@@ -149,9 +146,9 @@ pub async fn source_weights(
 
 /// Id and image of every demonstration of a task that carries an image, in id order.
 pub async fn images(conn: &mut Connection, task_id: i64) -> StoreResult<Vec<(i64, Image)>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT id, image_json FROM demonstrations
-         WHERE task_id = ? AND image_json IS NOT NULL ORDER BY id",
+         WHERE task_id = $1 AND image_json IS NOT NULL ORDER BY id",
     )
     .bind(task_id)
     .fetch_all(conn)
@@ -171,8 +168,8 @@ pub async fn all_points(
     conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>)>> {
-    let rows = sqlx::query(
-        "SELECT id, context_json, weights_json FROM demonstrations WHERE task_id = ? ORDER BY id",
+    let rows = query(
+        "SELECT id, context_json, weights_json FROM demonstrations WHERE task_id = $1 ORDER BY id",
     )
     .bind(task_id)
     .fetch_all(conn)
@@ -186,9 +183,9 @@ pub async fn rewarded_points(
     conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>, f64)>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT id, context_json, weights_json, reward FROM demonstrations
-         WHERE task_id = ? AND reward IS NOT NULL ORDER BY id",
+         WHERE task_id = $1 AND reward IS NOT NULL ORDER BY id",
     )
     .bind(task_id)
     .fetch_all(conn)
@@ -202,7 +199,7 @@ pub async fn rewarded_points(
 }
 
 /// (id, context, weights) of a demonstration row.
-fn point_from_row(row: &SqliteRow) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
+fn point_from_row(row: &Row) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
     Ok((
         row.try_get("id")?,
         from_json("demonstrations.context_json", row.try_get("context_json")?)?,
@@ -215,9 +212,9 @@ pub async fn mean_start_goal(
     conn: &mut Connection,
     task_id: i64,
 ) -> StoreResult<Option<(Vec<f64>, Vec<f64>)>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT start_json, goal_json FROM demonstrations
-         WHERE task_id = ? AND start_json IS NOT NULL AND goal_json IS NOT NULL",
+         WHERE task_id = $1 AND start_json IS NOT NULL AND goal_json IS NOT NULL",
     )
     .bind(task_id)
     .fetch_all(&mut *conn)

@@ -1,9 +1,8 @@
 //! Runs repository.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_as, query_scalar, Row};
 
-use super::text_enum;
+use super::sql::text_enum;
 use crate::api::{RunState, Space, TrialCounts, TrialState};
 use crate::store::{from_json, Connection, StoreResult, Timestamp};
 
@@ -53,10 +52,10 @@ pub struct RunRecord {
 
 /// Inserts a run and returns its id.
 pub async fn insert(conn: &mut Connection, run: &NewRunRecord, now: Timestamp) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
                            lease_seconds, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
     )
     .bind(run.task_id)
     .bind(run.model_id)
@@ -67,16 +66,15 @@ pub async fn insert(conn: &mut Connection, run: &NewRunRecord, now: Timestamp) -
     .bind(run.seed as i64)
     .bind(run.lease_seconds as i64)
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
 const SELECT_RUN: &str = "SELECT id, task_id, optimizer_kind, settings_json, space_json, seed,
         lease_seconds, state, generation, created_at FROM runs";
 
-fn run_from_row(row: &SqliteRow) -> StoreResult<RunRecord> {
+fn run_from_row(row: &Row) -> StoreResult<RunRecord> {
     Ok(RunRecord {
         id: row.try_get("id")?,
         task_id: row.try_get("task_id")?,
@@ -93,7 +91,7 @@ fn run_from_row(row: &SqliteRow) -> StoreResult<RunRecord> {
 
 /// The run with this id.
 pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<RunRecord>> {
-    let row = sqlx::query(&format!("{SELECT_RUN} WHERE id = ?"))
+    let row = query(&format!("{SELECT_RUN} WHERE id = $1"))
         .bind(id)
         .fetch_optional(conn)
         .await?;
@@ -107,8 +105,8 @@ pub async fn list(
     after: i64,
     limit: i64,
 ) -> StoreResult<Vec<RunRecord>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_RUN} WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?"
+    let rows = query(&format!(
+        "{SELECT_RUN} WHERE task_id = $1 AND id > $2 ORDER BY id LIMIT $3"
     ))
     .bind(task_id)
     .bind(after)
@@ -134,11 +132,10 @@ pub struct RunStats {
 /// Counts, best reward and success rate of a run's trials.
 pub async fn stats(conn: &mut Connection, run_id: i64) -> StoreResult<RunStats> {
     let mut stats = RunStats::default();
-    let rows =
-        sqlx::query("SELECT state, count(*) AS n FROM trials WHERE run_id = ? GROUP BY state")
-            .bind(run_id)
-            .fetch_all(&mut *conn)
-            .await?;
+    let rows = query("SELECT state, count(*) AS n FROM trials WHERE run_id = $1 GROUP BY state")
+        .bind(run_id)
+        .fetch_all(&mut *conn)
+        .await?;
     for row in rows {
         let n: i64 = row.try_get("n")?;
         let count = match text_enum(&row, "state", "trials.state")? {
@@ -149,24 +146,30 @@ pub async fn stats(conn: &mut Connection, run_id: i64) -> StoreResult<RunStats> 
         };
         *count = n;
     }
-    // The partial indexes of migration 0007, named: without statistics the
-    // planner would scan the `(run_id, state, id)` index and read every row.
-    stats.late_tells = sqlx::query_scalar(
-        "SELECT count(*) FROM trials INDEXED BY trials_late_by_time
-         WHERE run_id = ? AND state = 'completed' AND late = 1",
-    )
+    // SQLite: the partial indexes of migration 0007, named: without statistics
+    // the planner would scan the `(run_id, state, id)` index and read every row.
+    // The cast keeps the mean a double on PostgreSQL (its `avg` of an integer
+    // is a numeric).
+    let dialect = conn.dialect();
+    stats.late_tells = query_scalar(&format!(
+        "SELECT count(*) FROM trials {}
+         WHERE run_id = $1 AND state = 'completed' AND late = 1",
+        dialect.indexed_by("trials_late_by_time")
+    ))
     .bind(run_id)
     .fetch_one(&mut *conn)
     .await?;
-    stats.success_rate = sqlx::query_scalar(
-        "SELECT avg(success) FROM trials INDEXED BY trials_completed_success
-         WHERE run_id = ? AND state = 'completed' AND success IS NOT NULL",
-    )
-    .bind(run_id)
-    .fetch_one(&mut *conn)
-    .await?;
-    stats.best = sqlx::query_as(
-        "SELECT id, reward FROM trials WHERE run_id = ? AND state = 'completed'
+    let success_sql = format!(
+        "SELECT avg(CAST(success AS DOUBLE PRECISION)) FROM trials {}
+         WHERE run_id = $1 AND state = 'completed' AND success IS NOT NULL",
+        dialect.indexed_by("trials_completed_success")
+    );
+    stats.success_rate = query_scalar(&success_sql)
+        .bind(run_id)
+        .fetch_one(&mut *conn)
+        .await?;
+    stats.best = query_as(
+        "SELECT id, reward FROM trials WHERE run_id = $1 AND state = 'completed'
          ORDER BY reward DESC, id LIMIT 1",
     )
     .bind(run_id)
@@ -182,7 +185,7 @@ pub async fn set_progress(
     generation: i64,
     state: RunState,
 ) -> StoreResult<()> {
-    sqlx::query("UPDATE runs SET generation = ?, state = ? WHERE id = ?")
+    query("UPDATE runs SET generation = $1, state = $2 WHERE id = $3")
         .bind(generation)
         .bind(state.as_str())
         .bind(run_id)
@@ -224,7 +227,7 @@ pub async fn overview(
     task_id: Option<i64>,
     limit: i64,
 ) -> StoreResult<Vec<RunOverview>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT r.id, r.task_id, t.name AS task_name, r.model_id, r.optimizer_kind, r.state, r.generation,
                 r.created_at,
                 (SELECT count(*) FROM trials WHERE run_id = r.id AND state = 'leased') AS leased,
@@ -235,8 +238,8 @@ pub async fn overview(
                 (SELECT max(reward) FROM trials WHERE run_id = r.id AND state = 'completed')
                     AS best_reward
          FROM runs r JOIN tasks t ON t.id = r.task_id
-         WHERE ?1 IS NULL OR r.task_id = ?1
-         ORDER BY r.id DESC LIMIT ?2",
+         WHERE $1 IS NULL OR r.task_id = $1
+         ORDER BY r.id DESC LIMIT $2",
     )
     .bind(task_id)
     .bind(limit)

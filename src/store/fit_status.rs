@@ -3,6 +3,7 @@
 //! a restart fails the rows a stopped server left unfinished.
 
 use crate::api::ModelStatus;
+use crate::store::sql::query;
 use crate::store::{Connection, StoreResult, Timestamp};
 
 /// The reason stored for a fit a stopped server left unfinished.
@@ -32,10 +33,10 @@ pub(super) async fn set_fitting(
     now: Timestamp,
 ) -> StoreResult<()> {
     let sql = format!(
-        "UPDATE {} SET status = ?, updated_at = ? WHERE id = ? AND status = ?",
+        "UPDATE {} SET status = $1, updated_at = $2 WHERE id = $3 AND status = $4",
         table.name()
     );
-    sqlx::query(&sql)
+    query(&sql)
         .bind(ModelStatus::Fitting.as_str())
         .bind(now.to_text())
         .bind(id)
@@ -54,10 +55,10 @@ pub(super) async fn set_failed(
     now: Timestamp,
 ) -> StoreResult<()> {
     let sql = format!(
-        "UPDATE {} SET status = ?, error = ?, updated_at = ? WHERE id = ?",
+        "UPDATE {} SET status = $1, error = $2, updated_at = $3 WHERE id = $4",
         table.name()
     );
-    sqlx::query(&sql)
+    query(&sql)
         .bind(ModelStatus::Failed.as_str())
         .bind(error)
         .bind(now.to_text())
@@ -75,10 +76,10 @@ pub(super) async fn fail_unfinished(
     now: Timestamp,
 ) -> StoreResult<u64> {
     let sql = format!(
-        "UPDATE {} SET status = ?, error = ?, updated_at = ? WHERE status IN (?, ?)",
+        "UPDATE {} SET status = $1, error = $2, updated_at = $3 WHERE status IN ($4, $5)",
         table.name()
     );
-    let done = sqlx::query(&sql)
+    let done = query(&sql)
         .bind(ModelStatus::Failed.as_str())
         .bind(INTERRUPTED)
         .bind(now.to_text())

@@ -1,6 +1,6 @@
 //! Optimiser state snapshots: one row per state change of a run's optimiser.
 
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar};
 
 use crate::store::{Connection, StoreResult, Timestamp};
 
@@ -13,9 +13,9 @@ pub async fn insert(
     state_json: &str,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query(
+    query(
         "INSERT INTO optimizer_states (run_id, generation, format_version, state_json, created_at)
-         VALUES (?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(run_id)
     .bind(generation)
@@ -30,17 +30,17 @@ pub async fn insert(
 /// Id of the newest snapshot of a run (snapshots are append-only, so an id names
 /// one immutable state).
 pub async fn latest_id(conn: &mut Connection, run_id: i64) -> StoreResult<Option<i64>> {
-    Ok(sqlx::query_scalar(
-        "SELECT id FROM optimizer_states WHERE run_id = ? ORDER BY id DESC LIMIT 1",
+    Ok(
+        query_scalar("SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1")
+            .bind(run_id)
+            .fetch_optional(conn)
+            .await?,
     )
-    .bind(run_id)
-    .fetch_optional(conn)
-    .await?)
 }
 
 /// The snapshot with this id: (format version, state JSON).
 pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<(i64, String)>> {
-    let row = sqlx::query("SELECT format_version, state_json FROM optimizer_states WHERE id = ?")
+    let row = query("SELECT format_version, state_json FROM optimizer_states WHERE id = $1")
         .bind(id)
         .fetch_optional(conn)
         .await?;
@@ -55,13 +55,14 @@ pub async fn history(
     run_id: i64,
     max_points: i64,
 ) -> StoreResult<Vec<(i64, i64, String)>> {
-    let rows = sqlx::query(
+    // The stride ceil(n / max_points) is at least 1: a numbered row means n ≥ 1.
+    let rows = query(
         "SELECT generation, format_version, state_json FROM optimizer_states
          WHERE id IN (
              SELECT id FROM (
                  SELECT id, row_number() OVER (ORDER BY id) AS rn, count(*) OVER () AS n
-                 FROM optimizer_states WHERE run_id = ?1)
-             WHERE (rn - 1) % max(1, (n + ?2 - 1) / ?2) = 0 OR rn = n)
+                 FROM optimizer_states WHERE run_id = $1) AS numbered
+             WHERE (rn - 1) % ((n + $2 - 1) / $2) = 0 OR rn = n)
          ORDER BY id",
     )
     .bind(run_id)

@@ -1,6 +1,6 @@
 //! Tokens repository: bearer tokens, of which only the SHA-256 hash is stored.
 
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar};
 
 use crate::store::{Connection, StoreResult, Timestamp};
 
@@ -55,27 +55,25 @@ pub async fn insert(
     token: &NewTokenRecord<'_>,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
-        "INSERT INTO tokens (hash, role, run_id, name, created_at) VALUES (?, ?, ?, ?, ?)",
+    let id = query_scalar::<i64>(
+        "INSERT INTO tokens (hash, role, run_id, name, created_at) VALUES ($1, $2, $3, $4, $5) RETURNING id",
     )
     .bind(token.hash)
     .bind(token.role)
     .bind(token.run_id)
     .bind(token.name)
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
 /// Every token, revoked ones included, in creation order.
 pub async fn list(conn: &mut Connection) -> StoreResult<Vec<TokenRecord>> {
-    let rows = sqlx::query(
-        "SELECT id, role, run_id, name, created_at, revoked_at FROM tokens ORDER BY id",
-    )
-    .fetch_all(&mut *conn)
-    .await?;
+    let rows =
+        query("SELECT id, role, run_id, name, created_at, revoked_at FROM tokens ORDER BY id")
+            .fetch_all(&mut *conn)
+            .await?;
     rows.iter()
         .map(|row| {
             Ok(TokenRecord {
@@ -92,7 +90,7 @@ pub async fn list(conn: &mut Connection) -> StoreResult<Vec<TokenRecord>> {
 
 /// The tokens that are not revoked, with the task of each run-scoped one.
 pub async fn active(conn: &mut Connection) -> StoreResult<Vec<ActiveToken>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT t.id, t.hash, t.role, t.run_id, r.task_id
          FROM tokens t LEFT JOIN runs r ON r.id = t.run_id
          WHERE t.revoked_at IS NULL ORDER BY t.id",
@@ -116,7 +114,7 @@ pub async fn active(conn: &mut Connection) -> StoreResult<Vec<ActiveToken>> {
 /// when it was revoked before (its revocation time is kept).
 pub async fn revoke(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<Option<bool>> {
     let exists: Option<Option<String>> =
-        sqlx::query_scalar("SELECT revoked_at FROM tokens WHERE id = ?")
+        query_scalar("SELECT revoked_at FROM tokens WHERE id = $1")
             .bind(id)
             .fetch_optional(&mut *conn)
             .await?;
@@ -124,7 +122,7 @@ pub async fn revoke(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResu
         None => Ok(None),
         Some(Some(_)) => Ok(Some(false)),
         Some(None) => {
-            sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ?")
+            query("UPDATE tokens SET revoked_at = $1 WHERE id = $2")
                 .bind(now.to_text())
                 .bind(id)
                 .execute(conn)

@@ -1,7 +1,6 @@
 //! Tasks repository.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar, Row};
 
 use crate::api::Task;
 use crate::store::{from_json, from_json_opt, Connection, StoreResult, Timestamp};
@@ -35,10 +34,10 @@ pub async fn insert(
     task: &NewTaskRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO tasks (name, context_json, context_dim, trajectory_json, encoding_kind,
                             encoding_json, parameter_dim, bounds_json, metadata_json, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
     )
     .bind(&task.name)
     .bind(&task.context_json)
@@ -50,9 +49,8 @@ pub async fn insert(
     .bind(&task.bounds_json)
     .bind(&task.metadata_json)
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
@@ -63,7 +61,7 @@ const SELECT_TASK: &str = "SELECT t.id, t.name, t.context_json, t.trajectory_jso
         (SELECT count(*) FROM runs r WHERE r.task_id = t.id) AS runs
     FROM tasks t";
 
-fn task_from_row(row: &SqliteRow) -> StoreResult<Task> {
+fn task_from_row(row: &Row) -> StoreResult<Task> {
     Ok(Task {
         id: row.try_get("id")?,
         name: row.try_get("name")?,
@@ -82,7 +80,7 @@ fn task_from_row(row: &SqliteRow) -> StoreResult<Task> {
 
 /// The task with this id, with its counts.
 pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<Task>> {
-    let row = sqlx::query(&format!("{SELECT_TASK} WHERE t.id = ?"))
+    let row = query(&format!("{SELECT_TASK} WHERE t.id = $1"))
         .bind(id)
         .fetch_optional(&mut *conn)
         .await?;
@@ -91,8 +89,8 @@ pub async fn get(conn: &mut Connection, id: i64) -> StoreResult<Option<Task>> {
 
 /// Up to `limit` tasks with ids greater than `after`, in id order.
 pub async fn list(conn: &mut Connection, after: i64, limit: i64) -> StoreResult<Vec<Task>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_TASK} WHERE t.id > ? ORDER BY t.id LIMIT ?"
+    let rows = query(&format!(
+        "{SELECT_TASK} WHERE t.id > $1 ORDER BY t.id LIMIT $2"
     ))
     .bind(after)
     .bind(limit)

@@ -2,11 +2,10 @@
 //! (with its fitted state and the state's format version) or `failed` (with the
 //! reason). The kind is stored by its name in the core's table of latent kinds.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_as, query_scalar, Row};
 
 use super::fit_status::{self, FitTable};
-use super::text_enum;
+use super::sql::text_enum;
 use crate::api::{LatentKind, Model, ModelStatus};
 use crate::store::{Connection, StoreError, StoreResult, Timestamp};
 
@@ -17,7 +16,7 @@ pub use super::fit_status::INTERRUPTED;
 
 /// The kind named in the `kind` column; a name the table does not know is a
 /// decoding error.
-fn kind_from_row(row: &SqliteRow) -> StoreResult<LatentKind> {
+fn kind_from_row(row: &Row) -> StoreResult<LatentKind> {
     let name: String = row.try_get("kind")?;
     LatentKind::from_name(&name).ok_or_else(|| StoreError::UnknownValue {
         column: "models.kind",
@@ -25,7 +24,7 @@ fn kind_from_row(row: &SqliteRow) -> StoreResult<LatentKind> {
     })
 }
 
-fn model_from_row(row: &SqliteRow) -> StoreResult<Model> {
+fn model_from_row(row: &Row) -> StoreResult<Model> {
     Ok(Model {
         id: row.try_get("id")?,
         task_id: row.try_get("task_id")?,
@@ -53,9 +52,9 @@ pub async fn insert(
     settings_json: &str,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, created_at, updated_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING id",
     )
     .bind(task_id)
     .bind(kind.name())
@@ -64,9 +63,8 @@ pub async fn insert(
     .bind(ModelStatus::Queued.as_str())
     .bind(now.to_text())
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
@@ -97,10 +95,10 @@ pub async fn set_ready(
     fitted: &FittedModel<'_>,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query(
-        "UPDATE models SET status = ?, log_likelihood = ?, iterations = ?, fit_ms = ?,
-                state_json = ?, state_format_version = ?, error = NULL, updated_at = ?
-         WHERE id = ?",
+    query(
+        "UPDATE models SET status = $1, log_likelihood = $2, iterations = $3, fit_ms = $4,
+                state_json = $5, state_format_version = $6, error = NULL, updated_at = $7
+         WHERE id = $8",
     )
     .bind(ModelStatus::Ready.as_str())
     .bind(fitted.log_likelihood)
@@ -136,8 +134,8 @@ pub async fn state_json(
     conn: &mut Connection,
     model_id: i64,
 ) -> StoreResult<Option<(i64, String)>> {
-    Ok(sqlx::query_as(
-        "SELECT state_format_version, state_json FROM models WHERE id = ? AND status = ?",
+    Ok(query_as(
+        "SELECT state_format_version, state_json FROM models WHERE id = $1 AND status = $2",
     )
     .bind(model_id)
     .bind(ModelStatus::Ready.as_str())
@@ -147,7 +145,7 @@ pub async fn state_json(
 
 /// The model `model_id` of task `task_id`.
 pub async fn get(conn: &mut Connection, task_id: i64, model_id: i64) -> StoreResult<Option<Model>> {
-    let row = sqlx::query(&format!("{SELECT_MODEL} WHERE id = ? AND task_id = ?"))
+    let row = query(&format!("{SELECT_MODEL} WHERE id = $1 AND task_id = $2"))
         .bind(model_id)
         .bind(task_id)
         .fetch_optional(&mut *conn)
@@ -157,7 +155,7 @@ pub async fn get(conn: &mut Connection, task_id: i64, model_id: i64) -> StoreRes
 
 /// The model `model_id`, of any task.
 pub async fn by_id(conn: &mut Connection, model_id: i64) -> StoreResult<Option<Model>> {
-    let row = sqlx::query(&format!("{SELECT_MODEL} WHERE id = ?"))
+    let row = query(&format!("{SELECT_MODEL} WHERE id = $1"))
         .bind(model_id)
         .fetch_optional(&mut *conn)
         .await?;
@@ -171,8 +169,8 @@ pub async fn list(
     after: i64,
     limit: i64,
 ) -> StoreResult<Vec<Model>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_MODEL} WHERE task_id = ? AND id > ? ORDER BY id LIMIT ?"
+    let rows = query(&format!(
+        "{SELECT_MODEL} WHERE task_id = $1 AND id > $2 ORDER BY id LIMIT $3"
     ))
     .bind(task_id)
     .bind(after)
@@ -187,7 +185,8 @@ mod tests {
     use sqlx::migrate::Migrator;
     use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
 
-    use crate::store::{test_support, Durability, Store};
+    use crate::store::sql::{query, query_as};
+    use crate::store::{Durability, Location, Store};
 
     /// Rows written before migration 4 survive it: a ready model's state becomes
     /// format version 1, an unfitted one has none, the run that uses the model
@@ -224,12 +223,19 @@ mod tests {
             .await
             .unwrap();
         let mut conn = pool.acquire().await.unwrap();
-        let task_id = test_support::insert_raw_task(&mut conn, 3).await;
+        let task_id: i64 = sqlx::query_scalar(
+            "INSERT INTO tasks (name, context_json, context_dim, encoding_kind, encoding_json,
+                                parameter_dim, created_at)
+             VALUES ('t', '[]', 0, 'raw', '{\"kind\":\"raw\",\"dim\":3}', 3, 'then') RETURNING id",
+        )
+        .fetch_one(&mut *conn)
+        .await
+        .unwrap();
         sqlx::query(
             "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, state_json,
                                  created_at, updated_at)
-             VALUES (?1, 'pca', 2, '{}', 'ready', '{\"fitted\": true}', 'then', 'then'),
-                    (?1, 'gplvm', 2, '{}', 'queued', NULL, 'then', 'then')",
+             VALUES ($1, 'pca', 2, '{}', 'ready', '{\"fitted\": true}', 'then', 'then'),
+                    ($1, 'gplvm', 2, '{}', 'queued', NULL, 'then', 'then')",
         )
         .bind(task_id)
         .execute(&mut *conn)
@@ -238,7 +244,7 @@ mod tests {
         sqlx::query(
             "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
                                lease_seconds, created_at)
-             VALUES (?, 1, 'random', '{}', '{}', 0, 60, 'then')",
+             VALUES ($1, 1, 'random', '{}', '{}', 0, 60, 'then')",
         )
         .bind(task_id)
         .execute(&mut *conn)
@@ -247,11 +253,13 @@ mod tests {
         drop(conn);
         pool.close().await;
 
-        let store = Store::open(&path, 1, Durability::Full).await.unwrap();
+        let store = Store::open(&Location::Sqlite(path), 1, Durability::Full)
+            .await
+            .unwrap();
         let mut conn = store.read().await.unwrap();
         let versions: Vec<(i64, Option<i64>)> =
-            sqlx::query_as("SELECT id, state_format_version FROM models ORDER BY id")
-                .fetch_all(&mut *conn)
+            query_as("SELECT id, state_format_version FROM models ORDER BY id")
+                .fetch_all(&mut conn)
                 .await
                 .unwrap();
         assert_eq!(versions, [(1, Some(1)), (2, None)]);
@@ -260,16 +268,15 @@ mod tests {
             Some((1, "{\"fitted\": true}".to_owned()))
         );
         let mut tx = store.begin_write().await.unwrap();
-        let dangling: Vec<(String,)> =
-            sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
-                .fetch_all(&mut *tx)
-                .await
-                .unwrap();
+        let dangling: Vec<(String,)> = query_as("SELECT \"table\" FROM pragma_foreign_key_check")
+            .fetch_all(&mut *tx)
+            .await
+            .unwrap();
         assert!(dangling.is_empty(), "{dangling:?}");
-        let unknown_model = sqlx::query(
+        let unknown_model = query(
             "INSERT INTO runs (task_id, model_id, optimizer_kind, settings_json, space_json, seed,
                                lease_seconds, created_at)
-             VALUES (?, 99, 'random', '{}', '{}', 0, 60, 'now')",
+             VALUES ($1, 99, 'random', '{}', '{}', 0, 60, 'now')",
         )
         .bind(task_id)
         .execute(&mut *tx)
@@ -278,9 +285,9 @@ mod tests {
             unknown_model.is_err(),
             "runs.model_id must still reference models"
         );
-        sqlx::query(
+        query(
             "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, created_at, updated_at)
-             VALUES (?, 'a-kind-added-later', 1, '{}', 'queued', 'now', 'now')",
+             VALUES ($1, 'a-kind-added-later', 1, '{}', 'queued', 'now', 'now')",
         )
         .bind(task_id)
         .execute(&mut *tx)

@@ -2,18 +2,17 @@
 //! (with its summary and fitted state) or `failed` (with the reason), like a
 //! latent model's.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar, Row};
 
 use super::fit_status::{self, FitTable};
-use super::text_enum;
+use super::sql::text_enum;
 use crate::api::{ModelStatus, Perception};
 use crate::store::{from_json, from_json_opt, Connection, StoreResult, Timestamp};
 
 const SELECT_PERCEPTION: &str = "SELECT id, task_id, model_id, settings_json, seed, status,
         error, fit_ms, summary_json, created_at FROM perception_models";
 
-fn perception_from_row(row: &SqliteRow) -> StoreResult<Perception> {
+fn perception_from_row(row: &Row) -> StoreResult<Perception> {
     Ok(Perception {
         id: row.try_get("id")?,
         task_id: row.try_get("task_id")?,
@@ -44,10 +43,10 @@ pub async fn insert(
     seed: u64,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO perception_models (task_id, model_id, settings_json, seed, status,
                                         created_at, updated_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING id",
     )
     .bind(task_id)
     .bind(model_id)
@@ -56,9 +55,8 @@ pub async fn insert(
     .bind(ModelStatus::Queued.as_str())
     .bind(now.to_text())
     .bind(now.to_text())
-    .execute(conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(conn)
+    .await?;
     Ok(id)
 }
 
@@ -76,10 +74,10 @@ pub async fn set_ready(
     fit_ms: i64,
     now: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query(
-        "UPDATE perception_models SET status = ?, summary_json = ?, state_json = ?, fit_ms = ?,
-                error = NULL, updated_at = ?
-         WHERE id = ?",
+    query(
+        "UPDATE perception_models SET status = $1, summary_json = $2, state_json = $3, fit_ms = $4,
+                error = NULL, updated_at = $5
+         WHERE id = $6",
     )
     .bind(ModelStatus::Ready.as_str())
     .bind(summary_json)
@@ -111,7 +109,7 @@ pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResu
 /// The fitted state (JSON) of a ready perception model.
 pub async fn state_json(conn: &mut Connection, id: i64) -> StoreResult<Option<String>> {
     Ok(
-        sqlx::query_scalar("SELECT state_json FROM perception_models WHERE id = ? AND status = ?")
+        query_scalar("SELECT state_json FROM perception_models WHERE id = $1 AND status = $2")
             .bind(id)
             .bind(ModelStatus::Ready.as_str())
             .fetch_optional(&mut *conn)
@@ -126,8 +124,8 @@ pub async fn get(
     model_id: i64,
     id: i64,
 ) -> StoreResult<Option<Perception>> {
-    let row = sqlx::query(&format!(
-        "{SELECT_PERCEPTION} WHERE id = ? AND model_id = ? AND task_id = ?"
+    let row = query(&format!(
+        "{SELECT_PERCEPTION} WHERE id = $1 AND model_id = $2 AND task_id = $3"
     ))
     .bind(id)
     .bind(model_id)
@@ -145,8 +143,8 @@ pub async fn list(
     after: i64,
     limit: i64,
 ) -> StoreResult<Vec<Perception>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_PERCEPTION} WHERE task_id = ? AND model_id = ? AND id > ? ORDER BY id LIMIT ?"
+    let rows = query(&format!(
+        "{SELECT_PERCEPTION} WHERE task_id = $1 AND model_id = $2 AND id > $3 ORDER BY id LIMIT $4"
     ))
     .bind(task_id)
     .bind(model_id)

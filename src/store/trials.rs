@@ -6,10 +6,9 @@
 //! (`state = 'completed'`), because SQLite uses a partial index only for a query
 //! whose WHERE clause names the index's literal.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::Row;
+use crate::store::sql::{query, query_scalar, Row};
 
-use super::text_enum;
+use super::sql::text_enum;
 use crate::api::{Trial, TrialState};
 use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
@@ -38,7 +37,7 @@ const SELECT_TRIAL: &str = "SELECT id, run_id, number, state, context_json, late
         weights_json, generation, worker, lease_expires_at, reward, success, late,
         metadata_json, fail_reason, created_at, completed_at FROM trials";
 
-fn trial_from_row(row: &SqliteRow) -> StoreResult<Trial> {
+fn trial_from_row(row: &Row) -> StoreResult<Trial> {
     Ok(Trial {
         id: row.try_get("id")?,
         run_id: row.try_get("run_id")?,
@@ -64,7 +63,7 @@ fn trial_from_row(row: &SqliteRow) -> StoreResult<Trial> {
 /// The next ask number of a run (1 for the first trial).
 pub async fn next_number(conn: &mut Connection, run_id: i64) -> StoreResult<i64> {
     Ok(
-        sqlx::query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = ?")
+        query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = $1")
             .bind(run_id)
             .fetch_one(conn)
             .await?,
@@ -77,10 +76,10 @@ pub async fn insert_leased(
     trial: &NewTrialRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = sqlx::query(
+    let id = query_scalar::<i64>(
         "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
                              generation, worker, lease_expires_at, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
     )
     .bind(trial.run_id)
     .bind(trial.number)
@@ -92,9 +91,8 @@ pub async fn insert_leased(
     .bind(&trial.worker)
     .bind(trial.lease_expires_at.to_text())
     .bind(now.to_text())
-    .execute(&mut *conn)
-    .await?
-    .last_insert_rowid();
+    .fetch_one(&mut *conn)
+    .await?;
     insert_event(
         conn,
         id,
@@ -118,9 +116,9 @@ async fn insert_event(
     worker: Option<&str>,
     detail: Option<&str>,
 ) -> StoreResult<()> {
-    sqlx::query(
+    query(
         "INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
-         VALUES (?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6)",
     )
     .bind(trial_id)
     .bind(from_state.map(TrialState::as_str))
@@ -135,7 +133,7 @@ async fn insert_event(
 
 /// The trial `trial_id` of run `run_id`.
 pub async fn get(conn: &mut Connection, run_id: i64, trial_id: i64) -> StoreResult<Option<Trial>> {
-    let row = sqlx::query(&format!("{SELECT_TRIAL} WHERE id = ? AND run_id = ?"))
+    let row = query(&format!("{SELECT_TRIAL} WHERE id = $1 AND run_id = $2"))
         .bind(trial_id)
         .bind(run_id)
         .fetch_optional(conn)
@@ -155,11 +153,11 @@ pub async fn list(
     // `(run_id, state, id)` index yields the page in id order, without one the
     // primary key does; the combined form sorted every trial of the run.
     let by_state =
-        format!("{SELECT_TRIAL} WHERE run_id = ?1 AND state = ?2 AND id > ?3 ORDER BY id LIMIT ?4");
-    let any_state = format!("{SELECT_TRIAL} WHERE run_id = ?1 AND id > ?2 ORDER BY id LIMIT ?3");
+        format!("{SELECT_TRIAL} WHERE run_id = $1 AND state = $2 AND id > $3 ORDER BY id LIMIT $4");
+    let any_state = format!("{SELECT_TRIAL} WHERE run_id = $1 AND id > $2 ORDER BY id LIMIT $3");
     let query = match state {
-        Some(state) => sqlx::query(&by_state).bind(run_id).bind(state.as_str()),
-        None => sqlx::query(&any_state).bind(run_id),
+        Some(state) => query(&by_state).bind(run_id).bind(state.as_str()),
+        None => query(&any_state).bind(run_id),
     };
     let rows = query.bind(after).bind(limit).fetch_all(&mut *conn).await?;
     rows.iter().map(trial_from_row).collect()
@@ -201,9 +199,9 @@ pub async fn transition(
             metadata,
             late,
         } => {
-            sqlx::query(
-                "UPDATE trials SET state = ?, reward = ?, success = ?, metadata_json = ?,
-                        late = ?, completed_at = ? WHERE id = ?",
+            query(
+                "UPDATE trials SET state = $1, reward = $2, success = $3, metadata_json = $4,
+                        late = $5, completed_at = $6 WHERE id = $7",
             )
             .bind(TrialState::Completed.as_str())
             .bind(reward)
@@ -217,8 +215,8 @@ pub async fn transition(
             TrialState::Completed
         }
         Outcome::Failed { reason } => {
-            sqlx::query(
-                "UPDATE trials SET state = ?, fail_reason = ?, completed_at = ? WHERE id = ?",
+            query(
+                "UPDATE trials SET state = $1, fail_reason = $2, completed_at = $3 WHERE id = $4",
             )
             .bind(TrialState::Failed.as_str())
             .bind(reason)
@@ -252,7 +250,7 @@ pub async fn extend_lease(
     trial_id: i64,
     until: Timestamp,
 ) -> StoreResult<()> {
-    sqlx::query("UPDATE trials SET lease_expires_at = ? WHERE id = ? AND state = 'leased'")
+    query("UPDATE trials SET lease_expires_at = $1 WHERE id = $2 AND state = 'leased'")
         .bind(until.to_text())
         .bind(trial_id)
         .execute(conn)
@@ -262,14 +260,14 @@ pub async fn extend_lease(
 
 /// Marks every leased trial whose lease ended before `now` as expired; returns how many.
 pub async fn expire_lapsed(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
-    let ids: Vec<i64> = sqlx::query_scalar(
-        "SELECT id FROM trials WHERE state = 'leased' AND lease_expires_at < ? ORDER BY id",
+    let ids: Vec<i64> = query_scalar(
+        "SELECT id FROM trials WHERE state = 'leased' AND lease_expires_at < $1 ORDER BY id",
     )
     .bind(now.to_text())
     .fetch_all(&mut *conn)
     .await?;
     for &id in &ids {
-        sqlx::query("UPDATE trials SET state = ? WHERE id = ?")
+        query("UPDATE trials SET state = $1 WHERE id = $2")
             .bind(TrialState::Expired.as_str())
             .bind(id)
             .execute(&mut *conn)
@@ -294,9 +292,9 @@ pub async fn completed_points(
     conn: &mut Connection,
     run_id: i64,
 ) -> StoreResult<Vec<CompletedPoint>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT id, context_json, latent_json, weights_json, reward FROM trials
-         WHERE run_id = ? AND state = 'completed' ORDER BY completed_at, id",
+         WHERE run_id = $1 AND state = 'completed' ORDER BY completed_at, id",
     )
     .bind(run_id)
     .fetch_all(conn)
@@ -317,9 +315,9 @@ pub async fn completed_points(
 /// Trials of a run that are leased and not yet told, as (context, latent, weights)
 /// in ask order: the pending points a surrogate must not suggest again.
 pub async fn pending_points(conn: &mut Connection, run_id: i64) -> StoreResult<Vec<PendingPoint>> {
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT context_json, latent_json, weights_json FROM trials
-         WHERE run_id = ? AND state = 'leased' ORDER BY id",
+         WHERE run_id = $1 AND state = 'leased' ORDER BY id",
     )
     .bind(run_id)
     .fetch_all(conn)
@@ -352,8 +350,8 @@ pub async fn count_completed_in_generation(
     run_id: i64,
     generation: i64,
 ) -> StoreResult<usize> {
-    let n: i64 = sqlx::query_scalar(
-        "SELECT count(*) FROM trials WHERE run_id = ? AND state = 'completed' AND generation = ?",
+    let n: i64 = query_scalar(
+        "SELECT count(*) FROM trials WHERE run_id = $1 AND state = 'completed' AND generation = $2",
     )
     .bind(run_id)
     .bind(generation)
@@ -395,10 +393,10 @@ pub async fn samples(
 ) -> StoreResult<Vec<(Vec<f64>, Vec<f64>, f64, i64)>> {
     let rows = match selection {
         SampleSelection::Generation { generation, limit } => {
-            sqlx::query(
+            query(
                 "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
-                 WHERE run_id = ? AND state = 'completed' AND generation = ?
-                 ORDER BY completed_at, id LIMIT ?",
+                 WHERE run_id = $1 AND state = 'completed' AND generation = $2
+                 ORDER BY completed_at, id LIMIT $3",
             )
             .bind(run_id)
             .bind(generation)
@@ -407,10 +405,10 @@ pub async fn samples(
             .await?
         }
         SampleSelection::Recent { limit } => {
-            let mut rows = sqlx::query(
+            let mut rows = query(
                 "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
-                 WHERE run_id = ? AND state = 'completed'
-                 ORDER BY completed_at DESC, id DESC LIMIT ?",
+                 WHERE run_id = $1 AND state = 'completed'
+                 ORDER BY completed_at DESC, id DESC LIMIT $2",
             )
             .bind(run_id)
             .bind(limit as i64)
@@ -420,10 +418,10 @@ pub async fn samples(
             rows
         }
         SampleSelection::Best { limit } => {
-            sqlx::query(
+            query(
                 "SELECT context_json, coalesce(latent_json, weights_json) AS searched_json, reward, generation FROM trials
-                 WHERE run_id = ? AND state = 'completed'
-                 ORDER BY reward DESC, completed_at, id LIMIT ?",
+                 WHERE run_id = $1 AND state = 'completed'
+                 ORDER BY reward DESC, completed_at, id LIMIT $2",
             )
             .bind(run_id)
             .bind(limit as i64)
@@ -485,10 +483,10 @@ pub async fn curve(
     limit: i64,
 ) -> StoreResult<Vec<CurvePoint>> {
     let (at, id) = after.unwrap_or(("", 0));
-    let rows = sqlx::query(
+    let rows = query(
         "SELECT id, number, reward, success, late, completed_at FROM trials
-         WHERE run_id = ?1 AND state = 'completed' AND (completed_at, id) > (?2, ?3)
-         ORDER BY completed_at, id LIMIT ?4",
+         WHERE run_id = $1 AND state = 'completed' AND (completed_at, id) > ($2, $3)
+         ORDER BY completed_at, id LIMIT $4",
     )
     .bind(run_id)
     .bind(at)
@@ -512,10 +510,11 @@ pub async fn curve(
 
 /// The `limit` most recent late tells of a run, newest first.
 pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> StoreResult<Vec<Trial>> {
-    let rows = sqlx::query(&format!(
-        "{SELECT_TRIAL} INDEXED BY trials_late_by_time
-         WHERE run_id = ? AND state = 'completed' AND late = 1
-         ORDER BY completed_at DESC, id DESC LIMIT ?"
+    let rows = query(&format!(
+        "{SELECT_TRIAL} {}
+         WHERE run_id = $1 AND state = 'completed' AND late = 1
+         ORDER BY completed_at DESC, id DESC LIMIT $2",
+        conn.dialect().indexed_by("trials_late_by_time")
     ))
     .bind(run_id)
     .bind(limit)
@@ -528,11 +527,12 @@ pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> Store
 mod tests {
     use super::*;
     use crate::store::contract::{lease, run_fixture};
+    use crate::store::sql::query_as;
     use crate::store::test_support::fresh_store;
     use crate::store::StoreError;
 
     async fn events(conn: &mut Connection) -> Vec<(Option<String>, String, Option<String>)> {
-        sqlx::query_as("SELECT from_state, to_state, detail FROM trial_events ORDER BY id")
+        query_as("SELECT from_state, to_state, detail FROM trial_events ORDER BY id")
             .fetch_all(conn)
             .await
             .unwrap()
@@ -586,7 +586,7 @@ mod tests {
         let run_id = run_fixture(&store).await;
         lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
         let mut conn = store.read().await.unwrap();
-        let row = sqlx::query("SELECT id, run_id, number FROM trials")
+        let row = query("SELECT id, run_id, number FROM trials")
             .fetch_one(&mut *conn)
             .await
             .unwrap();
@@ -605,10 +605,10 @@ mod tests {
         let mut conn = store.read().await.unwrap();
         // The schema's CHECK keeps unknown states out of the table, so the query
         // puts one in the row it reads.
-        let row = sqlx::query(
+        let row = query(
             "SELECT id, run_id, number, 'done' AS state, context_json, latent_json,
                     weights_json, generation, worker, lease_expires_at, reward, success, late,
-                    metadata_json, fail_reason, created_at, completed_at FROM trials WHERE id = ?",
+                    metadata_json, fail_reason, created_at, completed_at FROM trials WHERE id = $1",
         )
         .bind(id)
         .fetch_one(&mut *conn)
@@ -627,17 +627,16 @@ mod tests {
         let run_id = run_fixture(&store).await;
         let id = lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
         let mut tx = store.begin_write().await.unwrap();
-        let result = sqlx::query("UPDATE trials SET state = 'completed' WHERE id = ?")
+        let result = query("UPDATE trials SET state = 'completed' WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await;
         let message = result.expect_err("the schema refuses a completed trial without reward");
         assert!(message.to_string().contains("CHECK"), "{message}");
-        let with_reward =
-            sqlx::query("UPDATE trials SET state = 'completed', reward = 1 WHERE id = ?")
-                .bind(id)
-                .execute(&mut *tx)
-                .await;
+        let with_reward = query("UPDATE trials SET state = 'completed', reward = 1 WHERE id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await;
         assert!(with_reward.is_ok(), "{with_reward:?}");
     }
 }

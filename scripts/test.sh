@@ -7,6 +7,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# The PostgreSQL backend's tests (the store contract suite and tests/postgres.rs)
+# run against $APPRENTICE_TEST_POSTGRES; without one, a throwaway cluster is
+# started here when a PostgreSQL server is installed (scripts/lib/postgres.sh),
+# and the tests say they skip otherwise.
+source scripts/lib/postgres.sh
+if [ -z "${APPRENTICE_TEST_POSTGRES:-}" ] && postgres_bin >/dev/null; then
+    echo "== PostgreSQL (throwaway cluster for the tests)"
+    start_postgres
+    trap stop_postgres EXIT
+fi
+
 echo "== Rust tests (cargo test --workspace)"
 log=$(mktemp)
 cargo test --workspace --locked 2>&1 | tee "$log"

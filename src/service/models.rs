@@ -81,8 +81,16 @@ pub(super) struct FitProgress {
 
 impl App {
     /// Fails the fits (latent and perception models) a previous server left
-    /// `queued` or `fitting`; called at start-up.
+    /// `queued` or `fitting`; called at start-up. On a database several
+    /// instances share (PostgreSQL) the unfinished fits may be running on
+    /// another instance, so none is failed (see docs/RELIABILITY.md).
     pub async fn recover_models(&self) -> ServiceResult<u64> {
+        if self.store.is_shared() {
+            tracing::info!(
+                "shared database: unfinished fits are left to the instances running them"
+            );
+            return Ok(0);
+        }
         let mut tx = self.store.begin_write().await?;
         let failed = store::models::fail_unfinished(&mut tx, Timestamp::now()).await?;
         tx.commit().await?;

@@ -50,6 +50,24 @@ impl Server {
         extra: &[&str],
     ) -> Result<Server, String> {
         let db = dir.path().join("apprentice.db");
+        Server::try_start_db(dir, db.as_os_str(), bind, extra)
+    }
+
+    /// Starts a server on the database `db` (a file or a `postgres://` URL),
+    /// logging to `dir`; `db` must be UTF-8.
+    pub fn start_db(dir: Arc<tempfile::TempDir>, db: &str, extra: &[&str]) -> Server {
+        Server::try_start_db(dir, db.as_ref(), "127.0.0.1:0", extra)
+            .unwrap_or_else(|log| panic!("server did not start; log: {log}"))
+    }
+
+    /// Like [`Server::start_db`] on `bind`; a server that does not come up is an
+    /// error carrying the server's log.
+    pub fn try_start_db(
+        dir: Arc<tempfile::TempDir>,
+        db: &std::ffi::OsStr,
+        bind: &str,
+        extra: &[&str],
+    ) -> Result<Server, String> {
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -58,7 +76,7 @@ impl Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_apprentice"))
             .arg("serve")
             .args(["--bind", bind, "--db"])
-            .arg(&db)
+            .arg(db)
             .args(extra)
             .env("APPRENTICE_LOG", "info")
             .stdout(Stdio::piped())
@@ -83,7 +101,7 @@ impl Server {
         Ok(Server {
             child: Some(child),
             base,
-            db,
+            db: PathBuf::from(db),
             dir,
             http: reqwest::Client::new(),
         })

@@ -1,0 +1,394 @@
+//! The PostgreSQL backend, black-box: bad database URLs fail fast, a database
+//! migrated by a newer binary is refused (on both backends), the token CLI
+//! works on PostgreSQL, and three server instances share one database while 8
+//! workers spread over them ask and tell and the instances are SIGKILLed and
+//! restarted at seeded random moments: every acknowledged tell is stored once,
+//! no trial is leased twice, trial numbers have no duplicates, and every ES
+//! generation is built from a full population exactly once.
+//!
+//! The tests that need a server read its URL from `APPRENTICE_TEST_POSTGRES`
+//! (scripts/test.sh starts a throwaway cluster with scripts/lib/postgres.sh);
+//! without it they say so on stderr and pass without checking.
+
+mod common;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::ops::cli;
+use common::{create_run, create_task, raw_task, Server};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::{json, Value};
+use sqlx::Connection as _;
+
+const TEST_POSTGRES: &str = "APPRENTICE_TEST_POSTGRES";
+
+/// A new empty database on the test server: its URL, or `None` (said on
+/// stderr) without a test server.
+async fn fresh_database() -> Option<String> {
+    let Ok(admin) = std::env::var(TEST_POSTGRES) else {
+        eprintln!("SKIPPED: needs {TEST_POSTGRES}=postgres://… (scripts/test.sh starts a server)");
+        return None;
+    };
+    let name = format!("apprentice_bb_{:016x}", rand::rng().random::<u64>());
+    let mut conn = sqlx::PgConnection::connect(&admin).await.expect("admin");
+    sqlx::raw_sql(&format!("CREATE DATABASE {name}"))
+        .execute(&mut conn)
+        .await
+        .expect("create database");
+    let base = admin.split('?').next().unwrap();
+    Some(format!("{}/{name}", base.rsplit_once('/').unwrap().0))
+}
+
+#[test]
+fn a_malformed_or_unreachable_database_url_fails_fast_with_a_message() {
+    // Nothing listens on port 1: the connection is refused.
+    let started = Instant::now();
+    let unreachable = cli(&["migrate", "--db", "postgres://app@127.0.0.1:1/apprentice"]);
+    let stderr = String::from_utf8_lossy(&unreachable.stderr);
+    assert!(!unreachable.status.success());
+    assert!(
+        started.elapsed() < Duration::from_secs(20),
+        "{:?}",
+        started.elapsed()
+    );
+    assert!(stderr.contains("database error"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let malformed = cli(&["serve", "--db", "postgres://app@127.0.0.1:port/apprentice"]);
+    let stderr = String::from_utf8_lossy(&malformed.stderr);
+    assert!(!malformed.status.success());
+    assert!(stderr.contains("not a usable PostgreSQL URL"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+
+    let password = cli(&["migrate", "--db", "postgres://app:hunter2@127.0.0.1:1/x"]);
+    assert!(!String::from_utf8_lossy(&password.stderr).contains("hunter2"));
+}
+
+/// Adds a migration this binary does not know to the database's migration table.
+async fn add_future_migration<C: sqlx::Connection>(conn: &mut C, placeholder: &str)
+where
+    for<'c> &'c mut C: sqlx::Executor<'c, Database = C::Database>,
+{
+    let sql = format!(
+        "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+         VALUES (9999, 'from the future', {placeholder}, x'00', 0)"
+    );
+    sqlx::raw_sql(&sql)
+        .execute(conn)
+        .await
+        .expect("future migration");
+}
+
+fn assert_refused_as_newer(db: &str) {
+    let output = cli(&["migrate", "--db", db]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{stderr}");
+    assert!(stderr.contains("migration 9999"), "{stderr}");
+    assert!(stderr.contains("newer apprentice"), "{stderr}");
+}
+
+#[tokio::test]
+async fn a_database_migrated_by_a_newer_binary_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("apprentice.db");
+    let file = file.to_str().unwrap();
+    assert!(cli(&["migrate", "--db", file]).status.success());
+    let mut sqlite = sqlx::SqliteConnection::connect(&format!("sqlite:{file}"))
+        .await
+        .unwrap();
+    add_future_migration(&mut sqlite, "1").await;
+    sqlite.close().await.unwrap();
+    assert_refused_as_newer(file);
+
+    let Some(url) = fresh_database().await else {
+        return;
+    };
+    let migrated = cli(&["migrate", "--db", &url]);
+    assert!(migrated.status.success(), "{migrated:?}");
+    let mut pg = sqlx::PgConnection::connect(&url).await.unwrap();
+    add_future_migration(&mut pg, "true").await;
+    pg.close().await.unwrap();
+    assert_refused_as_newer(&url);
+}
+
+#[tokio::test]
+async fn the_token_cli_works_on_postgres() {
+    let Some(url) = fresh_database().await else {
+        return;
+    };
+    let created = cli(&[
+        "token", "create", "--role", "admin", "--name", "lab", "--db", &url,
+    ]);
+    assert!(created.status.success(), "{created:?}");
+    let token = String::from_utf8(created.stdout).unwrap().trim().to_owned();
+    let listed = cli(&["token", "list", "--db", &url]);
+    let listed = String::from_utf8(listed.stdout).unwrap();
+    assert!(listed.contains("admin\t-\tlab"), "{listed}");
+
+    let server = Server::start_db(Arc::new(tempfile::tempdir().unwrap()), &url, &[]);
+    assert_eq!(server.get("/v1/tasks").await.status, 401);
+    let authorized = server
+        .http
+        .get(format!("{}/v1/tasks", server.base))
+        .bearer_auth(&token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(authorized.status(), 200);
+    let revoked = cli(&["token", "revoke", "1", "--db", &url]);
+    assert!(revoked.status.success(), "{revoked:?}");
+}
+
+const INSTANCES: usize = 3;
+const WORKERS: usize = 8;
+const KILLS: usize = 12;
+const POPULATION: usize = 6;
+const LEASE_SECONDS: i64 = 2;
+
+/// What the workers were acknowledged: asks (run, trial) and tells (trial → reward).
+#[derive(Default)]
+struct Acknowledged {
+    asks: Vec<(i64, i64)>,
+    tells: BTreeMap<i64, f64>,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_instances_share_one_database_through_sigkills() {
+    let Some(url) = fresh_database().await else {
+        return;
+    };
+    let started = Instant::now();
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let flags = ["--reaper-interval-ms", "100"];
+    let mut servers: Vec<Server> = (0..INSTANCES)
+        .map(|_| Server::start_db(dir.clone(), &url, &flags))
+        .collect();
+    let bases: Arc<Mutex<Vec<String>>> =
+        Arc::new(Mutex::new(servers.iter().map(|s| s.base.clone()).collect()));
+
+    let task = create_task(&servers[0], raw_task()).await;
+    let random = create_run(
+        &servers[1],
+        task,
+        json!({"optimizer": {"kind": "random"}, "seed": 3, "lease_seconds": LEASE_SECONDS}),
+    )
+    .await;
+    let ccmaes = create_run(
+        &servers[2],
+        task,
+        json!({
+            "optimizer": {"kind": "ccmaes", "mean": [0, 0, 0], "sigma": 1.0, "population": POPULATION},
+            "seed": 4,
+            "lease_seconds": LEASE_SECONDS
+        }),
+    )
+    .await;
+
+    let acknowledged = Arc::new(Mutex::new(Acknowledged::default()));
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let workers: Vec<_> = (0..WORKERS)
+        .map(|index| {
+            let (bases, acknowledged, stop) = (bases.clone(), acknowledged.clone(), stop.clone());
+            tokio::spawn(worker(index, [random, ccmaes], bases, acknowledged, stop))
+        })
+        .collect();
+
+    // SIGKILL one instance at a time at seeded random moments and restart it.
+    let mut schedule = ChaCha8Rng::seed_from_u64(18);
+    for _ in 0..KILLS {
+        tokio::time::sleep(Duration::from_millis(schedule.random_range(100..500))).await;
+        let victim = schedule.random_range(0..INSTANCES);
+        servers[victim].kill();
+        servers[victim] = Server::start_db(dir.clone(), &url, &flags);
+        bases.lock().unwrap()[victim] = servers[victim].base.clone();
+    }
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    for worker in workers {
+        worker.await.expect("worker");
+    }
+
+    let mut db = sqlx::PgConnection::connect(&url).await.unwrap();
+    // Wait out the leases the workers abandoned (any instance reaps them).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let leased: i64 = sqlx::query_scalar("SELECT count(*) FROM trials WHERE state = 'leased'")
+            .fetch_one(&mut db)
+            .await
+            .unwrap();
+        if leased == 0 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "{leased} leases never expired");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    let acknowledged = acknowledged.lock().unwrap();
+    // Every acknowledged ask is a stored trial, each leased exactly once.
+    let rows: Vec<(i64, i64, i64, String, Option<f64>)> =
+        sqlx::query_as("SELECT id, run_id, number, state, reward FROM trials ORDER BY id")
+            .fetch_all(&mut db)
+            .await
+            .unwrap();
+    let stored: BTreeMap<i64, (i64, i64, String, Option<f64>)> = rows
+        .into_iter()
+        .map(|(id, run, number, state, reward)| (id, (run, number, state, reward)))
+        .collect();
+    let asked: BTreeSet<(i64, i64)> = acknowledged.asks.iter().copied().collect();
+    assert_eq!(
+        asked.len(),
+        acknowledged.asks.len(),
+        "a trial was handed out twice"
+    );
+    for (run, id) in &asked {
+        assert_eq!(stored.get(id).map(|t| t.0), Some(*run), "ask {id} lost");
+    }
+    let leases: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM trial_events WHERE to_state = 'leased' GROUP BY trial_id
+         ORDER BY count(*) DESC LIMIT 1",
+    )
+    .fetch_one(&mut db)
+    .await
+    .unwrap();
+    assert_eq!(leases, 1, "a trial was leased twice");
+    // Trial numbers are 1..=n per run, without duplicates or gaps.
+    for run in [random, ccmaes] {
+        let numbers: Vec<i64> = stored
+            .values()
+            .filter(|t| t.0 == run)
+            .map(|t| t.1)
+            .collect();
+        assert_eq!(numbers, (1..=numbers.len() as i64).collect::<Vec<_>>());
+    }
+    // Every acknowledged tell is stored with its reward.
+    for (id, reward) in &acknowledged.tells {
+        let trial = &stored[id];
+        assert_eq!(trial.2, "completed", "tell of {id} lost");
+        assert_eq!(trial.3, Some(*reward));
+    }
+    // ES: one snapshot per generation 0..=G in order, each update from a full
+    // population, and the run's generation is the newest snapshot's.
+    let snapshots: Vec<i64> =
+        sqlx::query_scalar("SELECT generation FROM optimizer_states WHERE run_id = $1 ORDER BY id")
+            .bind(ccmaes)
+            .fetch_all(&mut db)
+            .await
+            .unwrap();
+    let generation: i64 = sqlx::query_scalar("SELECT generation FROM runs WHERE id = $1")
+        .bind(ccmaes)
+        .fetch_one(&mut db)
+        .await
+        .unwrap();
+    assert_eq!(snapshots, (0..=generation).collect::<Vec<_>>());
+    assert!(generation >= 3, "too few updates to test: {generation}");
+    let per_generation: Vec<(i64, i64)> = sqlx::query_as(
+        "SELECT generation, count(*) FROM trials WHERE run_id = $1 AND state = 'completed'
+         GROUP BY generation ORDER BY generation",
+    )
+    .bind(ccmaes)
+    .fetch_all(&mut db)
+    .await
+    .unwrap();
+    for (g, n) in &per_generation {
+        if *g < generation {
+            assert!(
+                *n >= POPULATION as i64,
+                "generation {g} updated from {n} tells"
+            );
+        }
+    }
+    eprintln!(
+        "{} asks, {} tells acknowledged over {INSTANCES} instances, {KILLS} SIGKILLs, \
+         ccmaes generation {generation}, {:.1} s",
+        acknowledged.asks.len(),
+        acknowledged.tells.len(),
+        started.elapsed().as_secs_f64()
+    );
+}
+
+/// One worker: ask and tell in turn on the runs, sending each request to the
+/// next instance (round robin) and moving on to the next one when an instance
+/// does not answer; records what was acknowledged.
+async fn worker(
+    index: usize,
+    runs: [i64; 2],
+    bases: Arc<Mutex<Vec<String>>>,
+    acknowledged: Arc<Mutex<Acknowledged>>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+) {
+    let client = reqwest::Client::builder()
+        .timeout(Duration::from_secs(5))
+        .connect_timeout(Duration::from_secs(1))
+        .build()
+        .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(100 + index as u64);
+    let mut turn = index;
+    let mut iteration = 0;
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        let run = runs[iteration % runs.len()];
+        iteration += 1;
+        let context = 1.0 + rng.random::<f64>();
+        let ask = json!({"context": [context], "worker": format!("w{index}")});
+        let trial = post_round_robin(
+            &client,
+            &bases,
+            &mut turn,
+            &format!("/v1/runs/{run}/ask"),
+            &ask,
+        )
+        .await;
+        let id = trial["id"].as_i64().unwrap();
+        acknowledged.lock().unwrap().asks.push((run, id));
+        if rng.random::<f64>() < 0.03 {
+            continue; // the worker gives up silently: the lease must lapse
+        }
+        let reward = -context
+            * trial["weights"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|w| (w.as_f64().unwrap() - 0.5).powi(2))
+                .sum::<f64>();
+        let path = format!("/v1/runs/{run}/trials/{id}/tell");
+        let told = post_round_robin(
+            &client,
+            &bases,
+            &mut turn,
+            &path,
+            &json!({"reward": reward}),
+        )
+        .await;
+        assert_eq!(told["state"], "completed");
+        acknowledged.lock().unwrap().tells.insert(id, reward);
+    }
+}
+
+/// POSTs `body` to the instances in turn until one answers; the answer must be 200.
+async fn post_round_robin(
+    client: &reqwest::Client,
+    bases: &Mutex<Vec<String>>,
+    turn: &mut usize,
+    path: &str,
+    body: &Value,
+) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        assert!(Instant::now() < deadline, "no instance answered for 60 s");
+        let base = {
+            let bases = bases.lock().unwrap();
+            *turn = (*turn + 1) % bases.len();
+            bases[*turn].clone()
+        };
+        let Ok(response) = client.post(format!("{base}{path}")).json(body).send().await else {
+            continue;
+        };
+        let status = response.status().as_u16();
+        let Ok(text) = response.text().await else {
+            continue; // killed mid-response
+        };
+        assert_eq!(status, 200, "{path}: {text}");
+        return serde_json::from_str(&text).unwrap();
+    }
+}

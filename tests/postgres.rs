@@ -32,7 +32,10 @@ async fn fresh_database() -> Option<String> {
         eprintln!("SKIPPED: needs {TEST_POSTGRES}=postgres://… (scripts/test.sh starts a server)");
         return None;
     };
-    let name = format!("apprentice_bb_{:016x}", rand::rng().random::<u64>());
+    let name = format!(
+        "apprentice_bb_{:016x}",
+        getrandom::u64().expect("OS randomness")
+    );
     let mut conn = sqlx::PgConnection::connect(&admin).await.expect("admin");
     sqlx::raw_sql(&format!("CREATE DATABASE {name}"))
         .execute(&mut conn)
@@ -67,14 +70,15 @@ fn a_malformed_or_unreachable_database_url_fails_fast_with_a_message() {
     assert!(!String::from_utf8_lossy(&password.stderr).contains("hunter2"));
 }
 
-/// Adds a migration this binary does not know to the database's migration table.
-async fn add_future_migration<C: sqlx::Connection>(conn: &mut C, placeholder: &str)
+/// Adds a migration this binary does not know to the database's migration
+/// table; `success` and `checksum` are the dialect's literals.
+async fn add_future_migration<C: sqlx::Connection>(conn: &mut C, success: &str, checksum: &str)
 where
     for<'c> &'c mut C: sqlx::Executor<'c, Database = C::Database>,
 {
     let sql = format!(
         "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
-         VALUES (9999, 'from the future', {placeholder}, x'00', 0)"
+         VALUES (9999, 'from the future', {success}, {checksum}, 0)"
     );
     sqlx::raw_sql(&sql)
         .execute(conn)
@@ -99,7 +103,7 @@ async fn a_database_migrated_by_a_newer_binary_is_refused() {
     let mut sqlite = sqlx::SqliteConnection::connect(&format!("sqlite:{file}"))
         .await
         .unwrap();
-    add_future_migration(&mut sqlite, "1").await;
+    add_future_migration(&mut sqlite, "1", "x'00'").await;
     sqlite.close().await.unwrap();
     assert_refused_as_newer(file);
 
@@ -109,7 +113,7 @@ async fn a_database_migrated_by_a_newer_binary_is_refused() {
     let migrated = cli(&["migrate", "--db", &url]);
     assert!(migrated.status.success(), "{migrated:?}");
     let mut pg = sqlx::PgConnection::connect(&url).await.unwrap();
-    add_future_migration(&mut pg, "true").await;
+    add_future_migration(&mut pg, "true", "'\\x00'::bytea").await;
     pg.close().await.unwrap();
     assert_refused_as_newer(&url);
 }

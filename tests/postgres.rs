@@ -229,7 +229,7 @@ async fn three_instances_share_one_database_through_sigkills() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 
-    let acknowledged = acknowledged.lock().unwrap();
+    let acknowledged = std::mem::take(&mut *acknowledged.lock().unwrap());
     // Every acknowledged ask is a stored trial, each leased exactly once.
     let rows: Vec<(i64, i64, i64, String, Option<f64>)> =
         sqlx::query_as("SELECT id, run_id, number, state, reward FROM trials ORDER BY id")

@@ -134,13 +134,11 @@ pub async fn state_json(
     conn: &mut Connection,
     model_id: i64,
 ) -> StoreResult<Option<(i64, String)>> {
-    Ok(query_as(
-        "SELECT state_format_version, state_json FROM models WHERE id = $1 AND status = $2",
-    )
-    .bind(model_id)
-    .bind(ModelStatus::Ready.as_str())
-    .fetch_optional(&mut *conn)
-    .await?)
+    query_as("SELECT state_format_version, state_json FROM models WHERE id = $1 AND status = $2")
+        .bind(model_id)
+        .bind(ModelStatus::Ready.as_str())
+        .fetch_optional(&mut *conn)
+        .await
 }
 
 /// The model `model_id` of task `task_id`.
@@ -269,7 +267,7 @@ mod tests {
         );
         let mut tx = store.begin_write().await.unwrap();
         let dangling: Vec<(String,)> = query_as("SELECT \"table\" FROM pragma_foreign_key_check")
-            .fetch_all(&mut *tx)
+            .fetch_all(&mut tx)
             .await
             .unwrap();
         assert!(dangling.is_empty(), "{dangling:?}");
@@ -279,7 +277,7 @@ mod tests {
              VALUES ($1, 99, 'random', '{}', '{}', 0, 60, 'now')",
         )
         .bind(task_id)
-        .execute(&mut *tx)
+        .execute(&mut tx)
         .await;
         assert!(
             unknown_model.is_err(),
@@ -290,7 +288,7 @@ mod tests {
              VALUES ($1, 'a-kind-added-later', 1, '{}', 'queued', 'now', 'now')",
         )
         .bind(task_id)
-        .execute(&mut *tx)
+        .execute(&mut tx)
         .await
         .expect("the schema leaves the list of kinds to the code");
     }

@@ -30,12 +30,10 @@ pub async fn insert(
 /// Id of the newest snapshot of a run (snapshots are append-only, so an id names
 /// one immutable state).
 pub async fn latest_id(conn: &mut Connection, run_id: i64) -> StoreResult<Option<i64>> {
-    Ok(
-        query_scalar("SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1")
-            .bind(run_id)
-            .fetch_optional(conn)
-            .await?,
-    )
+    query_scalar("SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1")
+        .bind(run_id)
+        .fetch_optional(conn)
+        .await
 }
 
 /// The snapshot with this id: (format version, state JSON).

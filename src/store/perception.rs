@@ -108,13 +108,11 @@ pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResu
 
 /// The fitted state (JSON) of a ready perception model.
 pub async fn state_json(conn: &mut Connection, id: i64) -> StoreResult<Option<String>> {
-    Ok(
-        query_scalar("SELECT state_json FROM perception_models WHERE id = $1 AND status = $2")
-            .bind(id)
-            .bind(ModelStatus::Ready.as_str())
-            .fetch_optional(&mut *conn)
-            .await?,
-    )
+    query_scalar("SELECT state_json FROM perception_models WHERE id = $1 AND status = $2")
+        .bind(id)
+        .bind(ModelStatus::Ready.as_str())
+        .fetch_optional(&mut *conn)
+        .await
 }
 
 /// The perception model `id` of latent model `model_id` of task `task_id`.

@@ -62,12 +62,10 @@ fn trial_from_row(row: &Row) -> StoreResult<Trial> {
 
 /// The next ask number of a run (1 for the first trial).
 pub async fn next_number(conn: &mut Connection, run_id: i64) -> StoreResult<i64> {
-    Ok(
-        query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = $1")
-            .bind(run_id)
-            .fetch_one(conn)
-            .await?,
-    )
+    query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = $1")
+        .bind(run_id)
+        .fetch_one(conn)
+        .await
 }
 
 /// Inserts a leased trial and its creation event; returns the trial id.
@@ -587,7 +585,7 @@ mod tests {
         lease(&store, run_id, Timestamp::now().plus_seconds(60)).await;
         let mut conn = store.read().await.unwrap();
         let row = query("SELECT id, run_id, number FROM trials")
-            .fetch_one(&mut *conn)
+            .fetch_one(&mut conn)
             .await
             .unwrap();
         let error = trial_from_row(&row).expect_err("the row lacks most columns");
@@ -611,7 +609,7 @@ mod tests {
                     metadata_json, fail_reason, created_at, completed_at FROM trials WHERE id = $1",
         )
         .bind(id)
-        .fetch_one(&mut *conn)
+        .fetch_one(&mut conn)
         .await
         .unwrap();
         let error = trial_from_row(&row).expect_err("`done` is no trial state");
@@ -629,13 +627,13 @@ mod tests {
         let mut tx = store.begin_write().await.unwrap();
         let result = query("UPDATE trials SET state = 'completed' WHERE id = $1")
             .bind(id)
-            .execute(&mut *tx)
+            .execute(&mut tx)
             .await;
         let message = result.expect_err("the schema refuses a completed trial without reward");
         assert!(message.to_string().contains("CHECK"), "{message}");
         let with_reward = query("UPDATE trials SET state = 'completed', reward = 1 WHERE id = $1")
             .bind(id)
-            .execute(&mut *tx)
+            .execute(&mut tx)
             .await;
         assert!(with_reward.is_ok(), "{with_reward:?}");
     }

@@ -76,8 +76,14 @@ pub struct App {
     model_based: Arc<model_based::ModelBasedRuns>,
 }
 
-/// A run's decoded optimiser state with the id of the snapshot it came from.
-type CachedState = (i64, Arc<OptimizerState>);
+/// A run's decoded optimiser state, the id of the snapshot it came from and
+/// the store's rollback epoch before it was read ([`Store::rollback_epoch`]).
+#[derive(Debug)]
+struct CachedState {
+    snapshot: i64,
+    epoch: u64,
+    state: Arc<OptimizerState>,
+}
 
 /// What never changes about a run after its creation: its task, seed and lease,
 /// cached so the ask/tell path does not read them from the database every time.
@@ -192,6 +198,9 @@ impl App {
         conn: &mut store::Connection,
         run_id: i64,
     ) -> ServiceResult<(i64, Arc<OptimizerState>)> {
+        // Taken before the reads: a rollback after them moves it, and the
+        // entry cached below is then never trusted.
+        let epoch = self.store.rollback_epoch();
         let id = store::optimizer_states::latest_id(conn, run_id)
             .await?
             .ok_or_else(|| {
@@ -202,8 +211,8 @@ impl App {
             .read()
             .unwrap_or_else(|e| e.into_inner())
             .get(&run_id)
-            .filter(|(cached_id, _)| *cached_id == id)
-            .map(|(_, state)| state.clone());
+            .filter(|cached| cached.snapshot == id && cached.epoch == epoch)
+            .map(|cached| cached.state.clone());
         if let Some(state) = cached {
             return Ok((id, state));
         }
@@ -221,7 +230,14 @@ impl App {
         self.states
             .write()
             .unwrap_or_else(|e| e.into_inner())
-            .insert(run_id, (id, state.clone()));
+            .insert(
+                run_id,
+                CachedState {
+                    snapshot: id,
+                    epoch,
+                    state: state.clone(),
+                },
+            );
         Ok((id, state))
     }
 

@@ -248,6 +248,18 @@ impl Store {
         }
     }
 
+    /// A count that moves whenever a write transaction of this process rolls
+    /// back in a way that may let a later write reuse its row ids (SQLite hands
+    /// out rolled-back ids again; PostgreSQL's sequences never do, so it stays
+    /// 0). A cache filled from a read inside a write transaction keeps the
+    /// count it saw before the read and trusts the entry only while it is unchanged.
+    pub fn rollback_epoch(&self) -> u64 {
+        match &self.0 {
+            Database::Sqlite(db) => db.rollbacks(),
+            Database::Postgres(_) => 0,
+        }
+    }
+
     /// Whether several server instances may share this database (PostgreSQL),
     /// so start-up must leave other instances' work alone.
     pub fn is_shared(&self) -> bool {

@@ -24,13 +24,15 @@
 //! it fails with them, so no acknowledged write ever depended on a lost one.
 
 use std::ops::{Deref, DerefMut};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Weak};
 
 use sqlx::pool::PoolConnection;
 use sqlx::Sqlite;
 use tokio::sync::{oneshot, Mutex, Notify, OwnedMutexGuard};
 
-use super::Connection;
+/// The writer connection's native type.
+type Connection = sqlx::SqliteConnection;
 
 /// What a member waiting for its group's `COMMIT` is told.
 type Verdict = Result<(), String>;
@@ -46,6 +48,8 @@ struct Group {
     waiting: Vec<oneshot::Sender<Verdict>>,
     /// Groups committed, and the members they held, since the writer opened.
     committed: Tally,
+    /// Rollbacks (of a member or a whole group) since the writer opened.
+    rollbacks: Arc<AtomicU64>,
 }
 
 /// How many groups, and how many members in them, were committed.
@@ -63,6 +67,8 @@ struct Shared {
     group: Arc<Mutex<Group>>,
     /// Woken whenever a member starts waiting for a `COMMIT`.
     commit_due: Arc<Notify>,
+    /// The group's rollback count, readable without the lock.
+    rollbacks: Arc<AtomicU64>,
 }
 
 /// The single writer connection, shared by every write transaction, with its
@@ -135,6 +141,7 @@ impl Group {
     }
 
     async fn roll_back_outer(&mut self) {
+        self.rollbacks.fetch_add(1, Ordering::SeqCst);
         self.open = false;
         if let Ok(conn) = self.conn() {
             // Fails harmlessly when SQLite already rolled the transaction back.
@@ -149,6 +156,7 @@ impl Group {
             self.roll_back_outer().await;
             return;
         }
+        self.rollbacks.fetch_add(1, Ordering::SeqCst);
         let outcome = match self.conn() {
             Ok(conn) => match run(conn, "ROLLBACK TO member").await {
                 Ok(()) => run(conn, "RELEASE member").await,
@@ -165,15 +173,29 @@ impl Group {
 impl GroupWriter {
     /// Takes `conn` as the writer connection and starts the committer task.
     pub fn new(conn: PoolConnection<Sqlite>) -> GroupWriter {
+        let rollbacks = Arc::new(AtomicU64::new(0));
         let group = Arc::new(Mutex::new(Group {
             conn: Some(conn),
             open: false,
             waiting: Vec::new(),
             committed: Tally::default(),
+            rollbacks: rollbacks.clone(),
         }));
         let commit_due = Arc::new(Notify::new());
         tokio::spawn(committer(Arc::downgrade(&group), commit_due.clone()));
-        GroupWriter(Arc::new(Shared { group, commit_due }))
+        GroupWriter(Arc::new(Shared {
+            group,
+            commit_due,
+            rollbacks,
+        }))
+    }
+
+    /// How many rollbacks (of one member's part or of a whole group) this
+    /// writer has done. Row ids that a rolled-back write took may be handed out
+    /// again, so a value cached from a read inside a write transaction is only
+    /// known to be committed while this count has not moved.
+    pub fn rollbacks(&self) -> u64 {
+        self.0.rollbacks.load(Ordering::SeqCst)
     }
 
     /// Starts a write transaction: waits for the writer connection, then opens
@@ -313,11 +335,15 @@ mod tests {
     use std::time::{Duration, Instant};
 
     use super::{GroupWriter, Tally};
+    use crate::store::sql::{query, query_scalar};
     use crate::store::test_support::fresh_store;
-    use crate::store::Store;
+    use crate::store::{Database, Store};
 
     fn writer(store: &Store) -> &GroupWriter {
-        &store.0.writer
+        match &store.0 {
+            Database::Sqlite(db) => &db.writer,
+            Database::Postgres(_) => unreachable!("fresh_store opens SQLite"),
+        }
     }
 
     async fn tally(store: &Store) -> Tally {
@@ -326,8 +352,8 @@ mod tests {
 
     async fn rows(store: &Store, table: &str) -> Vec<i64> {
         let sql = format!("SELECT id FROM {table} ORDER BY id");
-        sqlx::query_scalar(sql.as_str())
-            .fetch_all(&mut *store.read().await.unwrap())
+        query_scalar(sql.as_str())
+            .fetch_all(&mut store.read().await.unwrap())
             .await
             .unwrap()
     }
@@ -341,7 +367,7 @@ mod tests {
             "CREATE TABLE child (id INTEGER PRIMARY KEY, \
              t_id INTEGER REFERENCES t(id) DEFERRABLE INITIALLY DEFERRED)",
         ] {
-            sqlx::query(sql).execute(&mut *tx).await.unwrap();
+            query(sql).execute(&mut tx).await.unwrap();
         }
         tx.commit().await.unwrap();
     }
@@ -362,8 +388,8 @@ mod tests {
             handles.push(tokio::spawn(async move {
                 let mut tx = store.begin_write().await.map_err(|e| e.to_string())?;
                 for sql in statements {
-                    sqlx::query(sql)
-                        .execute(&mut *tx)
+                    query(sql)
+                        .execute(&mut tx)
                         .await
                         .map_err(|e| e.to_string())?;
                 }
@@ -389,6 +415,7 @@ mod tests {
         let (store, _dir) = fresh_store().await;
         scratch_tables(&store).await;
         let before = tally(&store).await;
+        let epoch = store.rollback_epoch();
         let outcomes = as_one_group(
             &store,
             vec![
@@ -409,6 +436,8 @@ mod tests {
         );
         // Acknowledged means visible to every read connection.
         assert_eq!(rows(&store, "t").await, vec![1, 3]);
+        // The failed member's rollback moves the epoch caches check.
+        assert_eq!(store.rollback_epoch(), epoch + 1);
         let after = tally(&store).await;
         assert_eq!(
             after,
@@ -423,6 +452,7 @@ mod tests {
     async fn a_failed_commit_fails_every_member_and_keeps_nothing() {
         let (store, _dir) = fresh_store().await;
         scratch_tables(&store).await;
+        let epoch = store.rollback_epoch();
         let outcomes = as_one_group(
             &store,
             vec![
@@ -440,6 +470,7 @@ mod tests {
         }
         assert!(rows(&store, "t").await.is_empty());
         assert!(rows(&store, "child").await.is_empty());
+        assert!(store.rollback_epoch() > epoch);
         // The writer carries on with the next group.
         let outcomes = as_one_group(&store, vec![vec!["INSERT INTO t (id) VALUES (5)"]]).await;
         assert_eq!(outcomes, vec![Ok(())]);
@@ -451,14 +482,14 @@ mod tests {
         let (store, _dir) = fresh_store().await;
         scratch_tables(&store).await;
         let mut tx = store.begin_write().await.unwrap();
-        sqlx::query("INSERT INTO t (id) VALUES (7)")
-            .execute(&mut *tx)
+        query("INSERT INTO t (id) VALUES (7)")
+            .execute(&mut tx)
             .await
             .unwrap();
         drop(tx);
         let mut tx = store.begin_write().await.unwrap();
-        sqlx::query("INSERT INTO t (id) VALUES (8)")
-            .execute(&mut *tx)
+        query("INSERT INTO t (id) VALUES (8)")
+            .execute(&mut tx)
             .await
             .unwrap();
         tx.commit().await.unwrap();

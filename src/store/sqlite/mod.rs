@@ -97,6 +97,11 @@ impl Database {
         Ok(self.writer.begin().await?)
     }
 
+    /// How many rollbacks the writer has done (see [`group_commit::GroupWriter::rollbacks`]).
+    pub fn rollbacks(&self) -> u64 {
+        self.writer.rollbacks()
+    }
+
     /// A connection from the read pool.
     pub async fn read(&self) -> StoreResult<ReadConnection> {
         Ok(self.reader.acquire().await?)

@@ -42,16 +42,18 @@ fn bo_ucb(state: &OptimizerState) -> Result<&BoUcbState, String> {
 }
 
 impl BoUcbHooks {
-    /// The GP on `data` for `state`: the cached one when it was built for the same
-    /// state on a prefix of the same observations (extended by the new rows), else
-    /// a new one. The result replaces the cache entry.
-    fn surrogate(
+    /// Calls `use_gp` with the GP on `data` for `state`: the cached one when it was
+    /// built for the same state on a prefix of the same observations (extended in
+    /// place by the new rows), else a new one, which then replaces the cache
+    /// entry. The GP is lent, never copied (its factor is N² numbers).
+    fn with_surrogate<T>(
         &self,
         run_id: i64,
         state: &Arc<OptimizerState>,
         bo: &BoUcbState,
         data: &Observations,
-    ) -> Result<Option<GaussianProcess>, String> {
+        use_gp: impl FnOnce(Option<&GaussianProcess>) -> T,
+    ) -> Result<T, String> {
         let cached = self
             .surrogates
             .lock()
@@ -62,7 +64,7 @@ impl BoUcbHooks {
                 && c.keys.len() <= data.keys.len()
                 && c.keys[..] == data.keys[..c.keys.len()]
         });
-        let gp = match reusable {
+        let mut gp = match reusable {
             Some(CachedSurrogate {
                 gp: Some(mut gp),
                 keys,
@@ -76,6 +78,7 @@ impl BoUcbHooks {
                 .surrogate(&data.observations)
                 .map_err(|e| format!("surrogate: {e}"))?,
         };
+        let answer = use_gp(gp.as_ref());
         self.surrogates
             .lock()
             .unwrap_or_else(|e| e.into_inner())
@@ -84,10 +87,10 @@ impl BoUcbHooks {
                 CachedSurrogate {
                     state: state.clone(),
                     keys: data.keys.clone(),
-                    gp: gp.clone(),
+                    gp: gp.take(),
                 },
             );
-        Ok(gp)
+        Ok(answer)
     }
 }
 
@@ -98,19 +101,20 @@ impl ModelBasedHooks for BoUcbHooks {
 
     fn suggest(&self, ask: AskInput) -> Result<Vec<f64>, String> {
         let bo = bo_ucb(&ask.state)?;
-        let gp = self.surrogate(ask.run_id, &ask.state, bo, &ask.data)?;
         let first = ask.data.completed == 0 && ask.pending.is_empty();
         let mut rng = ChaCha8Rng::seed_from_u64(ask.seed);
         rng.set_stream(ask.number as u64);
-        let (x, report) = bo
-            .suggest(
-                gp.as_ref(),
-                &ask.data.observations,
-                &ask.pending,
-                &ask.context,
-                first,
-                &mut rng,
-            )
+        let (x, report) = self
+            .with_surrogate(ask.run_id, &ask.state, bo, &ask.data, |gp| {
+                bo.suggest(
+                    gp,
+                    &ask.data.observations,
+                    &ask.pending,
+                    &ask.context,
+                    first,
+                    &mut rng,
+                )
+            })?
             .map_err(|e| e.to_string())?;
         tracing::debug!(
             run_id = ask.run_id,
@@ -178,10 +182,11 @@ impl ModelBasedHooks for BoUcbHooks {
         seed: u64,
     ) -> Result<Greedy, String> {
         let bo = bo_ucb(state)?;
-        let gp = self.surrogate(run_id, state, bo, data)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(POLICY_STREAM);
-        bo.greedy(gp.as_ref(), &data.observations, context, &mut rng)
-            .map_err(|e| e.to_string())
+        self.with_surrogate(run_id, state, bo, data, |gp| {
+            bo.greedy(gp, &data.observations, context, &mut rng)
+        })?
+        .map_err(|e| e.to_string())
     }
 }

@@ -4,7 +4,8 @@
 //!
 //! The optimiser: `candidates` points of a randomly shifted Halton sequence
 //! (Cranley–Patterson rotation, shift drawn from the caller's RNG) in the box,
-//! evaluated in one batched prediction; the best `refine` of them are refined by
+//! evaluated in one batched prediction (screened by a variance bound once the GP
+//! is large, see [`GaussianProcess::best_rows`]); the best `refine` of them are refined by
 //! L-BFGS with analytic gradients on the box reparametrisation x = c + h·sin z
 //! (smooth, every iterate feasible; see `core::gp::optim`), each within
 //! `max_iters` iterations, all within `time_budget_ms`. Deterministic given the
@@ -326,26 +327,36 @@ pub fn maximize<R: Rng>(
         }));
         candidates.extend_from_slice(context);
     }
-    let (means, variances) = gp.predict_rows(Rows {
-        data: &candidates,
-        n: m,
-        d,
-    });
-    let values: Vec<f64> = (0..m)
-        .map(|i| acquisition.value(means[i], variances[i]))
-        .collect();
-    let mut order: Vec<usize> = (0..m).collect();
-    order.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
+    // The best `refine` candidates (at least the best one), exact.
+    let (best, local) = gp.best_rows(
+        Rows {
+            data: &candidates,
+            n: m,
+            d,
+        },
+        settings.refine.max(1),
+        |mean, variance| acquisition.value(mean, variance),
+    );
     let row = |i: usize| -> Vec<f64> { candidates[i * d..i * d + nx].to_vec() };
-    let (mut best_value, mut best_x) = (values[order[0]], row(order[0]));
+    let (mut best_value, mut best_x) = (best[0].1, row(best[0].0));
     let mut evaluations = m;
 
     let scale = gp.standardization().scale;
+    // On a large GP the refinements climb μ + κσ_local, with σ_local the
+    // screening GP's (an upper bound of σ in O(M²) per step, not O(N²)); each
+    // refined point then counts with its exact UCB.
+    let variance_gp = local.as_ref().unwrap_or(gp);
     let objective = |x: &[f64], grad: &mut [f64]| {
-        let p = gp.predict_with_grad(&full(x));
         let (value, dvalue): (f64, Vec<f64>) = match acquisition {
-            Acquisition::Mean => (p.mean, p.mean_grad[..nx].to_vec()),
+            Acquisition::Mean => {
+                let (mean, mean_grad) = gp.mean_with_grad(&full(x));
+                (mean, mean_grad[..nx].to_vec())
+            }
             Acquisition::Ucb { kappa } => {
+                let mut p = variance_gp.predict_with_grad(&full(x));
+                if local.is_some() {
+                    (p.mean, p.mean_grad) = gp.mean_with_grad(&full(x));
+                }
                 let sigma = p.variance.sqrt();
                 let dsigma = |c: usize| {
                     if sigma > SIGMA_FLOOR {
@@ -376,14 +387,21 @@ pub fn maximize<R: Rng>(
         tol_cost: CostTolerance::Absolute(ACQ_TOL_COST),
         stall: None,
     };
-    for &i in order.iter().take(settings.refine) {
+    for &(i, ..) in best.iter().take(settings.refine) {
         if Instant::now() > deadline {
             break;
         }
         if let Some(found) = minimize_in_box(objective, &row(i), lower, upper, &budget) {
             evaluations += found.evaluations;
-            if -found.value * scale > best_value {
-                best_value = -found.value * scale;
+            let value = match local {
+                Some(_) => {
+                    let p = gp.predict(&full(&found.x));
+                    acquisition.value(p.mean, p.variance)
+                }
+                None => -found.value * scale,
+            };
+            if value > best_value {
+                best_value = value;
                 best_x = found.x;
             }
         }

@@ -10,6 +10,8 @@
 //! to the unit cube by the search box and the context bounds, so the kernel's
 //! length-scales and the acquisition search live in [0, 1]^(P + C).
 
+use std::borrow::Cow;
+
 use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -33,6 +35,18 @@ const INITIAL_NOISE: f64 = 1e-2;
 /// Length-scale bounds of a fit (in unit-cube units): shorter than 1 % of the box
 /// is interpolating noise, longer than 100 boxes is a constant.
 const LENGTHSCALE_BOUNDS: [f64; 2] = [1e-2, 1e2];
+/// Relative nugget ρ of the surrogate (see `gp::regression`): it factors
+/// K + ρ·k₀·I. On a smooth noise-free reward the fit drives the noise to its floor
+/// (1e-6) and the signal variance to its bound (1e5): cond(K) ≈ N·1e11, and every
+/// factorization failed and retried with jitter. With ρ = 1e-8, cond ≤ N·1e8
+/// (2e11 at N = 2,000), which a Cholesky factors the first time.
+const NUGGET: f64 = 1e-8;
+/// Past this many observations the kernel is fitted on a seeded random subset of
+/// this size (subset of data); the surrogate still conditions on all of them.
+const FIT_SUBSET: usize = 200;
+/// Past `refit_every_tell_below`, a refit is also due only once the data grew by
+/// 1/`REFIT_GROWTH` of what the last refit saw (10 %), so refits thin out with N.
+const REFIT_GROWTH: usize = 10;
 
 /// The BO-CPS kernel of the VTAE paper (Appendix A.4):
 /// k = c₁·Matérn(ν = 1.5, ARD) + W + c₂, each hyperparameter's initial value and
@@ -136,7 +150,8 @@ pub struct BoUcbSettings {
     pub start: Option<BoStart>,
     /// Refit the kernel on every tell while there are fewer observations than this.
     pub refit_every_tell_below: usize,
-    /// Beyond that, refit every this many new observations.
+    /// Beyond that, refit every this many new observations, or when the
+    /// observations grew by 10 % since the last refit if that is later.
     pub refit_every: usize,
     /// Seeded restarts of the hyperparameter fit (besides the warm start).
     pub restarts: usize,
@@ -467,8 +482,14 @@ impl BoUcbState {
             (Some(mean), Some(scale)) => Standardization { mean, scale },
             _ => Standardization::of(&y),
         };
-        GaussianProcess::with_standardization(self.kernel.clone(), x.as_ref(), &y, standardization)
-            .map(Some)
+        GaussianProcess::conditioned(
+            self.kernel.clone(),
+            x.as_ref(),
+            &y,
+            standardization,
+            NUGGET,
+        )
+        .map(Some)
     }
 
     /// Adds observations to a surrogate built on a prefix of the same data, in O(N²)
@@ -486,23 +507,26 @@ impl BoUcbState {
 
     /// Whether a tell that brings the observations to `n` refits the kernel: on
     /// every new observation below `refit_every_tell_below`, then every
-    /// `refit_every` (never on fewer than 2).
+    /// `refit_every` or every 10 % growth, whichever is sparser (never on fewer
+    /// than 2).
     pub fn refit_due(&self, n: usize) -> bool {
         let s = &self.settings;
-        n >= 2
-            && n != self.fitted_on
-            && (n < s.refit_every_tell_below || n >= self.fitted_on + s.refit_every)
+        let gap = s.refit_every.max(self.fitted_on / REFIT_GROWTH);
+        n >= 2 && n != self.fitted_on && (n < s.refit_every_tell_below || n >= self.fitted_on + gap)
     }
 
     /// Refits the kernel hyperparameters on `observations` (warm-started from the
-    /// current ones, plus seeded restarts) and the target standardization.
+    /// current ones, plus seeded restarts) and the target standardization. Past
+    /// [`FIT_SUBSET`] observations the hyperparameters are fitted on a seeded
+    /// random subset of that size, and the standardization is that of all of them.
     pub fn refit(&mut self, observations: &[Observation], seed: u64) -> Result<(), GpError> {
         let started = std::time::Instant::now();
-        let Some(mut gp) = self.surrogate(observations)? else {
-            return Ok(());
-        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ REFIT_SEED_SALT);
         rng.set_stream(self.generation as u64 + 1);
+        let subset = fit_subset(observations, FIT_SUBSET, &mut rng);
+        let Some(mut gp) = self.surrogate(&subset)? else {
+            return Ok(());
+        };
         let fit = FitSettings {
             restarts: self.settings.restarts,
             max_iters: self.settings.fit_iterations,
@@ -512,7 +536,10 @@ impl BoUcbState {
         };
         let report = gp.fit(&fit, &mut rng)?;
         self.kernel = gp.kernel().clone();
-        let standardization = gp.standardization();
+        let standardization = match subset.len() < observations.len() {
+            true => Standardization::of(&observations.iter().map(|o| o.reward).collect::<Vec<_>>()),
+            false => gp.standardization(),
+        };
         self.target_mean = Some(standardization.mean);
         self.target_scale = Some(standardization.scale);
         self.generation += 1;
@@ -621,10 +648,10 @@ impl BoUcbState {
             .map(|p| self.input(&p.x, &p.context))
             .collect();
         let surrogate = match (gp, fantasies.is_empty()) {
-            (Some(gp), true) => gp.clone(),
-            (Some(gp), false) => gp.with_fantasies(rows(&fantasies).as_ref())?,
+            (Some(gp), true) => Cow::Borrowed(gp),
+            (Some(gp), false) => Cow::Owned(gp.with_fantasies(rows(&fantasies).as_ref())?),
             // Only pending points: a prior GP believing the prior mean at each of them.
-            (None, false) => GaussianProcess::with_standardization(
+            (None, false) => Cow::Owned(GaussianProcess::conditioned(
                 self.kernel.clone(),
                 rows(&fantasies).as_ref(),
                 &vec![0.0; fantasies.len()],
@@ -632,7 +659,8 @@ impl BoUcbState {
                     mean: 0.0,
                     scale: 1.0,
                 },
-            )?,
+                NUGGET,
+            )?),
             (None, true) => {
                 let (x, how) = self
                     .start_point(observations, context)
@@ -743,13 +771,15 @@ impl KindSettings for BoUcbSettings {
             step: StepKind::Request,
             way_out: "use fewer candidates, or search a latent space of the task (POST /v1/tasks/{task_id}/models)",
         };
-        // A refit: each L-BFGS iteration factors the N × N kernel matrix and forms
-        // the gradient of every hyperparameter.
-        let per_iteration = n.powi(3) / 3.0 + 2.0 * n * n * (inputs + 2.0);
+        // A refit: each L-BFGS iteration factors the kernel matrix of the fitted
+        // subset (at most FIT_SUBSET observations) and forms the gradient of every
+        // hyperparameter.
+        let fitted = n.min(FIT_SUBSET as f64);
+        let per_iteration = fitted.powi(3) / 3.0 + 2.0 * fitted * fitted * (inputs + 2.0);
         let refit = Cost {
             subject,
             field: "fit_iterations",
-            working_numbers: n * n * 4.0 + n * inputs,
+            working_numbers: fitted * fitted * 4.0 + n * inputs,
             stored_numbers: 0.0,
             flops: (self.restarts as f64 + 1.0) * self.fit_iterations as f64 * per_iteration,
             step: StepKind::Fit,
@@ -795,6 +825,17 @@ impl KindState for BoUcbState {
     fn sampling_mut(&mut self) -> Option<&mut dyn SamplingOptimizer> {
         None
     }
+}
+
+/// All of `observations` when there are at most `size`, else `size` of them drawn
+/// without replacement by `rng`, in their original order.
+fn fit_subset(observations: &[Observation], size: usize, rng: &mut ChaCha8Rng) -> Vec<Observation> {
+    if observations.len() <= size {
+        return observations.to_vec();
+    }
+    let mut picked = rand::seq::index::sample(rng, observations.len(), size).into_vec();
+    picked.sort_unstable();
+    picked.into_iter().map(|i| observations[i].clone()).collect()
 }
 
 fn rows(points: &[Vec<f64>]) -> Mat<f64> {
@@ -887,6 +928,45 @@ mod tests {
         bo.fitted_on = 7;
         let due: Vec<usize> = (5..14).filter(|&n| bo.refit_due(n)).collect();
         assert_eq!(due, [10, 11, 12, 13]);
+    }
+
+    #[test]
+    fn refits_thin_out_as_the_data_grows() {
+        let mut bo = state(BoUcbSettings::default(), -1.0, 1.0);
+        bo.fitted_on = 60;
+        assert!(!bo.refit_due(69) && bo.refit_due(70), "every 10 while 10 % is less");
+        bo.fitted_on = 500;
+        assert!(!bo.refit_due(549) && bo.refit_due(550), "every 10 % beyond");
+    }
+
+    #[test]
+    fn a_refit_past_the_subset_size_fits_a_seeded_subset() {
+        let observations: Vec<Observation> = (0..FIT_SUBSET + 40)
+            .map(|i| {
+                let t = i as f64 / (FIT_SUBSET + 40) as f64;
+                let x = [2.0 * t - 1.0, (7.0 * t).sin()];
+                observation(x, 10.0 * (3.0 * t).fract(), -x[0] * x[0] - 0.5 * x[1])
+            })
+            .collect();
+        let settings = BoUcbSettings {
+            restarts: 0,
+            fit_iterations: 20,
+            ..BoUcbSettings::default()
+        };
+        let refit = |seed| {
+            let mut bo = state(settings.clone(), -1.0, 1.0);
+            bo.refit(&observations, seed).unwrap();
+            bo
+        };
+        let (a, b) = (refit(3), refit(3));
+        assert_eq!(a.kernel, b.kernel, "deterministic given the seed");
+        assert_ne!(a.kernel, refit(4).kernel, "the subset follows the seed");
+        assert_eq!(a.fitted_on, FIT_SUBSET + 40);
+        // The standardization is that of all observations.
+        let all = Standardization::of(&observations.iter().map(|o| o.reward).collect::<Vec<_>>());
+        assert_eq!((a.target_mean, a.target_scale), (Some(all.mean), Some(all.scale)));
+        // The surrogate conditions on every observation.
+        assert_eq!(a.surrogate(&observations).unwrap().unwrap().n_points(), FIT_SUBSET + 40);
     }
 
     #[test]

@@ -151,9 +151,15 @@ pub fn solve_lower(l: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
 /// Solves `L x = b` in place; `l` is an n×n column-major lower-triangular factor
 /// as a plain buffer (the hot loops keep their factors in `Vec<f64>`).
 pub(crate) fn forward_solve(l: &[f64], b: &mut [f64]) {
+    forward_solve_strided(l, b.len(), b);
+}
+
+/// [`forward_solve`] with column `j` of the factor at `l[j * stride..]`
+/// (`stride` ≥ n: a factor stored with room for more rows).
+pub(crate) fn forward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
     let n = b.len();
     for j in 0..n {
-        let col = &l[j * n..(j + 1) * n];
+        let col = &l[j * stride..j * stride + n];
         b[j] /= col[j];
         let bj = b[j];
         for (bi, lij) in b[j + 1..].iter_mut().zip(&col[j + 1..]) {
@@ -164,9 +170,14 @@ pub(crate) fn forward_solve(l: &[f64], b: &mut [f64]) {
 
 /// Solves `Lᵀ x = b` in place; `l` is an n×n column-major lower-triangular factor.
 pub(crate) fn backward_solve(l: &[f64], b: &mut [f64]) {
+    backward_solve_strided(l, b.len(), b);
+}
+
+/// [`backward_solve`] with column `j` of the factor at `l[j * stride..]`.
+pub(crate) fn backward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
     let n = b.len();
     for j in (0..n).rev() {
-        let col = &l[j * n..(j + 1) * n];
+        let col = &l[j * stride..j * stride + n];
         b[j] = (b[j] - dot(&b[j + 1..], &col[j + 1..])) / col[j];
     }
 }

@@ -11,7 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use super::dense::{self, Rows};
 use super::kernel::{Kernel, ParamKind};
-use super::regression::{lml_dk, lml_value, GaussianProcess, GpError, Standardization};
+use super::regression::{
+    conditioning, lml_dk, lml_value, GaussianProcess, GpError, Standardization,
+};
 use crate::lbfgs::{minimize_in_box, CostTolerance, Lbfgs};
 use crate::linalg;
 
@@ -183,18 +185,22 @@ pub struct FitReport {
     pub evaluations: usize,
 }
 
-/// LML of the standardized targets `yt` and its gradient in the log parameters,
-/// `None` where the covariance cannot be factored.
+/// LML of the standardized targets `yt` under K + ρ·k₀·I (ρ = `nugget`, see
+/// the regression module) and its gradient in the log parameters, `None` where
+/// the covariance cannot be factored.
 fn lml_and_gradient(
     kernel: &Kernel,
     x: Rows<'_>,
     yt: &[f64],
     log_params: &[f64],
+    nugget: f64,
 ) -> Option<(f64, Vec<f64>)> {
     let mut kernel = kernel.clone();
     kernel.set_log_params(log_params).ok()?;
     let n = x.n;
-    let (k, leaves) = kernel.matrix_with_leaves(x);
+    let (mut k, leaves) = kernel.matrix_with_leaves(x);
+    let diagonal = conditioning(&kernel, nugget);
+    (0..n).for_each(|i| k[i + i * n] += diagonal);
     let (chol, _) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n)).ok()?;
     let l = dense::col_major(chol.as_ref());
     let mut alpha = yt.to_vec();
@@ -204,6 +210,14 @@ fn lml_and_gradient(
     let g = lml_dk(chol.as_ref(), &alpha);
     let mut dtheta = Vec::with_capacity(kernel.n_params());
     kernel.backprop_raw(x, &g, 1.0, &mut dtheta, None, Some(&mut leaves.iter()));
+    if nugget > 0.0 {
+        // d(ρ·k₀·tr G)/d log θ = ρ·tr G·dk₀/d log θ.
+        let trace: f64 = (0..n).map(|i| g[i + i * n]).sum();
+        dtheta
+            .iter_mut()
+            .zip(kernel.prior_variance_log_grad())
+            .for_each(|(d, v)| *d += nugget * trace * v);
+    }
     Some((lml, dtheta))
 }
 
@@ -230,13 +244,14 @@ impl GaussianProcess {
             .zip(lower.iter().zip(&upper))
             .map(|(v, (lo, hi))| v.clamp(*lo, *hi))
             .collect();
+        let nugget = self.nugget();
         let objective = |p: &[f64], grad: &mut [f64]| {
-            let (lml, g) = lml_and_gradient(&self.kernel, rows, &yt, p)?;
+            let (lml, g) = lml_and_gradient(&self.kernel, rows, &yt, p, nugget)?;
             grad.iter_mut().zip(&g).for_each(|(o, v)| *o = -v);
             Some(-lml)
         };
         let initial =
-            lml_and_gradient(&self.kernel, rows, &yt, &warm).map_or(f64::NEG_INFINITY, |(v, _)| v);
+            lml_and_gradient(&self.kernel, rows, &yt, &warm, nugget).map_or(f64::NEG_INFINITY, |(v, _)| v);
         let budget = Lbfgs {
             memory: BOX_MEMORY,
             max_iters: settings.max_iters,
@@ -447,6 +462,43 @@ mod tests {
         };
         let r = gp.fit(&again, &mut ChaCha8Rng::seed_from_u64(6)).unwrap();
         assert!((r.log_marginal_likelihood - r1.log_marginal_likelihood).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_nuggets_lml_gradient_matches_finite_differences() {
+        let (x, y) = data(12, 3, 4);
+        let xs = dense::row_major(x.as_ref());
+        let rows = Rows {
+            data: &xs,
+            n: 12,
+            d: 3,
+        };
+        let yt: Vec<f64> = {
+            let s = Standardization::of(&y);
+            y.iter().map(|v| (v - s.mean) / s.scale).collect()
+        };
+        let nugget = 1e-2;
+        for kernel in [Kernel::default_se(3), Kernel::bo_cps(3), Kernel::paper_bo_cps(3)] {
+            let theta: Vec<f64> = kernel.log_params().iter().map(|v| v - 0.3).collect();
+            let (_, analytic) = lml_and_gradient(&kernel, rows, &yt, &theta, nugget).unwrap();
+            let h = 1e-6;
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        lml_and_gradient(&kernel, rows, &yt, &t, nugget).unwrap().0
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let e = crate::gp::kernel::tests::rel_err(&analytic, &numeric);
+            assert!(e < 1e-6, "{kernel:?}: LML gradient error {e}");
+            // The nugget changes the likelihood (it is part of the model).
+            let plain = lml_and_gradient(&kernel, rows, &yt, &theta, 0.0).unwrap().0;
+            let conditioned = lml_and_gradient(&kernel, rows, &yt, &theta, nugget).unwrap().0;
+            assert!((plain - conditioned).abs() > 1e-6);
+        }
     }
 
     #[test]

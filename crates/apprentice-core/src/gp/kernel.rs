@@ -170,6 +170,16 @@ fn product_except(parts: &[Vec<f64>], skip: usize, len: usize) -> Vec<f64> {
 }
 
 /// Row-major copy of a matrix as [`Rows`] storage.
+/// The product of `values` without entry `skip`.
+fn product_except_scalar(values: &[f64], skip: usize) -> f64 {
+    values
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != skip)
+        .map(|(_, v)| v)
+        .product()
+}
+
 fn rows_of(m: MatRef<'_, f64>) -> (Vec<f64>, usize, usize) {
     (dense::row_major(m), m.nrows(), m.ncols())
 }
@@ -321,6 +331,30 @@ impl Kernel {
                 .iter()
                 .map(|k| k.prior_variance(with_noise))
                 .product(),
+        }
+    }
+
+    /// d k(x, x) / d(log θ) without the white noise, in the order of
+    /// [`Kernel::log_params`]: the gradient of [`Kernel::prior_variance`]`(false)`.
+    pub fn prior_variance_log_grad(&self) -> Vec<f64> {
+        match self {
+            Kernel::SeArd(a) | Kernel::Matern32Ard(a) | Kernel::Matern52Ard(a) => {
+                vec![0.0; a.lengthscales.len()]
+            }
+            Kernel::White { .. } => vec![0.0],
+            Kernel::Constant { variance } => vec![*variance],
+            Kernel::Sum { terms } => terms.iter().flat_map(Kernel::prior_variance_log_grad).collect(),
+            Kernel::Product { factors } => {
+                let values: Vec<f64> = factors.iter().map(|f| f.prior_variance(false)).collect();
+                factors
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(i, f)| {
+                        let others = product_except_scalar(&values, i);
+                        f.prior_variance_log_grad().into_iter().map(move |g| g * others)
+                    })
+                    .collect()
+            }
         }
     }
 
@@ -741,7 +775,7 @@ impl Kernel {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -907,6 +941,30 @@ mod tests {
             }
             let e = rel_err(&analytic, &numeric);
             assert!(e < 1e-5, "{kernel:?}: input gradient error {e}");
+        }
+    }
+
+    #[test]
+    fn prior_variance_gradient_matches_finite_differences() {
+        let h = 1e-6;
+        for kernel in zoo() {
+            let theta = kernel.log_params();
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        let mut k = kernel.clone();
+                        k.set_log_params(&t).unwrap();
+                        k.prior_variance(false)
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let analytic = kernel.prior_variance_log_grad();
+            assert_eq!(analytic.len(), theta.len(), "{kernel:?}");
+            let e = rel_err(&analytic, &numeric);
+            assert!(e < 1e-6, "{kernel:?}: prior-variance gradient error {e}");
         }
     }
 

@@ -2,6 +2,14 @@
 //! posterior mean and variance in the original units with their input gradients,
 //! batched prediction, the log marginal likelihood and its gradient, one-row
 //! updates of the factor and kriging-believer fantasies.
+//!
+//! Conditioning: a GP may carry a relative nugget ρ, factoring K + ρ·k₀·I with
+//! k₀ the noise-free prior variance. A fit with the noise at its floor and a
+//! large signal variance has cond(K) ≈ N·k₀ / noise, past what a Cholesky
+//! survives; the nugget caps it at about N / ρ, so the factorization succeeds
+//! the first time instead of retrying with ever larger jitter. The fit
+//! maximizes the likelihood of the same conditioned matrix (its gradient
+//! includes the nugget's), so fit and asks see one model.
 
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
 use faer::{MatMut, MatRef, Par};
@@ -17,6 +25,16 @@ const STD_FLOOR: f64 = 1e-12;
 /// A pushed row whose squared pivot is at most this fraction of its diagonal
 /// entry triggers a full (jittered) refactorization instead.
 const PIVOT_FLOOR: f64 = 1e-12;
+/// From this many training points on, [`GaussianProcess::best_rows`] screens the
+/// query points by a variance bound instead of solving for all of them.
+const SCREEN_FROM: usize = 400;
+/// Training points the screening bound conditions on.
+const SCREEN_SUBSET: usize = 128;
+/// Rows of headroom a factor is stored with beyond its size, as a fraction of
+/// it (at least [`MIN_HEADROOM`]), so pushes append in place.
+const HEADROOM: usize = 4;
+/// Fewest rows of headroom.
+const MIN_HEADROOM: usize = 16;
 
 /// Errors of the Gaussian-process code.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -112,8 +130,13 @@ pub struct GaussianProcess {
     /// Training targets in original units.
     pub(super) y: Vec<f64>,
     pub(super) standardization: Standardization,
-    /// Lower Cholesky factor of K(X, X) + jitter·I, column-major n × n.
+    /// Lower Cholesky factor of K(X, X) + jitter·I, column-major n × n with
+    /// column stride `stride` ≥ n (rows n.. are zero: room to push into).
     chol: Vec<f64>,
+    stride: usize,
+    /// The relative nugget ρ (see the module doc).
+    nugget: f64,
+    /// ρ·k₀ plus any jitter a failed factorization needed.
     jitter: f64,
     alpha: Vec<f64>,
 }
@@ -133,6 +156,25 @@ impl GaussianProcess {
         y: &[f64],
         standardization: Standardization,
     ) -> Result<Self, GpError> {
+        Self::conditioned(kernel, x, y, standardization, 0.0)
+    }
+
+    /// [`GaussianProcess::with_standardization`] factoring K + ρ·k₀·I, ρ =
+    /// `nugget` (finite, ≥ 0; see the module doc). Pushes, fantasies and fits
+    /// keep the nugget.
+    pub fn conditioned(
+        kernel: Kernel,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        standardization: Standardization,
+        nugget: f64,
+    ) -> Result<Self, GpError> {
+        if !(nugget.is_finite() && nugget >= 0.0) {
+            return Err(GpError::Setting {
+                field: "nugget",
+                message: "must be finite and >= 0",
+            });
+        }
         if x.nrows() == 0 {
             return Err(GpError::Empty);
         }
@@ -157,6 +199,8 @@ impl GaussianProcess {
             y: y.to_vec(),
             standardization,
             chol: Vec::new(),
+            stride: 0,
+            nugget,
             jitter: 0.0,
             alpha: Vec::new(),
         };
@@ -172,22 +216,42 @@ impl GaussianProcess {
         }
     }
 
-    /// Factors K(X, X) with [`linalg::jittered_cholesky`] and solves for α.
+    /// Factors K(X, X) + ρ·k₀·I with [`linalg::jittered_cholesky`] (which adds
+    /// jitter only if that fails) and solves for α.
     pub(super) fn refactor(&mut self) -> Result<(), GpError> {
         let n = self.n_points();
-        let k = self.kernel.matrix_raw(self.rows());
+        let mut k = self.kernel.matrix_raw(self.rows());
+        let nugget = conditioning(&self.kernel, self.nugget);
+        (0..n).for_each(|i| k[i + i * n] += nugget);
         let (chol, jitter) = linalg::jittered_cholesky(MatRef::from_column_major_slice(&k, n, n))?;
-        self.chol = dense::col_major(chol.as_ref());
-        self.jitter = jitter;
+        self.stride = n + (n / HEADROOM).max(MIN_HEADROOM);
+        self.chol = vec![0.0; self.stride * self.stride];
+        for j in 0..n {
+            let col = &mut self.chol[j * self.stride + j..j * self.stride + n];
+            col.iter_mut()
+                .zip(chol.col(j).iter().skip(j))
+                .for_each(|(o, v)| *o = *v);
+        }
+        self.jitter = nugget + jitter;
         self.solve_alpha();
         Ok(())
     }
 
     fn solve_alpha(&mut self) {
         let mut alpha = self.standardized_targets();
-        linalg::forward_solve(&self.chol, &mut alpha);
-        linalg::backward_solve(&self.chol, &mut alpha);
+        self.solve(&mut alpha);
         self.alpha = alpha;
+    }
+
+    /// b ← (K + jitter·I)⁻¹ b.
+    fn solve(&self, b: &mut [f64]) {
+        linalg::forward_solve_strided(&self.chol, self.stride, b);
+        linalg::backward_solve_strided(&self.chol, self.stride, b);
+    }
+
+    /// b ← L⁻¹ b.
+    fn forward(&self, b: &mut [f64]) {
+        linalg::forward_solve_strided(&self.chol, self.stride, b);
     }
 
     /// The standardized targets ỹ = (y − mean) / scale.
@@ -229,12 +293,18 @@ impl GaussianProcess {
     /// Lower Cholesky factor of K(X, X) + jitter·I.
     pub fn cholesky(&self) -> MatRef<'_, f64> {
         let n = self.n_points();
-        MatRef::from_column_major_slice(&self.chol, n, n)
+        MatRef::from_column_major_slice_with_stride(&self.chol[..self.stride * n], n, n, self.stride)
     }
 
-    /// Jitter the factorization needed (0 when none).
+    /// What the factorization added to the diagonal: the nugget's ρ·k₀ plus the
+    /// jitter a failed factorization needed (0 for neither).
     pub fn jitter(&self) -> f64 {
         self.jitter
+    }
+
+    /// The relative nugget ρ.
+    pub fn nugget(&self) -> f64 {
+        self.nugget
     }
 
     /// α = (K + jitter·I)⁻¹ ỹ.
@@ -269,7 +339,7 @@ impl GaussianProcess {
             },
         );
         let mean = s.mean + s.scale * linalg::dot(&v, &self.alpha);
-        linalg::forward_solve(&self.chol, &mut v);
+        self.forward(&mut v);
         let latent = self.kernel.prior_variance(false) - linalg::dot(&v, &v);
         Prediction {
             mean,
@@ -283,23 +353,162 @@ impl GaussianProcess {
         let (n, m) = (self.n_points(), xs.n);
         let s = self.standardization;
         // N × m, column j = k(X, x_j).
-        let mut v = self.kernel.cross_raw(self.rows(), xs);
+        let v = self.kernel.cross_raw(self.rows(), xs);
         let means = (0..m)
             .map(|j| s.mean + s.scale * linalg::dot(&v[j * n..(j + 1) * n], &self.alpha))
             .collect();
+        (means, self.solved_variances(v, m))
+    }
+
+    /// The `keep` row-major points of `xs` with the highest `score(mean, latent
+    /// variance)`, best first, as (index, score, mean, variance), exact. `score`
+    /// must not decrease with the variance (UCB, the mean). Ties keep the order of
+    /// `xs`.
+    ///
+    /// Up to [`SCREEN_FROM`] training points every point is solved for at once
+    /// (N²·m/2). Beyond, the posterior variance given the [`SCREEN_SUBSET`]
+    /// training points most correlated with the queries bounds the exact one from
+    /// above (conditioning on fewer points never shrinks a variance), so
+    /// `score(mean, bound)` bounds each score: the `keep` points with the best
+    /// bounds are solved for, then, in one blocked solve, every other point whose
+    /// bound reaches the `keep`-th best exact score among them (up to rounding,
+    /// the same answer as solving for all; never more work than that).
+    ///
+    /// Also returns the screening GP (see [`GaussianProcess::nearest_subset`]),
+    /// when there was one.
+    pub(crate) fn best_rows(
+        &self,
+        xs: Rows<'_>,
+        keep: usize,
+        score: impl Fn(f64, f64) -> f64,
+    ) -> (Vec<(usize, f64, f64, f64)>, Option<GaussianProcess>) {
+        let by_score = |a: &(usize, f64, f64, f64), b: &(usize, f64, f64, f64)| {
+            b.1.total_cmp(&a.1).then(a.0.cmp(&b.0))
+        };
+        let (n, m) = (self.n_points(), xs.n);
+        let keep = keep.clamp(1, m.max(1));
+        let solve_all = || {
+            let (means, variances) = self.predict_rows(xs);
+            let mut all: Vec<_> = (0..m)
+                .map(|j| (j, score(means[j], variances[j]), means[j], variances[j]))
+                .collect();
+            all.sort_by(by_score);
+            all.truncate(keep);
+            all
+        };
+        if n < SCREEN_FROM {
+            return (solve_all(), None);
+        }
+        let s = self.standardization;
+        let cross = self.kernel.cross_raw(self.rows(), xs);
+        let Some(local) = self.nearest_subset(&cross, m) else {
+            return (solve_all(), None);
+        };
+        let means: Vec<f64> = (0..m)
+            .map(|j| s.mean + s.scale * linalg::dot(&cross[j * n..(j + 1) * n], &self.alpha))
+            .collect();
+        let (_, bounds) = local.predict_rows(xs);
+        let bound_scores: Vec<f64> = (0..m).map(|j| score(means[j], bounds[j])).collect();
+        let mut order: Vec<usize> = (0..m).collect();
+        order.sort_by(|&a, &b| bound_scores[b].total_cmp(&bound_scores[a]).then(a.cmp(&b)));
+        // Exact scores of the columns `which` of `cross`, in one blocked solve.
+        let exact = |which: &[usize]| {
+            let mut v = Vec::with_capacity(n * which.len());
+            which
+                .iter()
+                .for_each(|&j| v.extend_from_slice(&cross[j * n..(j + 1) * n]));
+            let variances = self.solved_variances(v, which.len());
+            which
+                .iter()
+                .zip(variances)
+                .map(|(&j, variance)| (j, score(means[j], variance), means[j], variance))
+                .collect::<Vec<_>>()
+        };
+        // The `keep` best bounds first; then every point whose bound reaches the
+        // `keep`-th best exact score among them.
+        let mut best = exact(&order[..keep]);
+        best.sort_by(by_score);
+        let threshold = best[keep - 1].1;
+        let rest: Vec<usize> = order[keep..]
+            .iter()
+            .copied()
+            .take_while(|&j| bound_scores[j] >= threshold)
+            .collect();
+        best.extend(exact(&rest));
+        best.sort_by(by_score);
+        best.truncate(keep);
+        (best, Some(local))
+    }
+
+    /// Latent variances from `v` = K(X, queries) (N × m, column-major),
+    /// solved in place by one blocked triangular solve.
+    fn solved_variances(&self, mut v: Vec<f64>, m: usize) -> Vec<f64> {
+        let n = self.n_points();
         solve_lower_triangular_in_place(
             self.cholesky(),
             MatMut::from_column_major_slice_mut(&mut v, n, m),
             Par::Seq,
         );
+        let s2 = self.standardization.scale.powi(2);
         let prior = self.kernel.prior_variance(false);
-        let variances = (0..m)
+        (0..m)
             .map(|j| {
                 let col = &v[j * n..(j + 1) * n];
-                s.scale * s.scale * (prior - linalg::dot(col, col)).max(0.0)
+                s2 * (prior - linalg::dot(col, col)).max(0.0)
             })
+            .collect()
+    }
+
+    /// A GP on the [`SCREEN_SUBSET`] training points with the largest prior
+    /// covariance to any of m query points, `cross` = K(X, queries) (N × m,
+    /// column-major); same kernel, nugget and standardization. Its posterior
+    /// variance bounds this GP's from above, closely near the queries. `None` if
+    /// it cannot be factored with this GP's diagonal.
+    fn nearest_subset(&self, cross: &[f64], m: usize) -> Option<GaussianProcess> {
+        let n = self.n_points();
+        let reach: Vec<f64> = (0..n)
+            .map(|i| (0..m).map(|j| cross[i + j * n]).fold(f64::NEG_INFINITY, f64::max))
             .collect();
-        (means, variances)
+        let mut subset: Vec<usize> = (0..n).collect();
+        subset.sort_by(|&a, &b| reach[b].total_cmp(&reach[a]).then(a.cmp(&b)));
+        subset.truncate(SCREEN_SUBSET.min(n));
+        let points: Vec<f64> = subset.iter().flat_map(|&i| self.rows().row(i).to_vec()).collect();
+        let mut local = GaussianProcess {
+            kernel: self.kernel.clone(),
+            x: points,
+            d: self.d,
+            y: subset.iter().map(|&i| self.y[i]).collect(),
+            standardization: self.standardization,
+            chol: Vec::new(),
+            stride: 0,
+            nugget: self.nugget,
+            jitter: 0.0,
+            alpha: Vec::new(),
+        };
+        local.refactor().ok()?;
+        // The bound needs the same diagonal as this GP's.
+        (local.jitter == self.jitter).then_some(local)
+    }
+
+    /// The posterior mean at one point and its gradient in the point, in O(N·d).
+    ///
+    /// # Panics
+    /// If `x.len()` is not [`GaussianProcess::dim`].
+    pub fn mean_with_grad(&self, x: &[f64]) -> (f64, Vec<f64>) {
+        self.check_point(x);
+        let s = self.standardization;
+        let (k, jac) = self.kernel.cross_point_grad_raw(x, self.rows());
+        let d = x.len();
+        let mut grad = vec![0.0; d];
+        for (i, a) in self.alpha.iter().enumerate() {
+            for (o, j) in grad.iter_mut().zip(&jac[i * d..(i + 1) * d]) {
+                *o += j * a;
+            }
+        }
+        (
+            s.mean + s.scale * linalg::dot(&k, &self.alpha),
+            grad.into_iter().map(|g| s.scale * g).collect(),
+        )
     }
 
     /// Posterior at one point with its gradients in the point.
@@ -324,12 +533,12 @@ impl GaussianProcess {
         };
         let mean_grad = jt(&self.alpha).into_iter().map(|g| s.scale * g).collect();
         let mut w = k;
-        linalg::forward_solve(&self.chol, &mut w);
+        self.forward(&mut w);
         let latent = self.kernel.prior_variance(false) - linalg::dot(&w, &w);
         let s2 = s.scale * s.scale;
         let variance_grad = if latent > 0.0 {
             // w ← K⁻¹k; dvar/dx = −2 Jᵀ K⁻¹ k (k(x, x) is constant).
-            linalg::backward_solve(&self.chol, &mut w);
+            linalg::backward_solve_strided(&self.chol, self.stride, &mut w);
             jt(&w).into_iter().map(|g| -2.0 * s2 * g).collect()
         } else {
             vec![0.0; d]
@@ -374,25 +583,37 @@ impl GaussianProcess {
                 d: self.d,
             },
         );
-        linalg::forward_solve(&self.chol, &mut l);
+        self.forward(&mut l);
         let diag = self.kernel.prior_variance(true) + self.jitter;
         let pivot2 = diag - linalg::dot(&l, &l);
         self.x.extend_from_slice(x);
         self.y.push(y);
         if pivot2 > PIVOT_FLOOR * diag {
-            let m = n + 1;
-            let mut chol = vec![0.0; m * m];
-            for j in 0..n {
-                chol[j * m..j * m + n].copy_from_slice(&self.chol[j * n..(j + 1) * n]);
-                chol[j * m + n] = l[j];
+            if n + 1 > self.stride {
+                self.grow(n);
             }
-            chol[m * m - 1] = pivot2.sqrt();
-            self.chol = chol;
+            let stride = self.stride;
+            for (j, lj) in l.iter().enumerate() {
+                self.chol[j * stride + n] = *lj;
+            }
+            self.chol[n * stride + n] = pivot2.sqrt();
             self.solve_alpha();
             Ok(())
         } else {
             self.refactor()
         }
+    }
+
+    /// Moves the n × n factor into a buffer with room for about twice the rows.
+    fn grow(&mut self, n: usize) {
+        let stride = 2 * n + MIN_HEADROOM;
+        let mut chol = vec![0.0; stride * stride];
+        for j in 0..n {
+            chol[j * stride..j * stride + n]
+                .copy_from_slice(&self.chol[j * self.stride..j * self.stride + n]);
+        }
+        self.chol = chol;
+        self.stride = stride;
     }
 
     /// A copy with every row of `points` (p × d) added as an observation whose
@@ -418,6 +639,11 @@ impl GaussianProcess {
         }
         Ok(gp)
     }
+}
+
+/// The diagonal the relative nugget `nugget` adds for `kernel`: ρ·k₀.
+pub(super) fn conditioning(kernel: &Kernel, nugget: f64) -> f64 {
+    nugget * kernel.prior_variance(false)
 }
 
 /// −½ ỹᵀα − ½ ln|K| − (n/2) ln 2π.
@@ -626,10 +852,11 @@ pub(crate) mod tests {
     fn push_matches_the_full_factorization() {
         let (x, y) = data(30, 3, 6);
         for kernel in kernels() {
-            let first = x.subrows(0, 25);
-            let mut gp = GaussianProcess::new(kernel.clone(), first, &y[..25]).unwrap();
+            // 5 points, then 25 pushes: past the factor's headroom, so it grows.
+            let first = x.subrows(0, 5);
+            let mut gp = GaussianProcess::new(kernel.clone(), first, &y[..5]).unwrap();
             let st = gp.standardization();
-            for (r, &target) in y.iter().enumerate().skip(25) {
+            for (r, &target) in y.iter().enumerate().skip(5) {
                 let q: Vec<f64> = x.row(r).iter().copied().collect();
                 gp.push(&q, target).unwrap();
             }
@@ -656,6 +883,94 @@ pub(crate) mod tests {
                 (gp.log_marginal_likelihood() - reference.log_marginal_likelihood()).abs() < 1e-9
             );
         }
+    }
+
+    /// Smooth noise-free data under the degenerate fit of the issue: noise at
+    /// its floor (1e-6), signal variance at its bound (1e5), long length-scales.
+    fn degenerate(n: usize) -> (Mat<f64>, Vec<f64>, Kernel) {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let x = Mat::from_fn(n, 3, |_, _| rng.random_range(0.0..1.0));
+        let y = (0..n)
+            .map(|i| -(x[(i, 0)] - 0.5).powi(2) - 0.3 * x[(i, 1)] * x[(i, 2)])
+            .collect();
+        let kernel = Kernel::Sum {
+            terms: vec![
+                Kernel::Product {
+                    factors: vec![
+                        Kernel::Constant { variance: 1e5 },
+                        Kernel::SeArd(Ard::all(3, 3.0)),
+                    ],
+                },
+                Kernel::White { variance: 1e-6 },
+            ],
+        };
+        (x, y, kernel)
+    }
+
+    #[test]
+    fn the_nugget_conditions_a_degenerate_fit_without_jitter_retries() {
+        let (x, y, kernel) = degenerate(60);
+        let plain = GaussianProcess::new(kernel.clone(), x.subrows(0, 40), &y[..40]).unwrap();
+        assert!(plain.jitter() > 0.0, "the plain factorization needed no jitter");
+        let st = Standardization::of(&y[..40]);
+        let mut gp =
+            GaussianProcess::conditioned(kernel, x.subrows(0, 40), &y[..40], st, 1e-8).unwrap();
+        // Exactly the nugget's diagonal: the first factorization succeeded.
+        assert_eq!(gp.jitter(), 1e-8 * 1e5);
+        for r in 40..60 {
+            let q: Vec<f64> = x.row(r).iter().copied().collect();
+            gp.push(&q, y[r]).unwrap();
+            assert_eq!(gp.jitter(), 1e-3, "push {r} refactored");
+        }
+        let p = gp.predict(&[0.5, 0.5, 0.5]);
+        assert!((p.mean - (-0.075)).abs() < 1e-2, "{p:?}");
+        assert!(GaussianProcess::conditioned(
+            Kernel::default_se(3),
+            x.as_ref(),
+            &y,
+            st,
+            f64::NAN
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn screened_best_rows_equal_solving_for_every_row() {
+        let (x, y, mut kernel) = degenerate(SCREEN_FROM + 20);
+        kernel
+            .set_log_params(&[0.0, (0.3f64).ln(), (0.3f64).ln(), (0.3f64).ln(), (1e-4f64).ln()])
+            .unwrap();
+        let st = Standardization::of(&y);
+        let gp = GaussianProcess::conditioned(kernel, x.as_ref(), &y, st, 1e-8).unwrap();
+        // 200 queries on the slice x₂ = 0.4.
+        let queries: Vec<f64> = (0..200)
+            .flat_map(|i| [(i % 20) as f64 / 19.0, (i / 20) as f64 / 9.0, 0.4])
+            .collect();
+        let rows = Rows {
+            data: &queries,
+            n: 200,
+            d: 3,
+        };
+        let ucb = |mean: f64, variance: f64| mean + 3.0 * variance.sqrt();
+        let (best, local) = gp.best_rows(rows, 4, ucb);
+        let local = local.expect("a GP this large screens");
+        let (means, variances) = gp.predict_rows(rows);
+        let mut all: Vec<(usize, f64)> = (0..200).map(|j| (j, ucb(means[j], variances[j]))).collect();
+        all.sort_by(|a, b| b.1.total_cmp(&a.1));
+        assert_eq!(best.len(), 4);
+        for ((j, score, mean, variance), (k, reference)) in best.iter().zip(&all) {
+            assert_eq!(j, k);
+            assert!((score - reference).abs() < 1e-9, "{score} vs {reference}");
+            assert!((mean - means[*j]).abs() < 1e-12 && (variance - variances[*j]).abs() < 1e-12);
+        }
+        // The screening GP's variance bounds the exact one.
+        let (_, bounds) = local.predict_rows(rows);
+        assert!(bounds.iter().zip(&variances).all(|(b, v)| *b >= v - 1e-12));
+        // The exact mean and its gradient in O(N·d) agree with the full prediction.
+        let q = [0.3, 0.7, 0.4];
+        let (mean, grad) = gp.mean_with_grad(&q);
+        let p = gp.predict_with_grad(&q);
+        assert_eq!((mean, grad), (p.mean, p.mean_grad));
     }
 
     #[test]

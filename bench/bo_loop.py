@@ -11,7 +11,7 @@ f(x, s) = -||x - (0.5 + A (s - 0.5))||^2 + 0.1 sin(5 x0) with a fixed A.
   (an ask waits for its run's refit, so a seeded run reproduces its trials).
 - Optuna: a study with GPSampler(seed=1) over the 6 inputs, in the same loop
   (ask, then tell f at the trial's x and s) while N < BO_OPTUNA_LOOP (default
-  300). Optuna cannot fix a context, so it chooses s as well as x; its regret is
+  200). Optuna cannot fix a context, so it chooses s as well as x; its regret is
   taken at the context it chose. Beyond BO_OPTUNA_LOOP its loop is too slow to
   finish (seconds per ask): each larger level is timed on fixed data instead, the
   first N observations of Apprentice's loop added as completed trials, with
@@ -38,7 +38,7 @@ import numpy as np
 
 LEVELS = [int(v) for v in os.environ.get("BO_LEVELS", "10,50,100,200,500,1000,2000").split(",")]
 OURS_ONLY = os.environ.get("BO_OURS_ONLY") == "1"
-OPTUNA_LOOP = int(os.environ.get("BO_OPTUNA_LOOP", "300"))
+OPTUNA_LOOP = int(os.environ.get("BO_OPTUNA_LOOP", "200"))
 OPTUNA_FIXED_ASKS = int(os.environ.get("BO_OPTUNA_FIXED_ASKS", "3"))
 A = np.array([[0.3, -0.2, 0.1, 0.25], [-0.1, 0.2, 0.3, -0.15]])
 GRID = np.linspace(0.0, 1.0, 200_001)

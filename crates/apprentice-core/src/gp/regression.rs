@@ -885,13 +885,15 @@ pub(crate) mod tests {
         }
     }
 
-    /// Smooth noise-free data under the degenerate fit of the issue: noise at
-    /// its floor (1e-6), signal variance at its bound (1e5), long length-scales.
+    /// Smooth noise-free data under a degenerate fit like the issue's (signal
+    /// variance at its bound 1e5, long length-scales), with the noise at 1e-10
+    /// rather than the fit's floor 1e-6 so that 40 points already break a plain
+    /// Cholesky (the issue's fit did at N ≈ 200).
     fn degenerate(n: usize) -> (Mat<f64>, Vec<f64>, Kernel) {
         let mut rng = ChaCha8Rng::seed_from_u64(12);
         let x = Mat::from_fn(n, 3, |_, _| rng.random_range(0.0..1.0));
         let y = (0..n)
-            .map(|i| -(x[(i, 0)] - 0.5).powi(2) - 0.3 * x[(i, 1)] * x[(i, 2)])
+            .map(|i| -(x[(i, 0)] - 0.5_f64).powi(2) - 0.3 * x[(i, 1)] * x[(i, 2)])
             .collect();
         let kernel = Kernel::Sum {
             terms: vec![
@@ -901,7 +903,7 @@ pub(crate) mod tests {
                         Kernel::SeArd(Ard::all(3, 3.0)),
                     ],
                 },
-                Kernel::White { variance: 1e-6 },
+                Kernel::White { variance: 1e-10 },
             ],
         };
         (x, y, kernel)

@@ -19,50 +19,28 @@ refit (a run created on N demonstrations fits once at creation).
 Usage: bo_ask.py BASE_URL [out.json]. Prints a markdown table.
 """
 
-import http.client
 import json
-import math
 import os
 import statistics
 import sys
 import time
-import urllib.parse
 
 import numpy as np
 import optuna
 from optuna.distributions import FloatDistribution
 
+from bo_common import Api, reward
+
 LEVELS = [int(v) for v in os.environ.get("BO_LEVELS", "10,50,100,200,500").split(",")]
 ASKS = int(os.environ.get("BO_ASKS", "20"))
 # BO_OURS_ONLY=1 measures Apprentice's side only (a before/after check of our code).
 OURS_ONLY = os.environ.get("BO_OURS_ONLY") == "1"
-A = np.array([[0.3, -0.2, 0.1, 0.25], [-0.1, 0.2, 0.3, -0.15]])
-
-
-def reward(x, s):
-    return float(-np.sum((x - (0.5 + A @ (s - 0.5))) ** 2) + 0.1 * math.sin(5 * x[0]))
 
 
 def data(n, seed=0):
     rng = np.random.default_rng(seed)
     xs, ss = rng.random((n, 2)), rng.random((n, 4))
     return [(x, s, reward(x, s)) for x, s in zip(xs, ss)]
-
-
-class Api:
-    def __init__(self, base):
-        url = urllib.parse.urlparse(base)
-        self.conn = http.client.HTTPConnection(url.hostname, url.port)
-
-    def call(self, method, path, body=None):
-        payload = None if body is None else json.dumps(body)
-        headers = {"content-type": "application/json"} if body is not None else {}
-        self.conn.request(method, path, payload, headers)
-        response = self.conn.getresponse()
-        text = response.read()
-        if response.status >= 300:
-            raise RuntimeError(f"{method} {path}: {response.status} {text[:300]!r}")
-        return json.loads(text) if text else None
 
 
 def apprentice_level(api, n):

@@ -25,31 +25,21 @@ Usage: bo_loop.py BASE_URL [out.json]. BO_OURS_ONLY=1 runs Apprentice's side onl
 Prints a markdown table.
 """
 
-import http.client
 import json
-import math
 import os
 import statistics
 import sys
 import time
-import urllib.parse
 
 import numpy as np
+
+from bo_common import Api, centre, reward
 
 LEVELS = [int(v) for v in os.environ.get("BO_LEVELS", "10,50,100,200,500,1000,2000").split(",")]
 OURS_ONLY = os.environ.get("BO_OURS_ONLY") == "1"
 OPTUNA_LOOP = int(os.environ.get("BO_OPTUNA_LOOP", "200"))
 OPTUNA_FIXED_ASKS = int(os.environ.get("BO_OPTUNA_FIXED_ASKS", "3"))
-A = np.array([[0.3, -0.2, 0.1, 0.25], [-0.1, 0.2, 0.3, -0.15]])
 GRID = np.linspace(0.0, 1.0, 200_001)
-
-
-def centre(s):
-    return 0.5 + A @ (np.asarray(s) - 0.5)
-
-
-def reward(x, s):
-    return float(-np.sum((np.asarray(x) - centre(s)) ** 2) + 0.1 * math.sin(5 * x[0]))
 
 
 def best_reward(s):
@@ -62,22 +52,6 @@ def best_reward(s):
 
 def window(level):
     return max(5, level // 10)
-
-
-class Api:
-    def __init__(self, base):
-        url = urllib.parse.urlparse(base)
-        self.conn = http.client.HTTPConnection(url.hostname, url.port)
-
-    def call(self, method, path, body=None):
-        payload = None if body is None else json.dumps(body)
-        headers = {"content-type": "application/json"} if body is not None else {}
-        self.conn.request(method, path, payload, headers)
-        response = self.conn.getresponse()
-        text = response.read()
-        if response.status >= 300:
-            raise RuntimeError(f"{method} {path}: {response.status} {text[:300]!r}")
-        return json.loads(text) if text else None
 
 
 def apprentice_loop(api, n_max):

@@ -482,14 +482,8 @@ impl BoUcbState {
             (Some(mean), Some(scale)) => Standardization { mean, scale },
             _ => Standardization::of(&y),
         };
-        GaussianProcess::conditioned(
-            self.kernel.clone(),
-            x.as_ref(),
-            &y,
-            standardization,
-            NUGGET,
-        )
-        .map(Some)
+        GaussianProcess::conditioned(self.kernel.clone(), x.as_ref(), &y, standardization, NUGGET)
+            .map(Some)
     }
 
     /// Adds observations to a surrogate built on a prefix of the same data, in O(N²)
@@ -835,7 +829,10 @@ fn fit_subset(observations: &[Observation], size: usize, rng: &mut ChaCha8Rng) -
     }
     let mut picked = rand::seq::index::sample(rng, observations.len(), size).into_vec();
     picked.sort_unstable();
-    picked.into_iter().map(|i| observations[i].clone()).collect()
+    picked
+        .into_iter()
+        .map(|i| observations[i].clone())
+        .collect()
 }
 
 fn rows(points: &[Vec<f64>]) -> Mat<f64> {
@@ -934,7 +931,10 @@ mod tests {
     fn refits_thin_out_as_the_data_grows() {
         let mut bo = state(BoUcbSettings::default(), -1.0, 1.0);
         bo.fitted_on = 60;
-        assert!(!bo.refit_due(69) && bo.refit_due(70), "every 10 while 10 % is less");
+        assert!(
+            !bo.refit_due(69) && bo.refit_due(70),
+            "every 10 while 10 % is less"
+        );
         bo.fitted_on = 500;
         assert!(!bo.refit_due(549) && bo.refit_due(550), "every 10 % beyond");
     }
@@ -964,9 +964,15 @@ mod tests {
         assert_eq!(a.fitted_on, FIT_SUBSET + 40);
         // The standardization is that of all observations.
         let all = Standardization::of(&observations.iter().map(|o| o.reward).collect::<Vec<_>>());
-        assert_eq!((a.target_mean, a.target_scale), (Some(all.mean), Some(all.scale)));
+        assert_eq!(
+            (a.target_mean, a.target_scale),
+            (Some(all.mean), Some(all.scale))
+        );
         // The surrogate conditions on every observation.
-        assert_eq!(a.surrogate(&observations).unwrap().unwrap().n_points(), FIT_SUBSET + 40);
+        assert_eq!(
+            a.surrogate(&observations).unwrap().unwrap().n_points(),
+            FIT_SUBSET + 40
+        );
     }
 
     #[test]

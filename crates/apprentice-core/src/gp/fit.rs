@@ -250,8 +250,8 @@ impl GaussianProcess {
             grad.iter_mut().zip(&g).for_each(|(o, v)| *o = -v);
             Some(-lml)
         };
-        let initial =
-            lml_and_gradient(&self.kernel, rows, &yt, &warm, nugget).map_or(f64::NEG_INFINITY, |(v, _)| v);
+        let initial = lml_and_gradient(&self.kernel, rows, &yt, &warm, nugget)
+            .map_or(f64::NEG_INFINITY, |(v, _)| v);
         let budget = Lbfgs {
             memory: BOX_MEMORY,
             max_iters: settings.max_iters,
@@ -478,7 +478,11 @@ mod tests {
             y.iter().map(|v| (v - s.mean) / s.scale).collect()
         };
         let nugget = 1e-2;
-        for kernel in [Kernel::default_se(3), Kernel::bo_cps(3), Kernel::paper_bo_cps(3)] {
+        for kernel in [
+            Kernel::default_se(3),
+            Kernel::bo_cps(3),
+            Kernel::paper_bo_cps(3),
+        ] {
             let theta: Vec<f64> = kernel.log_params().iter().map(|v| v - 0.3).collect();
             let (_, analytic) = lml_and_gradient(&kernel, rows, &yt, &theta, nugget).unwrap();
             let h = 1e-6;
@@ -496,7 +500,9 @@ mod tests {
             assert!(e < 1e-6, "{kernel:?}: LML gradient error {e}");
             // The nugget changes the likelihood (it is part of the model).
             let plain = lml_and_gradient(&kernel, rows, &yt, &theta, 0.0).unwrap().0;
-            let conditioned = lml_and_gradient(&kernel, rows, &yt, &theta, nugget).unwrap().0;
+            let conditioned = lml_and_gradient(&kernel, rows, &yt, &theta, nugget)
+                .unwrap()
+                .0;
             assert!((plain - conditioned).abs() > 1e-6);
         }
     }

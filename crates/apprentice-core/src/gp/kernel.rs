@@ -343,7 +343,10 @@ impl Kernel {
             }
             Kernel::White { .. } => vec![0.0],
             Kernel::Constant { variance } => vec![*variance],
-            Kernel::Sum { terms } => terms.iter().flat_map(Kernel::prior_variance_log_grad).collect(),
+            Kernel::Sum { terms } => terms
+                .iter()
+                .flat_map(Kernel::prior_variance_log_grad)
+                .collect(),
             Kernel::Product { factors } => {
                 let values: Vec<f64> = factors.iter().map(|f| f.prior_variance(false)).collect();
                 factors
@@ -351,7 +354,9 @@ impl Kernel {
                     .enumerate()
                     .flat_map(|(i, f)| {
                         let others = product_except_scalar(&values, i);
-                        f.prior_variance_log_grad().into_iter().map(move |g| g * others)
+                        f.prior_variance_log_grad()
+                            .into_iter()
+                            .map(move |g| g * others)
                     })
                     .collect()
             }
@@ -835,6 +840,27 @@ pub(crate) mod tests {
     }
 
     /// max |a − f| / max(‖f‖∞, 1e-3): the relative error of a gradient vector.
+    /// Central differences (step `h`) of `f` in each log parameter of `kernel`.
+    pub(crate) fn log_param_differences(
+        kernel: &Kernel,
+        h: f64,
+        f: impl Fn(&Kernel) -> f64,
+    ) -> Vec<f64> {
+        let theta = kernel.log_params();
+        (0..theta.len())
+            .map(|p| {
+                let at = |delta: f64| {
+                    let mut t = theta.clone();
+                    t[p] += delta;
+                    let mut k = kernel.clone();
+                    k.set_log_params(&t).unwrap();
+                    f(&k)
+                };
+                (at(h) - at(-h)) / (2.0 * h)
+            })
+            .collect()
+    }
+
     pub(crate) fn rel_err(analytic: &[f64], numeric: &[f64]) -> f64 {
         assert_eq!(analytic.len(), numeric.len());
         let scale = numeric.iter().fold(1e-3_f64, |m, v| m.max(v.abs()));
@@ -911,19 +937,8 @@ pub(crate) mod tests {
             let g = random_mat(7, 7, &mut rng);
             let (dtheta, dx) = gradients(&kernel, x.as_ref(), g.as_ref(), true);
             assert_eq!(dtheta, gradients(&kernel, x.as_ref(), g.as_ref(), false).0);
-            let theta = kernel.log_params();
-            let numeric: Vec<f64> = (0..theta.len())
-                .map(|p| {
-                    let at = |delta: f64| {
-                        let mut t = theta.clone();
-                        t[p] += delta;
-                        let mut k = kernel.clone();
-                        k.set_log_params(&t).unwrap();
-                        contract(&k, x.as_ref(), g.as_ref())
-                    };
-                    (at(h) - at(-h)) / (2.0 * h)
-                })
-                .collect();
+            let numeric =
+                log_param_differences(&kernel, h, |k| contract(k, x.as_ref(), g.as_ref()));
             let e = rel_err(&dtheta, &numeric);
             assert!(e < 1e-5, "{kernel:?}: log-param gradient error {e}");
             let mut analytic = Vec::new();
@@ -948,21 +963,9 @@ pub(crate) mod tests {
     fn prior_variance_gradient_matches_finite_differences() {
         let h = 1e-6;
         for kernel in zoo() {
-            let theta = kernel.log_params();
-            let numeric: Vec<f64> = (0..theta.len())
-                .map(|p| {
-                    let at = |delta: f64| {
-                        let mut t = theta.clone();
-                        t[p] += delta;
-                        let mut k = kernel.clone();
-                        k.set_log_params(&t).unwrap();
-                        k.prior_variance(false)
-                    };
-                    (at(h) - at(-h)) / (2.0 * h)
-                })
-                .collect();
+            let numeric = log_param_differences(&kernel, h, |k| k.prior_variance(false));
             let analytic = kernel.prior_variance_log_grad();
-            assert_eq!(analytic.len(), theta.len(), "{kernel:?}");
+            assert_eq!(analytic.len(), kernel.n_params(), "{kernel:?}");
             let e = rel_err(&analytic, &numeric);
             assert!(e < 1e-6, "{kernel:?}: prior-variance gradient error {e}");
         }

@@ -293,7 +293,12 @@ impl GaussianProcess {
     /// Lower Cholesky factor of K(X, X) + jitter·I.
     pub fn cholesky(&self) -> MatRef<'_, f64> {
         let n = self.n_points();
-        MatRef::from_column_major_slice_with_stride(&self.chol[..self.stride * n], n, n, self.stride)
+        MatRef::from_column_major_slice_with_stride(
+            &self.chol[..self.stride * n],
+            n,
+            n,
+            self.stride,
+        )
     }
 
     /// What the factorization added to the diagonal: the nugget's ρ·k₀ plus the
@@ -467,12 +472,19 @@ impl GaussianProcess {
     fn nearest_subset(&self, cross: &[f64], m: usize) -> Option<GaussianProcess> {
         let n = self.n_points();
         let reach: Vec<f64> = (0..n)
-            .map(|i| (0..m).map(|j| cross[i + j * n]).fold(f64::NEG_INFINITY, f64::max))
+            .map(|i| {
+                (0..m)
+                    .map(|j| cross[i + j * n])
+                    .fold(f64::NEG_INFINITY, f64::max)
+            })
             .collect();
         let mut subset: Vec<usize> = (0..n).collect();
         subset.sort_by(|&a, &b| reach[b].total_cmp(&reach[a]).then(a.cmp(&b)));
         subset.truncate(SCREEN_SUBSET.min(n));
-        let points: Vec<f64> = subset.iter().flat_map(|&i| self.rows().row(i).to_vec()).collect();
+        let points: Vec<f64> = subset
+            .iter()
+            .flat_map(|&i| self.rows().row(i).to_vec())
+            .collect();
         let mut local = GaussianProcess {
             kernel: self.kernel.clone(),
             x: points,
@@ -778,21 +790,11 @@ pub(crate) mod tests {
             let gp = GaussianProcess::new(kernel.clone(), x.as_ref(), &y).unwrap();
             assert_eq!(gp.jitter(), 0.0);
             let analytic = gp.log_marginal_likelihood_gradient();
-            let theta = kernel.log_params();
-            let numeric: Vec<f64> = (0..theta.len())
-                .map(|p| {
-                    let at = |delta: f64| {
-                        let mut t = theta.clone();
-                        t[p] += delta;
-                        let mut k = kernel.clone();
-                        k.set_log_params(&t).unwrap();
-                        GaussianProcess::new(k, x.as_ref(), &y)
-                            .unwrap()
-                            .log_marginal_likelihood()
-                    };
-                    (at(h) - at(-h)) / (2.0 * h)
-                })
-                .collect();
+            let numeric = crate::gp::kernel::tests::log_param_differences(&kernel, h, |k| {
+                GaussianProcess::new(k.clone(), x.as_ref(), &y)
+                    .unwrap()
+                    .log_marginal_likelihood()
+            });
             let e = rel_err(&analytic, &numeric);
             assert!(e < 1e-5, "{kernel:?}: LML gradient error {e}");
         }
@@ -913,7 +915,10 @@ pub(crate) mod tests {
     fn the_nugget_conditions_a_degenerate_fit_without_jitter_retries() {
         let (x, y, kernel) = degenerate(60);
         let plain = GaussianProcess::new(kernel.clone(), x.subrows(0, 40), &y[..40]).unwrap();
-        assert!(plain.jitter() > 0.0, "the plain factorization needed no jitter");
+        assert!(
+            plain.jitter() > 0.0,
+            "the plain factorization needed no jitter"
+        );
         let st = Standardization::of(&y[..40]);
         let mut gp =
             GaussianProcess::conditioned(kernel, x.subrows(0, 40), &y[..40], st, 1e-8).unwrap();
@@ -926,21 +931,23 @@ pub(crate) mod tests {
         }
         let p = gp.predict(&[0.5, 0.5, 0.5]);
         assert!((p.mean - (-0.075)).abs() < 1e-2, "{p:?}");
-        assert!(GaussianProcess::conditioned(
-            Kernel::default_se(3),
-            x.as_ref(),
-            &y,
-            st,
-            f64::NAN
-        )
-        .is_err());
+        assert!(
+            GaussianProcess::conditioned(Kernel::default_se(3), x.as_ref(), &y, st, f64::NAN)
+                .is_err()
+        );
     }
 
     #[test]
     fn screened_best_rows_equal_solving_for_every_row() {
         let (x, y, mut kernel) = degenerate(SCREEN_FROM + 20);
         kernel
-            .set_log_params(&[0.0, (0.3f64).ln(), (0.3f64).ln(), (0.3f64).ln(), (1e-4f64).ln()])
+            .set_log_params(&[
+                0.0,
+                (0.3f64).ln(),
+                (0.3f64).ln(),
+                (0.3f64).ln(),
+                (1e-4f64).ln(),
+            ])
             .unwrap();
         let st = Standardization::of(&y);
         let gp = GaussianProcess::conditioned(kernel, x.as_ref(), &y, st, 1e-8).unwrap();
@@ -957,7 +964,8 @@ pub(crate) mod tests {
         let (best, local) = gp.best_rows(rows, 4, ucb);
         let local = local.expect("a GP this large screens");
         let (means, variances) = gp.predict_rows(rows);
-        let mut all: Vec<(usize, f64)> = (0..200).map(|j| (j, ucb(means[j], variances[j]))).collect();
+        let mut all: Vec<(usize, f64)> =
+            (0..200).map(|j| (j, ucb(means[j], variances[j]))).collect();
         all.sort_by(|a, b| b.1.total_cmp(&a.1));
         assert_eq!(best.len(), 4);
         for ((j, score, mean, variance), (k, reference)) in best.iter().zip(&all) {

@@ -889,8 +889,8 @@ pub(crate) mod tests {
 
     /// Smooth noise-free data under a degenerate fit like the (signal
     /// variance at its bound 1e5, long length-scales), with the noise at 1e-10
-    /// rather than the fit's floor 1e-6 so that 40 points already break a plain
-    /// Cholesky (the fit did at N ≈ 200).
+    /// rather than the fit's floor 1e-6 so that 100 points already break a plain
+    /// Cholesky.
     fn degenerate(n: usize) -> (Mat<f64>, Vec<f64>, Kernel) {
         let mut rng = ChaCha8Rng::seed_from_u64(12);
         let x = Mat::from_fn(n, 3, |_, _| rng.random_range(0.0..1.0));
@@ -913,18 +913,18 @@ pub(crate) mod tests {
 
     #[test]
     fn the_nugget_conditions_a_degenerate_fit_without_jitter_retries() {
-        let (x, y, kernel) = degenerate(60);
-        let plain = GaussianProcess::new(kernel.clone(), x.subrows(0, 40), &y[..40]).unwrap();
+        let (x, y, kernel) = degenerate(120);
+        let plain = GaussianProcess::new(kernel.clone(), x.subrows(0, 100), &y[..100]).unwrap();
         assert!(
             plain.jitter() > 0.0,
             "the plain factorization needed no jitter"
         );
-        let st = Standardization::of(&y[..40]);
+        let st = Standardization::of(&y[..100]);
         let mut gp =
-            GaussianProcess::conditioned(kernel, x.subrows(0, 40), &y[..40], st, 1e-8).unwrap();
+            GaussianProcess::conditioned(kernel, x.subrows(0, 100), &y[..100], st, 1e-8).unwrap();
         // Exactly the nugget's diagonal: the first factorization succeeded.
         assert_eq!(gp.jitter(), 1e-8 * 1e5);
-        for r in 40..60 {
+        for r in 100..120 {
             let q: Vec<f64> = x.row(r).iter().copied().collect();
             gp.push(&q, y[r]).unwrap();
             assert_eq!(gp.jitter(), 1e-3, "push {r} refactored");

@@ -119,6 +119,10 @@ pub struct PredictionGrad {
     pub variance_grad: Vec<f64>,
 }
 
+/// A query point ranked by [`GaussianProcess::best_rows`]: (index, score,
+/// posterior mean, latent variance).
+pub(crate) type Ranked = (usize, f64, f64, f64);
+
 /// An exact GP regressor: kernel, training data, the Cholesky factor of the
 /// training covariance and α = K⁻¹ỹ on the standardized targets.
 #[derive(Debug, Clone)]
@@ -386,10 +390,8 @@ impl GaussianProcess {
         xs: Rows<'_>,
         keep: usize,
         score: impl Fn(f64, f64) -> f64,
-    ) -> (Vec<(usize, f64, f64, f64)>, Option<GaussianProcess>) {
-        let by_score = |a: &(usize, f64, f64, f64), b: &(usize, f64, f64, f64)| {
-            b.1.total_cmp(&a.1).then(a.0.cmp(&b.0))
-        };
+    ) -> (Vec<Ranked>, Option<GaussianProcess>) {
+        let by_score = |a: &Ranked, b: &Ranked| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
         let (n, m) = (self.n_points(), xs.n);
         let keep = keep.clamp(1, m.max(1));
         let solve_all = || {
@@ -924,9 +926,9 @@ pub(crate) mod tests {
             GaussianProcess::conditioned(kernel, x.subrows(0, 100), &y[..100], st, 1e-8).unwrap();
         // Exactly the nugget's diagonal: the first factorization succeeded.
         assert_eq!(gp.jitter(), 1e-8 * 1e5);
-        for r in 100..120 {
+        for (r, &target) in y.iter().enumerate().skip(100) {
             let q: Vec<f64> = x.row(r).iter().copied().collect();
-            gp.push(&q, y[r]).unwrap();
+            gp.push(&q, target).unwrap();
             assert_eq!(gp.jitter(), 1e-3, "push {r} refactored");
         }
         let p = gp.predict(&[0.5, 0.5, 0.5]);

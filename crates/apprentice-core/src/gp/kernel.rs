@@ -686,6 +686,125 @@ impl Kernel {
     }
 }
 
+impl Kernel {
+    /// For L = `scale`·Σ_ij G_ij K(A, B)_ij with `g` = G an na×nb column-major
+    /// buffer (no white noise: a cross-covariance): appends dL/d(log θ) to
+    /// `dtheta`, adds dL/dA and dL/dB (row-major, like `a` and `b`) to `da` and
+    /// `db` when given, and returns L. Unlike [`Kernel::backprop_raw`] the two
+    /// sides are distinct points (the inducing inputs of a sparse GP).
+    pub(crate) fn backprop_cross_raw(
+        &self,
+        a: Rows<'_>,
+        b: Rows<'_>,
+        g: &[f64],
+        scale: f64,
+        dtheta: &mut Vec<f64>,
+        mut da: Option<&mut [f64]>,
+        mut db: Option<&mut [f64]>,
+    ) -> f64 {
+        let (na, nb) = (a.n, b.n);
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let (za, zb) = (ard.scaled(a), ard.scaled(b));
+            let two_over: Vec<f64> = ard.lengthscales.iter().map(|l| 2.0 / l).collect();
+            let mut dlog = vec![0.0; p];
+            let mut contraction = 0.0;
+            for j in 0..nb {
+                let zj = &zb[j * p..(j + 1) * p];
+                for i in 0..na {
+                    let zi = &za[i * p..(i + 1) * p];
+                    let gs = scale * g[i + j * na];
+                    let (k, dk) = shape.eval(sq_dist(zi, zj));
+                    contraction += gs * k;
+                    let slope = gs * dk;
+                    for c in 0..p {
+                        let diff = zi[c] - zj[c];
+                        // du/d log ℓ_c = −2 (Δ_c/ℓ_c)²; du/da_ic = 2 Δ_c/ℓ_c = −du/db_jc.
+                        dlog[c] -= 2.0 * slope * diff * diff;
+                        let step = slope * two_over[c] * diff;
+                        if let Some(da) = da.as_deref_mut() {
+                            da[i * a.d + ard.columns[c]] += step;
+                        }
+                        if let Some(db) = db.as_deref_mut() {
+                            db[j * b.d + ard.columns[c]] -= step;
+                        }
+                    }
+                }
+            }
+            dtheta.extend(dlog);
+            return contraction;
+        }
+        match self {
+            Kernel::White { .. } => {
+                dtheta.push(0.0);
+                0.0
+            }
+            Kernel::Constant { variance } => {
+                let c = scale * variance * g.iter().sum::<f64>();
+                dtheta.push(c);
+                c
+            }
+            Kernel::Sum { terms } => terms
+                .iter()
+                .map(|t| {
+                    t.backprop_cross_raw(
+                        a,
+                        b,
+                        g,
+                        scale,
+                        dtheta,
+                        da.as_deref_mut(),
+                        db.as_deref_mut(),
+                    )
+                })
+                .sum(),
+            Kernel::Product { factors } => {
+                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+                let full: Vec<&Kernel> =
+                    factors.iter().filter(|f| f.constant().is_none()).collect();
+                let parts: Vec<Vec<f64>> = if full.len() > 1 {
+                    full.iter().map(|f| f.cross_raw(a, b)).collect()
+                } else {
+                    Vec::new()
+                };
+                let mut constant_slots = Vec::new();
+                let mut contraction = None;
+                let mut index = 0;
+                for f in factors {
+                    if f.constant().is_some() {
+                        constant_slots.push(dtheta.len());
+                        dtheta.push(0.0);
+                        continue;
+                    }
+                    let weights = if parts.is_empty() {
+                        None
+                    } else {
+                        let mut gi = product_except(&parts, index, na * nb);
+                        gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
+                        Some(gi)
+                    };
+                    let gi = weights.as_deref().unwrap_or(g);
+                    let c = f.backprop_cross_raw(
+                        a,
+                        b,
+                        gi,
+                        scale,
+                        dtheta,
+                        da.as_deref_mut(),
+                        db.as_deref_mut(),
+                    );
+                    index += 1;
+                    contraction = Some(c);
+                }
+                let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
+                constant_slots.into_iter().for_each(|i| dtheta[i] = c);
+                c
+            }
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+}
+
 /// Kernels the tests of the GP, BO and latent modules share.
 #[cfg(test)]
 impl Kernel {
@@ -907,6 +1026,84 @@ mod tests {
             }
             let e = rel_err(&analytic, &numeric);
             assert!(e < 1e-5, "{kernel:?}: input gradient error {e}");
+        }
+    }
+
+    #[test]
+    fn cross_gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let h = 1e-6;
+        let (na, nb, d) = (6, 4, 4);
+        for kernel in zoo() {
+            let a = random_mat(na, d, &mut rng);
+            let b = random_mat(nb, d, &mut rng);
+            let g = random_mat(na, nb, &mut rng);
+            let contract = |k: &Kernel, a: &Mat<f64>, b: &Mat<f64>| -> f64 {
+                let kab = k.cross(a.as_ref(), b.as_ref());
+                (0..na)
+                    .flat_map(|i| (0..nb).map(move |j| (i, j)))
+                    .map(|(i, j)| g[(i, j)] * kab[(i, j)])
+                    .sum()
+            };
+            let (ra, rb, gc) = (
+                dense::row_major(a.as_ref()),
+                dense::row_major(b.as_ref()),
+                dense::col_major(g.as_ref()),
+            );
+            let (mut dtheta, mut da, mut db) = (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
+            let value = kernel.backprop_cross_raw(
+                Rows {
+                    data: &ra,
+                    n: na,
+                    d,
+                },
+                Rows {
+                    data: &rb,
+                    n: nb,
+                    d,
+                },
+                &gc,
+                1.0,
+                &mut dtheta,
+                Some(&mut da),
+                Some(&mut db),
+            );
+            assert!((value - contract(&kernel, &a, &b)).abs() < 1e-10 * value.abs().max(1.0));
+            let theta = kernel.log_params();
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        let mut k = kernel.clone();
+                        k.set_log_params(&t).unwrap();
+                        contract(&k, &a, &b)
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let e = rel_err(&dtheta, &numeric);
+            assert!(e < 1e-5, "{kernel:?}: log-param gradient error {e}");
+            for (side, analytic) in [(0, &da), (1, &db)] {
+                let rows = if side == 0 { na } else { nb };
+                let mut numeric = Vec::new();
+                for i in 0..rows {
+                    for c in 0..d {
+                        let at = |delta: f64| {
+                            let (mut ap, mut bp) = (a.clone(), b.clone());
+                            if side == 0 {
+                                ap[(i, c)] += delta;
+                            } else {
+                                bp[(i, c)] += delta;
+                            }
+                            contract(&kernel, &ap, &bp)
+                        };
+                        numeric.push((at(h) - at(-h)) / (2.0 * h));
+                    }
+                }
+                let e = rel_err(analytic, &numeric);
+                assert!(e < 1e-5, "{kernel:?}: side {side} input gradient error {e}");
+            }
         }
     }
 

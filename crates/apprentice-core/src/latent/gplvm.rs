@@ -47,7 +47,6 @@
 use std::sync::{Arc, OnceLock};
 
 use faer::linalg::matmul::matmul;
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::{Rng, RngCore};
 use rand_distr::StandardNormal;
@@ -55,12 +54,13 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use super::pca::principal_axes;
+use super::sparse::{SparseObjective, SparseTerms};
 use super::{
     tagged, untagged, Family, FitShape, FitStep, FittedLatent, KernelStructure, KindFit,
     LatentError, LatentKind, LatentSettings, ModelSettings, Scaler, Training, WeightLayout,
 };
 use crate::budget::{Cost, StepKind};
-use crate::gp::dense::{inverse_from_cholesky, mat_from_row_major, Rows};
+use crate::gp::dense::{self, inverse_from_cholesky, mat_from_row_major, Rows};
 use crate::gp::kernel::{Ard, Kernel};
 use crate::lbfgs::{minimize, CostTolerance, Lbfgs, Stall};
 use crate::linalg::{
@@ -202,15 +202,19 @@ impl<K: Covariance> Objective<'_, K> {
 
     /// The covariance and the noise variance at `p`.
     fn hyperparameters(&self, p: &[f64]) -> Result<(K, f64), LatentError> {
-        let nq = self.y.nrows() * self.q;
-        let mut cov = self.cov.clone();
-        let np = cov.n_params();
-        cov.set_log_params(&p[nq..nq + np])?;
-        Ok((cov, self.noise_floor + p[nq + np].exp()))
+        self.hyperparameters_from(&p[self.y.nrows() * self.q..])
     }
 
-    /// Inputs [x, fixed] at `p`, row-major N×(Q+C).
-    fn inputs(&self, p: &[f64]) -> Vec<f64> {
+    /// The covariance and the noise variance from `tail` = [log θ, t].
+    pub(super) fn hyperparameters_from(&self, tail: &[f64]) -> Result<(K, f64), LatentError> {
+        let mut cov = self.cov.clone();
+        let np = cov.n_params();
+        cov.set_log_params(&tail[..np])?;
+        Ok((cov, self.noise_floor + tail[np].exp()))
+    }
+
+    /// Inputs [x, fixed] at `p` (x first in `p`), row-major N×(Q+C).
+    pub(super) fn inputs(&self, p: &[f64]) -> Vec<f64> {
         let (n, q, c) = (self.y.nrows(), self.q, self.fixed.ncols());
         let mut out = Vec::with_capacity(n * (q + c));
         for i in 0..n {
@@ -356,15 +360,17 @@ pub(super) fn maximize(
     Ok((m.x, m.report, m.iterations, m.stopped))
 }
 
-/// The GP's factor at the fitted parameters, rebuilt on first use.
+/// The GP's posterior at the fitted parameters, rebuilt on first use: over a
+/// basis of points (the training inputs of an exact fit, the inducing inputs
+/// of a sparse one), mean k_*ᵀα and noise-free variance k(0) − k_*ᵀ C k_*.
 #[derive(Debug, Clone)]
 struct Factor {
-    /// Training inputs, N×(Q+C).
+    /// Basis points, B×(Q+C).
     inputs: Mat<f64>,
-    /// Lower Cholesky factor of K + σ²I (+ jitter when needed).
-    chol: Mat<f64>,
-    /// (K + σ²I)⁻¹ Y, N×D.
+    /// The mean's weights, B×D: (K + σ²I)⁻¹Y for an exact fit.
     alpha: Mat<f64>,
+    /// The explained variance's matrix, B×B: (K + σ²I)⁻¹ for an exact fit.
+    explained: Mat<f64>,
 }
 
 /// The `gplvm` (`contexts: false`) and `cgplvm` (`contexts: true`) kinds:
@@ -394,7 +400,25 @@ impl Family for GpFamily {
         options: &Map<String, Value>,
         _layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
-        LatentSettings::resolve_request(kind, latent_dim, options, self.contexts)
+        LatentSettings::resolve_request(kind, latent_dim, options, self.contexts, true)
+    }
+
+    fn check_weights(
+        &self,
+        settings: &ModelSettings,
+        weights: &[Vec<f64>],
+    ) -> Result<(), LatentError> {
+        let settings: LatentSettings = settings.parse()?;
+        match settings.inducing {
+            Some(m) if m > weights.len() => Err(LatentError::InvalidSetting {
+                field: "inducing",
+                message: format!(
+                    "must be at most the number of demonstrations ({}), got {m}",
+                    weights.len()
+                ),
+            }),
+            _ => Ok(()),
+        }
     }
 
     fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {
@@ -403,10 +427,26 @@ impl Family for GpFamily {
         let c = if self.contexts { shape.context_dim } else { 0 } as f64;
         let inputs = settings.latent_dim as f64 + c;
         let starts = if self.contexts { 1 } else { GPLVM_STARTS } as f64;
-        // One objective and gradient: the N × N kernel, its factor and inverse,
-        // K⁻¹Y and the gradients of the latent points and length-scales; L-BFGS
-        // takes about 1.5 of them per iteration.
-        let per_evaluation = 4.0 / 3.0 * n.powi(3) + 2.0 * n * n * d + 6.0 * n * n * inputs;
+        // One objective and gradient; L-BFGS takes about 1.5 of them per iteration.
+        let (per_evaluation, working_numbers) = match settings.inducing {
+            // Exact: the N × N kernel, its factor and inverse, K⁻¹Y and the
+            // gradients of the latent points and length-scales.
+            None => (
+                4.0 / 3.0 * n.powi(3) + 2.0 * n * n * d + 6.0 * n * n * inputs,
+                6.0 * n * n + 4.0 * n * (d + inputs),
+            ),
+            // Sparse (M inducing inputs): K_nm, A = L_m⁻¹K_mn, AAᵀ and the
+            // gradient's K_nm T_S (N M² each), AY and YVᵀ (N M D each), the
+            // cross-covariance forward and backward passes (N M (Q+C)), the
+            // M × M factors and inverses.
+            Some(m) => {
+                let m = m as f64;
+                (
+                    3.0 * n * m * m + 2.0 * n * m * d + 8.0 * n * m * inputs + 4.0 * m.powi(3),
+                    4.0 * n * m + 6.0 * m * m + 4.0 * n * (d + inputs),
+                )
+            }
+        };
         let iterations = starts * (WARM_ITERS + settings.max_iters) as f64;
         Ok(Cost {
             subject: format!(
@@ -414,8 +454,12 @@ impl Family for GpFamily {
                 settings.kind
             ),
             field: "max_iters",
-            working_numbers: 6.0 * n * n + 4.0 * n * (d + inputs),
-            stored_numbers: n * (d + inputs) + 2.0 * d + inputs + 4.0,
+            working_numbers,
+            stored_numbers: n * (d + inputs)
+                + settings.inducing.unwrap_or(0) as f64 * inputs
+                + 2.0 * d
+                + inputs
+                + 4.0,
             flops: 1.5 * iterations * per_evaluation,
             step: StepKind::Fit,
             way_out: "use fewer max_iters or fewer demonstrations, or fit pca",
@@ -506,6 +550,10 @@ pub(super) struct GpLatent {
     inputs: Vec<Vec<f64>>,
     /// Standardized training weights, one row per demonstration.
     outputs: Vec<Vec<f64>>,
+    /// Inducing inputs of a sparse fit, one row of [x, standardized s] each
+    /// (absent for an exact fit): predictions use the sparse posterior.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    inducing: Option<Vec<Vec<f64>>>,
     #[serde(skip)]
     factor: OnceLock<Result<Factor, LatentError>>,
 }
@@ -703,19 +751,63 @@ impl GpLatent {
             prior: settings.latent_prior,
         };
         let initial_noise = INITIAL_NOISE.max(2.0 * settings.noise_floor);
-        let starts = (0..n_starts)
+        let start_points: Vec<Mat<f64>> = (0..n_starts)
             .map(|k| {
                 let angle = std::f64::consts::FRAC_PI_2 * k as f64 / n_starts as f64;
-                let x = rotate_plane(x0.as_ref(), angle);
-                objective.pack(x.as_ref(), &objective.cov, initial_noise)
+                rotate_plane(x0.as_ref(), angle)
             })
             .collect();
-        let (p, log_likelihood, iterations, stopped_early) =
-            run_schedule(&objective, starts, WARM_ITERS, settings.max_iters, progress)?;
-        let (x, kernel, noise_variance) = objective.unpack(&p)?;
-        let inputs = (0..n)
-            .map(|i| (0..q + c).map(|j| x[(i, j)]).collect())
-            .collect();
+        let rows = |m: MatRef<'_, f64>| -> Vec<Vec<f64>> {
+            (0..m.nrows())
+                .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
+                .collect()
+        };
+        let (inputs, inducing, kernel, noise_variance, fitted) = match settings.inducing {
+            None => {
+                let starts = start_points
+                    .iter()
+                    .map(|x| objective.pack(x.as_ref(), &objective.cov, initial_noise))
+                    .collect();
+                let fitted =
+                    run_schedule(&objective, starts, WARM_ITERS, settings.max_iters, progress)?;
+                let (x, kernel, noise) = objective.unpack(&fitted.0)?;
+                (rows(x.as_ref()), None, kernel, noise, fitted)
+            }
+            Some(m) => {
+                // GPy's SparseGPLVM init: Z = M distinct rows of the initial inputs.
+                let chosen = rand::seq::index::sample(rng, n, m.min(n)).into_vec();
+                let sparse = SparseObjective {
+                    base: objective,
+                    inducing: chosen.len(),
+                };
+                let starts = start_points
+                    .iter()
+                    .map(|x| {
+                        let z = Mat::from_fn(chosen.len(), q + c, |r, j| {
+                            let i = chosen[r];
+                            if j < q {
+                                x[(i, j)]
+                            } else {
+                                s[(i, j - q)]
+                            }
+                        });
+                        let base = &sparse.base;
+                        sparse.pack(x.as_ref(), z.as_ref(), &base.cov, initial_noise)
+                    })
+                    .collect();
+                let fitted =
+                    run_schedule(&sparse, starts, WARM_ITERS, settings.max_iters, progress)?;
+                let (x, z, kernel, noise) = sparse.unpack(&fitted.0)?;
+                (
+                    rows(x.as_ref()),
+                    Some(rows(z.as_ref())),
+                    kernel,
+                    noise,
+                    fitted,
+                )
+            }
+        };
+        let (_, log_likelihood, iterations, stopped_early) = fitted;
         let model = GpLatent {
             kernel,
             noise_variance,
@@ -724,6 +816,7 @@ impl GpLatent {
             context_scaler,
             inputs,
             outputs: y,
+            inducing,
             factor: OnceLock::new(),
         };
         Ok(GpFit {
@@ -751,6 +844,7 @@ impl GpLatent {
             context_scaler: Scaler::fit(&[], 0, false),
             inputs: latent,
             outputs,
+            inducing: None,
             factor: OnceLock::new(),
         }
     }
@@ -770,17 +864,44 @@ impl GpLatent {
             .get_or_init(|| {
                 let p = self.inputs[0].len();
                 let inputs = to_mat(&self.inputs, p);
+                let y = to_mat(&self.outputs, self.outputs[0].len());
+                if let Some(z) = &self.inducing {
+                    let (x, z) = (dense::row_major(inputs.as_ref()), z.concat());
+                    let (terms, _) = SparseTerms::new(
+                        &self.kernel,
+                        Rows {
+                            data: &x,
+                            n: self.inputs.len(),
+                            d: p,
+                        },
+                        Rows {
+                            data: &z,
+                            n: z.len() / p,
+                            d: p,
+                        },
+                        self.noise_variance,
+                        y.as_ref(),
+                    )?;
+                    let (alpha, explained) = terms.posterior(self.noise_variance);
+                    return Ok(Factor {
+                        inputs: mat_from_row_major(&z, z.len() / p, p),
+                        alpha,
+                        explained,
+                    });
+                }
                 let mut k = self.kernel.matrix(inputs.as_ref());
                 for i in 0..k.nrows() {
                     k[(i, i)] += self.noise_variance;
                 }
                 let (chol, _) = jittered_cholesky(k.as_ref())?;
-                let y = to_mat(&self.outputs, self.outputs[0].len());
                 let alpha = cholesky_solve(chol.as_ref(), y.as_ref())?;
+                let n = k.nrows();
+                let explained =
+                    dense::mat_from_col_major(&inverse_from_cholesky(chol.as_ref()), n, n);
                 Ok(Factor {
                     inputs,
-                    chol,
                     alpha,
+                    explained,
                 })
             })
             .as_ref()
@@ -816,9 +937,7 @@ impl GpLatent {
         let xs = Mat::from_fn(1, row.len(), |_, j| row[j]);
         let ks = self.kernel.cross(xs.as_ref(), f.inputs.as_ref());
         let mean = (&ks * &f.alpha).row(0).iter().copied().collect();
-        let mut v = ks.transpose().to_owned();
-        solve_lower_triangular_in_place(f.chol.as_ref(), v.as_mut(), Par::Seq);
-        let explained: f64 = (0..v.nrows()).map(|i| v[(i, 0)].powi(2)).sum();
+        let explained = (&ks * &f.explained * ks.transpose())[(0, 0)];
         let var = (self.kernel.prior_variance(false) - explained).max(0.0);
         Ok((mean, vec![var; f.alpha.ncols()]))
     }
@@ -840,7 +959,7 @@ impl GpLatent {
         let n = k.len();
         let d = y.len();
         let kcol = Mat::from_fn(n, 1, |i, _| k[i]);
-        let w = cholesky_solve(f.chol.as_ref(), kcol.as_ref()).ok()?;
+        let w = &f.explained * &kcol;
         let v = self.kernel.prior_variance(false) + self.noise_variance
             - (0..n).map(|i| k[i] * w[(i, 0)]).sum::<f64>();
         let v = v.max(self.noise_variance);

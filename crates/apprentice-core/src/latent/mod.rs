@@ -33,6 +33,7 @@ mod eigenforce;
 mod gplvm;
 mod pca;
 mod shared;
+mod sparse;
 mod vtae;
 
 pub use shared::{BackConstraint, SharedSettings, ViewKernel};
@@ -740,6 +741,12 @@ pub struct LatentSettings {
     /// The GPLVM kinds always standardize their outputs.
     #[serde(default = "default_standardize")]
     pub standardize: bool,
+    /// Inducing inputs M of a sparse GPLVM or c-GPLVM fit (GPLVM kinds only;
+    /// absent: the exact fit). The sparse fit maximizes Titsias's collapsed
+    /// bound, as GPy's `SparseGPLVM`, in O(N M²) per evaluation instead of
+    /// O(N³); 1 ≤ M ≤ N.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inducing: Option<usize>,
 }
 
 impl LatentSettings {
@@ -753,6 +760,7 @@ impl LatentSettings {
             latent_prior: default_latent_prior(),
             noise_floor: default_noise_floor(),
             standardize: default_standardize(),
+            inducing: None,
         }
     }
 
@@ -768,6 +776,9 @@ impl LatentSettings {
                 format!("must be in 1..={MAX_ITERS_LIMIT}, got {}", self.max_iters),
             );
         }
+        if self.inducing == Some(0) {
+            return invalid("inducing", "must be at least 1, got 0".into());
+        }
         if !(self.noise_floor.is_finite() && self.noise_floor > 0.0 && self.noise_floor < 1.0) {
             return invalid(
                 "noise_floor",
@@ -778,13 +789,14 @@ impl LatentSettings {
     }
 
     /// Resolves the API options of a built-in kind: `max_iters` (every kind;
-    /// PCA ignores it) and `kernel` (only where `takes_kernel`), the rest at
-    /// their defaults.
+    /// PCA ignores it), `kernel` (only where `takes_kernel`) and `inducing`
+    /// (only where `takes_inducing`), the rest at their defaults.
     fn resolve_request(
         kind: LatentKind,
         latent_dim: usize,
         options: &Map<String, Value>,
         takes_kernel: bool,
+        takes_inducing: bool,
     ) -> Result<Map<String, Value>, SettingError> {
         /// The options the API accepts for the built-in kinds.
         #[derive(Deserialize)]
@@ -794,6 +806,8 @@ impl LatentSettings {
             max_iters: Option<usize>,
             #[serde(default)]
             kernel: Option<KernelStructure>,
+            #[serde(default)]
+            inducing: Option<usize>,
         }
         let request: Request = from_value_strict(Value::Object(options.clone()))?;
         let mut settings = LatentSettings::new(kind, latent_dim);
@@ -809,6 +823,17 @@ impl LatentSettings {
         if let Some(max_iters) = request.max_iters {
             settings.max_iters = max_iters;
         }
+        if request.inducing.is_some() && !takes_inducing {
+            return Err(SettingError::new(
+                "inducing",
+                format!(
+                    "applies to {} and {} models only",
+                    LatentKind::Gplvm,
+                    LatentKind::Cgplvm
+                ),
+            ));
+        }
+        settings.inducing = request.inducing;
         settings
             .validate()
             .map_err(|e| SettingError::new(e.field(), e.to_string()))?;

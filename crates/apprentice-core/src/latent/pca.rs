@@ -44,7 +44,7 @@ impl Family for PcaFamily {
         options: &Map<String, Value>,
         _layout: &WeightLayout,
     ) -> Result<Map<String, Value>, SettingError> {
-        LatentSettings::resolve_request(kind, latent_dim, options, false)
+        LatentSettings::resolve_request(kind, latent_dim, options, false, false)
     }
 
     fn cost(&self, settings: &ModelSettings, shape: FitShape) -> Result<Cost, LatentError> {

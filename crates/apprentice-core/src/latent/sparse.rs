@@ -328,3 +328,205 @@ impl Maximand for SparseObjective<'_> {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::gplvm::build_kernel;
+    use super::super::{KernelStructure, LatentKind, LatentModel, LatentSettings};
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::StandardNormal;
+
+    fn random_mat(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
+        Mat::from_fn(rows, cols, |_, _| rng.sample(StandardNormal))
+    }
+
+    fn objective<'a>(
+        kernel: Kernel,
+        y: &'a Mat<f64>,
+        fixed: MatRef<'a, f64>,
+        q: usize,
+        prior: bool,
+        inducing: usize,
+    ) -> SparseObjective<'a> {
+        SparseObjective {
+            base: Objective {
+                cov: kernel,
+                y: y.as_ref(),
+                fixed,
+                q,
+                noise_floor: 1e-3,
+                prior,
+            },
+            inducing,
+        }
+    }
+
+    #[test]
+    fn bound_gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let (n, d, q, c, m) = (9, 4, 2, 3, 4);
+        let y = random_mat(n, d, &mut rng);
+        let s = random_mat(n, c, &mut rng);
+        let none = Mat::<f64>::zeros(n, 0);
+        let cases = [
+            (build_kernel(q, 0, KernelStructure::Additive), none.as_ref()),
+            (build_kernel(q, c, KernelStructure::Additive), s.as_ref()),
+            (build_kernel(q, c, KernelStructure::Product), s.as_ref()),
+        ];
+        for (kernel, fixed) in cases {
+            for prior in [false, true] {
+                let objective = objective(kernel.clone(), &y, fixed, q, prior, m);
+                let dim = n * q + m * (q + fixed.ncols()) + kernel.n_params() + 1;
+                let mut p: Vec<f64> = (0..dim)
+                    .map(|_| 0.5 * rng.sample::<f64, _>(StandardNormal))
+                    .collect();
+                *p.last_mut().unwrap() = 0.3f64.ln();
+                let mut grad = vec![0.0; dim];
+                objective.evaluate_with(&p, Some(&mut grad), true).unwrap();
+                let h = 1e-5;
+                let numeric: Vec<f64> = (0..dim)
+                    .map(|k| {
+                        let at = |delta: f64| {
+                            let mut r = p.clone();
+                            r[k] += delta;
+                            objective.evaluate_with(&r, None, true).unwrap().objective
+                        };
+                        (at(h) - at(-h)) / (2.0 * h)
+                    })
+                    .collect();
+                let scale = numeric.iter().fold(1e-3_f64, |a, v| a.max(v.abs()));
+                let error = grad
+                    .iter()
+                    .zip(&numeric)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max)
+                    / scale;
+                assert!(
+                    error < 1e-6,
+                    "{kernel:?} prior {prior}: gradient error {error}"
+                );
+                // Without the latent gradient, x and Z have none; the rest is unchanged.
+                let mut fixed_grad = vec![1.0; dim];
+                objective
+                    .evaluate_with(&p, Some(&mut fixed_grad), false)
+                    .unwrap();
+                let block = n * q + m * (q + c.min(fixed.ncols()));
+                assert!(fixed_grad[..block].iter().all(|&g| g == 0.0));
+                assert_eq!(fixed_grad[block..], grad[block..]);
+            }
+        }
+    }
+
+    #[test]
+    fn bound_is_the_exact_likelihood_when_the_inducing_inputs_are_the_data() {
+        // Z = X: Q = K, the trace term vanishes and the bound is log p(Y|X)
+        // (up to the jitter on K_mm).
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        let (n, d, q, c) = (8, 3, 2, 2);
+        let y = random_mat(n, d, &mut rng);
+        let s = random_mat(n, c, &mut rng);
+        let kernel = build_kernel(q, c, KernelStructure::Additive);
+        let sparse = objective(kernel.clone(), &y, s.as_ref(), q, false, n);
+        let x = random_mat(n, q, &mut rng);
+        let z = Mat::from_fn(
+            n,
+            q + c,
+            |i, j| if j < q { x[(i, j)] } else { s[(i, j - q)] },
+        );
+        let p = sparse.pack(x.as_ref(), z.as_ref(), &kernel, 0.37);
+        let bound = sparse.evaluate_with(&p, None, true).unwrap().log_likelihood;
+        let exact_p = sparse.base.pack(x.as_ref(), &kernel, 0.37);
+        let exact = sparse.base.evaluate(&exact_p, None).unwrap().log_likelihood;
+        assert!(
+            (bound - exact).abs() < 1e-4 * exact.abs(),
+            "{bound} vs {exact}"
+        );
+        // Fewer inducing inputs: a strictly lower bound.
+        let fewer = objective(kernel.clone(), &y, s.as_ref(), q, false, 3);
+        let p = fewer.pack(x.as_ref(), z.subrows(0, 3), &kernel, 0.37);
+        let lower = fewer.evaluate_with(&p, None, true).unwrap().log_likelihood;
+        assert!(lower < exact, "{lower} vs {exact}");
+    }
+
+    /// Weights from a smooth map of 2 latent and 2 context variables, plus noise.
+    fn smooth_data(n: usize, rng: &mut ChaCha8Rng) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+        let mut weights = Vec::new();
+        let mut contexts = Vec::new();
+        for _ in 0..n {
+            let (a, b): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
+            let s = [rng.random_range(-1.0..1.0), rng.random_range(0.0..1.0)];
+            weights.push(
+                (0..6)
+                    .map(|j| {
+                        let t = j as f64 / 5.0;
+                        (a + t * s[0]).sin()
+                            + b * (t - s[1]).cos()
+                            + 0.05 * rng.sample::<f64, _>(StandardNormal)
+                    })
+                    .collect(),
+            );
+            contexts.push(s.to_vec());
+        }
+        (weights, contexts)
+    }
+
+    #[test]
+    fn a_sparse_fit_predicts_its_training_data_and_round_trips() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let (weights, contexts) = smooth_data(60, &mut rng);
+        for kernel in [KernelStructure::Additive, KernelStructure::Product] {
+            let mut settings = LatentSettings::new(LatentKind::Cgplvm, 2);
+            settings.kernel = kernel;
+            settings.inducing = Some(15);
+            settings.max_iters = 200;
+            let mut fit_rng = ChaCha8Rng::seed_from_u64(1);
+            let model =
+                LatentModel::fit(&settings, &weights, &contexts, &mut fit_rng, &mut |_, _| {
+                    true
+                })
+                .unwrap();
+            // The weights' overall sd is about 1; noise sd 0.05.
+            let rmse = model.reconstruction_rmse();
+            assert!(rmse < 0.15, "{kernel:?}: training RMSE {rmse}");
+            let json = serde_json::to_string(&model).unwrap();
+            assert!(json.contains("inducing"));
+            let restored: LatentModel = serde_json::from_str(&json).unwrap();
+            let x = model.latent_points()[3].clone();
+            assert_eq!(
+                model.decode(&x, &contexts[3]).unwrap(),
+                restored.decode(&x, &contexts[3]).unwrap()
+            );
+            let encoded = model.encode(&weights[3], &contexts[3]).unwrap();
+            let back = model.decode(&encoded, &contexts[3]).unwrap().mean;
+            let err = back
+                .iter()
+                .zip(&weights[3])
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(err < 0.5, "{kernel:?}: encode-decode error {err}");
+        }
+    }
+
+    #[test]
+    fn the_inducing_setting_is_checked() {
+        let settings = |kind, inducing| {
+            let mut s = LatentSettings::new(kind, 2);
+            s.inducing = Some(inducing);
+            s
+        };
+        let zero = settings(LatentKind::Cgplvm, 0).validate().unwrap_err();
+        assert_eq!(zero.field(), "inducing");
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        let (weights, _) = smooth_data(10, &mut rng);
+        let model = super::super::ModelSettings::from(&settings(LatentKind::Gplvm, 11));
+        assert_eq!(
+            model.check_weights(&weights).unwrap_err().field(),
+            "inducing"
+        );
+        let fits = super::super::ModelSettings::from(&settings(LatentKind::Gplvm, 10));
+        fits.check_weights(&weights).unwrap();
+    }
+}

@@ -6,7 +6,12 @@
 //! `{"variant/N": {"seconds", "log_likelihood", "iterations", "trace"}}` to that
 //! file, where `trace` holds (seconds, best log-likelihood so far) at every
 //! iteration, so the script can tell when we reached the peer's final value.
-//! Run: `bench/latent_fit.sh` (generates the data and runs GPy on it too).
+//! With env `LATENT_INDUCING` = M the fits are sparse (`inducing: M`); data sets
+//! with held-out demonstrations (`bench/sparse_gplvm.py data`) also get
+//! `held_out_rmse`: each held-out demonstration encoded (its weights at its
+//! context), decoded, against its noise-free weights (original units).
+//! Run: `bench/latent_fit.sh` (generates the data and runs GPy on it too) or
+//! `bench/sparse_gplvm.sh`.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -22,23 +27,52 @@ use serde_json::json;
 struct DataSet {
     weights: Vec<Vec<f64>>,
     contexts: Vec<Vec<f64>>,
+    #[serde(default)]
+    held_out_weights: Vec<Vec<f64>>,
+    #[serde(default)]
+    held_out_contexts: Vec<Vec<f64>>,
+    #[serde(default)]
+    held_out_clean: Vec<Vec<f64>>,
+}
+
+/// RMSE of the held-out demonstrations encoded and decoded, against their
+/// noise-free weights (None without held-out data).
+fn held_out_rmse(model: &LatentModel, set: &DataSet) -> Option<f64> {
+    if set.held_out_weights.is_empty() {
+        return None;
+    }
+    let mut sq = 0.0;
+    let mut count = 0;
+    for ((w, s), clean) in set
+        .held_out_weights
+        .iter()
+        .zip(&set.held_out_contexts)
+        .zip(&set.held_out_clean)
+    {
+        let x = model.encode(w, s).expect("encode");
+        let mean = model.decode(&x, s).expect("decode").mean;
+        sq += mean.iter().zip(clean).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+        count += clean.len();
+    }
+    Some((sq / count as f64).sqrt())
 }
 
 fn main() {
     let path = std::env::var("LATENT_DATA").expect("LATENT_DATA: data file of bench/latent_fit.py");
     let text = std::fs::read_to_string(&path).expect("readable data file");
     let data: BTreeMap<String, DataSet> = serde_json::from_str(&text).expect("data JSON");
-    let mut sets: Vec<(usize, &DataSet)> = data
-        .iter()
-        .map(|(n, d)| (n.parse().expect("N keys"), d))
-        .collect();
-    sets.sort_by_key(|s| s.0);
+    // Keys are N (bench/latent_fit.py) or any name (bench/latent_suite.py).
+    let mut sets: Vec<(&String, &DataSet)> = data.iter().collect();
+    sets.sort_by_key(|(key, set)| (set.weights.len(), key.as_str()));
     let variants = [
         ("product", LatentKind::Cgplvm, KernelStructure::Product),
         ("additive", LatentKind::Cgplvm, KernelStructure::Additive),
         ("gplvm", LatentKind::Gplvm, KernelStructure::Additive),
     ];
     let only = std::env::var("LATENT_VARIANTS").unwrap_or_else(|_| "product,additive,gplvm".into());
+    let inducing: Option<usize> = std::env::var("LATENT_INDUCING")
+        .ok()
+        .map(|m| m.parse().expect("LATENT_INDUCING: a count"));
     let mut out = serde_json::Map::new();
     println!("| variant | N | seconds | log-likelihood | iterations |");
     println!("|---|---:|---:|---:|---:|");
@@ -50,6 +84,7 @@ fn main() {
             let mut settings = LatentSettings::new(kind, 2);
             settings.kernel = kernel;
             settings.latent_prior = false;
+            settings.inducing = inducing;
             let mut rng = ChaCha8Rng::seed_from_u64(7);
             let mut trace: Vec<(f64, f64)> = Vec::new();
             let start = Instant::now();
@@ -78,6 +113,7 @@ fn main() {
                     "log_likelihood": m.log_likelihood(),
                     "rmse": m.reconstruction_rmse(),
                     "iterations": m.iterations(),
+                    "held_out_rmse": held_out_rmse(&m, set),
                     "trace": trace,
                 }),
             );

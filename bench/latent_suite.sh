@@ -24,16 +24,17 @@ import GPy
 ours = json.load(open("/tmp/apprentice_suite_fit.json"))
 peer = json.load(open("/tmp/gpy_suite_fit.json"))
 print(f"GPy {GPy.__version__}, both single-threaded, exact likelihood, no latent prior")
+print("CPU seconds of the whole fit; the speed-up is GPy's CPU seconds over ours")
 print("| kernel | map/seed/noise | Apprentice s | iterations | Apprentice LL | GPy s | GPy LL | speed-up | LL gain |")
 print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
 for v in sys.argv[1].split(","):
     ratios, gains, below = [], [], 0
     for key in sorted(k for k in peer if k.startswith(v + "/")):
         a, p = ours[key], peer[key]
-        ratio, gain = p["seconds"] / a["seconds"], a["log_likelihood"] - p["log_likelihood"]
+        ratio, gain = p["cpu_seconds"] / a["cpu_seconds"], a["log_likelihood"] - p["log_likelihood"]
         ratios.append(ratio); gains.append(gain); below += gain < 0
-        print(f"| {v} | {key[len(v) + 1:]} | {a['seconds']:.3f} | {a['iterations']} | {a['log_likelihood']:.1f} | "
-              f"{p['seconds']:.2f} | {p['log_likelihood']:.1f} | {ratio:.1f}x | {gain:+.1f} |")
+        print(f"| {v} | {key[len(v) + 1:]} | {a['cpu_seconds']:.3f} | {a['iterations']} | {a['log_likelihood']:.1f} | "
+              f"{p['cpu_seconds']:.2f} | {p['log_likelihood']:.1f} | {ratio:.1f}x | {gain:+.1f} |")
     print(f"| {v} | **median of {len(ratios)}** | | | | | | **{statistics.median(ratios):.1f}x** "
           f"(min {min(ratios):.1f}x) | {statistics.median(gains):+.1f} ({below} below GPy) |")
 PY

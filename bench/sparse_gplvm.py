@@ -92,7 +92,7 @@ def gpy(path, out, inducing, variants):
             results[f"{variant}/{n}"] = {
                 "seconds": seconds,
                 "cpu_seconds": cpu,
-                "log_likelihood": float(m.log_likelihood()),
+                "log_likelihood": float(np.ravel(m.log_likelihood())[0]),
                 "held_out_rmse": rmse,
                 "function_evaluations": int(m.optimization_runs[-1].funct_eval),
             }

@@ -31,12 +31,15 @@ ours = json.load(open("/tmp/apprentice_sparse_fit.json"))
 peer = json.load(open("/tmp/gpy_sparse_fit.json"))
 print()
 print(f"GPy {GPy.__version__} SparseGPLVM, M = {sys.argv[3]} inducing inputs on both sides, single-threaded")
-print("| kernel | N | Apprentice s | Apprentice bound | Apprentice held-out RMSE | GPy s (CPU s) | GPy bound | GPy held-out RMSE | speed-up |")
+print("CPU seconds of the fit (wall in brackets); the speed-up is GPy's CPU seconds over ours")
+print("| kernel | N | Apprentice s | Apprentice bound | Apprentice held-out RMSE | GPy s | GPy bound | GPy held-out RMSE | speed-up |")
 print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
 for v in sys.argv[2].split(","):
     for n in sys.argv[1].split():
-        a, p = ours[f"{v}/{n}"], peer[f"{v}/{n}"]
-        print(f"| {v} | {n} | {a['seconds']:.2f} | {a['log_likelihood']:.1f} | {a['held_out_rmse']:.4f} | "
-              f"{p['seconds']:.2f} ({p['cpu_seconds']:.2f}) | {p['log_likelihood']:.1f} | {p['held_out_rmse']:.4f} | "
-              f"{p['seconds'] / a['seconds']:.1f}x |")
+        a, p = ours[f"{v}/{n}"], peer.get(f"{v}/{n}")
+        if p is None:
+            continue
+        print(f"| {v} | {n} | {a['cpu_seconds']:.2f} ({a['seconds']:.2f}) | {a['log_likelihood']:.1f} | {a['held_out_rmse']:.4f} | "
+              f"{p['cpu_seconds']:.2f} ({p['seconds']:.2f}) | {p['log_likelihood']:.1f} | {p['held_out_rmse']:.4f} | "
+              f"{p['cpu_seconds'] / a['cpu_seconds']:.1f}x |")
 PY

@@ -35,6 +35,19 @@ struct DataSet {
     held_out_clean: Vec<Vec<f64>>,
 }
 
+/// CPU seconds this thread has run (/proc/thread-self/schedstat, nanoseconds):
+/// the fit is single-threaded, and on a loaded machine its wall time is not
+/// its cost.
+fn thread_cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
+    let ns: f64 = stat
+        .split_whitespace()
+        .next()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    ns * 1e-9
+}
+
 /// RMSE of the held-out demonstrations encoded and decoded, against their
 /// noise-free weights (None without held-out data).
 fn held_out_rmse(model: &LatentModel, set: &DataSet) -> Option<f64> {
@@ -51,7 +64,11 @@ fn held_out_rmse(model: &LatentModel, set: &DataSet) -> Option<f64> {
     {
         let x = model.encode(w, s).expect("encode");
         let mean = model.decode(&x, s).expect("decode").mean;
-        sq += mean.iter().zip(clean).map(|(a, b)| (a - b).powi(2)).sum::<f64>();
+        sq += mean
+            .iter()
+            .zip(clean)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>();
         count += clean.len();
     }
     Some((sq / count as f64).sqrt())
@@ -87,7 +104,7 @@ fn main() {
             settings.inducing = inducing;
             let mut rng = ChaCha8Rng::seed_from_u64(7);
             let mut trace: Vec<(f64, f64)> = Vec::new();
-            let start = Instant::now();
+            let (start, cpu_start) = (Instant::now(), thread_cpu_seconds());
             let m = LatentModel::fit(
                 &settings,
                 &set.weights,
@@ -101,6 +118,7 @@ fn main() {
             )
             .expect("fit");
             let seconds = start.elapsed().as_secs_f64();
+            let cpu_seconds = thread_cpu_seconds() - cpu_start;
             println!(
                 "| {name} | {n} | {seconds:.3} | {:.2} | {} |",
                 m.log_likelihood(),
@@ -110,6 +128,7 @@ fn main() {
                 format!("{name}/{n}"),
                 json!({
                     "seconds": seconds,
+                    "cpu_seconds": cpu_seconds,
                     "log_likelihood": m.log_likelihood(),
                     "rmse": m.reconstruction_rmse(),
                     "iterations": m.iterations(),

@@ -523,6 +523,11 @@ pub struct NewModel {
     /// its cap, default the base model's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
+    /// Inducing inputs M of a sparse fit (GPLVM kinds; 1 ≤ M ≤ the number of
+    /// demonstrations): Titsias's collapsed bound, as GPy's `SparseGPLVM`, in
+    /// O(N M²) per evaluation. Absent: the exact fit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inducing: Option<u32>,
     /// How an `eigenforce` library splits the dofs: `"joint"` (one SVD over
     /// all dofs, the default), `"independent"` (one per dof) or
     /// `{"groups": [[0, 1], [2, 3]]}` (one per group; every dof in exactly one

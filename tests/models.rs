@@ -65,6 +65,10 @@ async fn models_fit_in_the_background_and_latent_runs_work_end_to_end() {
             "cgplvm",
             json!({"kind": "cgplvm", "latent_dim": 2, "kernel": "product", "max_iters": 60}),
         ),
+        (
+            "sparse cgplvm",
+            json!({"kind": "cgplvm", "latent_dim": 2, "inducing": 12, "max_iters": 60}),
+        ),
     ] {
         let created = server
             .post(&format!("/v1/tasks/{task}/models"), body)
@@ -176,6 +180,18 @@ async fn bad_model_requests_are_refused_and_change_nothing() {
         (
             json!({"kind": "gplvm", "latent_dim": 2, "max_iters": 0}),
             "max_iters",
+        ),
+        (
+            json!({"kind": "gplvm", "latent_dim": 2, "inducing": 0}),
+            "inducing",
+        ),
+        (
+            json!({"kind": "cgplvm", "latent_dim": 2, "inducing": 5}),
+            "inducing",
+        ),
+        (
+            json!({"kind": "pca", "latent_dim": 2, "inducing": 2}),
+            "inducing",
         ),
         (
             json!({"kind": "pca", "latent_dim": 2, "margin": -1}),

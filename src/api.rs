@@ -523,9 +523,9 @@ pub struct NewModel {
     /// its cap, default the base model's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_iters: Option<u32>,
-    /// Inducing inputs M of a sparse fit (GPLVM kinds; 1 ≤ M ≤ the number of
+    /// Inducing inputs M of a sparse fit (GPLVM kinds; 1 <= M <= the number of
     /// demonstrations): Titsias's collapsed bound, as GPy's `SparseGPLVM`, in
-    /// O(N M²) per evaluation. Absent: the exact fit.
+    /// O(N M^2) per evaluation. Absent: the exact fit.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inducing: Option<u32>,
     /// How an `eigenforce` library splits the dofs: `"joint"` (one SVD over

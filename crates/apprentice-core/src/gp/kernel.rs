@@ -634,59 +634,75 @@ impl Kernel {
                     )
                 })
                 .sum(),
-            Kernel::Product { factors } => {
-                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
-                let full: Vec<&Kernel> =
-                    factors.iter().filter(|f| f.constant().is_none()).collect();
-                // Every factor's L is the product's L; a constant's gradient is L.
-                let parts: Vec<Vec<f64>> = if full.len() > 1 {
-                    full.iter().map(|f| f.matrix_raw(x)).collect()
-                } else {
-                    Vec::new()
-                };
-                let mut constant_slots = Vec::new();
-                let mut contraction = None;
-                let mut index = 0;
-                for f in factors {
-                    if f.constant().is_some() {
-                        constant_slots.push(dtheta.len());
-                        dtheta.push(0.0);
-                        continue;
-                    }
-                    let c = if parts.is_empty() {
-                        f.backprop_raw(
-                            x,
-                            g,
-                            scale,
-                            dtheta,
-                            dx.as_deref_mut(),
-                            leaves.as_deref_mut(),
-                        )
-                    } else {
-                        let mut gi = product_except(&parts, index, n * n);
-                        gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
-                        f.backprop_raw(
-                            x,
-                            &gi,
-                            scale,
-                            dtheta,
-                            dx.as_deref_mut(),
-                            leaves.as_deref_mut(),
-                        )
-                    };
-                    index += 1;
-                    contraction = Some(c);
-                }
-                let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
-                constant_slots.into_iter().for_each(|i| dtheta[i] = c);
-                c
-            }
+            Kernel::Product { factors } => Kernel::backprop_product(
+                factors,
+                scale,
+                g,
+                dtheta,
+                |f| f.matrix_raw(x),
+                |f, gi, scale, dtheta| {
+                    f.backprop_raw(
+                        x,
+                        gi,
+                        scale,
+                        dtheta,
+                        dx.as_deref_mut(),
+                        leaves.as_deref_mut(),
+                    )
+                },
+            ),
             _ => unreachable!("leaves handled above"),
         }
     }
 }
 
 impl Kernel {
+    /// The product rule of both backward passes over `factors`: each
+    /// non-constant factor's pass (`factor_pass(f, G', scale, dtheta)`) sees G
+    /// times the other non-constant factors' values (`values(f)`, only when
+    /// there are several); every constant's gradient is the product's L.
+    fn backprop_product(
+        factors: &[Kernel],
+        scale: f64,
+        g: &[f64],
+        dtheta: &mut Vec<f64>,
+        values: impl Fn(&Kernel) -> Vec<f64>,
+        mut factor_pass: impl FnMut(&Kernel, &[f64], f64, &mut Vec<f64>) -> f64,
+    ) -> f64 {
+        let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+        let full: Vec<&Kernel> = factors.iter().filter(|f| f.constant().is_none()).collect();
+        let parts: Vec<Vec<f64>> = if full.len() > 1 {
+            full.iter().map(|f| values(f)).collect()
+        } else {
+            Vec::new()
+        };
+        let mut constant_slots = Vec::new();
+        let mut contraction = None;
+        let mut index = 0;
+        for f in factors {
+            if f.constant().is_some() {
+                constant_slots.push(dtheta.len());
+                dtheta.push(0.0);
+                continue;
+            }
+            let weighted = (!parts.is_empty()).then(|| {
+                let mut gi = product_except(&parts, index, g.len());
+                gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
+                gi
+            });
+            contraction = Some(factor_pass(
+                f,
+                weighted.as_deref().unwrap_or(g),
+                scale,
+                dtheta,
+            ));
+            index += 1;
+        }
+        let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
+        constant_slots.into_iter().for_each(|i| dtheta[i] = c);
+        c
+    }
+
     /// For L = `scale`·Σ_ij G_ij K(A, B)_ij with `g` = G an na×nb column-major
     /// buffer (no white noise: a cross-covariance): appends dL/d(log θ) to
     /// `dtheta`, adds dL/dA and dL/dB (row-major, like `a` and `b`) to `da` and
@@ -758,33 +774,14 @@ impl Kernel {
                     )
                 })
                 .sum(),
-            Kernel::Product { factors } => {
-                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
-                let full: Vec<&Kernel> =
-                    factors.iter().filter(|f| f.constant().is_none()).collect();
-                let parts: Vec<Vec<f64>> = if full.len() > 1 {
-                    full.iter().map(|f| f.cross_raw(a, b)).collect()
-                } else {
-                    Vec::new()
-                };
-                let mut constant_slots = Vec::new();
-                let mut contraction = None;
-                let mut index = 0;
-                for f in factors {
-                    if f.constant().is_some() {
-                        constant_slots.push(dtheta.len());
-                        dtheta.push(0.0);
-                        continue;
-                    }
-                    let weights = if parts.is_empty() {
-                        None
-                    } else {
-                        let mut gi = product_except(&parts, index, na * nb);
-                        gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
-                        Some(gi)
-                    };
-                    let gi = weights.as_deref().unwrap_or(g);
-                    let c = f.backprop_cross_raw(
+            Kernel::Product { factors } => Kernel::backprop_product(
+                factors,
+                scale,
+                g,
+                dtheta,
+                |f| f.cross_raw(a, b),
+                |f, gi, scale, dtheta| {
+                    f.backprop_cross_raw(
                         a,
                         b,
                         gi,
@@ -792,14 +789,9 @@ impl Kernel {
                         dtheta,
                         da.as_deref_mut(),
                         db.as_deref_mut(),
-                    );
-                    index += 1;
-                    contraction = Some(c);
-                }
-                let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
-                constant_slots.into_iter().for_each(|i| dtheta[i] = c);
-                c
-            }
+                    )
+                },
+            ),
             _ => unreachable!("leaves handled above"),
         }
     }

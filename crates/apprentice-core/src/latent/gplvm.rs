@@ -1083,14 +1083,18 @@ impl GpLatent {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::super::{KernelStructure, LatentKind, LatentModel, LatentSettings};
     use super::*;
     use faer::Side;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    fn random_mat(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
+    pub(in crate::latent) fn random_mat(
+        rows: usize,
+        cols: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Mat<f64> {
         Mat::from_fn(rows, cols, |_, _| rng.sample(StandardNormal))
     }
 
@@ -1106,16 +1110,16 @@ mod tests {
     }
 
     /// Analytic gradient of `objective` at `p` against central differences.
-    fn gradient_error<K: Covariance>(objective: &Objective<'_, K>, p: &[f64]) -> f64 {
+    pub(in crate::latent) fn gradient_error(objective: &dyn Maximand, p: &[f64]) -> f64 {
         let mut grad = vec![0.0; p.len()];
-        objective.evaluate(p, Some(&mut grad)).unwrap();
+        objective.evaluate_with(p, Some(&mut grad), true).unwrap();
         let h = 1e-5;
         let numeric: Vec<f64> = (0..p.len())
             .map(|k| {
                 let at = |delta: f64| {
                     let mut q = p.to_vec();
                     q[k] += delta;
-                    objective.evaluate(&q, None).unwrap().objective
+                    objective.evaluate_with(&q, None, true).unwrap().objective
                 };
                 (at(h) - at(-h)) / (2.0 * h)
             })

@@ -337,15 +337,12 @@ impl Maximand for SparseObjective<'_> {
 #[cfg(test)]
 mod tests {
     use super::super::gplvm::build_kernel;
+    use super::super::gplvm::tests::{gradient_error, random_mat};
     use super::super::{KernelStructure, LatentKind, LatentModel, LatentSettings};
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::StandardNormal;
-
-    fn random_mat(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
-        Mat::from_fn(rows, cols, |_, _| rng.sample(StandardNormal))
-    }
 
     fn objective<'a>(
         kernel: Kernel,
@@ -388,30 +385,13 @@ mod tests {
                     .map(|_| 0.5 * rng.sample::<f64, _>(StandardNormal))
                     .collect();
                 *p.last_mut().unwrap() = 0.3f64.ln();
-                let mut grad = vec![0.0; dim];
-                objective.evaluate_with(&p, Some(&mut grad), true).unwrap();
-                let h = 1e-5;
-                let numeric: Vec<f64> = (0..dim)
-                    .map(|k| {
-                        let at = |delta: f64| {
-                            let mut r = p.clone();
-                            r[k] += delta;
-                            objective.evaluate_with(&r, None, true).unwrap().objective
-                        };
-                        (at(h) - at(-h)) / (2.0 * h)
-                    })
-                    .collect();
-                let scale = numeric.iter().fold(1e-3_f64, |a, v| a.max(v.abs()));
-                let error = grad
-                    .iter()
-                    .zip(&numeric)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0, f64::max)
-                    / scale;
+                let error = gradient_error(&objective, &p);
                 assert!(
                     error < 1e-6,
                     "{kernel:?} prior {prior}: gradient error {error}"
                 );
+                let mut grad = vec![0.0; dim];
+                objective.evaluate_with(&p, Some(&mut grad), true).unwrap();
                 // Without the latent gradient, x and Z have none; the rest is unchanged.
                 let mut fixed_grad = vec![1.0; dim];
                 objective

@@ -332,6 +332,7 @@ class Client:
         *,
         kernel: str | None = None,
         max_iters: int | None = None,
+        inducing: int | None = None,
         source_task: int | None = None,
         back_constraint: Mapping[str, Any] | None = None,
         kernels: Mapping[str, Any] | None = None,
@@ -342,7 +343,8 @@ class Client:
         of a task's demonstrations.
 
         Returns the model while ``queued`` or ``fitting``; :meth:`Model.wait` polls
-        until it is ready. ``kernel`` (``additive`` or ``product``) is for c-GPLVM.
+        until it is ready. ``kernel`` (``additive`` or ``product``) is for c-GPLVM;
+        ``inducing`` (M, 1 <= M <= the demonstrations) makes a GPLVM or c-GPLVM fit sparse.
         ``shared-gplvm`` takes ``source_task`` (the task of the paired source
         demonstrations), ``back_constraint`` (``{"view": "source" | "target",
         "lengthscale": ...}``), ``kernels`` (``{"source": {"noise_floor": ...},
@@ -355,6 +357,7 @@ class Client:
                 "latent_dim": latent_dim,
                 "kernel": kernel,
                 "max_iters": max_iters,
+                "inducing": inducing,
                 "source_task": source_task,
                 "back_constraint": None if back_constraint is None else plain(back_constraint),
                 "kernels": None if kernels is None else plain(kernels),

@@ -435,6 +435,7 @@ class Task(_Resource):
         *,
         kernel: str | None = None,
         max_iters: int | None = None,
+        inducing: int | None = None,
         **shared: Any,
     ) -> Model:
         """Start fitting a latent model of the task's demonstrations (see :meth:`Model.wait`).
@@ -442,7 +443,13 @@ class Task(_Resource):
         ``shared`` takes the ``shared-gplvm`` options of :meth:`Client.create_model`.
         """
         return self.client.create_model(
-            self.id, kind, latent_dim, kernel=kernel, max_iters=max_iters, **shared
+            self.id,
+            kind,
+            latent_dim,
+            kernel=kernel,
+            max_iters=max_iters,
+            inducing=inducing,
+            **shared,
         )
 
     def get_model(self, model_id: int) -> Model:

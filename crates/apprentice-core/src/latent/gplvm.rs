@@ -61,7 +61,7 @@ use super::{
 };
 use crate::budget::{Cost, StepKind};
 use crate::gp::dense::{self, inverse_from_cholesky, mat_from_row_major, Rows};
-use crate::gp::kernel::{Ard, Kernel, ParamKind};
+use crate::gp::kernel::{Ard, Kernel};
 use crate::lbfgs::{minimize, CostTolerance, Lbfgs, Stall};
 use crate::linalg::{
     cholesky_solve, jittered_cholesky, log_det_from_cholesky, ridge_least_squares,
@@ -112,13 +112,6 @@ pub(super) trait Covariance: Clone {
     type Cache;
     /// k(X, X).
     fn matrix(&self, x: Rows<'_>) -> (Vec<f64>, Self::Cache);
-    /// Indices (into [`Covariance::log_params`]) of the length-scales of the
-    /// latent columns 0..`q`: without a prior on x the likelihood is invariant
-    /// to scaling a latent column and its length-scale together (each latent
-    /// column is read by one stationary leaf), so they are redundant.
-    fn latent_lengthscales(&self, _q: usize) -> Vec<usize> {
-        Vec::new()
-    }
     /// dL/d log θ given G = dL/dK; adds dL/dX (row-major, like `x`) to `dx` when given.
     fn gradients(
         &self,
@@ -138,11 +131,6 @@ impl Covariance for Kernel {
     }
     fn set_log_params(&mut self, log_params: &[f64]) -> Result<(), LatentError> {
         Ok(Kernel::set_log_params(self, log_params)?)
-    }
-    fn latent_lengthscales(&self, q: usize) -> Vec<usize> {
-        let kinds = self.param_kinds();
-        let latent = |k: &ParamKind| matches!(k, ParamKind::Lengthscale { column } if *column < q);
-        (0..kinds.len()).filter(|&i| latent(&kinds[i])).collect()
     }
     /// The leaf matrices: the backward pass then needs no exponentials.
     type Cache = Vec<Vec<f64>>;
@@ -234,17 +222,6 @@ impl<K: Covariance> Objective<'_, K> {
             out.extend((0..c).map(|j| self.fixed[(i, j)]));
         }
         out
-    }
-
-    /// Indices into `p` of the latent length-scales when there is no prior
-    /// on x (see [`Covariance::latent_lengthscales`]), after `offset` entries
-    /// before the kernel's parameters; none with the prior, which pins the scale.
-    pub(super) fn scale_gauge(&self, offset: usize) -> Vec<usize> {
-        if self.prior {
-            return Vec::new();
-        }
-        let latent = self.cov.latent_lengthscales(self.q);
-        latent.into_iter().map(|i| offset + i).collect()
     }
 
     /// Value at `p`, and its full gradient into `grad` when given.
@@ -341,14 +318,6 @@ pub(super) trait Maximand {
         grad: Option<&mut [f64]>,
         latent_gradient: bool,
     ) -> Result<Evaluation, LatentError>;
-    /// Indices into p of parameters the objective is invariant to once the
-    /// latent points move (a latent column's scale against its length-scale
-    /// without a prior on x): the joint phase holds them at the warm phase's
-    /// values. Left free, L-BFGS drifts along that flat valley to a tiny latent
-    /// box with tiny length-scales, where the problem is stiff.
-    fn scale_gauge(&self) -> Vec<usize> {
-        Vec::new()
-    }
 }
 
 impl<K: Covariance> Maximand for Objective<'_, K> {
@@ -363,21 +332,17 @@ impl<K: Covariance> Maximand for Objective<'_, K> {
     ) -> Result<Evaluation, LatentError> {
         Objective::evaluate_with(self, p, grad, latent_gradient)
     }
-    fn scale_gauge(&self) -> Vec<usize> {
-        Objective::scale_gauge(self, self.y.nrows() * self.q)
-    }
 }
 
 /// Maximizes the objective from `p0`; returns (best p, its log-likelihood,
 /// iterations, stopped by the callback). With `fix_latent` the latent
 /// block's gradient is zeroed, so it stays at `p0`'s and only the
-/// kernel and noise move; the entries `held` stay at `p0`'s too.
+/// kernel and noise move.
 pub(super) fn maximize(
     objective: &dyn Maximand,
     p0: Vec<f64>,
     max_iters: usize,
     fix_latent: bool,
-    held: &[usize],
     progress: &mut dyn FnMut(usize, f64) -> bool,
 ) -> Result<(Vec<f64>, f64, usize, bool), LatentError> {
     // Minimize −objective / (N·D): O(1) values and small first steps (L-BFGS's
@@ -386,7 +351,6 @@ pub(super) fn maximize(
     let f = |p: &[f64], g: &mut [f64]| {
         let e = objective.evaluate_with(p, Some(g), !fix_latent).ok()?;
         g.iter_mut().for_each(|v| *v *= -scale);
-        held.iter().for_each(|&i| g[i] = 0.0);
         Some((-e.objective * scale, e.log_likelihood))
     };
     let budget = lbfgs_settings(max_iters, STALL_LOG_LIKELIHOOD * scale);
@@ -729,14 +693,10 @@ pub(super) fn run_schedule(
         let finished = best.as_ref().map_or(f64::NEG_INFINITY, |b| b.2);
         let mut stopped = false;
         let mut p = p0;
-        let gauge = objective.scale_gauge();
-        for (budget, fix_latent, held) in
-            [(warm_iters, true, &[][..]), (max_iters, false, &gauge[..])]
-        {
+        for (budget, fix_latent) in [(warm_iters, true), (max_iters, false)] {
             let base = iterations;
             let mut watch = |i: usize, ll: f64| progress(base + i, ll.max(finished));
-            let (next, _, its, stop) =
-                maximize(objective, p, budget, fix_latent, held, &mut watch)?;
+            let (next, _, its, stop) = maximize(objective, p, budget, fix_latent, &mut watch)?;
             p = next;
             iterations += its;
             if stop {
@@ -1220,47 +1180,6 @@ pub(super) mod tests {
     }
 
     #[test]
-    fn without_the_prior_a_latent_scale_and_its_lengthscale_are_one_parameter() {
-        // Scaling latent column 0 and its length-scale by the same factor leaves
-        // log p(Y|X) unchanged: the joint phase holds exactly those length-scales.
-        let mut rng = ChaCha8Rng::seed_from_u64(14);
-        let (n, d, q, c) = (8, 3, 2, 2);
-        let y = random_mat(n, d, &mut rng);
-        let s = random_mat(n, c, &mut rng);
-        for structure in [KernelStructure::Additive, KernelStructure::Product] {
-            for prior in [false, true] {
-                let objective = Objective {
-                    cov: build_kernel(q, c, structure),
-                    y: y.as_ref(),
-                    fixed: s.as_ref(),
-                    q,
-                    noise_floor: 1e-3,
-                    prior,
-                };
-                let gauge = Maximand::scale_gauge(&objective);
-                if prior {
-                    assert!(gauge.is_empty());
-                    continue;
-                }
-                assert_eq!(gauge.len(), q, "{structure:?}");
-                let p: Vec<f64> = (0..objective.dim())
-                    .map(|_| 0.3 * rng.sample::<f64, _>(StandardNormal))
-                    .collect();
-                let mut scaled = p.clone();
-                for i in 0..n {
-                    scaled[i * q] *= 3.0;
-                }
-                scaled[gauge[0]] += 3f64.ln();
-                let at = |p: &[f64]| objective.evaluate(p, None).unwrap().log_likelihood;
-                assert!(
-                    (at(&p) - at(&scaled)).abs() < 1e-9 * at(&p).abs(),
-                    "{structure:?}"
-                );
-            }
-        }
-    }
-
-    #[test]
     fn likelihood_is_the_exact_gaussian_density() {
         // Σ_d log N(y_d | 0, K + σ²I) by eigen-decomposition, with σ² = 0.37 ≠ 1 and
         // a signal variance ≠ 1 (a dropped 1/σ, or σ² taken as 1, would show).
@@ -1374,7 +1293,7 @@ pub(super) mod tests {
         };
         let x0 = random_mat(n, q, &mut rng);
         let p0 = objective.pack(x0.as_ref(), &objective.cov, 0.5);
-        let (p, _, _, _) = maximize(&objective, p0, 2000, false, &[], &mut |_, _| true).unwrap();
+        let (p, _, _, _) = maximize(&objective, p0, 2000, false, &mut |_, _| true).unwrap();
         let x = Mat::from_fn(n, q, |i, c| p[i * q + c]);
         let yyt = &y * y.transpose();
         let eig = yyt.self_adjoint_eigen(Side::Lower).unwrap();

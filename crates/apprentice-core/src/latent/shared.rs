@@ -764,7 +764,7 @@ impl SharedLatent {
             })
         };
         let (p, new_ll, iterations, stopped_early) =
-            maximize(&objective, p0, max_iters, true, &[], &mut watch)?;
+            maximize(&objective, p0, max_iters, true, &mut watch)?;
         let (_, kernel, noise) = objective.unpack(&p)?;
         let mut views = self.views.clone();
         views[view] = GpLatent::from_parts(kernel, noise, latent, y);

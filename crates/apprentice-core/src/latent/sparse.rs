@@ -327,11 +327,6 @@ impl Maximand for SparseObjective<'_> {
             log_likelihood,
         })
     }
-
-    fn scale_gauge(&self) -> Vec<usize> {
-        let offset = self.base.y.nrows() * self.base.q + self.inducing * self.width();
-        self.base.scale_gauge(offset)
-    }
 }
 
 #[cfg(test)]

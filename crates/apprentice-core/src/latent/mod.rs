@@ -14,6 +14,7 @@
 //!   has an encoder (L-BFGS on the predictive density);
 //! * **c-GPLVM**: as the GPLVM, with the inputs (x, s) and the context columns s
 //!   fixed to each demonstration's context (see [`gplvm`]); has an encoder;
+//!   both GPLVM kinds fit sparse with `inducing` set (see [`sparse`]);
 //! * **VTAE** (Fabisch et al.): a variational autoencoder of the demonstration
 //!   *trajectories* whose decoder ends in a smoothing trajectory layer, trained
 //!   by Adam (see [`vtae`]); decodes through the task's encoding

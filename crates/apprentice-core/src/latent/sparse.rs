@@ -99,10 +99,8 @@ impl SparseTerms {
         let mut alpha = self.c.clone();
         solve_upper_triangular_in_place(self.lb.transpose(), alpha.as_mut(), Par::Seq);
         solve_upper_triangular_in_place(self.lm.transpose(), alpha.as_mut(), Par::Seq);
-        let binv = inverse_from_cholesky(self.lb.as_ref());
-        let h = Mat::from_fn(m, m, |i, j| {
-            f64::from(u8::from(i == j)) - noise * binv[i + j * m]
-        });
+        let binv = mat_from_col_major(&inverse_from_cholesky(self.lb.as_ref()), m, m);
+        let h = Mat::<f64>::identity(m, m) - binv * faer::Scale(noise);
         (alpha, self.sandwich(h.as_ref()))
     }
 

@@ -708,6 +708,8 @@ impl Kernel {
     /// `dtheta`, adds dL/dA and dL/dB (row-major, like `a` and `b`) to `da` and
     /// `db` when given, and returns L. Unlike [`Kernel::backprop_raw`] the two
     /// sides are distinct points (the inducing inputs of a sparse GP).
+    // The symmetric pass's arguments plus the second side's points and gradient.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn backprop_cross_raw(
         &self,
         a: Rows<'_>,

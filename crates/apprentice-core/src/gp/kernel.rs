@@ -673,53 +673,166 @@ impl Kernel {
                     )
                 })
                 .sum(),
-            Kernel::Product { factors } => {
-                let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
-                let full: Vec<&Kernel> =
-                    factors.iter().filter(|f| f.constant().is_none()).collect();
-                // Every factor's L is the product's L; a constant's gradient is L.
-                let parts: Vec<Vec<f64>> = if full.len() > 1 {
-                    full.iter().map(|f| f.matrix_raw(x)).collect()
-                } else {
-                    Vec::new()
-                };
-                let mut constant_slots = Vec::new();
-                let mut contraction = None;
-                let mut index = 0;
-                for f in factors {
-                    if f.constant().is_some() {
-                        constant_slots.push(dtheta.len());
-                        dtheta.push(0.0);
-                        continue;
+            Kernel::Product { factors } => Kernel::backprop_product(
+                factors,
+                scale,
+                g,
+                dtheta,
+                |f| f.matrix_raw(x),
+                |f, gi, scale, dtheta| {
+                    f.backprop_raw(
+                        x,
+                        gi,
+                        scale,
+                        dtheta,
+                        dx.as_deref_mut(),
+                        leaves.as_deref_mut(),
+                    )
+                },
+            ),
+            _ => unreachable!("leaves handled above"),
+        }
+    }
+}
+
+impl Kernel {
+    /// The product rule of both backward passes over `factors`: each
+    /// non-constant factor's pass (`factor_pass(f, G', scale, dtheta)`) sees G
+    /// times the other non-constant factors' values (`values(f)`, only when
+    /// there are several); every constant's gradient is the product's L.
+    fn backprop_product(
+        factors: &[Kernel],
+        scale: f64,
+        g: &[f64],
+        dtheta: &mut Vec<f64>,
+        values: impl Fn(&Kernel) -> Vec<f64>,
+        mut factor_pass: impl FnMut(&Kernel, &[f64], f64, &mut Vec<f64>) -> f64,
+    ) -> f64 {
+        let scale = scale * factors.iter().filter_map(Kernel::constant).product::<f64>();
+        let full: Vec<&Kernel> = factors.iter().filter(|f| f.constant().is_none()).collect();
+        let parts: Vec<Vec<f64>> = if full.len() > 1 {
+            full.iter().map(|f| values(f)).collect()
+        } else {
+            Vec::new()
+        };
+        let mut constant_slots = Vec::new();
+        let mut contraction = None;
+        let mut index = 0;
+        for f in factors {
+            if f.constant().is_some() {
+                constant_slots.push(dtheta.len());
+                dtheta.push(0.0);
+                continue;
+            }
+            let weighted = (!parts.is_empty()).then(|| {
+                let mut gi = product_except(&parts, index, g.len());
+                gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
+                gi
+            });
+            contraction = Some(factor_pass(
+                f,
+                weighted.as_deref().unwrap_or(g),
+                scale,
+                dtheta,
+            ));
+            index += 1;
+        }
+        let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
+        constant_slots.into_iter().for_each(|i| dtheta[i] = c);
+        c
+    }
+
+    /// For L = `scale`·Σ_ij G_ij K(A, B)_ij with `g` = G an na×nb column-major
+    /// buffer (no white noise: a cross-covariance): appends dL/d(log θ) to
+    /// `dtheta`, adds dL/dA and dL/dB (row-major, like `a` and `b`) to `da` and
+    /// `db` when given, and returns L. Unlike [`Kernel::backprop_raw`] the two
+    /// sides are distinct points (the inducing inputs of a sparse GP).
+    // The symmetric pass's arguments plus the second side's points and gradient.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn backprop_cross_raw(
+        &self,
+        a: Rows<'_>,
+        b: Rows<'_>,
+        g: &[f64],
+        scale: f64,
+        dtheta: &mut Vec<f64>,
+        mut da: Option<&mut [f64]>,
+        mut db: Option<&mut [f64]>,
+    ) -> f64 {
+        let (na, nb) = (a.n, b.n);
+        if let Some((ard, shape)) = self.leaf() {
+            let p = ard.columns.len();
+            let (za, zb) = (ard.scaled(a), ard.scaled(b));
+            let two_over: Vec<f64> = ard.lengthscales.iter().map(|l| 2.0 / l).collect();
+            let mut dlog = vec![0.0; p];
+            let mut contraction = 0.0;
+            for j in 0..nb {
+                let zj = &zb[j * p..(j + 1) * p];
+                for i in 0..na {
+                    let zi = &za[i * p..(i + 1) * p];
+                    let gs = scale * g[i + j * na];
+                    let (k, dk) = shape.eval(sq_dist(zi, zj));
+                    contraction += gs * k;
+                    let slope = gs * dk;
+                    for c in 0..p {
+                        let diff = zi[c] - zj[c];
+                        // du/d log ℓ_c = −2 (Δ_c/ℓ_c)²; du/da_ic = 2 Δ_c/ℓ_c = −du/db_jc.
+                        dlog[c] -= 2.0 * slope * diff * diff;
+                        let step = slope * two_over[c] * diff;
+                        if let Some(da) = da.as_deref_mut() {
+                            da[i * a.d + ard.columns[c]] += step;
+                        }
+                        if let Some(db) = db.as_deref_mut() {
+                            db[j * b.d + ard.columns[c]] -= step;
+                        }
                     }
-                    let c = if parts.is_empty() {
-                        f.backprop_raw(
-                            x,
-                            g,
-                            scale,
-                            dtheta,
-                            dx.as_deref_mut(),
-                            leaves.as_deref_mut(),
-                        )
-                    } else {
-                        let mut gi = product_except(&parts, index, n * n);
-                        gi.iter_mut().zip(g).for_each(|(o, v)| *o *= v);
-                        f.backprop_raw(
-                            x,
-                            &gi,
-                            scale,
-                            dtheta,
-                            dx.as_deref_mut(),
-                            leaves.as_deref_mut(),
-                        )
-                    };
-                    index += 1;
-                    contraction = Some(c);
                 }
-                let c = contraction.unwrap_or_else(|| scale * g.iter().sum::<f64>());
-                constant_slots.into_iter().for_each(|i| dtheta[i] = c);
+            }
+            dtheta.extend(dlog);
+            return contraction;
+        }
+        match self {
+            Kernel::White { .. } => {
+                dtheta.push(0.0);
+                0.0
+            }
+            Kernel::Constant { variance } => {
+                let c = scale * variance * g.iter().sum::<f64>();
+                dtheta.push(c);
                 c
             }
+            Kernel::Sum { terms } => terms
+                .iter()
+                .map(|t| {
+                    t.backprop_cross_raw(
+                        a,
+                        b,
+                        g,
+                        scale,
+                        dtheta,
+                        da.as_deref_mut(),
+                        db.as_deref_mut(),
+                    )
+                })
+                .sum(),
+            Kernel::Product { factors } => Kernel::backprop_product(
+                factors,
+                scale,
+                g,
+                dtheta,
+                |f| f.cross_raw(a, b),
+                |f, gi, scale, dtheta| {
+                    f.backprop_cross_raw(
+                        a,
+                        b,
+                        gi,
+                        scale,
+                        dtheta,
+                        da.as_deref_mut(),
+                        db.as_deref_mut(),
+                    )
+                },
+            ),
             _ => unreachable!("leaves handled above"),
         }
     }
@@ -968,6 +1081,84 @@ pub(crate) mod tests {
             assert_eq!(analytic.len(), kernel.n_params(), "{kernel:?}");
             let e = rel_err(&analytic, &numeric);
             assert!(e < 1e-6, "{kernel:?}: prior-variance gradient error {e}");
+        }
+    }
+
+    #[test]
+    fn cross_gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let h = 1e-6;
+        let (na, nb, d) = (6, 4, 4);
+        for kernel in zoo() {
+            let a = random_mat(na, d, &mut rng);
+            let b = random_mat(nb, d, &mut rng);
+            let g = random_mat(na, nb, &mut rng);
+            let contract = |k: &Kernel, a: &Mat<f64>, b: &Mat<f64>| -> f64 {
+                let kab = k.cross(a.as_ref(), b.as_ref());
+                (0..na)
+                    .flat_map(|i| (0..nb).map(move |j| (i, j)))
+                    .map(|(i, j)| g[(i, j)] * kab[(i, j)])
+                    .sum()
+            };
+            let (ra, rb, gc) = (
+                dense::row_major(a.as_ref()),
+                dense::row_major(b.as_ref()),
+                dense::col_major(g.as_ref()),
+            );
+            let (mut dtheta, mut da, mut db) = (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
+            let value = kernel.backprop_cross_raw(
+                Rows {
+                    data: &ra,
+                    n: na,
+                    d,
+                },
+                Rows {
+                    data: &rb,
+                    n: nb,
+                    d,
+                },
+                &gc,
+                1.0,
+                &mut dtheta,
+                Some(&mut da),
+                Some(&mut db),
+            );
+            assert!((value - contract(&kernel, &a, &b)).abs() < 1e-10 * value.abs().max(1.0));
+            let theta = kernel.log_params();
+            let numeric: Vec<f64> = (0..theta.len())
+                .map(|p| {
+                    let at = |delta: f64| {
+                        let mut t = theta.clone();
+                        t[p] += delta;
+                        let mut k = kernel.clone();
+                        k.set_log_params(&t).unwrap();
+                        contract(&k, &a, &b)
+                    };
+                    (at(h) - at(-h)) / (2.0 * h)
+                })
+                .collect();
+            let e = rel_err(&dtheta, &numeric);
+            assert!(e < 1e-5, "{kernel:?}: log-param gradient error {e}");
+            for (side, analytic) in [(0, &da), (1, &db)] {
+                let rows = if side == 0 { na } else { nb };
+                let mut numeric = Vec::new();
+                for i in 0..rows {
+                    for c in 0..d {
+                        let at = |delta: f64| {
+                            let (mut ap, mut bp) = (a.clone(), b.clone());
+                            if side == 0 {
+                                ap[(i, c)] += delta;
+                            } else {
+                                bp[(i, c)] += delta;
+                            }
+                            contract(&kernel, &ap, &bp)
+                        };
+                        numeric.push((at(h) - at(-h)) / (2.0 * h));
+                    }
+                }
+                let e = rel_err(analytic, &numeric);
+                assert!(e < 1e-5, "{kernel:?}: side {side} input gradient error {e}");
+            }
         }
     }
 

@@ -67,6 +67,18 @@ pub struct RandomStart {
     pub sigma: Vec<f64>,
 }
 
+/// Per coordinate, the mean and the (population) standard deviation of `points`.
+fn spread(points: &[Vec<f64>]) -> Vec<(f64, f64)> {
+    let n = points.len() as f64;
+    (0..points.first().map_or(0, Vec::len))
+        .map(|j| {
+            let m = points.iter().map(|p| p[j]).sum::<f64>() / n;
+            let v = points.iter().map(|p| (p[j] - m).powi(2)).sum::<f64>() / n;
+            (m, v.sqrt())
+        })
+        .collect()
+}
+
 impl RandomStart {
     /// From the demonstrations' `points`, σ = `scale` × their standard deviation
     /// (at least 1e-6).
@@ -75,13 +87,9 @@ impl RandomStart {
             points.len() >= 2,
             "a random start needs 2 or more demonstrations"
         );
-        let n = points.len() as f64;
-        let sigma = (0..points[0].len())
-            .map(|j| {
-                let m = points.iter().map(|p| p[j]).sum::<f64>() / n;
-                let v = points.iter().map(|p| (p[j] - m).powi(2)).sum::<f64>() / n;
-                (scale * v.sqrt()).max(1e-6)
-            })
+        let sigma = spread(&points)
+            .into_iter()
+            .map(|(_, sd)| (scale * sd).max(1e-6))
             .collect();
         Ok(RandomStart { points, sigma })
     }
@@ -95,6 +103,25 @@ impl RandomStart {
         out["sigma"] = serde_json::json!(self.sigma);
         out
     }
+}
+
+/// The `search_box` setting of a box centred on the demonstrations' mean
+/// point, `k` standard deviations of their points wide on each side per
+/// coordinate: unlike the bounding box of the points, it does not grow with
+/// the number of demonstrations (their extremes do).
+pub fn spread_box(points: &[Vec<f64>], k: f64) -> anyhow::Result<Value> {
+    anyhow::ensure!(
+        points.len() >= 2 && k > 0.0,
+        "a spread box needs 2 or more points and k > 0"
+    );
+    let (lower, upper): (Vec<f64>, Vec<f64>) = spread(points)
+        .into_iter()
+        .map(|(m, sd)| {
+            let half = (k * sd).max(1e-6);
+            (m - half, m + half)
+        })
+        .unzip();
+    Ok(serde_json::json!({"lower": lower, "upper": upper}))
 }
 
 /// The search-space points of the task's demonstrations: their stored
@@ -199,15 +226,22 @@ pub async fn adapt(
     })
 }
 
-/// The median of `values` (NaN when empty).
-pub fn median(values: &[f64]) -> f64 {
+/// The `q`-quantile of `values` (0 ≤ q ≤ 1, linear between order statistics;
+/// NaN when empty): q = 0.5 is the median, 0.25 and 0.75 the quartiles.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    if v.is_empty() {
+        return f64::NAN;
     }
+    let at = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
+    v[lo] + (at - lo as f64) * (v[hi] - v[lo])
+}
+
+/// The median of `values` (NaN when empty).
+pub fn median(values: &[f64]) -> f64 {
+    quantile(values, 0.5)
 }
 
 /// The precision score of the c-GPLVM paper, −log10(−R), for rewards R < 0
@@ -216,9 +250,42 @@ pub fn precision(reward: f64) -> f64 {
     -(-reward).max(1e-12).log10()
 }
 
-/// Per trial t: the median over contexts of the best −log10(−R) so far, and
-/// the fraction of contexts with a success so far.
-pub fn summary(adaptations: &[Adaptation]) -> Vec<(f64, Option<f64>)> {
+/// Lower quartile, median and upper quartile of some values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Quartiles {
+    /// 25 % quantile.
+    pub lower: f64,
+    /// Median.
+    pub median: f64,
+    /// 75 % quantile.
+    pub upper: f64,
+}
+
+impl Quartiles {
+    /// The quartiles of `values`.
+    pub fn of(values: &[f64]) -> Quartiles {
+        Quartiles {
+            lower: quantile(values, 0.25),
+            median: median(values),
+            upper: quantile(values, 0.75),
+        }
+    }
+}
+
+/// One trial of an adaptation study, over its contexts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrialSummary {
+    /// −log10(−R) of the best trial so far.
+    pub best: Quartiles,
+    /// −log10(−R) of this trial alone.
+    pub trial: Quartiles,
+    /// Fraction of contexts with a success so far, where the task has a criterion.
+    pub reached: Option<f64>,
+}
+
+/// Per trial t: the quartiles over contexts of the best −log10(−R) so far and
+/// of trial t's own, and the fraction of contexts with a success so far.
+pub fn summary(adaptations: &[Adaptation]) -> Vec<TrialSummary> {
     let trials = adaptations
         .iter()
         .map(|a| a.rewards.len())
@@ -228,22 +295,29 @@ pub fn summary(adaptations: &[Adaptation]) -> Vec<(f64, Option<f64>)> {
     (0..trials)
         .map(|t| {
             let scores: Vec<f64> = best.iter().map(|b| precision(b[t])).collect();
+            let own: Vec<f64> = adaptations
+                .iter()
+                .map(|a| precision(a.rewards[t]))
+                .collect();
             let flagged = adaptations.iter().all(|a| a.successes[t].is_some());
             let reached = adaptations
                 .iter()
                 .filter(|a| a.successes[..=t].contains(&Some(true)))
                 .count();
-            (
-                median(&scores),
-                flagged.then(|| reached as f64 / adaptations.len() as f64),
-            )
+            TrialSummary {
+                best: Quartiles::of(&scores),
+                trial: Quartiles::of(&own),
+                reached: flagged.then(|| reached as f64 / adaptations.len() as f64),
+            }
         })
         .collect()
 }
 
-/// Writes `NAME_adapt.csv` (every trial) and `NAME_adapt.svg` (the median
-/// best −log10(−R) per trial, with every context's curve behind it) into `dir`;
-/// returns the SVG path.
+/// Writes `NAME_adapt.csv` (every trial), `NAME_adapt_summary.csv` (per
+/// trial, the quartiles over contexts of the best and of the trial's own
+/// −log10(−R)) and `NAME_adapt.svg` (both medians with their quartile bands,
+/// every context's best-so-far curve behind them) into `dir`; returns the SVG
+/// path.
 pub fn write_outputs(
     dir: &Path,
     name: &str,
@@ -273,12 +347,34 @@ pub fn write_outputs(
             )?;
         }
     }
+    let mut table = std::fs::File::create(dir.join(format!("{name}_adapt_summary.csv")))?;
+    writeln!(
+        table,
+        "trial,best_q1,best_median,best_q3,trial_q1,trial_median,trial_q3,reached"
+    )?;
+    for (t, s) in summary(adaptations).iter().enumerate() {
+        let reached = s.reached.map_or(String::new(), |r| r.to_string());
+        let (b, o) = (s.best, s.trial);
+        writeln!(
+            table,
+            "{},{},{},{},{},{},{},{reached}",
+            t + 1,
+            b.lower,
+            b.median,
+            b.upper,
+            o.lower,
+            o.median,
+            o.upper
+        )?;
+    }
     let svg = dir.join(format!("{name}_adapt.svg"));
     plot(&svg, title, adaptations).map_err(|e| anyhow::anyhow!("plot {}: {e}", svg.display()))?;
     Ok(svg)
 }
 
-/// Every context's best −log10(−R) (grey) and the median (blue) per trial.
+/// Every context's best −log10(−R) so far (grey); over contexts, the median
+/// best so far (blue) and the median of each trial's own score (orange), each
+/// with its quartile band.
 fn plot(
     path: &Path,
     title: &str,
@@ -288,11 +384,12 @@ fn plot(
         .iter()
         .map(|a| a.best_so_far().into_iter().map(precision).collect())
         .collect();
-    let medians: Vec<f64> = summary(adaptations).iter().map(|(m, _)| *m).collect();
-    let trials = medians.len().max(1) as f64;
+    let rows = summary(adaptations);
+    let trials = rows.len().max(1) as f64;
     let (lo, hi) = curves
         .iter()
         .flatten()
+        .chain(rows.iter().map(|r| &r.trial.lower))
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
             (lo.min(*v), hi.max(*v))
         });
@@ -308,22 +405,38 @@ fn plot(
     chart
         .configure_mesh()
         .x_desc("trials at the new context")
-        .y_desc("best −log10(−R) so far")
+        .y_desc("−log10(−R): best so far (blue), trial's own (orange)")
         .x_label_formatter(&|x| format!("{x:.0}"))
         .draw()?;
     for curve in &curves {
         chart.draw_series(LineSeries::new(
             curve.iter().enumerate().map(|(t, v)| ((t + 1) as f64, *v)),
-            RGBColor(190, 190, 190),
+            RGBColor(200, 200, 200),
         ))?;
     }
-    chart.draw_series(LineSeries::new(
-        medians
+    let orange = RGBColor(230, 120, 0);
+    let pick: [(fn(&TrialSummary) -> Quartiles, RGBColor); 2] =
+        [(|r| r.trial, orange), (|r| r.best, BLUE)];
+    for (of, colour) in pick {
+        let band: Vec<(f64, f64)> = rows
             .iter()
             .enumerate()
-            .map(|(t, v)| ((t + 1) as f64, *v)),
-        BLUE.stroke_width(3),
-    ))?;
+            .map(|(t, r)| ((t + 1) as f64, of(r).upper))
+            .chain(
+                rows.iter()
+                    .enumerate()
+                    .rev()
+                    .map(|(t, r)| ((t + 1) as f64, of(r).lower)),
+            )
+            .collect();
+        chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15))))?;
+        chart.draw_series(LineSeries::new(
+            rows.iter()
+                .enumerate()
+                .map(|(t, r)| ((t + 1) as f64, of(r).median)),
+            colour.stroke_width(3),
+        ))?;
+    }
     root.present()?;
     Ok(())
 }
@@ -347,6 +460,8 @@ mod tests {
         assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
         assert!(median(&[]).is_nan());
+        assert_eq!(quantile(&[4.0, 1.0, 2.0, 3.0], 0.25), 1.75);
+        assert_eq!(quantile(&[4.0, 1.0, 2.0, 3.0], 1.0), 4.0);
         assert!((precision(-1e-4) - 4.0).abs() < 1e-12);
         assert_eq!(precision(0.0), 12.0);
     }
@@ -359,11 +474,17 @@ mod tests {
         assert_eq!(a.best_so_far(), vec![-1e-2, -1e-5, -1e-5]);
         let s = summary(&[a.clone(), b, c]);
         assert_eq!(s.len(), 3);
-        assert!((s[0].0 - 2.0).abs() < 1e-12);
-        assert!((s[1].0 - 3.0).abs() < 1e-12);
-        assert!((s[2].0 - 5.0).abs() < 1e-12);
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-12;
+        assert!(close(s[0].best.median, 2.0));
+        assert!(close(s[1].best.median, 3.0));
+        assert!(close(s[2].best.median, 5.0));
+        // Trial 2 alone scores 5, 1 and 2: quartiles 1.5, 2, 3.5.
+        let t = s[1].trial;
+        assert!(close(t.lower, 1.5) && close(t.median, 2.0) && close(t.upper, 3.5));
+        // The best so far is never below the trial's own score.
+        assert!(s.iter().all(|r| r.best.median >= r.trial.median));
         assert_eq!(
-            s.iter().map(|(_, r)| r.unwrap()).collect::<Vec<_>>(),
+            s.iter().map(|r| r.reached.unwrap()).collect::<Vec<_>>(),
             vec![0.0, 1.0 / 3.0, 2.0 / 3.0]
         );
 
@@ -374,6 +495,8 @@ mod tests {
         assert_eq!(csv.lines().count(), 4);
         let greedy = std::fs::read_to_string(dir.path().join("x_greedy.csv")).unwrap();
         assert_eq!(greedy.lines().count(), 2);
+        let table = std::fs::read_to_string(dir.path().join("x_adapt_summary.csv")).unwrap();
+        assert_eq!(table.lines().nth(2).unwrap(), "2,5,5,5,5,5,5,1");
     }
 
     #[test]
@@ -389,5 +512,23 @@ mod tests {
             start.settings(Some(&serde_json::json!({"best": 3})), 1, 0)
         );
         assert!(RandomStart::new(vec![vec![1.0]], 1.0).is_err());
+    }
+
+    #[test]
+    fn a_spread_box_is_the_mean_plus_minus_k_standard_deviations() {
+        let points = vec![
+            vec![0.0, 1.0],
+            vec![2.0, 1.0],
+            vec![1.0, 1.0],
+            vec![1.0, 1.0],
+        ];
+        // Coordinate 0: mean 1, sd √0.5; coordinate 1 is flat.
+        let b = spread_box(&points, 2.0).unwrap();
+        let half = 2.0 * 0.5f64.sqrt();
+        assert_eq!(b["lower"][0].as_f64().unwrap(), 1.0 - half);
+        assert_eq!(b["upper"][0].as_f64().unwrap(), 1.0 + half);
+        assert_eq!(b["upper"][1].as_f64().unwrap(), 1.0 + 1e-6);
+        assert!(spread_box(&points[..1], 1.0).is_err());
+        assert!(spread_box(&points, 0.0).is_err());
     }
 }

@@ -34,9 +34,10 @@ enum Command {
         /// Server base URL.
         #[arg(long, default_value = "http://127.0.0.1:8080")]
         server: String,
-        /// Demonstrations to upload.
-        #[arg(long, default_value_t = 10)]
-        demos: usize,
+        /// Demonstrations to upload (default: the task's paper count, see
+        /// docs/SIM_TASKS.md).
+        #[arg(long)]
+        demos: Option<usize>,
         /// Seed of the task (benchmark G) and of the demonstrations.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -107,9 +108,10 @@ enum Command {
         task: String,
         #[command(flatten)]
         run: RunArgs,
-        /// Demonstrations to upload.
-        #[arg(long, default_value_t = 40)]
-        demos: usize,
+        /// Demonstrations to upload (default: the task's paper count, see
+        /// docs/SIM_TASKS.md).
+        #[arg(long)]
+        demos: Option<usize>,
         /// Held-out contexts (one run each).
         #[arg(long, default_value_t = 10)]
         contexts: usize,
@@ -125,6 +127,12 @@ enum Command {
         /// optimizer's `mean` and `sigma`).
         #[arg(long, value_name = "SCALE")]
         random_start: Option<f64>,
+        /// Search the box of the demonstrations' mean ± K standard deviations
+        /// of their points (in the latent space, or in weight space without
+        /// `--latent`) instead of the server's box: sets the optimizer's
+        /// `search_box` (bo-ucb).
+        #[arg(long, value_name = "K")]
+        spread_box: Option<f64>,
         /// Extra latent model options as a JSON object (e.g. an eigenforce
         /// library's `{"structure": "independent"}`).
         #[arg(long)]
@@ -323,6 +331,7 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let client = Client::new(&server, token)?;
             let model = tasks::from_spec(&task, seed)?;
+            let demos = demos.unwrap_or_else(|| model.default_demonstrations());
             let id = experiment::setup(&client, model.as_ref(), demos, seed).await?;
             println!("{id}");
             Ok(())
@@ -406,6 +415,7 @@ async fn main() -> anyhow::Result<()> {
             trials,
             inits,
             random_start,
+            spread_box,
             latent_options,
             local_decode,
             seed,
@@ -415,7 +425,8 @@ async fn main() -> anyhow::Result<()> {
         } => {
             let client = Client::new(&server, token)?;
             let model = tasks::from_spec(&task, seed)?;
-            let settings = run_args.settings()?;
+            let demos = demos.unwrap_or_else(|| model.default_demonstrations());
+            let mut settings = run_args.settings()?;
             let latent_options: Option<serde_json::Value> = latent_options
                 .as_deref()
                 .map(serde_json::from_str)
@@ -433,6 +444,13 @@ async fn main() -> anyhow::Result<()> {
                 true,
             )
             .await?;
+            if let Some(k) = spread_box {
+                let points = adapt::demonstration_points(&client, task_id, model_id).await?;
+                let mut merged = settings.unwrap_or_else(|| serde_json::json!({}));
+                merged["search_box"] = adapt::spread_box(&points, k)?;
+                eprintln!("search box: {}", merged["search_box"]);
+                settings = Some(merged);
+            }
             let start = match random_start {
                 Some(scale) => Some(adapt::RandomStart::new(
                     adapt::demonstration_points(&client, task_id, model_id).await?,
@@ -484,11 +502,25 @@ async fn main() -> anyhow::Result<()> {
                     .map_or(String::new(), |l| format!(" on {}:{}", l.kind, l.dim))
             );
             let svg = adapt::write_outputs(&out, &name, &title, &adaptations)?;
-            println!("| trial | median best −log10(−R) | contexts with a success |");
-            println!("|---:|---:|---:|");
-            for (t, (median, reached)) in adapt::summary(&adaptations).iter().enumerate() {
-                let reached = reached.map_or("–".to_owned(), |r| format!("{:.0} %", 100.0 * r));
-                println!("| {} | {median:.2} | {reached} |", t + 1);
+            println!(
+                "| trial | best −log10(−R) so far: median [quartiles] | this trial: median [quartiles] | contexts with a success |"
+            );
+            println!("|---:|---:|---:|---:|");
+            for (t, row) in adapt::summary(&adaptations).iter().enumerate() {
+                let reached = row
+                    .reached
+                    .map_or("–".to_owned(), |r| format!("{:.0} %", 100.0 * r));
+                let (b, o) = (row.best, row.trial);
+                println!(
+                    "| {} | {:.2} [{:.2}, {:.2}] | {:.2} [{:.2}, {:.2}] | {reached} |",
+                    t + 1,
+                    b.median,
+                    b.lower,
+                    b.upper,
+                    o.median,
+                    o.lower,
+                    o.upper
+                );
             }
             println!("plot: {}", svg.display());
             Ok(())
@@ -599,8 +631,8 @@ async fn main() -> anyhow::Result<()> {
 /// `apprentice-sim tasks`.
 fn list_tasks() -> anyhow::Result<()> {
     println!(
-        "{:<12} {:>7} {:>6}  {:<8} description",
-        "task", "context", "params", "encoding"
+        "{:<12} {:>7} {:>6} {:>6}  {:<8} description",
+        "task", "context", "params", "demos", "encoding"
     );
     for (name, about) in tasks::TASKS {
         let model = tasks::from_spec(name, 1)?;
@@ -610,10 +642,11 @@ fn list_tasks() -> anyhow::Result<()> {
             tasks::Encoding::Dmp { .. } => "dmp",
         };
         println!(
-            "{:<12} {:>7} {:>6}  {:<8} {about}",
+            "{:<12} {:>7} {:>6} {:>6}  {:<8} {about}",
             model.spec(),
             model.context().len(),
             model.encoding().parameter_dim(),
+            model.default_demonstrations(),
             kind
         );
     }

@@ -192,6 +192,24 @@ fn setup(server: &Server, task: &str, demos: usize) -> i64 {
     stdout(&out).trim().parse().expect("task id on stdout")
 }
 
+/// Without `--demos`, `setup` uploads the paper's count: feeding's 100, two
+/// instructors with 50 each.
+#[test]
+fn setup_uploads_the_papers_demonstrations_by_default() {
+    let server = Server::start("127.0.0.1:0");
+    let out = run_ok(sim(&["setup", "feeding", "--server", &server.base]));
+    let task: i64 = stdout(&out).trim().parse().expect("task id on stdout");
+    let page = server.get(&format!("/v1/tasks/{task}/demonstrations?limit=1000"));
+    let labels: Vec<&str> = page["items"]
+        .as_array()
+        .expect("demonstration list")
+        .iter()
+        .map(|d| d["label"].as_str().expect("label"))
+        .collect();
+    assert_eq!(labels.len(), 100);
+    assert_eq!(labels.iter().filter(|l| **l == "vertical-dip").count(), 50);
+}
+
 #[test]
 fn setup_and_work_a_tetherball_run_with_ccmaes() {
     let server = Server::start("127.0.0.1:0");

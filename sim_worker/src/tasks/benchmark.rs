@@ -112,6 +112,11 @@ impl TaskModel for Benchmark {
         format!("{name}:{}x{}", self.n, self.c)
     }
 
+    /// None: the thesis starts its function benchmarks from a random mean (A = 0, b ~ N(0, I)).
+    fn default_demonstrations(&self) -> usize {
+        0
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         CONTEXT_NAMES[..self.c]
             .iter()

@@ -89,6 +89,11 @@ impl TaskModel for Feeding {
         "feeding".into()
     }
 
+    /// 100, two instructors × 50 (c-GPLVM paper).
+    fn default_demonstrations(&self) -> usize {
+        100
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         vec![
             ContextDim {

@@ -216,6 +216,11 @@ impl TaskModel for Fullbody {
         }
     }
 
+    /// 400 (ours: the thesis gives no count for its motion-capture data).
+    fn default_demonstrations(&self) -> usize {
+        400
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         vec![
             ContextDim {

@@ -218,6 +218,9 @@ pub trait TaskModel: Send + Sync {
     }
     /// Draws a context from the task's distribution.
     fn sample_context(&self, rng: &mut ChaCha8Rng) -> Vec<f64>;
+    /// How many demonstrations `setup` and `adapt` upload by default: the
+    /// source paper's count where it gives one (docs/SIM_TASKS.md says which).
+    fn default_demonstrations(&self) -> usize;
     /// `n` demonstrations of the expert demonstrator.
     fn demonstrations(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<Demo>;
     /// Simulates one episode of `motion` in `context`, drawing any noise from `rng`.

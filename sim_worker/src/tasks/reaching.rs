@@ -99,6 +99,11 @@ impl TaskModel for Reaching {
         "reaching".into()
     }
 
+    /// 249 (VTAE paper).
+    fn default_demonstrations(&self) -> usize {
+        249
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         vec![ContextDim {
             name: "goal_y",

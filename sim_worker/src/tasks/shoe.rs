@@ -157,6 +157,11 @@ impl TaskModel for Shoe {
         "shoe".into()
     }
 
+    /// 40 (c-GPLVM paper).
+    fn default_demonstrations(&self) -> usize {
+        40
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         vec![
             ContextDim {

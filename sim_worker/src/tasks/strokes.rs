@@ -476,6 +476,11 @@ impl TaskModel for Strokes {
         }
     }
 
+    /// 5921 (the thesis' single-stroke UJI characters).
+    fn default_demonstrations(&self) -> usize {
+        5921
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         vec![
             ContextDim {

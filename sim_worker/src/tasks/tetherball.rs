@@ -352,6 +352,11 @@ impl TaskModel for Tetherball {
         "tetherball".into()
     }
 
+    /// 10 (CPS benchmark thesis, its final experiment).
+    fn default_demonstrations(&self) -> usize {
+        10
+    }
+
     fn context(&self) -> Vec<ContextDim> {
         CONTEXT
             .iter()

@@ -415,9 +415,8 @@ fn plot(
         ))?;
     }
     let orange = RGBColor(230, 120, 0);
-    let pick: [(fn(&TrialSummary) -> Quartiles, RGBColor); 2] =
-        [(|r| r.trial, orange), (|r| r.best, BLUE)];
-    for (of, colour) in pick {
+    for (own, colour) in [(true, orange), (false, BLUE)] {
+        let of = |r: &TrialSummary| if own { r.trial } else { r.best };
         let band: Vec<(f64, f64)> = rows
             .iter()
             .enumerate()

@@ -16,13 +16,15 @@
 #             preset), creps, ccmaes in a 2-D c-GPLVM, 250 episodes, seeds
 #             1..SEEDS (default 10); mean ± standard error
 # Usage: scripts/experiments.sh [feeding|shoe|reaching|all]. Plots and CSVs go to
-# OUT (default docs/sim); the tables are printed as markdown. CONTEXTS and
-# TRIALS override the feeding/shoe counts.
+# OUT (default docs/sim); the tables are printed as markdown. CONTEXTS, TRIALS
+# and SEED (default 1: task, demonstrations, runs and contexts) override the
+# feeding/shoe counts and seed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 what="${1:-all}"
 out="${OUT:-docs/sim}"
 seeds="${SEEDS:-10}"
+adapt_seed="${SEED:-1}"
 mkdir -p "$out"
 
 cargo build --release --locked -q -p apprentice -p apprentice-sim
@@ -44,7 +46,7 @@ adapt() {
     local name=$1 task=$2 demos=$3 contexts=$4 trials=$5 optimizer=$6
     shift 6
     "$sim" adapt "$task" --optimizer "$optimizer" "$@" --demos "$demos" \
-        --contexts "$contexts" --trials "$trials" --seed 1 --server "$url" \
+        --contexts "$contexts" --trials "$trials" --seed "$adapt_seed" --server "$url" \
         --out "$out/adapt/$name" >/dev/null 2>&1
     python3 - "$out/adapt/$name" "$name" "$demos" "$trials" <<'PY'
 import csv, sys

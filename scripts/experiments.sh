@@ -4,12 +4,12 @@
 #   feeding   apprentice-sim adapt, the c-GPLVM paper's protocol: bo-ucb (SE-ARD,
 #             κ = 1, the naive start at the latent origin) on a 2-D c-GPLVM with
 #             the additive and the product kernel, searching the minimum box of
-#             the latent points (model margin 0); 100 demonstrations (the paper's,
+#             the latent points (model margin 0, --model-box); 100 demonstrations (the paper's,
 #             two instructors × 50), and 40 and 200 (ours); against creps,
 #             creps with 4 samples per update, creps-cma, ccmaes, bo-ucb and
 #             random in weight space; 50 trials at each of 20 new contexts;
-#             and our variant: bo-ucb in the box of the latent points' mean ± 1
-#             standard deviation (--spread-box 1)
+#             and the server's default box (ours, not the paper's): the latent
+#             points' mean ± 1 standard deviation (no box flag; *_default)
 #   shoe      the same on shoe fitting (105-D): 40 demonstrations (the paper's),
 #             40 trials at each of 10 new leg poses
 #   reaching  apprentice-sim experiment: bo-ucb (its defaults, not the bo-cps
@@ -33,7 +33,8 @@ tmp="$(mktemp -d)"
 source scripts/lib/server.sh
 start_server "$tmp/experiments.db" --durability normal
 
-# The paper's search region: the minimum box around the latent points.
+# The paper's search region: the minimum box around the latent points (the
+# model's latent_box with margin 0, passed as the run's search_box).
 paper_box='"margin": 0'
 # A C-REPS that updates within 12 trials: 4 samples per update, the last 12.
 few_samples='{"samples_per_update": 4, "pool_size": 12}'
@@ -73,10 +74,10 @@ if [[ $what == feeding || $what == all ]]; then
     for kernel in additive product; do
         for demos in 100 40 200; do
             adapt "feeding_cgplvm_${kernel}_$demos" feeding "$demos" "$contexts" "$trials" \
-                bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\", $paper_box}"
-            adapt "feeding_cgplvm_${kernel}_${demos}_spread" feeding "$demos" "$contexts" \
-                "$trials" bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\"}" \
-                --spread-box 1
+                bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\", $paper_box}" \
+                --model-box
+            adapt "feeding_cgplvm_${kernel}_${demos}_default" feeding "$demos" "$contexts" \
+                "$trials" bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\"}"
         done
     done
     adapt feeding_creps feeding 100 "$contexts" "$trials" creps
@@ -91,10 +92,10 @@ if [[ $what == shoe || $what == all ]]; then
     contexts="${CONTEXTS:-10}" trials="${TRIALS:-40}"
     header "shoe, $contexts new leg poses" "$trials"
     for kernel in additive product; do
-        adapt "shoe_cgplvm_$kernel" shoe 40 "$contexts" "$trials" \
-            bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\", $paper_box}"
-        adapt "shoe_cgplvm_${kernel}_spread" shoe 40 "$contexts" "$trials" \
-            bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\"}" --spread-box 1
+        adapt "shoe_cgplvm_$kernel" shoe 40 "$contexts" "$trials" bo-ucb --latent cgplvm:2 \
+            --latent-options "{\"kernel\": \"$kernel\", $paper_box}" --model-box
+        adapt "shoe_cgplvm_${kernel}_default" shoe 40 "$contexts" "$trials" \
+            bo-ucb --latent cgplvm:2 --latent-options "{\"kernel\": \"$kernel\"}"
     done
     adapt shoe_creps shoe 40 "$contexts" "$trials" creps
     adapt shoe_creps_few shoe 40 "$contexts" "$trials" creps --settings "$few_samples"

@@ -587,8 +587,8 @@ pub struct NewModel {
     /// settings apply (`back_constraint`, `kernels`, `warm_iters` are refused).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transfer_from: Option<i64>,
-    /// Widening of each side of the latent search box, as a fraction of the fitted
-    /// points' extent (default 0.1).
+    /// Widening of each side of the summary's `latent_box` (the fitted points'
+    /// bounding box), as a fraction of its extent (default 0.1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub margin: Option<f64>,
     /// Seed of the fit (default 0).
@@ -759,8 +759,9 @@ pub struct ModelSummary {
     /// The same for their trajectories (absent for `raw` tasks).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trajectory_rmse: Option<f64>,
-    /// The search box of latent runs: the fitted points' bounding box, each side
-    /// widened by the margin times its width.
+    /// The fitted points' bounding box, each side widened by the margin times its
+    /// width (with margin 0 the c-GPLVM paper's search box; a latent run searches
+    /// the points' mean ± 1 s.d. unless given a `search_box`).
     pub latent_box: Bounds,
     /// Number of demonstrations fitted.
     pub demonstrations: usize,

@@ -746,3 +746,89 @@ async fn bad_vtae_requests_are_refused_and_change_nothing() {
     );
     assert_eq!(server.row_counts().await, before);
 }
+
+/// Per latent dimension, the (lower, upper) of the points' mean ± 1 s.d.
+fn spread_box(points: &[Value]) -> Vec<(f64, f64)> {
+    let n = points.len() as f64;
+    (0..points[0].as_array().unwrap().len())
+        .map(|k| {
+            let x: Vec<f64> = points.iter().map(|p| p[k].as_f64().unwrap()).collect();
+            let mean = x.iter().sum::<f64>() / n;
+            let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+            (mean - sd, mean + sd)
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn a_latent_run_searches_the_latent_points_spread_unless_given_a_box() {
+    let server = Server::start();
+    let task = create_task(&server, reaching_task()).await;
+    upload(&server, task, 30).await;
+    let created = server
+        .post(
+            &format!("/v1/tasks/{task}/models"),
+            json!({"kind": "cgplvm", "latent_dim": 2, "max_iters": 60, "margin": 0}),
+        )
+        .await
+        .expect(202)
+        .json;
+    let model = server
+        .finished_model(task, created["id"].as_i64().unwrap())
+        .await;
+    let id = model["id"].as_i64().unwrap();
+    let spread = spread_box(model["latent"].as_array().unwrap());
+    let minimum = &model["summary"]["latent_box"];
+    let bounding: Vec<(f64, f64)> = (0..2)
+        .map(|k| {
+            (
+                minimum["lower"][k].as_f64().unwrap(),
+                minimum["upper"][k].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    // The default box is strictly inside the bounding box of the points, so
+    // asks outside it show the run searched the bounding box.
+    for ((lo, hi), (blo, bhi)) in spread.iter().zip(&bounding) {
+        assert!(blo < lo && hi < bhi, "{spread:?} inside {bounding:?}");
+    }
+    for (settings, region) in [
+        (json!({"kind": "bo-ucb", "candidates": 64}), &spread),
+        (
+            json!({"kind": "bo-ucb", "candidates": 64, "search_box": minimum}),
+            &bounding,
+        ),
+    ] {
+        let run = create_run(
+            &server,
+            task,
+            json!({"optimizer": settings, "space": {"kind": "latent", "model_id": id}, "seed": 2}),
+        )
+        .await;
+        let mut outside_spread = 0;
+        for i in 0..8 {
+            let trial = server.ask(run, json!({"context": [0.3, 0.7]})).await;
+            let x: Vec<f64> = serde_json::from_value(trial["latent"].clone()).unwrap();
+            for (v, (lo, hi)) in x.iter().zip(region.iter()) {
+                assert!(
+                    lo - 1e-9 <= *v && *v <= hi + 1e-9,
+                    "{x:?} outside {region:?}"
+                );
+            }
+            if x.iter().zip(&spread).any(|(v, (lo, hi))| v < lo || v > hi) {
+                outside_spread += 1;
+            }
+            // Rising towards the upper corner, which UCB then seeks.
+            let reward = x.iter().sum::<f64>() - f64::from(i) * 1e-3;
+            server
+                .tell(run, trial["id"].as_i64().unwrap(), reward)
+                .await;
+        }
+        if std::ptr::eq(region, &bounding) {
+            assert!(
+                outside_spread > 0,
+                "an explicit box is searched beyond the default"
+            );
+        }
+    }
+}

@@ -129,10 +129,16 @@ enum Command {
         random_start: Option<f64>,
         /// Search the box of the demonstrations' mean ± K standard deviations
         /// of their points (in the latent space, or in weight space without
-        /// `--latent`) instead of the server's box: sets the optimizer's
-        /// `search_box` (bo-ucb).
-        #[arg(long, value_name = "K")]
+        /// `--latent`) instead of the server's box (for a latent run, mean ± 1
+        /// s.d. of the latent points): sets the optimizer's `search_box` (bo-ucb).
+        #[arg(long, value_name = "K", conflicts_with = "model_box")]
         spread_box: Option<f64>,
+        /// Search the latent model's `latent_box` (the latent points' bounding
+        /// box widened by the model's `margin`; with `"margin": 0` the c-GPLVM
+        /// paper's minimum box) instead of the server's default: sets the
+        /// optimizer's `search_box` (bo-ucb).
+        #[arg(long, requires = "latent")]
+        model_box: bool,
         /// Extra latent model options as a JSON object (e.g. an eigenforce
         /// library's `{"structure": "independent"}`).
         #[arg(long)]
@@ -416,6 +422,7 @@ async fn main() -> anyhow::Result<()> {
             inits,
             random_start,
             spread_box,
+            model_box,
             latent_options,
             local_decode,
             seed,
@@ -444,11 +451,23 @@ async fn main() -> anyhow::Result<()> {
                 true,
             )
             .await?;
-            if let Some(k) = spread_box {
-                let points = adapt::demonstration_points(&client, task_id, model_id).await?;
+            let search_box = match (spread_box, model_box.then_some(model_id).flatten()) {
+                (Some(k), _) => Some(adapt::spread_box(
+                    &adapt::demonstration_points(&client, task_id, model_id).await?,
+                    k,
+                )?),
+                (None, Some(model_id)) => Some(
+                    client
+                        .get(&format!("/v1/tasks/{task_id}/models/{model_id}"))
+                        .await?["summary"]["latent_box"]
+                        .clone(),
+                ),
+                (None, None) => None,
+            };
+            if let Some(search_box) = search_box {
+                eprintln!("search box: {search_box}");
                 let mut merged = settings.unwrap_or_else(|| serde_json::json!({}));
-                merged["search_box"] = adapt::spread_box(&points, k)?;
-                eprintln!("search box: {}", merged["search_box"]);
+                merged["search_box"] = search_box;
                 settings = Some(merged);
             }
             let start = match random_start {

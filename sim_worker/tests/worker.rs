@@ -450,6 +450,9 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
         "bo-ucb",
         "--latent",
         "cgplvm:2",
+        "--latent-options",
+        r#"{"margin": 0}"#,
+        "--model-box",
         "--demos",
         "20",
         "--contexts",
@@ -463,6 +466,12 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
     ]));
     let table = stdout(&out);
     assert!(table.contains("| 4 |"), "{table}");
+    // `--model-box`: every run searches the model's (here minimum) latent box.
+    let model = server.get("/v1/tasks/1/models/1");
+    assert!(
+        model["summary"]["latent_box"]["lower"].is_array(),
+        "{model}"
+    );
     let csv = std::fs::read_to_string(out_dir.path().join("feeding_bo-ucb_cgplvm2_adapt.csv"))
         .expect("adapt CSV");
     let rows: Vec<Vec<&str>> = csv
@@ -477,6 +486,10 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
         let trials = server.get(&format!("/v1/runs/{run}"));
         assert_eq!(trials["trials"]["completed"], 4, "{trials}");
         assert_eq!(trials["space"]["kind"], "latent", "{trials}");
+        assert_eq!(
+            trials["optimizer"]["search_box"], model["summary"]["latent_box"],
+            "{trials}"
+        );
         let best: Vec<f64> = rows
             .iter()
             .filter(|r| r[1] == run)

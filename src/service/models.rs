@@ -31,7 +31,7 @@ use crate::core::latent::{
 };
 use crate::store::{self, models::FittedModel, to_json, Timestamp};
 
-/// Default widening of the latent search box: 10 % of the fitted points' extent.
+/// Default widening of the summary's latent box: 10 % of the fitted points' extent.
 pub const DEFAULT_MARGIN: f64 = 0.10;
 
 /// What a ready model stores: the core's fitted model and its summary.
@@ -39,7 +39,7 @@ pub const DEFAULT_MARGIN: f64 = 0.10;
 pub(super) struct StoredModel {
     /// The fitted latent model.
     pub model: LatentModel,
-    /// Fit quality and the latent search box.
+    /// Fit quality and the latent points' bounding box.
     pub summary: ModelSummary,
     /// Ids of the fitted demonstrations, in the order of the latent points.
     pub demonstration_ids: Vec<i64>,

@@ -14,6 +14,11 @@ use crate::store::{self, runs::RunRecord, to_json, Timestamp};
 pub const MAX_SEED: u64 = (1 << 53) - 1;
 /// Longest lease a run may set, in seconds (one week).
 pub const MAX_LEASE_SECONDS: u32 = 7 * 24 * 3600;
+/// Half-width, in standard deviations of the fitted latent points per
+/// dimension, of a latent run's default search box (mean ± 1 s.d.): a box that
+/// does not grow with the number of demonstrations, unlike the points'
+/// bounding box (the model summary's `latent_box`), whose extremes do.
+pub const LATENT_SEARCH_SPREAD: f64 = 1.0;
 
 /// Parses the `optimizer` object of a run, naming the offending field on error.
 fn parse_settings(value: &serde_json::Value) -> ServiceResult<OptimizerSettings> {
@@ -83,13 +88,14 @@ impl App {
         }
         errors.into_result()?;
 
-        // A latent run searches the model's latent box, starting from the
-        // demonstrations' latent points; a weight-space run the task's bounds.
+        // A latent run searches the latent points' spread box (an explicit
+        // `search_box` setting overrides it), starting from the demonstrations'
+        // latent points; a weight-space run the task's bounds.
         let bounds = match &latent_model {
-            Some((_, stored)) => Some(SearchBox {
-                lower: stored.summary.latent_box.lower.clone(),
-                upper: stored.summary.latent_box.upper.clone(),
-            }),
+            Some((_, stored)) => {
+                let (lower, upper) = stored.model.spread_box(LATENT_SEARCH_SPREAD);
+                Some(SearchBox { lower, upper })
+            }
             None => task.bounds.as_ref().map(|b| SearchBox {
                 lower: b.lower.clone(),
                 upper: b.upper.clone(),

@@ -1272,6 +1272,17 @@ mod tests {
                     assert!(lo[k] < p[k] && p[k] < hi[k]);
                 }
             }
+            // The spread box: centred on the points' mean, 2·k s.d. wide.
+            let (slo, shi) = m.spread_box(1.5);
+            let points = m.latent_points();
+            for k in 0..2 {
+                let n = points.len() as f64;
+                let mean = points.iter().map(|p| p[k]).sum::<f64>() / n;
+                let sd = (points.iter().map(|p| (p[k] - mean).powi(2)).sum::<f64>() / n).sqrt();
+                assert!((0.5 * (slo[k] + shi[k]) - mean).abs() < 1e-12);
+                assert!((shi[k] - slo[k] - 3.0 * sd).abs() < 1e-12);
+                assert!(lo[k] < slo[k] && shi[k] < hi[k], "inside the bounding box");
+            }
         }
     }
 

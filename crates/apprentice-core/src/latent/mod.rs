@@ -1404,6 +1404,27 @@ impl LatentModel {
         (lower, upper)
     }
 
+    /// The axis-aligned box (lower, upper) of the latent points' mean ± `k`
+    /// standard deviations per dimension (population s.d., at least 1e-6;
+    /// `k` > 0): unlike [`Self::bounding_box`] it does not grow with the number
+    /// of points, whose extremes do.
+    pub fn spread_box(&self, k: f64) -> (Vec<f64>, Vec<f64>) {
+        let n = self.latent.len().max(1) as f64;
+        (0..self.latent_dim())
+            .map(|j| {
+                let mean = self.latent.iter().map(|p| p[j]).sum::<f64>() / n;
+                let var = self
+                    .latent
+                    .iter()
+                    .map(|p| (p[j] - mean).powi(2))
+                    .sum::<f64>()
+                    / n;
+                let half = (k * var.sqrt()).max(1e-6);
+                (mean - half, mean + half)
+            })
+            .unzip()
+    }
+
     /// Relevance of each latent dimension as the model summary shows it: the
     /// ARD inverse squared length-scale (GP kinds), the explained variance
     /// ratio of the kept components (PCA).

@@ -31,19 +31,6 @@ fn trajectory(i: usize) -> (f64, Vec<Vec<f64>>) {
     (goal, rows)
 }
 
-async fn ready_model(server: &Server, task: i64, body: Value) -> Value {
-    let created = server
-        .post(&format!("/v1/tasks/{task}/models"), body)
-        .await
-        .expect(202)
-        .json;
-    let model = server
-        .finished_model(task, created["id"].as_i64().unwrap())
-        .await;
-    assert_eq!(model["status"], "ready", "fit failed: {model}");
-    model
-}
-
 fn vector(v: &Value) -> Vec<f64> {
     serde_json::from_value(v.clone()).unwrap()
 }
@@ -91,7 +78,7 @@ async fn every_kind_that_can_encode_maps_a_demonstration_back_to_its_latent_poin
         json!({"kind": "vtae", "latent_dim": 2, "epochs": 30}),
     ] {
         let kind = body["kind"].clone();
-        let model = ready_model(&server, task, body).await;
+        let model = server.ready_model(task, body).await;
         let id = model["id"].as_i64().unwrap();
         let path = format!("/v1/tasks/{task}/models/{id}/encode");
         let from_trajectory = server
@@ -160,7 +147,9 @@ async fn every_kind_that_can_encode_maps_a_demonstration_back_to_its_latent_poin
 async fn bad_encode_requests_are_422_naming_the_field() {
     let server = Server::start();
     let task = setup(&server, 12).await;
-    let model = ready_model(&server, task, json!({"kind": "pca", "latent_dim": 2})).await;
+    let model = server
+        .ready_model(task, json!({"kind": "pca", "latent_dim": 2}))
+        .await;
     let id = model["id"].as_i64().unwrap();
     let path = format!("/v1/tasks/{task}/models/{id}/encode");
     let (goal, rows) = trajectory(1);
@@ -249,7 +238,9 @@ async fn a_raw_task_encodes_weights_only_and_a_model_in_fitting_is_409() {
         )
         .await
         .expect(201);
-    let model = ready_model(&server, task, json!({"kind": "pca", "latent_dim": 1})).await;
+    let model = server
+        .ready_model(task, json!({"kind": "pca", "latent_dim": 1}))
+        .await;
     let id = model["id"].as_i64().unwrap();
     let path = format!("/v1/tasks/{task}/models/{id}/encode");
     let fields = server

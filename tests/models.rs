@@ -765,16 +765,11 @@ async fn a_latent_run_searches_the_latent_points_spread_unless_given_a_box() {
     let server = Server::start();
     let task = create_task(&server, reaching_task()).await;
     upload(&server, task, 30).await;
-    let created = server
-        .post(
-            &format!("/v1/tasks/{task}/models"),
+    let model = server
+        .ready_model(
+            task,
             json!({"kind": "cgplvm", "latent_dim": 2, "max_iters": 60, "margin": 0}),
         )
-        .await
-        .expect(202)
-        .json;
-    let model = server
-        .finished_model(task, created["id"].as_i64().unwrap())
         .await;
     let id = model["id"].as_i64().unwrap();
     let spread = spread_box(model["latent"].as_array().unwrap());

@@ -225,6 +225,21 @@ impl Server {
         }
     }
 
+    /// Creates a model of `task` from `body` and returns it once its fit has
+    /// ended, asserting that it is ready.
+    pub async fn ready_model(&self, task: i64, body: Value) -> Value {
+        let created = self
+            .post(&format!("/v1/tasks/{task}/models"), body)
+            .await
+            .expect(202)
+            .json;
+        let model = self
+            .finished_model(task, created["id"].as_i64().unwrap())
+            .await;
+        assert_eq!(model["status"], "ready", "fit failed: {model}");
+        model
+    }
+
     /// Row counts of every table, to check that a rejected request stored nothing.
     pub async fn row_counts(&self) -> Vec<(String, i64)> {
         let options = sqlx::sqlite::SqliteConnectOptions::new()

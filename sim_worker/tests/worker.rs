@@ -192,6 +192,24 @@ fn setup(server: &Server, task: &str, demos: usize) -> i64 {
     stdout(&out).trim().parse().expect("task id on stdout")
 }
 
+/// Without `--demos`, `setup` uploads the paper's count: feeding's 100, two
+/// instructors with 50 each.
+#[test]
+fn setup_uploads_the_papers_demonstrations_by_default() {
+    let server = Server::start("127.0.0.1:0");
+    let out = run_ok(sim(&["setup", "feeding", "--server", &server.base]));
+    let task: i64 = stdout(&out).trim().parse().expect("task id on stdout");
+    let page = server.get(&format!("/v1/tasks/{task}/demonstrations?limit=1000"));
+    let labels: Vec<&str> = page["items"]
+        .as_array()
+        .expect("demonstration list")
+        .iter()
+        .map(|d| d["label"].as_str().expect("label"))
+        .collect();
+    assert_eq!(labels.len(), 100);
+    assert_eq!(labels.iter().filter(|l| **l == "vertical-dip").count(), 50);
+}
+
 #[test]
 fn setup_and_work_a_tetherball_run_with_ccmaes() {
     let server = Server::start("127.0.0.1:0");
@@ -446,6 +464,9 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
         "bo-ucb",
         "--latent",
         "cgplvm:2",
+        "--latent-options",
+        r#"{"margin": 0}"#,
+        "--model-box",
         "--demos",
         "20",
         "--contexts",
@@ -459,6 +480,12 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
     ]));
     let table = stdout(&out);
     assert!(table.contains("| 4 |"), "{table}");
+    // `--model-box`: every run searches the model's (here minimum) latent box.
+    let model = server.get("/v1/tasks/1/models/1");
+    assert!(
+        model["summary"]["latent_box"]["lower"].is_array(),
+        "{model}"
+    );
     let csv = std::fs::read_to_string(out_dir.path().join("feeding_bo-ucb_cgplvm2_adapt.csv"))
         .expect("adapt CSV");
     let rows: Vec<Vec<&str>> = csv
@@ -473,6 +500,10 @@ fn adapt_runs_bo_ucb_in_a_cgplvm_at_each_new_context() {
         let trials = server.get(&format!("/v1/runs/{run}"));
         assert_eq!(trials["trials"]["completed"], 4, "{trials}");
         assert_eq!(trials["space"]["kind"], "latent", "{trials}");
+        assert_eq!(
+            trials["optimizer"]["search_box"], model["summary"]["latent_box"],
+            "{trials}"
+        );
         let best: Vec<f64> = rows
             .iter()
             .filter(|r| r[1] == run)

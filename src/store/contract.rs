@@ -110,7 +110,14 @@ async fn lease_at(
     id
 }
 
-async fn tell(store: &Store, trial_id: i64, reward: f64, success: Option<bool>) {
+/// Completes trial `trial_id` at `completed_at`.
+async fn tell(
+    store: &Store,
+    trial_id: i64,
+    reward: f64,
+    success: Option<bool>,
+    completed_at: Timestamp,
+) {
     let mut tx = store.begin_write().await.unwrap();
     let outcome = Outcome::Completed {
         reward,
@@ -123,7 +130,7 @@ async fn tell(store: &Store, trial_id: i64, reward: f64, success: Option<bool>) 
         trial_id,
         TrialState::Leased,
         &outcome,
-        Timestamp::now(),
+        completed_at,
     )
     .await
     .unwrap();
@@ -593,7 +600,7 @@ async fn optimizer_samples_follow_the_selection(store: &Store) {
     let mut told = Vec::new();
     for (i, generation) in [0, 0, 1, 1, 1].into_iter().enumerate() {
         let id = lease_at(store, run_id, later, vec![i as f64, 0.0], generation).await;
-        tell(store, id, i as f64, None).await;
+        tell(store, id, i as f64, None, Timestamp::now()).await;
         told.push(id);
     }
     let untold = lease_at(store, run_id, later, vec![9.0, 0.0], 1).await;
@@ -782,8 +789,11 @@ async fn dashboard_reads_follow_tells_and_thin_history(store: &Store) {
     let a = lease(store, run_id, later).await;
     let b = lease(store, run_id, later).await;
     lease(store, run_id, later).await; // stays leased
-    tell(store, b, -2.0, Some(false)).await;
-    tell(store, a, -1.0, Some(true)).await;
+                                       // Told b first, then a a second later: the curve follows completion
+                                       // time, not trial id (two tells within one millisecond would tie).
+    let told_at = Timestamp::now();
+    tell(store, b, -2.0, Some(false), told_at).await;
+    tell(store, a, -1.0, Some(true), told_at.plus_seconds(1)).await;
     let mut conn = store.read().await.unwrap();
     let curve = trials::curve(&mut conn, run_id, None, 10).await.unwrap();
     let told: Vec<_> = curve.iter().map(|p| (p.id, p.reward, p.success)).collect();

@@ -420,10 +420,11 @@ mod tests {
             &store,
             vec![
                 vec!["INSERT INTO t (id) VALUES (1)"],
-                // Its first insert lands, its second fails: only its savepoint goes.
+                // Its first insert lands, its second fails whichever order the
+                // members take the writer in: only its own part goes.
                 vec![
                     "INSERT INTO t (id) VALUES (2)",
-                    "INSERT INTO t (id) VALUES (1)",
+                    "INSERT INTO t (id) VALUES (2)",
                 ],
                 vec!["INSERT INTO t (id) VALUES (3)"],
             ],

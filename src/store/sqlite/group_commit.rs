@@ -182,12 +182,13 @@ impl GroupWriter {
             rollbacks: rollbacks.clone(),
         }));
         let commit_due = Arc::new(Notify::new());
-        tokio::spawn(committer(Arc::downgrade(&group), commit_due.clone()));
-        GroupWriter(Arc::new(Shared {
-            group,
-            commit_due,
+        let shared = Arc::new(Shared {
+            group: group.clone(),
+            commit_due: commit_due.clone(),
             rollbacks,
-        }))
+        });
+        tokio::spawn(committer(group, Arc::downgrade(&shared), commit_due));
+        GroupWriter(shared)
     }
 
     /// How many rollbacks (of one member's part or of a whole group) this
@@ -248,13 +249,16 @@ impl Drop for Shared {
 
 /// Commits each group: woken by a member that waits, it queues for the writer
 /// connection behind every transaction already queued, then commits them all.
-/// Ends when the writer is closed or dropped.
-async fn committer(group: Weak<Mutex<Group>>, commit_due: Arc<Notify>) {
+/// Ends when the writer is closed or dropped (`writer` has no strong handle
+/// left). It keeps one handle on the group for its whole life, so the handles
+/// on the group are the writer's, the committer's and those of the
+/// transactions holding or queued for the lock.
+async fn committer(group: Arc<Mutex<Group>>, writer: Weak<Shared>, commit_due: Arc<Notify>) {
     loop {
         commit_due.notified().await;
-        let Some(group) = group.upgrade() else {
+        if writer.strong_count() == 0 {
             return;
-        };
+        }
         let mut group = group.lock().await;
         if group.conn.is_none() {
             return;

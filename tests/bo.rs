@@ -3,36 +3,9 @@
 
 mod common;
 
-use common::{create_run, create_task, Server};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use common::sphere::{optimize_sequentially, reward, sphere_task};
+use common::{create_run, create_task, floats, Server};
 use serde_json::{json, Value};
-
-/// G of BOLeRo's contextual benchmark form: x = θ + G s, reward −‖x‖², so the
-/// optimal parameters for context s are θ*(s) = −G s.
-const G: [f64; 2] = [0.6, -0.4];
-
-fn reward(theta: &[f64], s: f64) -> f64 {
-    -theta
-        .iter()
-        .zip(G)
-        .map(|(t, g)| (t + g * s).powi(2))
-        .sum::<f64>()
-}
-
-/// The 2-D quadratic contextual sphere with a 1-D context in [1, 2] (docs/SIM_TASKS.md).
-fn sphere_task() -> Value {
-    json!({
-        "name": "contextual-sphere-2d",
-        "context": [{"name": "s", "lower": 1.0, "upper": 2.0}],
-        "encoding": {"kind": "raw", "dim": 2},
-        "bounds": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0]}
-    })
-}
-
-fn floats(value: &Value) -> Vec<f64> {
-    serde_json::from_value(value.clone()).unwrap_or_else(|_| panic!("numbers: {value}"))
-}
 
 /// Mean regret of the run's greedy policy over 20 evenly spaced test contexts.
 async fn greedy_regret(server: &Server, run: i64) -> f64 {
@@ -45,20 +18,6 @@ async fn greedy_regret(server: &Server, run: i64) -> f64 {
         total -= reward(&floats(&policy["weights"]), s);
     }
     total / 20.0
-}
-
-/// Asks and tells `trials` trials one after the other at random contexts.
-async fn optimize_sequentially(server: &Server, run: i64, trials: usize, seed: u64) -> Vec<Value> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut asked = Vec::new();
-    for _ in 0..trials {
-        let s: f64 = rng.random_range(1.0..2.0);
-        let trial = server.ask(run, json!({ "context": [s] })).await;
-        let r = reward(&floats(&trial["weights"]), s);
-        server.tell(run, trial["id"].as_i64().unwrap(), r).await;
-        asked.push(trial["weights"].clone());
-    }
-    asked
 }
 
 fn median(mut values: Vec<f64>) -> f64 {
@@ -80,7 +39,7 @@ async fn bo_ucb_beats_random_tenfold_on_the_contextual_sphere() {
                 json!({"optimizer": {"kind": kind}, "seed": seed}),
             )
             .await;
-            optimize_sequentially(&server, run, 60, 100 + seed).await;
+            optimize_sequentially(&[&server], run, 60, 100 + seed).await;
             regrets.push(greedy_regret(&server, run).await);
         }
     }
@@ -105,7 +64,7 @@ async fn eight_concurrent_asks_at_one_context_get_distinct_points() {
             json!({"optimizer": {"kind": "bo-ucb"}, "seed": 4}),
         )
         .await;
-        optimize_sequentially(&server, run, told_first, 9).await;
+        optimize_sequentially(&[&server], run, told_first, 9).await;
         let asks = (0..8).map(|_| {
             let http = server.http.clone();
             let url = format!("{}/v1/runs/{run}/ask", server.base);
@@ -162,7 +121,7 @@ async fn same_seed_same_tells_give_the_same_suggestions() {
             json!({"optimizer": {"kind": "bo-ucb"}, "seed": 21}),
         )
         .await;
-        sequences.push(optimize_sequentially(&server, run, 15, 5).await);
+        sequences.push(optimize_sequentially(&[&server], run, 15, 5).await);
     }
     assert_eq!(sequences[0], sequences[1]);
 }
@@ -177,7 +136,7 @@ async fn summary_reports_the_surrogate_and_the_policy_predicts_its_reward() {
         json!({"optimizer": {"kind": "bo-ucb", "preset": "bo-cps"}, "seed": 2}),
     )
     .await;
-    optimize_sequentially(&server, run, 12, 3).await;
+    optimize_sequentially(&[&server], run, 12, 3).await;
     server.ask(run, json!({"context": [1.2]})).await;
     let summary = server.get_json(&format!("/v1/runs/{run}")).await;
     let optimizer = &summary["optimizer"];

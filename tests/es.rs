@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{create_run, create_task, Server};
+use common::{create_run, create_task, floats, Server};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
@@ -29,10 +29,6 @@ fn sphere_task() -> Value {
         "context": [{"name": "s1", "lower": -1, "upper": 1}, {"name": "s2", "lower": -1, "upper": 1}],
         "encoding": {"kind": "raw", "dim": 3}
     })
-}
-
-fn floats(value: &Value) -> Vec<f64> {
-    serde_json::from_value(value.clone()).expect("numbers")
 }
 
 /// Mean regret of the run's greedy policy over an 11 × 11 grid of contexts.

@@ -4,7 +4,8 @@
 //! workers spread over them ask and tell and the instances are SIGKILLed and
 //! restarted at seeded random moments: every acknowledged tell is stored once,
 //! no trial is leased twice, trial numbers have no duplicates, and every ES
-//! generation is built from a full population exactly once.
+//! generation is built from a full population exactly once; and concurrent
+//! `bo-ucb` asks spread over three instances get distinct points.
 //!
 //! The tests that need a server read its URL from `APPRENTICE_TEST_POSTGRES`
 //! (scripts/test.sh starts a throwaway cluster with scripts/lib/postgres.sh);
@@ -17,7 +18,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::ops::cli;
-use common::{create_run, create_task, raw_task, Server};
+use common::sphere::{optimize_sequentially, sphere_task};
+use common::{create_run, create_task, floats, raw_task, Server};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
@@ -310,6 +312,72 @@ async fn three_instances_share_one_database_through_sigkills() {
         acknowledged.tells.len(),
         started.elapsed().as_secs_f64()
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bo_ucb_asks_spread_over_three_instances_get_distinct_points() {
+    let Some(url) = fresh_database().await else {
+        return;
+    };
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let servers: Vec<Server> = (0..INSTANCES)
+        .map(|_| Server::start_db(dir.clone(), &url, &[]))
+        .collect();
+    let task = create_task(&servers[0], sphere_task()).await;
+    let run = create_run(
+        &servers[0],
+        task,
+        json!({"optimizer": {"kind": "bo-ucb"}, "seed": 4}),
+    )
+    .await;
+    const TOLD_FIRST: usize = 9;
+    let all: Vec<&Server> = servers.iter().collect();
+    optimize_sequentially(&all, run, TOLD_FIRST, 9).await;
+    // Eight asks at once spread over the instances, all at one context: each
+    // instance's ask lock orders its own, nothing but the database orders the
+    // instances (tests/bo.rs asks the same of one instance).
+    let asks: Vec<_> = (0..8)
+        .map(|i| {
+            let (http, base) = (
+                servers[i % INSTANCES].http.clone(),
+                servers[i % INSTANCES].base.clone(),
+            );
+            tokio::spawn(async move {
+                let response = http
+                    .post(format!("{base}/v1/runs/{run}/ask"))
+                    .json(&json!({"context": [1.5]}))
+                    .send()
+                    .await
+                    .unwrap();
+                let status = response.status().as_u16();
+                let text = response.text().await.unwrap();
+                assert_eq!(status, 200, "ask: {text}");
+                serde_json::from_str::<Value>(&text).unwrap()
+            })
+        })
+        .collect();
+    let mut trials = Vec::new();
+    for ask in asks {
+        trials.push(ask.await.unwrap());
+    }
+    let numbers: BTreeSet<i64> = trials
+        .iter()
+        .map(|t| t["number"].as_i64().unwrap())
+        .collect();
+    let expected = (TOLD_FIRST as i64 + 1..=(TOLD_FIRST + trials.len()) as i64).collect();
+    assert_eq!(numbers, expected, "trial numbers");
+    // Two asks that computed for the same trial number on two instances would
+    // suggest the same point bit for bit (the number is the stream of the ask's
+    // RNG and both saw the same pending trials), and the second insert would
+    // break the run's unique trial numbers. How far apart kriging-believer
+    // points land is the surrogate's business (tests/bo.rs), so only equality
+    // is checked here.
+    let points: Vec<Vec<f64>> = trials.iter().map(|t| floats(&t["weights"])).collect();
+    for (i, a) in points.iter().enumerate() {
+        for b in &points[..i] {
+            assert_ne!(a, b, "two asks got the same point: {trials:#?}");
+        }
+    }
 }
 
 /// One worker: ask and tell in turn on the runs, sending each request to the

@@ -30,34 +30,46 @@ impl App {
 
         // A model-based ask decides outside the write transaction, holding its
         // run's ask lock until the lease is committed; a sampling ask draws inside
-        // it (a draw is a few microseconds).
-        let model_proposal = match &run.model {
-            Some(hooks) => Some(
-                self.model_ask(run_id, &run, hooks, &request.context)
-                    .await?,
-            ),
-            None => None,
-        };
-        let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
-        let (number, proposal) = match &model_proposal {
-            Some(model) => (
-                model.number,
-                optimizer::Proposal {
+        // it (a draw is a few microseconds). The ask lock is per process: on a
+        // database several instances share, another instance may lease a trial of
+        // the run while this one computes, so the proposal is checked against the
+        // run's next trial number under the writer and computed again on the newer
+        // pending trials when that number was taken. Every round has a winner, and
+        // the request timeout bounds how long one ask keeps losing.
+        let (now, mut tx, model_proposal, number, proposal) = loop {
+            let model_proposal = match &run.model {
+                Some(hooks) => Some(
+                    self.model_ask(run_id, &run, hooks, &request.context)
+                        .await?,
+                ),
+                None => None,
+            };
+            let now = Timestamp::now();
+            let mut tx = self.store.begin_write().await?;
+            let number = store::trials::next_number(&mut tx, run_id).await?;
+            let proposal = match &model_proposal {
+                Some(model) if model.number != number => {
+                    tracing::debug!(
+                        run_id,
+                        number,
+                        "another instance leased first; asking again"
+                    );
+                    continue;
+                }
+                Some(model) => optimizer::Proposal {
                     weights: model.x.clone(),
                     generation: model.generation,
                 },
-            ),
-            None => {
-                let state = self.optimizer_state(&mut tx, run_id).await?;
-                let number = store::trials::next_number(&mut tx, run_id).await?;
-                let proposal = state
-                    .ask(run.seed, number as u64, &request.context)
-                    .map_err(|e| {
-                        ServiceError::Internal(format!("run {run_id} cannot sample: {e}"))
-                    })?;
-                (number, proposal)
-            }
+                None => {
+                    let state = self.optimizer_state(&mut tx, run_id).await?;
+                    state
+                        .ask(run.seed, number as u64, &request.context)
+                        .map_err(|e| {
+                            ServiceError::Internal(format!("run {run_id} cannot sample: {e}"))
+                        })?
+                }
+            };
+            break (now, tx, model_proposal, number, proposal);
         };
         let (latent, weights) = run.space.weights_of(proposal.weights, &request.context)?;
         if weights

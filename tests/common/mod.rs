@@ -3,6 +3,7 @@
 #![allow(dead_code)] // each test binary uses a different part of the harness
 
 pub mod ops;
+pub mod sphere;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -415,6 +416,11 @@ pub fn min_jerk(from: &[f64], to: &[f64], steps: usize) -> Vec<Vec<f64>> {
             from.iter().zip(to).map(|(a, b)| a + (b - a) * s).collect()
         })
         .collect()
+}
+
+/// The numbers of a JSON array.
+pub fn floats(value: &Value) -> Vec<f64> {
+    serde_json::from_value(value.clone()).unwrap_or_else(|_| panic!("numbers: {value}"))
 }
 
 /// Creates a task and returns its id.

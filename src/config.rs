@@ -47,6 +47,10 @@ pub struct ServeConfig {
     /// Latent-model fits that may run at once (each takes one core); later ones wait `queued`.
     #[arg(long, env = "APPRENTICE_CONCURRENT_FITS", default_value_t = 1)]
     pub concurrent_fits: usize,
+    /// The lease of a fit an instance claimed, in seconds: extended while it
+    /// fits; once it lapses (its instance was killed) any instance retries the fit.
+    #[arg(long, env = "APPRENTICE_FIT_LEASE_SECONDS", default_value_t = 30, value_parser = clap::value_parser!(u32).range(3..=86_400))]
+    pub fit_lease_seconds: u32,
     /// Body limit of every route but demonstration uploads, in bytes.
     #[arg(long, env = "APPRENTICE_BODY_LIMIT", default_value_t = 1 << 20)]
     pub body_limit: usize,

@@ -49,10 +49,12 @@ pub async fn serve_until(
         Limits {
             default_lease_seconds: config.lease_seconds,
             concurrent_fits: config.concurrent_fits,
+            fit_lease_seconds: config.fit_lease_seconds,
             budget: config.budget(),
         },
     );
-    app.recover_models().await?;
+    app.recover_fits().await?;
+    let fit_worker = tokio::spawn(app.clone().run_fit_worker());
     let listener = TcpListener::bind(&config.bind).await?;
     let address = listener.local_addr()?;
     tracing::info!(%address, db = %config.db, "apprentice listening");
@@ -105,7 +107,8 @@ pub async fn serve_until(
     .await?;
     tracing::info!("shutting down: in-flight requests finished");
     fits.stop_fits().await;
-    tracing::info!("latent-model fits stopped");
+    fit_worker.await?;
+    tracing::info!("fits stopped: the ones in flight went back to the queue");
     stop_tx.send_replace(true);
     reaper.await?;
     store.close().await;

@@ -214,15 +214,37 @@ async fn bad_model_requests_are_refused_and_change_nothing() {
         .expect_problem(404);
 }
 
+/// A model whose fit is under way: polls until its fit has made iterations
+/// (a 120 s deadline) and returns the model.
+async fn fitting_model(server: &Server, task: i64, id: i64) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let model = server
+            .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+            .await;
+        if model["status"] == "fitting" && model["iterations"].as_i64().unwrap() > 0 {
+            return model;
+        }
+        assert!(
+            matches!(model["status"].as_str(), Some("queued" | "fitting")),
+            "the fit ended before it could be interrupted: {model}"
+        );
+        assert!(Instant::now() < deadline, "the fit did not start: {model}");
+        tokio::time::sleep(Duration::from_millis(20)).await; // poll interval
+    }
+}
+
+// Before the fit queue a restart failed the interrupted fit; now the queued row
+// carries its fit, so the restarted server fits it again and it finishes.
 #[tokio::test]
-async fn a_restart_during_a_fit_fails_the_model_instead_of_leaving_it_fitting() {
+async fn a_fit_killed_mid_way_is_fitted_again_after_the_restart_on_its_demonstrations() {
     let mut server = Server::start();
     let task = create_task(&server, reaching_task()).await;
     upload(&server, task, 120).await;
     let created = server
         .post(
             &format!("/v1/tasks/{task}/models"),
-            json!({"kind": "cgplvm", "latent_dim": 3, "max_iters": 100000}),
+            json!({"kind": "cgplvm", "latent_dim": 3, "max_iters": KILLED_FIT_ITERS}),
         )
         .await
         .expect(202)
@@ -236,20 +258,26 @@ async fn a_restart_during_a_fit_fails_the_model_instead_of_leaving_it_fitting() 
         )
         .await
         .expect_problem(409);
+    fitting_model(&server, task, id).await;
     server.kill();
     let server = Server::start_with(server.dir(), &[]);
-    let model = server
-        .get_json(&format!("/v1/tasks/{task}/models/{id}"))
-        .await;
-    assert_eq!(model["status"], "failed", "{model}");
+    // Demonstrations added after the model was queued are not in its fit.
+    upload(&server, task, 5).await;
+    let model = server.finished_model(task, id).await;
+    assert_eq!(model["status"], "ready", "{model}");
+    assert_eq!(model["summary"]["demonstrations"], 120, "{model}");
     assert!(
-        model["error"]
-            .as_str()
-            .unwrap()
-            .contains("stopped during the fit"),
-        "{model}"
+        server
+            .log()
+            .contains("fits whose server stopped went back to the queue"),
+        "{}",
+        server.log()
     );
 }
+
+/// The L-BFGS cap of the fit the restart test kills: long enough to be caught
+/// mid-fit, short enough to finish after the restart.
+const KILLED_FIT_ITERS: u32 = 150;
 
 #[tokio::test]
 async fn a_stored_state_of_an_unknown_format_version_is_refused_as_an_internal_error() {
@@ -639,19 +667,27 @@ async fn vtae_models_fit_trajectories_decode_through_the_encoding_and_host_runs(
         assert!(started.elapsed() < Duration::from_secs(60), "{model}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    // A graceful shutdown stops the fit (100000 epochs would take many minutes)
-    // and records it failed, rather than leaving it for the next start.
+    // A graceful shutdown stops the fit (100000 epochs would take many
+    // minutes) and gives it back to the queue (before the fit queue it was
+    // recorded failed): the next start fits it again.
     let status = server.stop();
     assert!(status.success(), "{status:?}: {}", server.log());
+    assert!(
+        server
+            .log()
+            .contains("shutdown: the fit went back to the queue"),
+        "{}",
+        server.log()
+    );
     let server = Server::start_with(server.dir(), &[]);
     let model = server
         .get_json(&format!("/v1/tasks/{task}/models/{id}"))
         .await;
-    assert_eq!(model["status"], "failed", "{model}");
-    assert_eq!(
-        model["error"], "the server shut down during the fit",
+    assert!(
+        model["status"] == "queued" || model["status"] == "fitting",
         "{model}"
     );
+    assert_eq!(model["error"], Value::Null, "{model}");
 }
 
 #[tokio::test]

@@ -6,6 +6,7 @@
 
 pub mod auth;
 pub mod dashboard;
+mod fit_queue;
 pub mod metrics;
 mod model_based;
 mod models;
@@ -36,8 +37,11 @@ use metrics::PanicSite;
 pub struct Limits {
     /// Default lease of a trial in seconds when a run does not set one.
     pub default_lease_seconds: u32,
-    /// Latent-model fits that may run at once; more wait `queued`.
+    /// Fits (latent and perception models) this instance runs at once; more wait `queued`.
     pub concurrent_fits: usize,
+    /// The lease of a claimed fit in seconds: its instance extends it every
+    /// third of it, and any instance re-queues the fit once it lapses.
+    pub fit_lease_seconds: u32,
     /// What one step (a run's creation, ask or update, a fit, a decode) may cost.
     pub budget: Budget,
 }
@@ -47,6 +51,7 @@ impl Default for Limits {
         Limits {
             default_lease_seconds: 300,
             concurrent_fits: 1,
+            fit_lease_seconds: fit_queue::DEFAULT_FIT_LEASE_SECONDS,
             budget: Budget::default(),
         }
     }
@@ -72,6 +77,10 @@ pub struct App {
     fit_slots: Arc<tokio::sync::Semaphore>,
     /// Raised at shutdown: fits in flight stop ([`App::stop_fits`]).
     stop_fits: Cancel,
+    /// Wakes this instance's fit worker: a fit was queued here, or shutdown began.
+    fit_wake: Arc<tokio::sync::Notify>,
+    /// This instance's name as the owner of the fit leases it holds.
+    instance: Arc<str>,
     /// The model-based optimisers' hooks, ask locks and background refits.
     model_based: Arc<model_based::ModelBasedRuns>,
 }
@@ -139,6 +148,8 @@ impl App {
             perception_models: Arc::default(),
             fit_slots: Arc::new(tokio::sync::Semaphore::new(limits.concurrent_fits.max(1))),
             stop_fits: Cancel::new(),
+            fit_wake: Arc::default(),
+            instance: fit_queue::instance_name().into(),
             model_based: Arc::default(),
         }
     }

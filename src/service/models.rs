@@ -2,14 +2,17 @@
 //! Everything kind-specific — settings, fit, decode, the summary's relevance —
 //! is asked of the core's registered kind ([`crate::core::latent::LatentKind`]).
 //!
-//! `POST .../models` validates, stores a `queued` row and returns at once; a tokio
-//! task waits for a fitting slot, marks the row `fitting` and runs the fit on the
-//! blocking pool, off the async runtime. Progress (iterations, log-likelihood)
-//! lives in memory and shows in `GET` while fitting; the outcome — `ready` with the
-//! fitted state, or `failed` with the reason — is one write. A server that stops
-//! mid-fit leaves the row unfinished; the next start fails it ([`App::recover_models`]).
-//! A graceful shutdown stops the fits in flight after their current iteration or
-//! epoch and records them `failed` ([`App::stop_fits`]).
+//! `POST .../models` validates, stores a `queued` row carrying everything its fit
+//! reads ([`FitPlan`]: margin, seed, the demonstration set as of now) and returns
+//! at once; the fit worker of any instance on the database claims the row
+//! (`super::fit_queue`), reads the fit's data back from the plan and runs the fit on
+//! the blocking pool, off the async runtime. Progress (iterations,
+//! log-likelihood) lives in the fitting instance's memory and shows in its `GET`
+//! while fitting; the outcome — `ready` with the fitted state, or `failed` with
+//! the reason — is one write, made only while the instance holds the fit's lease.
+//! A fit whose instance was killed goes back to the queue when its lease lapses
+//! (on SQLite at the next start); a graceful shutdown stops the fits in flight
+//! after their current iteration or epoch and gives them back ([`App::stop_fits`]).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -19,6 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
+use super::fit_queue::{FitEnd, FitStop};
 use super::{motion, page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::ModelStatus;
 use crate::api::{
@@ -29,7 +33,7 @@ use crate::core::latent::{
     resample_trajectory, FitShape, FitStep, LatentError, LatentKind, LatentModel, ModelSettings,
     TrajectoryData, STATE_FORMAT_VERSION,
 };
-use crate::store::{self, models::FittedModel, to_json, Timestamp};
+use crate::store::{self, models::FittedModel, to_json};
 
 /// Default widening of the summary's latent box: 10 % of the fitted points' extent.
 pub const DEFAULT_MARGIN: f64 = 0.10;
@@ -79,33 +83,33 @@ pub(super) struct FitProgress {
     pub kl: Option<f64>,
 }
 
-impl App {
-    /// Fails the fits (latent and perception models) a previous server left
-    /// `queued` or `fitting`; called at start-up. On a database several
-    /// instances share (PostgreSQL) the unfinished fits may be running on
-    /// another instance, so none is failed (see docs/RELIABILITY.md).
-    pub async fn recover_models(&self) -> ServiceResult<u64> {
-        if self.store.is_shared() {
-            tracing::info!(
-                "shared database: unfinished fits are left to the instances running them"
-            );
-            return Ok(0);
-        }
-        let mut tx = self.store.begin_write().await?;
-        let failed = store::models::fail_unfinished(&mut tx, Timestamp::now()).await?;
-        tx.commit().await?;
-        if failed > 0 {
-            tracing::warn!(failed, "failed latent-model fits interrupted by a restart");
-        }
-        Ok(failed + self.recover_perception().await?)
-    }
+/// What a queued model's fit reads besides its kind's settings, fixed when it
+/// was queued (stored in `models.fit_json`), so that any instance fits it to
+/// the same result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(super) struct FitPlan {
+    /// Widening of the summary's latent box.
+    pub margin: f64,
+    /// The fit's seed.
+    pub seed: u64,
+    /// The task's demonstrations with ids up to this one are the fitted set.
+    pub demonstrations_through: i64,
+    /// The source task of a `shared-gplvm` model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_task: Option<i64>,
+    /// The ready `shared-gplvm` model a transfer starts from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfer_from: Option<i64>,
+}
 
-    /// Stops the latent-model fits at shutdown: fits in flight stop after their
-    /// current iteration or epoch and are recorded `failed`, queued ones fail
-    /// without starting. Returns once every fit slot is free, so no fit writes
-    /// after the store closes.
+impl App {
+    /// Stops the fits at shutdown: fits in flight stop after their current
+    /// iteration or epoch and go back to the queue, queued ones are left for
+    /// another instance or the next start. Returns once every fit slot is free,
+    /// so no fit writes after the store closes.
     pub async fn stop_fits(&self) {
         self.stop_fits.cancel();
+        self.wake_fit_worker();
         let slots = u32::try_from(self.limits.concurrent_fits.max(1)).unwrap_or(u32::MAX);
         if let Ok(all) = self.fit_slots.acquire_many(slots).await {
             all.forget();
@@ -141,7 +145,9 @@ impl App {
         // Checked and read on a reader: the kind's weight checks (an eigenforce
         // library's rank SVDs) must not hold the one writer.
         let mut reader = self.store.read().await?;
-        let demonstrations = store::demonstrations::all_points(&mut reader, task_id).await?;
+        let through = store::demonstrations::last_id(&mut reader, task_id).await?;
+        let demonstrations =
+            store::demonstrations::all_points(&mut reader, task_id, through).await?;
         let mut errors = FieldErrors::default();
         let mut checked = settings.check_data(
             FitShape {
@@ -170,147 +176,152 @@ impl App {
             errors.push(field, message);
         }
         errors.into_result()?;
-        let trajectories = if request.kind.needs_trajectories() {
-            Some(trajectory_data(&mut reader, &task, demonstrations.len()).await?)
+        if request.kind.needs_trajectories() {
+            // Refuses (422) demonstrations without trajectories to fit; the
+            // fit reads them again from the same set.
+            trajectory_data(&mut reader, &task, through).await?;
+        }
+        drop(reader);
+        let plan = FitPlan {
+            margin,
+            seed,
+            demonstrations_through: through,
+            source_task: None,
+            transfer_from: None,
+        };
+        self.queue_fit(task.id, request.latent_dim, settings, plan)
+            .await
+    }
+
+    /// Stores a checked model request `queued` with what its fit reads, and
+    /// wakes the fit worker.
+    pub(super) async fn queue_fit(
+        &self,
+        task_id: i64,
+        latent_dim: u32,
+        settings: ModelSettings,
+        plan: FitPlan,
+    ) -> ServiceResult<Model> {
+        let kind = settings.kind;
+        let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
+        let record = store::models::NewModel {
+            task_id,
+            kind,
+            latent_dim,
+            settings_json: &to_json(&settings),
+            fit_json: &to_json(&plan),
+        };
+        let id = store::models::insert(&mut tx, &record, now).await?;
+        tx.commit().await?;
+        tracing::info!(task_id, model_id = id, %kind, "latent model queued");
+        // Read before the worker is woken, so the answer always shows the
+        // model `queued` (a fast fit would otherwise be `ready` already).
+        let queued = self.model(task_id, id).await?;
+        self.wake_fit_worker();
+        Ok(queued)
+    }
+
+    /// What the fit of a model with `settings` and `plan` learns from: the
+    /// task's demonstrations as of queue time (and their trajectories, or the
+    /// pairs of a `shared-gplvm` model).
+    async fn fit_data(
+        &self,
+        task: &Task,
+        settings: &ModelSettings,
+        plan: &FitPlan,
+    ) -> ServiceResult<FitData> {
+        if settings.kind.pairs_views() {
+            return self.shared_fit_data(task, settings, plan).await;
+        }
+        let through = plan.demonstrations_through;
+        let mut reader = self.store.read().await?;
+        let demonstrations =
+            store::demonstrations::all_points(&mut reader, task.id, through).await?;
+        let trajectories = if settings.kind.needs_trajectories() {
+            Some(trajectory_data(&mut reader, task, through).await?)
         } else {
             None
         };
-        drop(reader);
-        let data = FitData {
+        Ok(FitData {
             demonstrations,
             trajectories,
             pairing: None,
             transfer: None,
             transfer_iters: None,
-        };
-        self.queue_fit(task, request.latent_dim, settings, margin, seed, data)
-            .await
+        })
     }
 
-    /// Stores a checked model request `queued` and fits it in the background.
-    pub(super) async fn queue_fit(
-        &self,
-        task: Task,
-        latent_dim: u32,
-        settings: ModelSettings,
-        margin: f64,
-        seed: u64,
-        data: FitData,
-    ) -> ServiceResult<Model> {
-        let (task_id, kind) = (task.id, settings.kind);
-        let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
-        let id =
-            store::models::insert(&mut tx, task_id, kind, latent_dim, &to_json(&settings), now)
-                .await?;
-        tx.commit().await?;
+    /// Fits the claimed model `id` on the blocking pool from what its row
+    /// carries, and stores it `ready` while this instance holds its lease.
+    pub(super) async fn fit_claimed_model(&self, id: i64, stop: &FitStop) -> Result<(), FitEnd> {
+        let (task_id, settings_json, fit_json) =
+            store::models::fit_input(&mut *self.store.read().await?, id)
+                .await?
+                .ok_or_else(|| FitEnd::Failed(format!("model {id} no longer exists")))?;
+        let fit_json = fit_json.ok_or_else(|| {
+            FitEnd::Failed(format!(
+                "model {id} carries no fit plan; create the model again"
+            ))
+        })?;
+        let settings: ModelSettings = store::from_json("models.settings_json", &settings_json)?;
+        let plan: FitPlan = store::from_json("models.fit_json", &fit_json)?;
+        let task = self.task(task_id).await?;
+        let data = self.fit_data(&task, &settings, &plan).await?;
         self.model_progress
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, FitProgress::default());
-        tracing::info!(task_id, model_id = id, %kind, "latent model queued");
-        // Read before the fit starts, so the answer always shows the model
-        // `queued` (a fast fit would otherwise be `ready` already).
-        let queued = self.model(task_id, id).await?;
-        let app = self.clone();
-        tokio::spawn(async move {
-            app.fit_in_background(id, task, settings, margin, seed, data)
-                .await
-        });
-        Ok(queued)
-    }
-
-    /// Waits for a fitting slot, fits on the blocking pool, stores the outcome.
-    async fn fit_in_background(
-        self,
-        id: i64,
-        task: Task,
-        settings: ModelSettings,
-        margin: f64,
-        seed: u64,
-        data: FitData,
-    ) {
-        // The slot is held until the outcome is recorded, so a shutdown waiting
-        // for every slot ([`App::stop_fits`]) waits for that write too.
-        let slot = self.fit_slots.clone().acquire_owned().await;
-        let outcome = async {
-            if slot.is_err() || self.stop_fits.is_cancelled() {
-                return Err("the server is shutting down".to_owned());
-            }
-            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
-            store::models::set_fitting(&mut tx, id, Timestamp::now())
-                .await
-                .map_err(|e| e.to_string())?;
-            tx.commit().await.map_err(|e| e.to_string())?;
-            let progress = self.model_progress.clone();
-            let stop = self.stop_fits.clone();
-            let started = Instant::now();
-            let fit = tokio::task::spawn_blocking(move || {
-                fit_model(&settings, margin, seed, data, |step| {
-                    progress.write().unwrap_or_else(|e| e.into_inner()).insert(
-                        id,
-                        FitProgress {
-                            iterations: step.step as i64,
-                            log_likelihood: step.objective.is_finite().then_some(step.objective),
-                            kl: step.kl.filter(|kl| kl.is_finite()),
-                        },
-                    );
-                    !stop.is_cancelled()
-                })
+        let progress = self.model_progress.clone();
+        let raised = stop.clone();
+        let started = Instant::now();
+        let fit = tokio::task::spawn_blocking(move || {
+            fit_model(&settings, plan.margin, plan.seed, data, |step| {
+                progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                    id,
+                    FitProgress {
+                        iterations: step.step as i64,
+                        log_likelihood: step.objective.is_finite().then_some(step.objective),
+                        kl: step.kl.filter(|kl| kl.is_finite()),
+                    },
+                );
+                !raised.is_raised()
             })
-            .await
-            .map_err(|e| format!("the fit panicked: {e}"))??;
-            if self.stop_fits.is_cancelled() {
-                return Err("the server shut down during the fit".to_owned());
-            }
-            let mut fitted = fit.stored;
-            fitted.summary.trajectory_rmse = self
-                .trajectory_rmse(&task, &fit.reconstructed, &fit.original)
-                .await
-                .map_err(|e| e.to_string())?;
-            let fit_ms = started.elapsed().as_millis() as i64;
-            let state_json = to_json(&fitted);
-            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
-            store::models::set_ready(
-                &mut tx,
-                id,
-                &FittedModel {
-                    log_likelihood: fitted.model.log_likelihood(),
-                    iterations: fitted.model.iterations() as i64,
-                    fit_ms,
-                    state_json: &state_json,
-                    state_format_version: STATE_FORMAT_VERSION,
-                },
-                Timestamp::now(),
-            )
-            .await
-            .map_err(|e| e.to_string())?;
-            tx.commit().await.map_err(|e| e.to_string())?;
-            tracing::info!(model_id = id, fit_ms, "latent model ready");
-            Ok::<(), String>(())
+        })
+        .await
+        .map_err(|e| format!("the fit panicked: {e}"))?;
+        if let Some(end) = stop.end() {
+            return Err(end);
         }
-        .await;
-        if let Err(reason) = outcome {
-            tracing::warn!(model_id = id, %reason, "latent model fit failed");
-            match self.store.begin_write().await {
-                Ok(mut tx) => {
-                    let stored = store::models::set_failed(&mut tx, id, &reason, Timestamp::now())
-                        .await
-                        .is_ok();
-                    if !(stored && tx.commit().await.is_ok()) {
-                        tracing::error!(model_id = id, "could not record the failed fit");
-                    }
-                }
-                Err(e) => {
-                    tracing::error!(model_id = id, error = %e, "could not record the failed fit")
-                }
-            }
+        let fit = fit?;
+        let mut fitted = fit.stored;
+        fitted.summary.trajectory_rmse = self
+            .trajectory_rmse(&task, &fit.reconstructed, &fit.original)
+            .await?;
+        let fit_ms = started.elapsed().as_millis() as i64;
+        let state_json = to_json(&fitted);
+        let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
+        let stored = store::models::set_ready(
+            &mut tx,
+            id,
+            &self.instance,
+            &FittedModel {
+                log_likelihood: fitted.model.log_likelihood(),
+                iterations: fitted.model.iterations() as i64,
+                fit_ms,
+                state_json: &state_json,
+                state_format_version: STATE_FORMAT_VERSION,
+            },
+            now,
+        )
+        .await?;
+        if !stored {
+            return Err(FitEnd::LeaseLost);
         }
-        self.model_progress
-            .write()
-            .unwrap_or_else(|e| e.into_inner())
-            .remove(&id);
-        drop(slot);
+        tx.commit().await?;
+        tracing::info!(model_id = id, fit_ms, "latent model ready");
+        Ok(())
     }
 
     /// RMSE between the trajectories of `reconstructed` and of `original` weights
@@ -677,23 +688,25 @@ fn fit_model(
     })
 }
 
-/// The demonstrations' trajectories for a kind that fits trajectories, in id
-/// order: each uploaded trajectory resampled to the task's steps, or the
-/// trajectory its weights decode to (weights-only uploads). The settings were
+/// The trajectories of the task's demonstrations with ids up to `through`, for
+/// a kind that fits trajectories, in id order: each uploaded trajectory
+/// resampled to the task's steps, or the trajectory its weights decode to
+/// (weights-only uploads, through the DMP start and goal of the same set). The settings were
 /// checked against the task's trajectory shape ([`ModelSettings::check_data`]:
 /// a `raw` task is refused naming `kind`).
 async fn trajectory_data(
     conn: &mut store::Connection,
     task: &Task,
-    count: usize,
+    through: i64,
 ) -> ServiceResult<TrajectoryData> {
     let shape = task.trajectory.as_ref().ok_or_else(|| {
         ServiceError::Internal("a trajectory kind passed its checks on a raw task".into())
     })?;
     let (steps, dof) = (shape.steps as usize, shape.dof as usize);
     let reader = &mut *conn;
-    let read =
-        move || async move { Ok(store::demonstrations::mean_start_goal(reader, task.id).await?) };
+    let read = move || async move {
+        Ok(store::demonstrations::mean_start_goal(reader, task.id, through).await?)
+    };
     let Some(codec) = super::motion::trajectory_codec(task, read).await? else {
         let mut errors = FieldErrors::default();
         errors.push(
@@ -702,8 +715,9 @@ async fn trajectory_data(
         );
         return Err(errors.into_result().expect_err("an error was pushed"));
     };
-    let mut trajectories = Vec::with_capacity(count);
-    for demo in store::demonstrations::list(conn, task.id, 0, i64::MAX, false).await? {
+    let mut trajectories = Vec::new();
+    let demonstrations = store::demonstrations::list(conn, task.id, 0, i64::MAX, false).await?;
+    for demo in demonstrations.into_iter().take_while(|d| d.id <= through) {
         let trajectory = match demo.trajectory {
             Some(uploaded) => resample_trajectory(&uploaded, steps),
             None => codec.trajectory(&demo.weights, dof, steps).map_err(|e| {

@@ -142,7 +142,7 @@ impl App {
         }
         let read = || async {
             let mut conn = self.store.read().await?;
-            Ok(store::demonstrations::mean_start_goal(&mut conn, task.id).await?)
+            Ok(store::demonstrations::mean_start_goal(&mut conn, task.id, i64::MAX).await?)
         };
         trajectory_codec(task, read).await
     }

@@ -1,14 +1,15 @@
 //! Use cases of perception models: images of a task's demonstrations to the
 //! latent points (library weights) of one of its ready latent models; fitted
-//! in the background like a latent model (queued → fitting → ready | failed,
-//! progress in memory, a fitting slot, stopped at shutdown), then used to
-//! predict from an image. Every numeric step is [`crate::core::perception`].
+//! through the fit queue like a latent model (queued → fitting → ready |
+//! failed, by any instance, progress in its memory, a fitting slot, given back
+//! at shutdown), then used to predict from an image. Every numeric step is [`crate::core::perception`].
 
 use std::sync::Arc;
 use std::time::Instant;
 
 use serde_json::Value;
 
+use super::fit_queue::{FitEnd, FitStop};
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{
     Image, ImageShape, ModelStatus, NewPerception, Page, Perception, PerceptionProgress,
@@ -18,7 +19,7 @@ use crate::core::perception::{
     self, PerceptionModel, PerceptionSettings, SetErrors, Split, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE,
 };
 use crate::core::settings::from_value_strict;
-use crate::store::{self, to_json, Timestamp};
+use crate::store::{self, to_json};
 
 /// Largest number of values of one image (128 × 128 × 3).
 pub const MAX_IMAGE_VALUES: usize = MAX_IMAGE_SIDE * MAX_IMAGE_SIDE * 3;
@@ -108,17 +109,6 @@ struct PerceptionData {
 }
 
 impl App {
-    /// Fails the perception fits a previous server left unfinished; called at start-up.
-    pub async fn recover_perception(&self) -> ServiceResult<u64> {
-        let mut tx = self.store.begin_write().await?;
-        let failed = store::perception::fail_unfinished(&mut tx, Timestamp::now()).await?;
-        tx.commit().await?;
-        if failed > 0 {
-            tracing::warn!(failed, "failed perception fits interrupted by a restart");
-        }
-        Ok(failed)
-    }
-
     /// Validates a perception request against the ready latent model and the
     /// task's images, states its cost, stores it `queued` and fits it in the
     /// background. 409 unless the model is ready; 422 naming the field.
@@ -171,15 +161,10 @@ impl App {
         }
         errors.into_result()?;
         let mut tx = self.store.begin_write().await?;
-        let id = store::perception::insert(
-            &mut tx,
-            task_id,
-            model_id,
-            &to_json(&settings),
-            seed,
-            Timestamp::now(),
-        )
-        .await?;
+        let now = tx.now();
+        let id =
+            store::perception::insert(&mut tx, task_id, model_id, &to_json(&settings), seed, now)
+                .await?;
         tx.commit().await?;
         tracing::info!(
             task_id,
@@ -188,11 +173,7 @@ impl App {
             "perception model queued"
         );
         let queued = self.perception(task_id, model_id, id).await?;
-        let app = self.clone();
-        tokio::spawn(async move {
-            app.fit_perception_in_background(id, task, settings, seed, data)
-                .await
-        });
+        self.wake_fit_worker();
         Ok(queued)
     }
 
@@ -205,7 +186,7 @@ impl App {
         let images = store::demonstrations::images(&mut reader, task.id).await?;
         // By id, so each image finds its row in one lookup (not a scan per image).
         let mut points: std::collections::HashMap<i64, (Vec<f64>, Vec<f64>)> =
-            store::demonstrations::all_points(&mut reader, task.id)
+            store::demonstrations::all_points(&mut reader, task.id, i64::MAX)
                 .await?
                 .into_iter()
                 .map(|(id, context, weights)| (id, (context, weights)))
@@ -262,90 +243,71 @@ impl App {
         Ok(data)
     }
 
-    /// Waits for a fitting slot, fits on the blocking pool, stores the outcome.
-    async fn fit_perception_in_background(
-        self,
+    /// Fits the claimed perception model `id` on the blocking pool (its data
+    /// is fixed by its ready latent model: the images of the demonstrations
+    /// that model was fitted on), and stores it `ready` while this instance
+    /// holds its lease.
+    pub(super) async fn fit_claimed_perception(
+        &self,
         id: i64,
-        task: Task,
-        settings: PerceptionSettings,
-        seed: u64,
-        data: PerceptionData,
-    ) {
-        let slot = self.fit_slots.clone().acquire_owned().await;
-        let outcome = async {
-            if slot.is_err() || self.stop_fits.is_cancelled() {
-                return Err("the server is shutting down".to_owned());
-            }
-            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
-            store::perception::set_fitting(&mut tx, id, Timestamp::now())
-                .await
-                .map_err(|e| e.to_string())?;
-            tx.commit().await.map_err(|e| e.to_string())?;
-            let started = Instant::now();
-            let progress = self.perception_progress.clone();
-            let stop = self.stop_fits.clone();
-            let (shape, images, latents) = (data.shape, data.images.clone(), data.latents.clone());
-            let fit_settings = settings.clone();
-            let (model, report) = tokio::task::spawn_blocking(move || {
-                perception::fit(&fit_settings, shape, &images, &latents, seed, |step| {
-                    progress.write().unwrap_or_else(|e| e.into_inner()).insert(
-                        id,
-                        PerceptionProgress {
-                            phase: step.phase.to_owned(),
-                            epoch: step.epoch as u64,
-                            epochs: step.epochs as u64,
-                            loss: step.loss.filter(|l| l.is_finite()),
-                        },
-                    );
-                    !stop.is_cancelled()
-                })
+        stop: &FitStop,
+    ) -> Result<(), FitEnd> {
+        let record = store::perception::by_id(&mut *self.store.read().await?, id)
+            .await?
+            .ok_or_else(|| FitEnd::Failed(format!("perception model {id} no longer exists")))?;
+        let settings: PerceptionSettings = serde_json::from_value(record.settings)?;
+        let task = self.task(record.task_id).await?;
+        let data = self.perception_data(&task, record.model_id).await?;
+        let seed = record.seed;
+        let started = Instant::now();
+        let progress = self.perception_progress.clone();
+        let raised = stop.clone();
+        let (shape, images, latents) = (data.shape, data.images.clone(), data.latents.clone());
+        let fitted = tokio::task::spawn_blocking(move || {
+            perception::fit(&settings, shape, &images, &latents, seed, |step| {
+                progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                    id,
+                    PerceptionProgress {
+                        phase: step.phase.to_owned(),
+                        epoch: step.epoch as u64,
+                        epochs: step.epochs as u64,
+                        loss: step.loss.filter(|l| l.is_finite()),
+                    },
+                );
+                !raised.is_raised()
             })
-            .await
-            .map_err(|e| format!("the fit panicked: {e}"))?
-            .map_err(|e| format!("the fit failed: {e}"))?;
-            let summary = self
-                .perception_summary(&task, &data, &report)
-                .await
-                .map_err(|e| e.to_string())?;
-            let fit_ms = started.elapsed().as_millis() as i64;
-            let mut tx = self.store.begin_write().await.map_err(|e| e.to_string())?;
-            store::perception::set_ready(
-                &mut tx,
-                id,
-                &to_json(&summary),
-                &to_json(&model),
-                fit_ms,
-                Timestamp::now(),
-            )
-            .await
-            .map_err(|e| e.to_string())?;
-            tx.commit().await.map_err(|e| e.to_string())?;
-            tracing::info!(
-                perception_id = id,
-                fit_ms,
-                test_mse = summary.mse.test,
-                "perception model ready"
-            );
-            Ok::<(), String>(())
+        })
+        .await
+        .map_err(|e| format!("the fit panicked: {e}"))?;
+        if let Some(end) = stop.end() {
+            return Err(end);
         }
-        .await;
-        if let Err(reason) = outcome {
-            tracing::warn!(perception_id = id, %reason, "perception fit failed");
-            let recorded = async {
-                let mut tx = self.store.begin_write().await?;
-                store::perception::set_failed(&mut tx, id, &reason, Timestamp::now()).await?;
-                tx.commit().await
-            }
-            .await;
-            if let Err(e) = recorded {
-                tracing::error!(perception_id = id, error = %e, "could not record the failed fit");
-            }
+        let (model, report) = fitted.map_err(|e| format!("the fit failed: {e}"))?;
+        let summary = self.perception_summary(&task, &data, &report).await?;
+        let fit_ms = started.elapsed().as_millis() as i64;
+        let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
+        let stored = store::perception::set_ready(
+            &mut tx,
+            id,
+            &self.instance,
+            &to_json(&summary),
+            &to_json(&model),
+            fit_ms,
+            now,
+        )
+        .await?;
+        if !stored {
+            return Err(FitEnd::LeaseLost);
         }
-        self.perception_progress
-            .write()
-            .unwrap_or_else(|e| e.into_inner())
-            .remove(&id);
-        drop(slot);
+        tx.commit().await?;
+        tracing::info!(
+            perception_id = id,
+            fit_ms,
+            test_mse = summary.mse.test,
+            "perception model ready"
+        );
+        Ok(())
     }
 
     /// The summary of a fit: the report's errors and the trajectory RMSE of the

@@ -8,7 +8,7 @@ use crate::api::{Init, NewRun, Page, Policy, Run, Space};
 use crate::core::optimizer::{
     self, OptimizerSettings, OptimizerState, SearchBox, SettingError, StartData, StartFrom,
 };
-use crate::store::{self, runs::RunRecord, to_json, Timestamp};
+use crate::store::{self, runs::RunRecord, to_json};
 
 /// Largest seed: 2^53 − 1, so every client's JSON numbers represent it exactly.
 pub const MAX_SEED: u64 = (1 << 53) - 1;
@@ -110,7 +110,7 @@ impl App {
             upper: task.context.iter().map(|c| c.upper).collect(),
         };
         let demonstrations: Vec<(Vec<f64>, Vec<f64>)> =
-            store::demonstrations::all_points(&mut *self.store.read().await?, task_id)
+            store::demonstrations::all_points(&mut *self.store.read().await?, task_id, i64::MAX)
                 .await?
                 .into_iter()
                 .filter_map(|(id, context, weights)| match &latent_model {
@@ -154,8 +154,8 @@ impl App {
             seed,
             lease_seconds,
         };
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
         let run_id = store::runs::insert(&mut tx, &record, now).await?;
         store::optimizer_states::insert(
             &mut tx,

@@ -12,12 +12,12 @@ use std::sync::Arc;
 
 use serde_json::{json, Map, Value};
 
-use super::models::{kind_options, FitData, Pairing, StoredModel, DEFAULT_MARGIN};
+use super::models::{kind_options, FitData, FitPlan, Pairing, StoredModel, DEFAULT_MARGIN};
 use super::{App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{
     BackConstraintRequest, MapRequest, MappedPoses, Model, ModelStatus, NewModel, Task, View,
 };
-use crate::core::latent::{FitShape, LatentError};
+use crate::core::latent::{FitShape, LatentError, ModelSettings};
 use crate::store;
 
 /// Most poses of one map request.
@@ -233,61 +233,16 @@ impl App {
         };
         std::mem::take(&mut errors).into_result()?;
         // The pairs, in the base model's order for a transfer.
-        let points = store::demonstrations::all_points(&mut reader, task.id).await?;
-        let sources =
-            store::demonstrations::source_weights(&mut reader, task.id, source.id).await?;
+        let through = store::demonstrations::last_id(&mut reader, task.id).await?;
+        let rows = shared_rows(
+            &mut reader,
+            task.id,
+            source.id,
+            base_pairing.as_ref(),
+            through,
+        )
+        .await?;
         drop(reader);
-        let unpaired: Vec<i64> = sources
-            .iter()
-            .filter(|(_, s)| s.is_none())
-            .map(|(id, _)| *id)
-            .collect();
-        if !unpaired.is_empty() {
-            errors.push(
-                "demonstrations",
-                format!(
-                    "demonstrations {unpaired:?} have no source_demonstration in task {}",
-                    source.id
-                ),
-            );
-            std::mem::take(&mut errors).into_result()?;
-        }
-        let mut rows: Vec<(i64, i64, Vec<f64>, Vec<f64>)> = points
-            .into_iter()
-            .zip(sources)
-            .map(|((id, context, weights), (_, pair))| {
-                let (source_id, source_weights) = pair.expect("unpaired were refused");
-                let mut row = source_weights;
-                row.extend(weights);
-                (id, source_id, context, row)
-            })
-            .collect();
-        if let Some(pairing) = &base_pairing {
-            let mut ordered = Vec::with_capacity(rows.len());
-            for source_id in &pairing.source_demonstration_ids {
-                match rows.iter().position(|r| r.1 == *source_id) {
-                    Some(i) => ordered.push(rows.swap_remove(i)),
-                    None => {
-                        errors.push(
-                            "demonstrations",
-                            format!("no demonstration pairs with source demonstration {source_id}, which the base model was fitted on"),
-                        );
-                        break;
-                    }
-                }
-            }
-            if errors.is_empty() && !rows.is_empty() {
-                errors.push(
-                    "demonstrations",
-                    format!(
-                        "demonstrations {:?} pair with sources the base model was not fitted on",
-                        rows.iter().map(|r| r.0).collect::<Vec<_>>()
-                    ),
-                );
-            }
-            std::mem::take(&mut errors).into_result()?;
-            rows = ordered;
-        }
         let shape = FitShape {
             demonstrations: rows.len(),
             weight_dim: source_dim + target_dim,
@@ -300,20 +255,64 @@ impl App {
             errors.push(field, message);
         }
         std::mem::take(&mut errors).into_result()?;
-        let data = FitData {
+        let plan = FitPlan {
+            margin,
+            seed: request.seed.unwrap_or(0),
+            demonstrations_through: through,
+            source_task: Some(source.id),
+            transfer_from: base.map(|(model, _)| model.id),
+        };
+        self.queue_fit(task.id, request.latent_dim, settings, plan)
+            .await
+    }
+
+    /// What the fit of a queued `shared-gplvm` model learns from: the pairs of
+    /// its plan's demonstration set (in the base model's order for a
+    /// transfer), the source view's width and, for a transfer, the base model
+    /// and the L-BFGS cap its settings carry.
+    pub(super) async fn shared_fit_data(
+        &self,
+        task: &Task,
+        settings: &ModelSettings,
+        plan: &FitPlan,
+    ) -> ServiceResult<FitData> {
+        let source_id = plan.source_task.ok_or_else(|| {
+            ServiceError::Internal("a shared-gplvm model was queued without its source task".into())
+        })?;
+        let source = self.task(source_id).await?;
+        let base = match plan.transfer_from {
+            Some(id) => Some(self.stored_model(id).await?),
+            None => None,
+        };
+        let mut reader = self.store.read().await?;
+        let rows = shared_rows(
+            &mut reader,
+            task.id,
+            source_id,
+            base.as_ref().and_then(|b| b.pairing.as_ref()),
+            plan.demonstrations_through,
+        )
+        .await?;
+        drop(reader);
+        // A transfer's cap is the `max_iters` its settings were given at creation.
+        let transfer_iters = base.as_ref().map(|_| {
+            settings
+                .options
+                .get("max_iters")
+                .and_then(Value::as_u64)
+                .unwrap_or(500) as usize
+        });
+        Ok(FitData {
             pairing: Some(Pairing {
-                source_task: source.id,
+                source_task: source_id,
                 source_demonstration_ids: rows.iter().map(|r| r.1).collect(),
-                source_dim,
+                source_dim: source.parameter_dim as usize,
             }),
             demonstrations: rows.into_iter().map(|(id, _, c, w)| (id, c, w)).collect(),
             trajectories: None,
-            transfer_iters: base.as_ref().map(|_| transfer_iters),
-            transfer: base.map(|(_, stored)| stored),
-        };
-        let seed = request.seed.unwrap_or(0);
-        self.queue_fit(task, request.latent_dim, settings, margin, seed, data)
-            .await
+            transfer_iters,
+            transfer: base,
+        })
     }
 
     /// Maps poses of a `shared-gplvm` model's source task to this task's
@@ -382,6 +381,74 @@ impl App {
         }
         Ok(out)
     }
+}
+
+/// The training rows of a `shared-gplvm` fit on task `task_id` from its
+/// demonstrations with ids up to `through`: (id, source demonstration id,
+/// context, source weights followed by the task's), in id order or, for a
+/// transfer, in the order of the base model's `pairing`. 422 naming
+/// `demonstrations` for unpaired demonstrations or pairs the base model was not
+/// fitted on.
+async fn shared_rows(
+    reader: &mut store::Connection,
+    task_id: i64,
+    source_id: i64,
+    base_pairing: Option<&Pairing>,
+    through: i64,
+) -> ServiceResult<Vec<(i64, i64, Vec<f64>, Vec<f64>)>> {
+    let mut errors = FieldErrors::default();
+    let points = store::demonstrations::all_points(reader, task_id, through).await?;
+    let sources =
+        store::demonstrations::source_weights(reader, task_id, source_id, through).await?;
+    let unpaired: Vec<i64> = sources
+        .iter()
+        .filter(|(_, s)| s.is_none())
+        .map(|(id, _)| *id)
+        .collect();
+    if !unpaired.is_empty() {
+        errors.push(
+            "demonstrations",
+            format!("demonstrations {unpaired:?} have no source_demonstration in task {source_id}"),
+        );
+        return Err(errors.into_result().expect_err("an error was pushed"));
+    }
+    let mut rows: Vec<(i64, i64, Vec<f64>, Vec<f64>)> = points
+        .into_iter()
+        .zip(sources)
+        .map(|((id, context, weights), (_, pair))| {
+            let (source_id, source_weights) = pair.expect("unpaired were refused");
+            let mut row = source_weights;
+            row.extend(weights);
+            (id, source_id, context, row)
+        })
+        .collect();
+    let Some(pairing) = base_pairing else {
+        return Ok(rows);
+    };
+    let mut ordered = Vec::with_capacity(rows.len());
+    for source_id in &pairing.source_demonstration_ids {
+        match rows.iter().position(|r| r.1 == *source_id) {
+            Some(i) => ordered.push(rows.swap_remove(i)),
+            None => {
+                errors.push(
+                    "demonstrations",
+                    format!("no demonstration pairs with source demonstration {source_id}, which the base model was fitted on"),
+                );
+                break;
+            }
+        }
+    }
+    if errors.is_empty() && !rows.is_empty() {
+        errors.push(
+            "demonstrations",
+            format!(
+                "demonstrations {:?} pair with sources the base model was not fitted on",
+                rows.iter().map(|r| r.0).collect::<Vec<_>>()
+            ),
+        );
+    }
+    errors.into_result()?;
+    Ok(ordered)
 }
 
 #[cfg(test)]

@@ -310,8 +310,8 @@ impl App {
             }
         }
         errors.into_result()?;
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
         let mut ids = Vec::with_capacity(records.len());
         for record in &records {
             ids.push(store::demonstrations::insert(&mut tx, task_id, record, now).await?);

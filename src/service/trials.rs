@@ -38,8 +38,8 @@ impl App {
             ),
             None => None,
         };
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
         let (number, proposal) = match &model_proposal {
             Some(model) => (
                 model.number,
@@ -125,9 +125,10 @@ impl App {
         }
         let run = self.run_spec(run_id).await?;
         let mut tx = self.store.begin_write().await?;
-        // Taken under the writer, so completion times follow commit order and
+        // Taken under the writer (on PostgreSQL the database's clock as the
+        // write lock was taken), so completion times follow commit order and
         // a reader's (completed_at, id) cursor never skips a later commit.
-        let now = Timestamp::now();
+        let now = tx.now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         let state = self.optimizer_state(&mut tx, run_id).await?;
         if let Some(message) = state.reward_error(request.reward) {
@@ -209,8 +210,8 @@ impl App {
         errors.text("reason", Some(&request.reason), MAX_REASON_CHARS);
         errors.into_result()?;
         self.run_spec(run_id).await?;
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         match trial.state {
             TrialState::Failed if trial.fail_reason.as_deref() == Some(request.reason.as_str()) => {
@@ -237,8 +238,8 @@ impl App {
     /// Extends the lease of a leased trial by the run's lease length.
     pub async fn heartbeat(&self, run_id: i64, trial_id: i64) -> ServiceResult<Lease> {
         let run = self.run_spec(run_id).await?;
-        let now = Timestamp::now();
         let mut tx = self.store.begin_write().await?;
+        let now = tx.now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         if trial.state != TrialState::Leased || lease_lapsed(&trial, now) {
             return Err(ServiceError::Conflict(format!(
@@ -297,7 +298,8 @@ impl App {
     /// Expires every lapsed lease (the reaper calls this periodically); returns how many.
     pub async fn expire_lapsed_leases(&self) -> ServiceResult<u64> {
         let mut tx = self.store.begin_write().await?;
-        let expired = store::trials::expire_lapsed(&mut tx, Timestamp::now()).await?;
+        let now = tx.now();
+        let expired = store::trials::expire_lapsed(&mut tx, now).await?;
         tx.commit().await?;
         self.metrics.record_reaper_pass();
         if expired > 0 {

@@ -6,9 +6,10 @@
 //! [`contract_suite!`] turns every check into a `#[tokio::test]` for one backend
 //! factory. A second backend adds one `contract_suite!` line with its factory.
 
+use super::fit_status::{self, Claim, FitTable, Lapsed, Reaped};
 use super::{
-    demonstrations, models, optimizer_states, perception, runs, tasks, tokens, trials, Store,
-    Timestamp,
+    demonstrations, models, optimizer_states, perception, runs, tasks, tokens, trials, Connection,
+    Store, Timestamp,
 };
 use crate::api::{LatentKind, ModelStatus, RunState, Space, TrialState};
 use crate::store::test_support::insert_raw_task;
@@ -33,6 +34,9 @@ macro_rules! contract_suite {
             tokens_are_listed_and_revoked_once,
             an_uncommitted_write_rolls_back,
             dashboard_reads_follow_tells_and_thin_history,
+            concurrent_fit_claims_take_the_oldest_rows_once_each,
+            fit_leases_extend_lapse_and_run_out_of_attempts,
+            write_times_come_from_the_store_clock,
         );
     };
     (@tests $backend:ident, $factory:path; $($check:ident,)+) => {
@@ -206,7 +210,9 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
         .await
         .unwrap();
     assert_eq!(
-        demonstrations::all_points(&mut tx, task_id).await.unwrap(),
+        demonstrations::all_points(&mut tx, task_id, i64::MAX)
+            .await
+            .unwrap(),
         vec![
             (first, vec![], vec![0.0, 1.0]),
             (second, vec![], vec![2.0, 1.0])
@@ -236,7 +242,7 @@ async fn demonstrations_are_stored_and_aggregated(store: &Store) {
         vec![(second, image.clone())]
     );
     assert_eq!(
-        demonstrations::mean_start_goal(&mut conn, task_id)
+        demonstrations::mean_start_goal(&mut conn, task_id, i64::MAX)
             .await
             .unwrap(),
         Some((vec![1.0], vec![2.0]))
@@ -284,7 +290,7 @@ async fn demonstrations_pair_with_their_sources(
     tx.commit().await.unwrap();
     let mut conn = store.read().await.unwrap();
     assert_eq!(
-        demonstrations::source_weights(&mut conn, target, source_task)
+        demonstrations::source_weights(&mut conn, target, source_task, i64::MAX)
             .await
             .unwrap(),
         vec![
@@ -306,24 +312,43 @@ async fn demonstrations_pair_with_their_sources(
     assert_eq!(listed[1].source_demonstration, None);
 }
 
+/// Queues a model of `task_id` (a PCA of latent dimension 1).
+async fn queue_model(conn: &mut Connection, task_id: i64) -> i64 {
+    let record = models::NewModel {
+        task_id,
+        kind: LatentKind::Pca,
+        latent_dim: 1,
+        settings_json: "{}",
+        fit_json: r#"{"margin":0.1,"seed":0,"demonstrations_through":0}"#,
+    };
+    models::insert(conn, &record, Timestamp::now())
+        .await
+        .unwrap()
+}
+
+/// Claims the oldest queued row of `table` for `owner`, with a lease ending
+/// `lease` seconds from now (negative: already lapsed).
+async fn claim_for(store: &Store, table: FitTable, owner: &str, lease: i64) -> Option<Claim> {
+    let mut tx = store.begin_row_locked().await.unwrap();
+    let now = tx.now();
+    let claim = fit_status::claim(&mut tx, table, owner, now, now.plus_seconds(lease))
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    claim
+}
+
 async fn models_move_through_their_statuses(store: &Store) {
     let mut tx = store.begin_write().await.unwrap();
     let task_id = insert_raw_task(&mut tx, 2).await;
-    let now = Timestamp::now();
-    let fitted = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
-        .await
-        .unwrap();
-    let failed = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
-        .await
-        .unwrap();
-    let queued = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
-        .await
-        .unwrap();
-    let fitting = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
-        .await
-        .unwrap();
-    for id in [fitted, failed, fitting] {
-        models::set_fitting(&mut tx, id, now).await.unwrap();
+    let now = tx.now();
+    let fitted = queue_model(&mut tx, task_id).await;
+    let failed = queue_model(&mut tx, task_id).await;
+    let queued = queue_model(&mut tx, task_id).await;
+    tx.commit().await.unwrap();
+    for id in [fitted, failed] {
+        let claim = claim_for(store, FitTable::Models, "me", 60).await;
+        assert_eq!(claim, Some(Claim { id, attempt: 1 }));
     }
     let fit = models::FittedModel {
         log_likelihood: -3.5,
@@ -332,13 +357,38 @@ async fn models_move_through_their_statuses(store: &Store) {
         state_json: r#"{"fitted":true}"#,
         state_format_version: 1,
     };
-    models::set_ready(&mut tx, fitted, &fit, now).await.unwrap();
-    models::set_failed(&mut tx, failed, "diverged", now)
+    let mut tx = store.begin_write().await.unwrap();
+    // Only the lease owner records the outcome.
+    assert!(!models::set_ready(&mut tx, fitted, "another", &fit, now)
         .await
-        .unwrap();
-    assert_eq!(models::fail_unfinished(&mut tx, now).await.unwrap(), 2);
-    assert_eq!(models::fail_unfinished(&mut tx, now).await.unwrap(), 0);
+        .unwrap());
+    assert!(models::set_ready(&mut tx, fitted, "me", &fit, now)
+        .await
+        .unwrap());
+    assert!(!models::set_ready(&mut tx, queued, "me", &fit, now)
+        .await
+        .unwrap());
+    assert!(
+        !fit_status::set_failed(&mut tx, FitTable::Models, failed, "another", "x", now)
+            .await
+            .unwrap()
+    );
+    assert!(
+        fit_status::set_failed(&mut tx, FitTable::Models, failed, "me", "diverged", now)
+            .await
+            .unwrap()
+    );
     tx.commit().await.unwrap();
+    let mut conn = store.read().await.unwrap();
+    assert_eq!(
+        models::fit_input(&mut conn, queued).await.unwrap(),
+        Some((
+            task_id,
+            "{}".to_owned(),
+            Some(r#"{"margin":0.1,"seed":0,"demonstrations_through":0}"#.to_owned())
+        ))
+    );
+    drop(conn);
 
     let mut conn = store.read().await.unwrap();
     let ready = models::get(&mut conn, task_id, fitted)
@@ -362,13 +412,11 @@ async fn models_move_through_their_statuses(store: &Store) {
             .into_iter()
             .map(|m| (m.id, m.status, m.error))
             .collect();
-    let interrupted = Some(models::INTERRUPTED.to_owned());
     assert_eq!(
         failures,
         vec![
             (failed, ModelStatus::Failed, Some("diverged".into())),
-            (queued, ModelStatus::Failed, interrupted.clone()),
-            (fitting, ModelStatus::Failed, interrupted),
+            (queued, ModelStatus::Queued, None),
         ]
     );
     assert!(models::get(&mut conn, task_id + 1, fitted)
@@ -381,9 +429,7 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
     let mut tx = store.begin_write().await.unwrap();
     let task_id = insert_raw_task(&mut tx, 2).await;
     let now = Timestamp::now();
-    let model = models::insert(&mut tx, task_id, LatentKind::Pca, 1, "{}", now)
-        .await
-        .unwrap();
+    let model = queue_model(&mut tx, task_id).await;
     let ready = perception::insert(&mut tx, task_id, model, r#"{"head":"linear"}"#, 7, now)
         .await
         .unwrap();
@@ -393,9 +439,12 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
     let queued = perception::insert(&mut tx, task_id, model, "{}", 2, now)
         .await
         .unwrap();
+    tx.commit().await.unwrap();
     for id in [ready, failed] {
-        perception::set_fitting(&mut tx, id, now).await.unwrap();
+        let claim = claim_for(store, FitTable::PerceptionModels, "me", 60).await;
+        assert_eq!(claim, Some(Claim { id, attempt: 1 }));
     }
+    let mut tx = store.begin_write().await.unwrap();
     let mse = crate::api::SetMse {
         train: 0.1,
         validation: 0.2,
@@ -418,13 +467,21 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         ridge: Some(0.1),
     };
     let summary_json = serde_json::to_string(&summary).unwrap();
-    perception::set_ready(&mut tx, ready, &summary_json, r#"{"m":2}"#, 5, now)
-        .await
-        .unwrap();
-    perception::set_failed(&mut tx, failed, "too few images", now)
-        .await
-        .unwrap();
-    assert_eq!(perception::fail_unfinished(&mut tx, now).await.unwrap(), 1);
+    assert!(
+        perception::set_ready(&mut tx, ready, "me", &summary_json, r#"{"m":2}"#, 5, now)
+            .await
+            .unwrap()
+    );
+    assert!(fit_status::set_failed(
+        &mut tx,
+        FitTable::PerceptionModels,
+        failed,
+        "me",
+        "too few images",
+        now
+    )
+    .await
+    .unwrap());
     tx.commit().await.unwrap();
 
     let mut conn = store.read().await.unwrap();
@@ -457,17 +514,213 @@ async fn perception_models_move_through_their_statuses(store: &Store) {
         listed,
         vec![
             (failed, ModelStatus::Failed, Some("too few images".into())),
-            (
-                queued,
-                ModelStatus::Failed,
-                Some(models::INTERRUPTED.into())
-            ),
+            (queued, ModelStatus::Queued, None),
         ]
     );
     assert!(perception::get(&mut conn, task_id, model + 1, ready)
         .await
         .unwrap()
         .is_none());
+    assert_eq!(
+        perception::by_id(&mut conn, queued)
+            .await
+            .unwrap()
+            .map(|p| p.seed),
+        Some(2)
+    );
+}
+
+async fn concurrent_fit_claims_take_the_oldest_rows_once_each(store: &Store) {
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let ids = [
+        queue_model(&mut tx, task_id).await,
+        queue_model(&mut tx, task_id).await,
+        queue_model(&mut tx, task_id).await,
+    ];
+    tx.commit().await.unwrap();
+    let mut first = store.begin_row_locked().await.unwrap();
+    let now = first.now();
+    let until = now.plus_seconds(60);
+    let a = fit_status::claim(&mut first, FitTable::Models, "a", now, until)
+        .await
+        .unwrap();
+    // On PostgreSQL the second claim runs while the first one's transaction
+    // still holds its row (SKIP LOCKED passes over it); SQLite's one writer
+    // runs them one after the other.
+    let b = if store.is_shared() {
+        let mut second = store.begin_row_locked().await.unwrap();
+        let b = fit_status::claim(&mut second, FitTable::Models, "b", now, until)
+            .await
+            .unwrap();
+        second.commit().await.unwrap();
+        first.commit().await.unwrap();
+        b
+    } else {
+        first.commit().await.unwrap();
+        claim_for(store, FitTable::Models, "b", 60).await
+    };
+    assert_eq!(
+        a,
+        Some(Claim {
+            id: ids[0],
+            attempt: 1
+        })
+    );
+    assert_eq!(
+        b,
+        Some(Claim {
+            id: ids[1],
+            attempt: 1
+        })
+    );
+    let mut conn = store.read().await.unwrap();
+    for (id, owner) in [(ids[0], Some("a")), (ids[1], Some("b")), (ids[2], None)] {
+        let (attempts, held_by) = fit_status::attempts(&mut conn, FitTable::Models, id)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            (attempts, held_by.as_deref()),
+            (i64::from(owner.is_some()), owner)
+        );
+    }
+    drop(conn);
+    assert_eq!(
+        claim_for(store, FitTable::Models, "c", 60).await,
+        Some(Claim {
+            id: ids[2],
+            attempt: 1
+        })
+    );
+    assert_eq!(claim_for(store, FitTable::Models, "c", 60).await, None);
+    assert_eq!(
+        claim_for(store, FitTable::PerceptionModels, "c", 60).await,
+        None
+    );
+}
+
+async fn fit_leases_extend_lapse_and_run_out_of_attempts(store: &Store) {
+    const MAX: i64 = 3;
+    let mut tx = store.begin_write().await.unwrap();
+    let task_id = insert_raw_task(&mut tx, 2).await;
+    let id = queue_model(&mut tx, task_id).await;
+    let live = queue_model(&mut tx, task_id).await;
+    tx.commit().await.unwrap();
+    let reap = |lapsed: Option<()>| async move {
+        let mut tx = store.begin_write().await.unwrap();
+        let now = tx.now();
+        let lapsed = lapsed.map_or(Lapsed::All, |()| Lapsed::Before(now));
+        let reaped = fit_status::reap(&mut tx, FitTable::Models, lapsed, MAX, now)
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        reaped
+    };
+    let beat = |owner: &'static str, row: i64| async move {
+        let mut tx = store.begin_row_locked().await.unwrap();
+        let until = tx.now().plus_seconds(60);
+        let held = fit_status::heartbeat(&mut tx, FitTable::Models, row, owner, until)
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        held
+    };
+    // A claim whose lease already lapsed (its instance stopped heartbeating).
+    assert_eq!(
+        claim_for(store, FitTable::Models, "a", -1).await,
+        Some(Claim { id, attempt: 1 })
+    );
+    assert_eq!(
+        claim_for(store, FitTable::Models, "b", 60).await,
+        Some(Claim {
+            id: live,
+            attempt: 1
+        })
+    );
+    assert!(!beat("b", id).await, "only the owner extends a lease");
+    assert!(beat("b", live).await);
+    assert_eq!(
+        reap(Some(())).await,
+        Reaped {
+            requeued: 1,
+            failed: 0
+        },
+        "only the lapsed lease is taken back"
+    );
+    assert!(!beat("a", id).await, "a reaped lease is lost");
+    assert_eq!(
+        claim_for(store, FitTable::Models, "c", -1).await,
+        Some(Claim { id, attempt: 2 })
+    );
+    // A claim given back at shutdown does not count as an attempt.
+    let mut tx = store.begin_row_locked().await.unwrap();
+    let now = tx.now();
+    assert!(
+        !fit_status::release(&mut tx, FitTable::Models, id, "a", now)
+            .await
+            .unwrap()
+    );
+    assert!(fit_status::release(&mut tx, FitTable::Models, id, "c", now)
+        .await
+        .unwrap());
+    tx.commit().await.unwrap();
+    assert_eq!(
+        claim_for(store, FitTable::Models, "d", -1).await,
+        Some(Claim { id, attempt: 2 })
+    );
+    assert_eq!(reap(Some(())).await.requeued, 1);
+    assert_eq!(
+        claim_for(store, FitTable::Models, "e", -1).await,
+        Some(Claim { id, attempt: MAX })
+    );
+    // The last attempt lapsed: the fit fails, naming how often it was tried.
+    assert_eq!(
+        reap(Some(())).await,
+        Reaped {
+            requeued: 0,
+            failed: 1
+        }
+    );
+    let mut conn = store.read().await.unwrap();
+    let model = models::get(&mut conn, task_id, id).await.unwrap().unwrap();
+    assert_eq!(model.status, ModelStatus::Failed);
+    assert_eq!(model.error, Some(fit_status::interrupted(MAX)));
+    drop(conn);
+    // A restart of the one process of a SQLite database takes back every
+    // lease, live or not.
+    assert_eq!(
+        reap(None).await,
+        Reaped {
+            requeued: 1,
+            failed: 0
+        }
+    );
+    assert_eq!(
+        claim_for(store, FitTable::Models, "f", 60).await,
+        Some(Claim {
+            id: live,
+            attempt: 2
+        })
+    );
+}
+
+async fn write_times_come_from_the_store_clock(store: &Store) {
+    let before = Timestamp::now();
+    let tx = store.begin_write().await.unwrap();
+    let locked = tx.now();
+    drop(tx);
+    let row_locked = store.begin_row_locked().await.unwrap().now();
+    let after = Timestamp::now();
+    // Both clocks are this machine's here, so the store's times fall between
+    // the process's (to the millisecond the store's text keeps).
+    for t in [locked, row_locked] {
+        assert!(
+            before.plus_seconds(-1) <= t && t <= after.plus_seconds(1),
+            "{t:?}"
+        );
+    }
+    assert!(locked <= row_locked);
 }
 
 async fn runs_are_stored_and_record_progress(store: &Store) {

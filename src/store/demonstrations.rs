@@ -113,20 +113,22 @@ pub async fn tasks_of(conn: &mut Connection, ids: &[i64]) -> StoreResult<Vec<(i6
 }
 
 /// (id, weights of its source demonstration of `source_task_id`) of every
-/// demonstration of `task_id`, in id order; `None` for a demonstration without
-/// a source in that task.
+/// demonstration of `task_id` with an id up to `through`, in id order; `None`
+/// for a demonstration without a source in that task.
 pub async fn source_weights(
     conn: &mut Connection,
     task_id: i64,
     source_task_id: i64,
+    through: i64,
 ) -> StoreResult<Vec<(i64, Option<(i64, Vec<f64>)>)>> {
     let rows = query(
         "SELECT d.id, s.id AS source_id, s.weights_json FROM demonstrations d
          LEFT JOIN demonstrations s ON s.id = d.source_demonstration_id AND s.task_id = $1
-         WHERE d.task_id = $2 ORDER BY d.id",
+         WHERE d.task_id = $2 AND d.id <= $3 ORDER BY d.id",
     )
     .bind(source_task_id)
     .bind(task_id)
+    .bind(through)
     .fetch_all(conn)
     .await?;
     rows.iter()
@@ -163,15 +165,30 @@ pub async fn images(conn: &mut Connection, task_id: i64) -> StoreResult<Vec<(i64
         .collect()
 }
 
-/// Id, context and weights of every demonstration of a task, in id order.
+/// The largest id of a task's demonstrations (0 when it has none): with
+/// [`all_points`] and the other bounded reads it fixes the task's demonstration
+/// set as of now.
+pub async fn last_id(conn: &mut Connection, task_id: i64) -> StoreResult<i64> {
+    query_scalar("SELECT COALESCE(MAX(id), 0) FROM demonstrations WHERE task_id = $1")
+        .bind(task_id)
+        .fetch_one(conn)
+        .await
+}
+
+/// Id, context and weights of every demonstration of a task with an id up to
+/// `through` (`i64::MAX`: all of them), in id order. Demonstrations are only
+/// ever added, with growing ids, so the bound fixes a set as of a moment.
 pub async fn all_points(
     conn: &mut Connection,
     task_id: i64,
+    through: i64,
 ) -> StoreResult<Vec<(i64, Vec<f64>, Vec<f64>)>> {
     let rows = query(
-        "SELECT id, context_json, weights_json FROM demonstrations WHERE task_id = $1 ORDER BY id",
+        "SELECT id, context_json, weights_json FROM demonstrations
+         WHERE task_id = $1 AND id <= $2 ORDER BY id",
     )
     .bind(task_id)
+    .bind(through)
     .fetch_all(conn)
     .await?;
     rows.iter().map(point_from_row).collect()
@@ -207,16 +224,19 @@ fn point_from_row(row: &Row) -> StoreResult<(i64, Vec<f64>, Vec<f64>)> {
     ))
 }
 
-/// Mean DMP start and goal over a task's demonstrations that carry them.
+/// Mean DMP start and goal over a task's demonstrations with an id up to
+/// `through` (`i64::MAX`: all of them) that carry them.
 pub async fn mean_start_goal(
     conn: &mut Connection,
     task_id: i64,
+    through: i64,
 ) -> StoreResult<Option<(Vec<f64>, Vec<f64>)>> {
     let rows = query(
         "SELECT start_json, goal_json FROM demonstrations
-         WHERE task_id = $1 AND start_json IS NOT NULL AND goal_json IS NOT NULL",
+         WHERE task_id = $1 AND id <= $2 AND start_json IS NOT NULL AND goal_json IS NOT NULL",
     )
     .bind(task_id)
+    .bind(through)
     .fetch_all(&mut *conn)
     .await?;
     let mut sums: Option<(Vec<f64>, Vec<f64>)> = None;

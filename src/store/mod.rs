@@ -150,7 +150,7 @@ impl Connection {
             Handle::SqliteRead(c) => Native::Sqlite(c),
             Handle::SqliteWrite(c) => Native::Sqlite(c),
             Handle::PostgresRead(c) => Native::Postgres(c),
-            Handle::PostgresWrite(c) => Native::Postgres(c),
+            Handle::PostgresWrite(c) => Native::Postgres(&mut c.tx),
         }
     }
 }
@@ -232,6 +232,19 @@ impl Store {
         })))
     }
 
+    /// Starts a short write transaction for statements that lock the rows they
+    /// change themselves (the fit queue's claim, heartbeat and give-back). On
+    /// PostgreSQL it skips the write lock, so fit claims and heartbeats of every
+    /// instance never wait behind trial writes (and `FOR UPDATE SKIP LOCKED`
+    /// lets concurrent claims take different rows); on SQLite it is a write
+    /// transaction like any other (one writer).
+    pub async fn begin_row_locked(&self) -> StoreResult<WriteTransaction> {
+        Ok(WriteTransaction(Connection(match &self.0 {
+            Database::Sqlite(db) => Handle::SqliteWrite(db.begin_write().await?),
+            Database::Postgres(db) => Handle::PostgresWrite(db.begin_row_locked().await?),
+        })))
+    }
+
     /// A read connection, for queries outside write transactions.
     pub async fn read(&self) -> StoreResult<ReadConnection> {
         Ok(ReadConnection(Connection(match &self.0 {
@@ -281,12 +294,25 @@ impl WriteTransaction {
     pub async fn commit(self) -> StoreResult<()> {
         match (self.0).0 {
             Handle::SqliteWrite(tx) => tx.commit().await?,
-            Handle::PostgresWrite(tx) => tx.commit().await?,
+            Handle::PostgresWrite(tx) => tx.tx.commit().await?,
             Handle::SqliteRead(_) | Handle::PostgresRead(_) => {
                 unreachable!("a write transaction holds a write handle")
             }
         }
         Ok(())
+    }
+}
+
+impl WriteTransaction {
+    /// The time that decides leases and stamps the rows this transaction
+    /// writes: on PostgreSQL the database's clock as the transaction took the
+    /// write lock (one clock for every instance); on SQLite, one machine's
+    /// database, the process clock now.
+    pub fn now(&self) -> Timestamp {
+        match &(self.0).0 {
+            Handle::PostgresWrite(tx) => tx.now,
+            _ => Timestamp::now(),
+        }
     }
 }
 
@@ -316,7 +342,9 @@ impl DerefMut for WriteTransaction {
     }
 }
 
-/// A point in time on the server's clock, stored as RFC 3339 UTC text with milliseconds.
+/// A point in time, stored as RFC 3339 UTC text with milliseconds. The times
+/// that decide leases come from [`WriteTransaction::now`] (the database's clock
+/// on PostgreSQL).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub struct Timestamp(OffsetDateTime);
 
@@ -425,6 +453,15 @@ pub(crate) mod test_support {
             .await
             .expect("open store");
         (store, dir)
+    }
+
+    /// A trial of a new run on a new task, leased until `lease_end`: (run id, trial id).
+    pub async fn run_fixture_lease(store: &Store, lease_end: Timestamp) -> (i64, i64) {
+        let run_id = super::contract::run_fixture(store).await;
+        (
+            run_id,
+            super::contract::lease(store, run_id, lease_end).await,
+        )
     }
 
     /// [`fresh_store`] for the contract suite, which skips backends it cannot reach.

@@ -1,18 +1,15 @@
 //! Latent models repository: a model row goes `queued` → `fitting` → `ready`
 //! (with its fitted state and the state's format version) or `failed` (with the
-//! reason). The kind is stored by its name in the core's table of latent kinds.
+//! reason), through the fit queue of [`super::fit_status`]. The kind is stored by its name in the core's table of latent kinds.
 
 use crate::store::sql::{query, query_as, query_scalar, Row};
 
-use super::fit_status::{self, FitTable};
 use super::sql::text_enum;
 use crate::api::{LatentKind, Model, ModelStatus};
 use crate::store::{Connection, StoreError, StoreResult, Timestamp};
 
 const SELECT_MODEL: &str = "SELECT id, task_id, kind, latent_dim, status, error, log_likelihood,
         iterations, fit_ms, created_at FROM models";
-
-pub use super::fit_status::INTERRUPTED;
 
 /// The kind named in the `kind` column; a name the table does not know is a
 /// decoding error.
@@ -43,23 +40,37 @@ fn model_from_row(row: &Row) -> StoreResult<Model> {
     })
 }
 
-/// Inserts a `queued` model of `task_id` and returns its id.
+/// A model to queue: what any instance needs to run its fit.
+#[derive(Debug, Clone)]
+pub struct NewModel<'a> {
+    /// The model's task.
+    pub task_id: i64,
+    /// Its latent kind.
+    pub kind: LatentKind,
+    /// Its latent dimension.
+    pub latent_dim: u32,
+    /// The kind's checked settings (JSON).
+    pub settings_json: &'a str,
+    /// The rest of what the fit reads, fixed at queue time (JSON).
+    pub fit_json: &'a str,
+}
+
+/// Inserts a `queued` model and returns its id.
 pub async fn insert(
     conn: &mut Connection,
-    task_id: i64,
-    kind: LatentKind,
-    latent_dim: u32,
-    settings_json: &str,
+    model: &NewModel<'_>,
     now: Timestamp,
 ) -> StoreResult<i64> {
     let id = query_scalar::<i64>(
-        "INSERT INTO models (task_id, kind, latent_dim, settings_json, status, created_at, updated_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING id",
+        "INSERT INTO models (task_id, kind, latent_dim, settings_json, fit_json, status,
+                             created_at, updated_at)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
     )
-    .bind(task_id)
-    .bind(kind.name())
-    .bind(i64::from(latent_dim))
-    .bind(settings_json)
+    .bind(model.task_id)
+    .bind(model.kind.name())
+    .bind(i64::from(model.latent_dim))
+    .bind(model.settings_json)
+    .bind(model.fit_json)
     .bind(ModelStatus::Queued.as_str())
     .bind(now.to_text())
     .bind(now.to_text())
@@ -68,9 +79,16 @@ pub async fn insert(
     Ok(id)
 }
 
-/// Marks a queued model as fitting.
-pub async fn set_fitting(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<()> {
-    fit_status::set_fitting(conn, FitTable::Models, id, now).await
+/// What a claimed model's fit reads: its task, settings (JSON) and the rest
+/// of its fit (JSON; `None` for a row stored before fits carried it).
+pub async fn fit_input(
+    conn: &mut Connection,
+    id: i64,
+) -> StoreResult<Option<(i64, String, Option<String>)>> {
+    query_as("SELECT task_id, settings_json, fit_json FROM models WHERE id = $1")
+        .bind(id)
+        .fetch_optional(conn)
+        .await
 }
 
 /// What a finished fit stores.
@@ -88,17 +106,20 @@ pub struct FittedModel<'a> {
     pub state_format_version: i64,
 }
 
-/// Stores a finished fit and marks the model ready.
+/// Stores a finished fit and marks the model ready, if `owner` still holds
+/// its fit's lease; `false`, with nothing written, when it does not.
 pub async fn set_ready(
     conn: &mut Connection,
     id: i64,
+    owner: &str,
     fitted: &FittedModel<'_>,
     now: Timestamp,
-) -> StoreResult<()> {
-    query(
+) -> StoreResult<bool> {
+    let done = query(
         "UPDATE models SET status = $1, log_likelihood = $2, iterations = $3, fit_ms = $4,
-                state_json = $5, state_format_version = $6, error = NULL, updated_at = $7
-         WHERE id = $8",
+                state_json = $5, state_format_version = $6, error = NULL, updated_at = $7,
+                lease_owner = NULL, lease_expires_at = NULL
+         WHERE id = $8 AND status = $9 AND lease_owner = $10",
     )
     .bind(ModelStatus::Ready.as_str())
     .bind(fitted.log_likelihood)
@@ -108,25 +129,11 @@ pub async fn set_ready(
     .bind(fitted.state_format_version)
     .bind(now.to_text())
     .bind(id)
+    .bind(ModelStatus::Fitting.as_str())
+    .bind(owner)
     .execute(conn)
     .await?;
-    Ok(())
-}
-
-/// Marks a model failed with the reason.
-pub async fn set_failed(
-    conn: &mut Connection,
-    id: i64,
-    error: &str,
-    now: Timestamp,
-) -> StoreResult<()> {
-    fit_status::set_failed(conn, FitTable::Models, id, error, now).await
-}
-
-/// Fails every model left `queued` or `fitting` (by a server that stopped
-/// mid-fit); returns how many.
-pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
-    fit_status::fail_unfinished(conn, FitTable::Models, now).await
+    Ok(done.rows_affected() == 1)
 }
 
 /// The format version and fitted state (JSON) of a ready model.

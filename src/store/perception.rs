@@ -1,10 +1,9 @@
 //! Perception models repository: a row goes `queued` → `fitting` → `ready`
-//! (with its summary and fitted state) or `failed` (with the reason), like a
-//! latent model's.
+//! (with its summary and fitted state) or `failed` (with the reason), through
+//! the fit queue of [`super::fit_status`] like a latent model's.
 
 use crate::store::sql::{query, query_scalar, Row};
 
-use super::fit_status::{self, FitTable};
 use super::sql::text_enum;
 use crate::api::{ModelStatus, Perception};
 use crate::store::{from_json, from_json_opt, Connection, StoreResult, Timestamp};
@@ -60,24 +59,22 @@ pub async fn insert(
     Ok(id)
 }
 
-/// Marks a queued perception model as fitting.
-pub async fn set_fitting(conn: &mut Connection, id: i64, now: Timestamp) -> StoreResult<()> {
-    fit_status::set_fitting(conn, FitTable::PerceptionModels, id, now).await
-}
-
-/// Stores a finished fit (summary and state, JSON) and marks it ready.
+/// Stores a finished fit (summary and state, JSON) and marks it ready, if
+/// `owner` still holds its fit's lease; `false`, with nothing written, when it
+/// does not.
 pub async fn set_ready(
     conn: &mut Connection,
     id: i64,
+    owner: &str,
     summary_json: &str,
     state_json: &str,
     fit_ms: i64,
     now: Timestamp,
-) -> StoreResult<()> {
-    query(
+) -> StoreResult<bool> {
+    let done = query(
         "UPDATE perception_models SET status = $1, summary_json = $2, state_json = $3, fit_ms = $4,
-                error = NULL, updated_at = $5
-         WHERE id = $6",
+                error = NULL, updated_at = $5, lease_owner = NULL, lease_expires_at = NULL
+         WHERE id = $6 AND status = $7 AND lease_owner = $8",
     )
     .bind(ModelStatus::Ready.as_str())
     .bind(summary_json)
@@ -85,25 +82,20 @@ pub async fn set_ready(
     .bind(fit_ms)
     .bind(now.to_text())
     .bind(id)
+    .bind(ModelStatus::Fitting.as_str())
+    .bind(owner)
     .execute(conn)
     .await?;
-    Ok(())
+    Ok(done.rows_affected() == 1)
 }
 
-/// Marks a perception model failed with the reason.
-pub async fn set_failed(
-    conn: &mut Connection,
-    id: i64,
-    error: &str,
-    now: Timestamp,
-) -> StoreResult<()> {
-    fit_status::set_failed(conn, FitTable::PerceptionModels, id, error, now).await
-}
-
-/// Fails every perception model left `queued` or `fitting` (by a server that stopped
-/// mid-fit); returns how many.
-pub async fn fail_unfinished(conn: &mut Connection, now: Timestamp) -> StoreResult<u64> {
-    fit_status::fail_unfinished(conn, FitTable::PerceptionModels, now).await
+/// The perception model `id`, of any latent model.
+pub async fn by_id(conn: &mut Connection, id: i64) -> StoreResult<Option<Perception>> {
+    let row = query(&format!("{SELECT_PERCEPTION} WHERE id = $1"))
+        .bind(id)
+        .fetch_optional(&mut *conn)
+        .await?;
+    row.as_ref().map(perception_from_row).transpose()
 }
 
 /// The fitted state (JSON) of a ready perception model.

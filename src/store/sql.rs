@@ -35,6 +35,18 @@ impl Dialect {
     }
 }
 
+impl Dialect {
+    /// The clause that makes a `SELECT` lock the rows it returns and pass over
+    /// rows other transactions hold (PostgreSQL); nothing on SQLite, whose one
+    /// writer runs one claim at a time.
+    pub fn for_update_skip_locked(self) -> &'static str {
+        match self {
+            Dialect::Sqlite => "",
+            Dialect::Postgres => "FOR UPDATE SKIP LOCKED",
+        }
+    }
+}
+
 /// A bound parameter; a NULL keeps its type, which PostgreSQL needs.
 #[derive(Debug, Clone)]
 pub enum Param {

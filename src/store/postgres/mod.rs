@@ -17,7 +17,7 @@ use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Postgres, Transaction};
 
-use super::{Durability, StoreResult};
+use super::{Durability, StoreError, StoreResult, Timestamp};
 
 /// The schema migrations, embedded from `migrations/postgres/` at compile time.
 pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations/postgres");
@@ -28,8 +28,20 @@ pub const WRITE_LOCK: i64 = 0x4150_5052_454e_5449; // "APPRENTI"
 /// A connection borrowed from the pool.
 pub type ReadConnection = PoolConnection<Postgres>;
 
-/// A transaction holding the write lock.
-pub type WriteTransaction = Transaction<'static, Postgres>;
+/// A write transaction and the database's time when it began (after it took
+/// the write lock, if it takes it).
+#[derive(Debug)]
+pub struct WriteTransaction {
+    /// The transaction.
+    pub tx: Transaction<'static, Postgres>,
+    /// The database's `clock_timestamp()` as the transaction began.
+    pub now: Timestamp,
+}
+
+/// The database's current time (`clock_timestamp()`, not the transaction's
+/// start) as the schema's RFC 3339 UTC text with milliseconds.
+const CLOCK: &str =
+    r#"to_char(clock_timestamp() AT TIME ZONE 'UTC', 'YYYY-MM-DD"T"HH24:MI:SS.MS"Z"')"#;
 
 /// An open PostgreSQL database.
 #[derive(Clone, Debug)]
@@ -91,14 +103,36 @@ impl Database {
         Ok(applied as usize)
     }
 
-    /// Starts a transaction and takes the write lock.
+    /// Starts a transaction, takes the write lock and reads the database's
+    /// clock once the lock is held (one round trip: the fenced subquery takes
+    /// the lock before the clock is read), so the times of successive writes
+    /// follow their commit order on every instance.
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
         let mut tx = self.pool.begin().await?;
-        sqlx::query("SELECT pg_advisory_xact_lock($1)")
-            .bind(WRITE_LOCK)
-            .execute(&mut *tx)
+        let now: String = sqlx::query_scalar(&format!(
+            "SELECT {CLOCK} FROM (SELECT pg_advisory_xact_lock($1) OFFSET 0) AS locked"
+        ))
+        .bind(WRITE_LOCK)
+        .fetch_one(&mut *tx)
+        .await?;
+        Ok(WriteTransaction {
+            tx,
+            now: parse_clock(&now)?,
+        })
+    }
+
+    /// Starts a transaction without the write lock, with the database's time:
+    /// for statements that lock the one row they change themselves (the fit
+    /// queue's claim with `FOR UPDATE SKIP LOCKED`, its guarded heartbeats).
+    pub async fn begin_row_locked(&self) -> StoreResult<WriteTransaction> {
+        let mut tx = self.pool.begin().await?;
+        let now: String = sqlx::query_scalar(&format!("SELECT {CLOCK}"))
+            .fetch_one(&mut *tx)
             .await?;
-        Ok(tx)
+        Ok(WriteTransaction {
+            tx,
+            now: parse_clock(&now)?,
+        })
     }
 
     /// A connection from the pool.
@@ -118,9 +152,72 @@ impl Database {
     }
 }
 
+/// The clock's text as a [`Timestamp`].
+fn parse_clock(text: &str) -> StoreResult<Timestamp> {
+    Timestamp::parse(text).ok_or_else(|| StoreError::UnknownValue {
+        column: "clock_timestamp()",
+        value: text.to_owned(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::redacted;
+    use crate::store::test_support::{fresh_postgres_database, run_fixture_lease};
+    use crate::store::{trials, Durability, Location, Store, Timestamp};
+
+    /// The times that decide leases follow the database's clock, not the
+    /// process's: with the database's clock an hour ahead (a
+    /// `clock_timestamp()` that the search path finds before `pg_catalog`'s),
+    /// every write transaction's time is an hour ahead, and a trial lease that
+    /// is live by the process's clock expires by the database's.
+    #[tokio::test]
+    async fn lease_times_follow_the_database_clock() {
+        use sqlx::Connection as _;
+        let Some((url, _guard)) = fresh_postgres_database().await else {
+            return;
+        };
+        let location = Location::Postgres(url.clone());
+        let store = Store::open(&location, 1, Durability::Full).await.unwrap();
+        let live = run_fixture_lease(&store, Timestamp::now().plus_seconds(1800)).await;
+        store.close().await;
+        let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
+        sqlx::raw_sql(
+            "CREATE SCHEMA skewed;
+             CREATE FUNCTION skewed.clock_timestamp() RETURNS timestamptz LANGUAGE sql VOLATILE
+                 AS $$ SELECT pg_catalog.clock_timestamp() + interval '1 hour' $$;
+             DO $$ BEGIN
+                 EXECUTE format('ALTER DATABASE %I SET search_path = skewed, public, pg_catalog',
+                                current_database());
+             END $$;",
+        )
+        .execute(&mut conn)
+        .await
+        .unwrap();
+        conn.close().await.unwrap();
+
+        let store = Store::open(&location, 1, Durability::Full).await.unwrap();
+        let process = Timestamp::now();
+        let mut tx = store.begin_write().await.unwrap();
+        let locked = tx.now();
+        let row_locked = store.begin_row_locked().await.unwrap().now();
+        for t in [locked, row_locked] {
+            assert!(
+                process.plus_seconds(3590) < t && t < process.plus_seconds(3610),
+                "{t:?} is not an hour after {process:?}"
+            );
+        }
+        assert_eq!(trials::expire_lapsed(&mut tx, locked).await.unwrap(), 1);
+        tx.commit().await.unwrap();
+        let mut conn = store.read().await.unwrap();
+        let trial = trials::get(&mut conn, live.0, live.1)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(trial.state, crate::api::TrialState::Expired);
+        drop(conn);
+        store.close().await;
+    }
 
     #[test]
     fn passwords_are_redacted() {

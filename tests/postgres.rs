@@ -4,7 +4,9 @@
 //! workers spread over them ask and tell and the instances are SIGKILLed and
 //! restarted at seeded random moments: every acknowledged tell is stored once,
 //! no trial is leased twice, trial numbers have no duplicates, and every ES
-//! generation is built from a full population exactly once.
+//! generation is built from a full population exactly once; and fits queued
+//! on three instances all finish, once each, while the instances fitting them
+//! are SIGKILLed.
 //!
 //! The tests that need a server read its URL from `APPRENTICE_TEST_POSTGRES`
 //! (scripts/test.sh starts a throwaway cluster with scripts/lib/postgres.sh);
@@ -308,6 +310,159 @@ async fn three_instances_share_one_database_through_sigkills() {
          ccmaes generation {generation}, {:.1} s",
         acknowledged.asks.len(),
         acknowledged.tells.len(),
+        started.elapsed().as_secs_f64()
+    );
+}
+
+const FITS: usize = 4;
+const FIT_KILLS: usize = 3;
+const FIT_DEMONSTRATIONS: usize = 100;
+
+/// `n` demonstrations of `common::promp_task`: minimum-jerk reaches to the
+/// context's goal with a hidden style (the second dof's end).
+fn reaches(n: usize) -> Vec<Value> {
+    (0..n)
+        .map(|i| {
+            let goal = (i % 10) as f64 / 9.0;
+            let style = ((i * 37) % 11) as f64 / 10.0 - 0.5;
+            let trajectory = common::min_jerk(&[0.0, 0.0], &[goal, 1.0 + style], 20);
+            json!({"context": [goal], "trajectory": trajectory})
+        })
+        .collect()
+}
+
+/// The model rows the database holds: id → (status, attempts, lease owner).
+async fn fit_rows(db: &mut sqlx::PgConnection) -> BTreeMap<i64, (String, i64, Option<String>)> {
+    let rows: Vec<(i64, String, i64, Option<String>)> =
+        sqlx::query_as("SELECT id, status, attempts, lease_owner FROM models ORDER BY id")
+            .fetch_all(db)
+            .await
+            .unwrap();
+    rows.into_iter()
+        .map(|(id, status, attempts, owner)| (id, (status, attempts, owner)))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queued_fits_finish_once_through_sigkills_of_the_instances_fitting_them() {
+    let Some(url) = fresh_database().await else {
+        return;
+    };
+    let started = Instant::now();
+    let dir = Arc::new(tempfile::tempdir().unwrap());
+    let flags = ["--fit-lease-seconds", "3"];
+    let mut servers: Vec<Server> = (0..INSTANCES)
+        .map(|_| Server::start_db(dir.clone(), &url, &flags))
+        .collect();
+    let task = create_task(&servers[0], common::promp_task()).await;
+    servers[1]
+        .post(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            json!({"demonstrations": reaches(FIT_DEMONSTRATIONS)}),
+        )
+        .await
+        .expect(201);
+    // The same request queued on every instance in turn: every fit must end
+    // with the same result, wherever and however often it ran.
+    let request = json!({"kind": "cgplvm", "latent_dim": 2, "max_iters": 200, "seed": 5});
+    let mut ids = Vec::new();
+    for i in 0..FITS {
+        let created = servers[i % INSTANCES]
+            .post(&format!("/v1/tasks/{task}/models"), request.clone())
+            .await
+            .expect(202)
+            .json;
+        ids.push(created["id"].as_i64().unwrap());
+    }
+    // Demonstrations added after the fits were queued are not in them.
+    servers[2]
+        .post(
+            &format!("/v1/tasks/{task}/demonstrations"),
+            json!({"demonstrations": reaches(5)}),
+        )
+        .await
+        .expect(201);
+
+    let mut db = sqlx::PgConnection::connect(&url).await.unwrap();
+    let mut interrupted = BTreeSet::new();
+    for _ in 0..FIT_KILLS {
+        // Wait until some instance is fitting a model and has made progress
+        // on it (the progress is in the fitting instance's memory), then kill it.
+        let deadline = Instant::now() + Duration::from_secs(120);
+        let (victim, model) = 'found: loop {
+            assert!(
+                Instant::now() < deadline,
+                "no fit in progress: {:?}",
+                fit_rows(&mut db).await
+            );
+            for (id, (status, _, owner)) in fit_rows(&mut db).await {
+                let Some(owner) = owner.filter(|_| status == "fitting") else {
+                    continue;
+                };
+                let pid = owner.split('-').next().unwrap().to_owned();
+                let Some(victim) = servers.iter().position(|s| s.pid().to_string() == pid) else {
+                    continue;
+                };
+                let progress = servers[victim]
+                    .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+                    .await;
+                if progress["status"] == "fitting" && progress["iterations"].as_i64().unwrap() > 0 {
+                    break 'found (victim, id);
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await; // poll interval
+        };
+        servers[victim].kill();
+        interrupted.insert(model);
+        servers[victim] = Server::start_db(dir.clone(), &url, &flags);
+    }
+
+    // Every fit ends ready: the killed instances' fits once their lease lapsed,
+    // on whichever instance claimed them next.
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        let rows = fit_rows(&mut db).await;
+        if rows
+            .values()
+            .all(|(status, _, _)| status != "queued" && status != "fitting")
+        {
+            break;
+        }
+        assert!(Instant::now() < deadline, "fits never finished: {rows:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await; // poll interval
+    }
+    let rows = fit_rows(&mut db).await;
+    let mut results = BTreeSet::new();
+    for id in &ids {
+        let (status, attempts, owner) = &rows[id];
+        assert_eq!((status.as_str(), owner), ("ready", &None), "model {id}");
+        let expected = if interrupted.contains(id) { 2 } else { 1 };
+        assert!(*attempts >= expected, "model {id}: {attempts} attempts");
+        let model = servers[0]
+            .get_json(&format!("/v1/tasks/{task}/models/{id}"))
+            .await;
+        assert_eq!(
+            model["summary"]["demonstrations"], FIT_DEMONSTRATIONS,
+            "{model}"
+        );
+        results.insert(model["log_likelihood"].to_string());
+    }
+    assert_eq!(results.len(), 1, "the fits differ: {results:?}");
+    // Written ready once each: one "ready" line per model over every
+    // instance's log (an instance that lost its lease writes nothing).
+    let log = servers[0].log();
+    for id in &ids {
+        let field = format!("model_id={id}");
+        let ready = log
+            .lines()
+            .filter(|line| line.contains("latent model ready"))
+            .filter(|line| line.split_whitespace().any(|word| word == field))
+            .count();
+        assert_eq!(ready, 1, "model {id} was stored ready {ready} times");
+    }
+    eprintln!(
+        "{FITS} fits, {FIT_KILLS} SIGKILLs of fitting instances (models {interrupted:?}),          attempts {:?}, {:.1} s",
+        ids.iter().map(|id| rows[id].1).collect::<Vec<_>>(),
         started.elapsed().as_secs_f64()
     );
 }

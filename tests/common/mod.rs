@@ -112,6 +112,11 @@ impl Server {
         self.dir.clone()
     }
 
+    /// The server process's id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("server running").id()
+    }
+
     /// The server's log so far.
     pub fn log(&self) -> String {
         read_log(self.dir.path())

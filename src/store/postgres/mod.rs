@@ -168,7 +168,8 @@ mod tests {
 
     /// The times that decide leases follow the database's clock, not the
     /// process's: with the database's clock an hour ahead (a
-    /// `clock_timestamp()` that the search path finds before `pg_catalog`'s),
+    /// `clock_timestamp()` that the search path finds before `pg_catalog`'s;
+    /// `public` stays first, where the tables are),
     /// every write transaction's time is an hour ahead, and a trial lease that
     /// is live by the process's clock expires by the database's.
     #[tokio::test]
@@ -187,7 +188,7 @@ mod tests {
              CREATE FUNCTION skewed.clock_timestamp() RETURNS timestamptz LANGUAGE sql VOLATILE
                  AS $$ SELECT pg_catalog.clock_timestamp() + interval '1 hour' $$;
              DO $$ BEGIN
-                 EXECUTE format('ALTER DATABASE %I SET search_path = skewed, public, pg_catalog',
+                 EXECUTE format('ALTER DATABASE %I SET search_path = public, skewed, pg_catalog',
                                 current_database());
              END $$;",
         )

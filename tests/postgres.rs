@@ -461,7 +461,7 @@ async fn queued_fits_finish_once_through_sigkills_of_the_instances_fitting_them(
         assert_eq!(ready, 1, "model {id} was stored ready {ready} times");
     }
     eprintln!(
-        "{FITS} fits, {FIT_KILLS} SIGKILLs of fitting instances (models {interrupted:?}),          attempts {:?}, {:.1} s",
+        "{FITS} fits, {FIT_KILLS} SIGKILLs of fitting instances (models {interrupted:?}), attempts {:?}, {:.1} s",
         ids.iter().map(|id| rows[id].1).collect::<Vec<_>>(),
         started.elapsed().as_secs_f64()
     );

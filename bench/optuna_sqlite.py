@@ -29,35 +29,45 @@ WAL_FILES = set()  # database files whose new connections get journal_mode=WAL
 
 @sqlalchemy.event.listens_for(sqlalchemy.engine.Engine, "connect")
 def _set_wal(dbapi_connection, _record):
+    if not WAL_FILES:  # also keeps other databases' connections (optuna_postgres.py) alone
+        return
     rows = dbapi_connection.execute("PRAGMA database_list").fetchall()
     if any(row[2] in WAL_FILES for row in rows):
         dbapi_connection.execute("PRAGMA journal_mode=WAL")
 
 
+def ask_tell_loop(study, measure_from, end):
+    """Loops ask/tell on `study` until `end` (time.time()); returns the trials
+    told within `measure_from..=end` and the errors."""
+    count, errors = 0, []
+    while time.time() < end:
+        try:
+            trial = study.ask(SPACE)
+            value = -sum(v * v for v in trial.params.values())
+            study.tell(trial, value)
+        except Exception as e:  # noqa: BLE001 - count and go on, like the HTTP clients
+            errors.append(f"{type(e).__name__}: {e}"[:200])
+            continue
+        if measure_from <= time.time() <= end:  # told within the window
+            count += 1
+    return count, errors
+
+
 def run_level(study, k, seconds):
-    start = time.perf_counter()
+    """K threads share `study` (Optuna's `n_jobs` way); returns (trials, errors)."""
+    start = time.time()
     measure_from, end = start + 1.0, start + 1.0 + seconds
-    counts, errors, lock = [0] * k, [], threading.Lock()
+    results = [None] * k
 
     def worker(i):
-        while time.perf_counter() < end:
-            try:
-                trial = study.ask(SPACE)
-                value = -sum(v * v for v in trial.params.values())
-                study.tell(trial, value)
-            except Exception as e:  # noqa: BLE001 - count and go on, like the HTTP clients
-                with lock:
-                    errors.append(f"{type(e).__name__}: {e}"[:200])
-                continue
-            if measure_from <= time.perf_counter() <= end:  # told within the window
-                counts[i] += 1
+        results[i] = ask_tell_loop(study, measure_from, end)
 
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(k)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    return sum(counts), errors
+    return sum(r[0] for r in results), [e for r in results for e in r[1]]
 
 
 SAMPLERS = {

@@ -1,14 +1,19 @@
 """Ask+tell throughput of Apprentice with K Python clients, the loop a robot runs.
 
-Starts the release server (APPRENTICE_BIN, default target/release/apprentice) on
-a free loopback port with a fresh database, creates the raw task of
+Starts BENCH_INSTANCES (default 1) release servers (APPRENTICE_BIN, default
+target/release/apprentice) on free loopback ports, all on one database:
+BENCH_DB (a `postgres://` URL of an empty database) or, by default, a fresh
+SQLite file. Creates the raw task of
 benches/http_roundtrip.rs (D = 10, one context variable) and one run per
 optimiser (BENCH_OPTIMIZERS, default "random,ccmaes"); then for each K in
-BENCH_LEVELS (default "8") runs K client processes, each one keep-alive
-http.client connection looping POST ask / POST tell (reward -sum(w^2)) for
-BENCH_SECONDS (default 5) after a 1 s warm-up. Prints a markdown table; writes
-JSON to argv[1] if given. The Optuna peer is bench/optuna_sqlite.py, run by
-bench/roundtrip.sh in the same script.
+BENCH_LEVELS (default "8") runs K client processes, client i on instance
+i mod N (round robin), each one keep-alive http.client connection looping
+POST ask / POST tell (reward -sum(w^2)) for BENCH_SECONDS (default 5) after a
+1 s warm-up. Server CPU is the sum over the instances; with BENCH_DB_PID (the
+PostgreSQL postmaster's pid) the database's CPU (postmaster and its children)
+is reported too. Prints a markdown table; writes JSON to argv[1] if given. The
+Optuna peers are bench/optuna_sqlite.py (run by bench/roundtrip.sh) and
+bench/optuna_postgres.py (run by bench/postgres.sh), in the same script.
 """
 
 import http.client
@@ -67,10 +72,23 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def start_server(binary, directory):
-    log = open(os.path.join(directory, "server.log"), "w")
+def tree_cpu_seconds(root):
+    """CPU seconds of process `root` and its live children (PostgreSQL's backends)."""
+    total = cpu_seconds(root)
+    for entry in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == root:
+                    total += cpu_seconds(int(entry))
+        except (OSError, ValueError):
+            continue  # not a process, or it exited meanwhile
+    return total
+
+
+def start_server(binary, directory, db, index):
+    log = open(os.path.join(directory, f"server{index}.log"), "w")
     server = subprocess.Popen(
-        [binary, "serve", "--bind", "127.0.0.1:0", "--db", os.path.join(directory, "bench.db")],
+        [binary, "serve", "--bind", "127.0.0.1:0", "--db", db],
         stdout=subprocess.PIPE, stderr=log, text=True, env={**os.environ, "APPRENTICE_LOG": "warn"})
     for line in server.stdout:
         if line.startswith("apprentice listening on "):
@@ -83,11 +101,18 @@ def main():
     seconds = float(os.environ.get("BENCH_SECONDS", "5"))
     levels = [int(k) for k in os.environ.get("BENCH_LEVELS", "8").split(",")]
     optimizers = os.environ.get("BENCH_OPTIMIZERS", "random,ccmaes").split(",")
+    instances = int(os.environ.get("BENCH_INSTANCES", "1"))
+    db_pid = int(os.environ["BENCH_DB_PID"]) if os.environ.get("BENCH_DB_PID") else None
     rows = []
     with tempfile.TemporaryDirectory() as directory:
-        server, base = start_server(binary, directory)
+        db = os.environ.get("BENCH_DB") or os.path.join(directory, "bench.db")
+        servers, bases = [], []
         try:
-            url = urlparse(base)
+            for index in range(instances):
+                server, base = start_server(binary, directory, db, index)
+                servers.append(server)
+                bases.append(base)
+            url = urlparse(bases[0])
             conn = http.client.HTTPConnection(url.hostname, url.port)
             task = post(conn, "/v1/tasks", {
                 "name": "bench", "context": [{"name": "s", "lower": 0.0, "upper": 1.0}],
@@ -99,36 +124,47 @@ def main():
                 for k in levels:
                     queue = multiprocessing.Queue()
                     start = time.time() + 0.5
-                    procs = [multiprocessing.Process(target=client, args=(base, run["id"], start, seconds, queue))
-                             for _ in range(k)]
+                    procs = [multiprocessing.Process(target=client,
+                                                     args=(bases[i % instances], run["id"], start, seconds, queue))
+                             for i in range(k)]
                     for p in procs:
                         p.start()
                     time.sleep(max(0.0, start + 1.0 - time.time()))
-                    cpu0, wall0 = cpu_seconds(server.pid), time.time()
+                    servers_cpu = lambda: sum(cpu_seconds(s.pid) for s in servers)
+                    db_cpu = lambda: tree_cpu_seconds(db_pid) if db_pid else 0.0
+                    cpu0, db0, wall0 = servers_cpu(), db_cpu(), time.time()
                     results = [queue.get() for _ in procs]
+                    wall = time.time() - wall0
+                    server_cpu = 100 * (servers_cpu() - cpu0) / wall
+                    db_cpu_percent = 100 * (db_cpu() - db0) / wall
                     for p in procs:
                         p.join()
-                    wall = time.time() - wall0
-                    server_cpu = 100 * (cpu_seconds(server.pid) - cpu0) / wall
                     trials = sum(r[0] for r in results)
                     asks = [ms for r in results for ms in r[1]]
                     errors = [e for r in results for e in r[2]]
-                    rows.append({"optimizer": optimizer.strip(), "clients": k, "trials": trials,
+                    rows.append({"optimizer": optimizer.strip(), "instances": instances,
+                                 "clients": k, "trials": trials,
                                  "trials_per_s": trials / seconds, "ask_p50_ms": percentile(asks, 0.5),
                                  "ask_p99_ms": percentile(asks, 0.99), "errors": len(errors),
                                  "first_errors": errors[:3], "server_cpu_percent": server_cpu,
-                                 "server_cpu_ms_per_trial": 1e3 * server_cpu / 100 * wall / max(trials, 1)})
+                                 "server_cpu_ms_per_trial": 1e3 * server_cpu / 100 * wall / max(trials, 1),
+                                 "db_cpu_percent": db_cpu_percent,
+                                 "db_cpu_ms_per_trial": 1e3 * db_cpu_percent / 100 * wall / max(trials, 1)})
         finally:
-            server.terminate()
-            server.wait(timeout=60)
+            for server in servers:
+                server.terminate()
+            for server in servers:
+                server.wait(timeout=60)
+    backend = "PostgreSQL" if db.startswith("postgres") else "SQLite"
     print(f"Apprentice ask+tell, K Python clients (processes, http.client keep-alive), D={DIM}, "
-          f"{seconds} s per level after 1 s warm-up; server {binary}\n")
-    print("| optimizer | clients | trials/s | ask p50 ms | ask p99 ms | errors | server CPU % | server CPU ms/trial |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+          f"{seconds} s per level after 1 s warm-up; {instances} x server {binary} on {backend}\n")
+    print("| optimizer | instances | clients | trials/s | ask p50 ms | ask p99 ms | errors | server CPU % "
+          "| server CPU ms/trial | database CPU ms/trial |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['optimizer']} | {r['clients']} | {r['trials_per_s']:.0f} | {r['ask_p50_ms']:.2f} | "
-              f"{r['ask_p99_ms']:.2f} | {r['errors']} | {r['server_cpu_percent']:.0f} | "
-              f"{r['server_cpu_ms_per_trial']:.3f} |")
+        print(f"| {r['optimizer']} | {r['instances']} | {r['clients']} | {r['trials_per_s']:.0f} | "
+              f"{r['ask_p50_ms']:.2f} | {r['ask_p99_ms']:.2f} | {r['errors']} | {r['server_cpu_percent']:.0f} | "
+              f"{r['server_cpu_ms_per_trial']:.3f} | {r['db_cpu_ms_per_trial']:.3f} |")
         for e in r["first_errors"]:
             print(f"error ({r['optimizer']}, {r['clients']} clients): {e}")
     if len(sys.argv) > 1:

@@ -1,9 +1,13 @@
 //! Ask+tell round trips per second over HTTP on loopback, against the real
-//! release server, with 1, 8 and 32 concurrent clients, for a `random` and a
-//! `ccmaes` run (`BENCH_OPTIMIZERS`, default `random,ccmaes`). `BENCH_SECONDS`
-//! (default 5) per level after a 1 s warm-up; `BENCH_JSON` names a file for the
-//! results; `APPRENTICE_BIN` a server binary.
+//! release server, with 1, 8 and 32 concurrent clients (`BENCH_LEVELS`), for a
+//! `random` and a `ccmaes` run (`BENCH_OPTIMIZERS`, default `random,ccmaes`).
+//! `BENCH_SECONDS` (default 5) per level after a 1 s warm-up; `BENCH_JSON` names
+//! a file for the results; `APPRENTICE_BIN` a server binary. `BENCH_INSTANCES`
+//! (default 1) servers share the database `BENCH_DB` (default: a fresh SQLite
+//! file per server, so more than one instance needs it), client i talking to
+//! instance i mod N; server CPU is the instances' sum.
 
+use std::process::ExitStatus;
 use std::time::{Duration, Instant};
 
 use serde_json::json;
@@ -14,7 +18,6 @@ mod support;
 use support::{call, create_raw_task, percentile, ServerProcess};
 
 const DIM: usize = 10;
-const LEVELS: [usize; 3] = [1, 8, 32];
 /// USER_HZ, the unit of /proc/<pid>/stat CPU times (100 on every Linux ABI).
 const CLK_TCK: f64 = 100.0;
 
@@ -82,16 +85,31 @@ async fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(5.0);
-    let server = ServerProcess::start();
-    let (base, pid) = (server.base.clone(), server.pid.clone());
+    let levels: Vec<usize> = std::env::var("BENCH_LEVELS")
+        .unwrap_or_else(|_| "1,8,32".into())
+        .split(',')
+        .map(|k| k.trim().parse().expect("BENCH_LEVELS: numbers"))
+        .collect();
+    let db = std::env::var("BENCH_DB").ok();
+    let servers: Vec<ServerProcess> = (0..support::env_usize("BENCH_INSTANCES", 1))
+        .map(|_| ServerProcess::start_on(db.as_deref()))
+        .collect();
+    let bases: Vec<String> = servers.iter().map(|s| s.base.clone()).collect();
+    let servers_cpu = || servers.iter().map(|s| cpu_seconds(&s.pid)).sum::<f64>();
+    let base = &bases[0];
 
     let http = reqwest::Client::new();
-    let task = create_raw_task(&http, &base, "bench", DIM).await;
+    let task = create_raw_task(&http, base, "bench", DIM).await;
     let runs_url = format!("{base}/v1/tasks/{}/runs", task["id"]);
     let optimizers = std::env::var("BENCH_OPTIMIZERS").unwrap_or_else(|_| "random,ccmaes".into());
 
     println!("Apprentice ask+tell over HTTP, D={DIM}, {seconds} s per level after 1 s warm-up");
-    println!("server: {}\n", support::server_binary().display());
+    println!(
+        "{} x server {} on {}\n",
+        bases.len(),
+        support::server_binary().display(),
+        db.as_deref().map_or("SQLite", |_| "BENCH_DB")
+    );
     println!("| optimizer | clients | trials/s | ask p50 ms | ask p99 ms | tell p50 ms | tell p99 ms | errors | server CPU % | bench CPU % |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let (mut results, mut errors) = (Vec::new(), Vec::new());
@@ -99,14 +117,17 @@ async fn main() {
         let new_run = json!({"optimizer": {"kind": optimizer}, "seed": 1});
         let run = call(&http, &runs_url, new_run).await.expect("create run");
         let run_id = run["id"].as_i64().expect("run id");
-        for k in LEVELS {
+        for &k in &levels {
             let from = Instant::now() + Duration::from_secs(1);
             let end = from + Duration::from_secs_f64(seconds);
             let handles: Vec<_> = (0..k)
-                .map(|_| tokio::spawn(client(http.clone(), base.clone(), run_id, from, end)))
+                .map(|i| {
+                    let base = bases[i % bases.len()].clone();
+                    tokio::spawn(client(http.clone(), base, run_id, from, end))
+                })
                 .collect();
             tokio::time::sleep_until(from.into()).await;
-            let (server0, self0, wall0) = (cpu_seconds(&pid), cpu_seconds("self"), Instant::now());
+            let (server0, self0, wall0) = (servers_cpu(), cpu_seconds("self"), Instant::now());
             let mut total = Tally::default();
             for handle in handles {
                 let t = handle.await.expect("client task");
@@ -116,7 +137,7 @@ async fn main() {
                 total.errors.extend(t.errors);
             }
             let wall = wall0.elapsed().as_secs_f64();
-            let server_cpu = 100.0 * (cpu_seconds(&pid) - server0) / wall;
+            let server_cpu = 100.0 * (servers_cpu() - server0) / wall;
             let self_cpu = 100.0 * (cpu_seconds("self") - self0) / wall;
             total.ask_ms.sort_by(f64::total_cmp);
             total.tell_ms.sort_by(f64::total_cmp);
@@ -129,7 +150,7 @@ async fn main() {
                 q[0], q[1], q[2], q[3], total.errors.len()
             );
             results.push(json!({
-                "optimizer": optimizer, "clients": k, "trials": total.trials, "trials_per_s": rate,
+                "optimizer": optimizer, "instances": bases.len(), "clients": k, "trials": total.trials, "trials_per_s": rate,
                 "ask_p50_ms": q[0], "ask_p99_ms": q[1], "ask_max_ms": ask.last(),
                 "tell_p50_ms": q[2], "tell_p99_ms": q[3], "tell_max_ms": tell.last(),
                 "errors": total.errors.len(), "server_cpu_percent": server_cpu, "bench_cpu_percent": self_cpu,
@@ -143,12 +164,13 @@ async fn main() {
         println!("error: {error}");
     }
 
-    let exit = server.stop();
-    println!("server exit: {exit}");
+    let exits: Vec<_> = servers.into_iter().map(ServerProcess::stop).collect();
+    let exit_ok = exits.iter().all(ExitStatus::success);
+    println!("server exits: {exits:?}");
 
     if let Ok(path) = std::env::var("BENCH_JSON") {
         let doc = json!({"seconds": seconds, "dim": DIM, "results": results,
-                         "server_exit_ok": exit.success()});
+                         "server_exit_ok": exit_ok});
         std::fs::write(&path, serde_json::to_string_pretty(&doc).expect("json"))
             .expect("write BENCH_JSON");
     }

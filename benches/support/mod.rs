@@ -55,12 +55,20 @@ impl ServerProcess {
     /// Starts the server binary on a free loopback port with a fresh database
     /// and waits for its "listening" line.
     pub fn start() -> ServerProcess {
+        ServerProcess::start_on(None)
+    }
+
+    /// Starts the server binary on a free loopback port with the database `db`
+    /// (a `postgres://` URL or a file), or a fresh SQLite file when `None`, and
+    /// waits for its "listening" line.
+    pub fn start_on(db: Option<&str>) -> ServerProcess {
         let binary = server_binary();
         let dir = tempfile::tempdir().expect("temp dir");
         let log = std::fs::File::create(dir.path().join("server.log")).expect("log file");
+        let db = db.map_or_else(|| dir.path().join("bench.db").into(), std::ffi::OsString::from);
         let mut child = Command::new(&binary)
             .args(["serve", "--bind", "127.0.0.1:0", "--db"])
-            .arg(dir.path().join("bench.db"))
+            .arg(db)
             .env("APPRENTICE_LOG", "warn")
             .stdout(Stdio::piped())
             .stderr(log)

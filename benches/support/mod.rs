@@ -65,7 +65,10 @@ impl ServerProcess {
         let binary = server_binary();
         let dir = tempfile::tempdir().expect("temp dir");
         let log = std::fs::File::create(dir.path().join("server.log")).expect("log file");
-        let db = db.map_or_else(|| dir.path().join("bench.db").into(), std::ffi::OsString::from);
+        let db = db.map_or_else(
+            || dir.path().join("bench.db").into(),
+            std::ffi::OsString::from,
+        );
         let mut child = Command::new(&binary)
             .args(["serve", "--bind", "127.0.0.1:0", "--db"])
             .arg(db)

@@ -8,7 +8,9 @@
 //! is large, see [`GaussianProcess::best_rows`]); the best `refine` of them are refined by
 //! L-BFGS with analytic gradients on the box reparametrisation x = c + h·sin z
 //! (smooth, every iterate feasible; see `core::gp::optim`), each within
-//! `max_iters` iterations, all within `time_budget_ms`. Deterministic given the
+//! `max_iters` iterations, all within `time_budget_ms`; a refinement whose best
+//! point comes within [`MERGE_RADIUS`] of where an earlier one ended stops there
+//! (the best candidates usually share one basin). Deterministic given the
 //! RNG unless the time budget cuts a refinement short (it is a safety net, far
 //! above the usual cost).
 
@@ -29,6 +31,11 @@ const ACQ_TOL_GRAD: f64 = 1e-8;
 /// ...or when the acquisition changes by less than this in an iteration; both in
 /// units of the targets' std (the refinement works on acquisition / scale).
 const ACQ_TOL_COST: f64 = 1e-10;
+/// A refinement stops once its best point is within this fraction of the box
+/// width (in every coordinate) of the end of an earlier refinement: it is
+/// climbing to the same maximum, which is already found. The starts are the
+/// best candidates, which usually lie in one basin.
+const MERGE_RADIUS: f64 = 1e-3;
 
 /// Errors of the acquisition optimiser.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -284,6 +291,28 @@ pub fn maximize<R: Rng>(
     settings: &AcquisitionSettings,
     rng: &mut R,
 ) -> Result<Suggestion, BoError> {
+    maximize_merging(
+        gp,
+        acquisition,
+        context,
+        (lower, upper),
+        settings,
+        MERGE_RADIUS,
+        rng,
+    )
+}
+
+/// [`maximize`] with refinements merged at `merge_radius` (see [`MERGE_RADIUS`];
+/// a negative radius never merges).
+fn maximize_merging<R: Rng>(
+    gp: &GaussianProcess,
+    acquisition: Acquisition,
+    context: &[f64],
+    (lower, upper): (&[f64], &[f64]),
+    settings: &AcquisitionSettings,
+    merge_radius: f64,
+    rng: &mut R,
+) -> Result<Suggestion, BoError> {
     let started = Instant::now();
     settings.validate()?;
     let nx = lower.len();
@@ -387,11 +416,20 @@ pub fn maximize<R: Rng>(
         tol_cost: CostTolerance::Absolute(ACQ_TOL_COST),
         stall: None,
     };
+    // Where the refinements so far ended.
+    let mut ends: Vec<Vec<f64>> = Vec::new();
     for &(i, ..) in best.iter().take(settings.refine) {
         if Instant::now() > deadline {
             break;
         }
-        if let Some(found) = minimize_in_box(objective, &row(i), lower, upper, &budget) {
+        let at_an_end = |x: &[f64]| {
+            ends.iter().any(|end| {
+                (0..nx).all(|c| (x[c] - end[c]).abs() <= merge_radius * (upper[c] - lower[c]))
+            })
+        };
+        let found = minimize_in_box(objective, &row(i), lower, upper, &budget, &at_an_end);
+        if let Some(found) = found {
+            ends.push(found.x.clone());
             evaluations += found.evaluations;
             let value = match local {
                 Some(_) => {
@@ -538,6 +576,49 @@ mod tests {
         assert_eq!(best.value, best.mean);
         // Deterministic given the seed.
         assert_eq!(run(&refined, 3).x, best.x);
+    }
+
+    #[test]
+    fn refinements_that_reach_an_earlier_maximum_stop_there() {
+        let gp = quadratic_gp(60, 2);
+        let settings = AcquisitionSettings {
+            refine: 4,
+            ..settings()
+        };
+        let run = |radius: f64| {
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let ucb = Acquisition::Ucb { kappa: 1.0 };
+            maximize_merging(
+                &gp,
+                ucb,
+                &[0.6],
+                (&LOWER, &UPPER),
+                &settings,
+                radius,
+                &mut rng,
+            )
+            .unwrap()
+        };
+        let (merged, every) = (run(MERGE_RADIUS), run(-1.0));
+        assert!(
+            merged.evaluations < every.evaluations,
+            "{} vs {}",
+            merged.evaluations,
+            every.evaluations
+        );
+        // The same maximum: within 1e-6 of the targets' std in value and the
+        // merge radius in x (the unmerged run polishes it a little further).
+        let scale = gp.standardization().scale;
+        assert!(
+            (merged.value - every.value).abs() < 1e-6 * scale,
+            "{merged:?} vs {every:?}"
+        );
+        let width = UPPER[0] - LOWER[0];
+        assert!(merged
+            .x
+            .iter()
+            .zip(&every.x)
+            .all(|(a, b)| (a - b).abs() <= MERGE_RADIUS * width));
     }
 
     #[test]

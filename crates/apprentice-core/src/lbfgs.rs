@@ -209,16 +209,19 @@ where
     })
 }
 
-/// Minimizes `f` over the box [`lower`, `upper`] from `x0` (pulled into the box),
-/// without a callback. `f(x, grad)` returns the value and writes the gradient
-/// (zeroed before each call), or `None` where it cannot be evaluated. Returns the
-/// best point evaluated, `None` if none was.
+/// Minimizes `f` over the box [`lower`, `upper`] from `x0` (pulled into the box).
+/// `f(x, grad)` returns the value and writes the gradient (zeroed before each
+/// call), or `None` where it cannot be evaluated. After each iteration `stop`
+/// sees the best point so far (box coordinates) and ends the run by returning
+/// `true` (then [`Minimum::stopped`]). Returns the best point evaluated, `None`
+/// if none was.
 pub(crate) fn minimize_in_box<F>(
     f: F,
     x0: &[f64],
     lower: &[f64],
     upper: &[f64],
     settings: &Lbfgs,
+    stop: &dyn Fn(&[f64]) -> bool,
 ) -> Option<Minimum<()>>
 where
     F: Fn(&[f64], &mut [f64]) -> Option<f64>,
@@ -241,6 +244,8 @@ where
             }
         })
         .collect();
+    // The best point so far in box coordinates, for `stop`.
+    let best: RefCell<Option<(f64, Vec<f64>)>> = RefCell::new(None);
     let in_z = |z: &[f64], grad_z: &mut [f64]| {
         let x = to_box(z);
         let mut grad_x = vec![0.0; n];
@@ -248,9 +253,14 @@ where
         for i in 0..n {
             grad_z[i] = grad_x[i] * half[i] * z[i].cos();
         }
+        let mut best = best.borrow_mut();
+        if value.is_finite() && best.as_ref().is_none_or(|(b, _)| value < *b) {
+            *best = Some((value, x));
+        }
         Some((value, ()))
     };
-    let mut m = minimize(in_z, z0, settings, &mut |_, _| true)?;
+    let mut go_on = |_, _| best.borrow().as_ref().is_none_or(|(_, x)| !stop(x));
+    let mut m = minimize(in_z, z0, settings, &mut go_on)?;
     m.x = to_box(&m.x);
     Some(m)
 }
@@ -478,7 +488,15 @@ mod tests {
             g[1] = 2.0 * (x[1] - 5.0);
             Some((x[0] - 0.3).powi(2) + (x[1] - 5.0).powi(2))
         };
-        let m = minimize_in_box(f, &[-0.9, 0.0], &[-1.0, -1.0], &[1.0, 1.0], &boxed(500)).unwrap();
+        let m = minimize_in_box(
+            f,
+            &[-0.9, 0.0],
+            &[-1.0, -1.0],
+            &[1.0, 1.0],
+            &boxed(500),
+            &|_| false,
+        )
+        .unwrap();
         assert!((m.x[0] - 0.3).abs() < 1e-6, "{:?}", m.x);
         assert!((m.x[1] - 1.0).abs() < 1e-6, "{:?}", m.x);
         assert!(m.evaluations <= 500);
@@ -487,15 +505,29 @@ mod tests {
     }
 
     #[test]
+    fn the_box_run_stops_when_its_best_point_satisfies_stop() {
+        let f = |x: &[f64], g: &mut [f64]| {
+            g[0] = 2.0 * (x[0] - 0.3);
+            Some((x[0] - 0.3).powi(2))
+        };
+        let near = |x: &[f64]| (x[0] - 0.3).abs() < 0.1;
+        let stopped = minimize_in_box(f, &[-0.9], &[-1.0], &[1.0], &boxed(500), &near).unwrap();
+        assert!(stopped.stopped && near(&stopped.x), "{stopped:?}");
+        let full = minimize_in_box(f, &[-0.9], &[-1.0], &[1.0], &boxed(500), &|_| false).unwrap();
+        assert!(!full.stopped && (full.x[0] - 0.3).abs() < 1e-6);
+        assert!(stopped.evaluations < full.evaluations);
+    }
+
+    #[test]
     fn the_box_respects_the_evaluation_budget_and_failures() {
         let f = |x: &[f64], g: &mut [f64]| {
             g[0] = 1.0;
             Some(x[0])
         };
-        let m = minimize_in_box(f, &[0.5], &[-1.0], &[1.0], &boxed(3)).unwrap();
+        let m = minimize_in_box(f, &[0.5], &[-1.0], &[1.0], &boxed(3), &|_| false).unwrap();
         assert!(m.evaluations <= 3);
         assert!(m.x[0] < 0.5);
         let fail = |_: &[f64], _: &mut [f64]| None;
-        assert!(minimize_in_box(fail, &[0.0], &[-1.0], &[1.0], &boxed(500)).is_none());
+        assert!(minimize_in_box(fail, &[0.0], &[-1.0], &[1.0], &boxed(500), &|_| false).is_none());
     }
 }

@@ -280,7 +280,7 @@ impl GaussianProcess {
                     })
                     .collect()
             };
-            if let Some(m) = minimize_in_box(objective, &x0, &lower, &upper, &budget) {
+            if let Some(m) = minimize_in_box(objective, &x0, &lower, &upper, &budget, &|_| false) {
                 evaluations += m.evaluations;
                 if best.as_ref().is_none_or(|(v, _, _)| m.value < *v) {
                     best = Some((m.value, m.x, start));

@@ -473,13 +473,14 @@ impl GaussianProcess {
     /// it cannot be factored with this GP's diagonal.
     fn nearest_subset(&self, cross: &[f64], m: usize) -> Option<GaussianProcess> {
         let n = self.n_points();
-        let reach: Vec<f64> = (0..n)
-            .map(|i| {
-                (0..m)
-                    .map(|j| cross[i + j * n])
-                    .fold(f64::NEG_INFINITY, f64::max)
-            })
-            .collect();
+        // Column by column (contiguous) rather than row by row (stride N).
+        let mut reach = vec![f64::NEG_INFINITY; n];
+        for column in cross.chunks_exact(n).take(m) {
+            reach
+                .iter_mut()
+                .zip(column)
+                .for_each(|(r, v)| *r = r.max(*v));
+        }
         let mut subset: Vec<usize> = (0..n).collect();
         subset.sort_by(|&a, &b| reach[b].total_cmp(&reach[a]).then(a.cmp(&b)));
         subset.truncate(SCREEN_SUBSET.min(n));

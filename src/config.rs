@@ -174,6 +174,19 @@ pub enum TokenCommand {
     },
 }
 
+/// Settings of `apprentice copy`.
+#[derive(Debug, Clone, Args)]
+pub struct CopyConfig {
+    /// The database to copy: a SQLite file or a `postgres://` URL. It is only
+    /// read (one consistent snapshot) and must have this binary's migrations.
+    #[arg(long)]
+    pub from: Location,
+    /// The new database: a SQLite file (created if missing) or a `postgres://`
+    /// URL (migrated if needed). It must hold no rows.
+    #[arg(long)]
+    pub to: Location,
+}
+
 /// Settings of `apprentice demo`.
 #[derive(Debug, Clone, Args)]
 pub struct DemoConfig {

@@ -1,13 +1,14 @@
 //! The `apprentice` command: `serve` runs the service, `migrate` prepares a
-//! database, `token` manages bearer tokens, `demo` runs a simulated experiment
-//! on an embedded server.
+//! database, `copy` copies one into a new database (e.g. SQLite to PostgreSQL),
+//! `token` manages bearer tokens, `demo` runs a simulated experiment on an
+//! embedded server.
 
 use std::io::IsTerminal;
 
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
-use apprentice::config::{DemoConfig, RoleFlag, ServeConfig, TokenCommand};
+use apprentice::config::{CopyConfig, DemoConfig, RoleFlag, ServeConfig, TokenCommand};
 use apprentice::service::auth::{self, Role};
 use apprentice::store::{Durability, Location, Store};
 
@@ -29,6 +30,9 @@ enum Command {
         #[arg(long, env = "APPRENTICE_DB", default_value = "apprentice.db")]
         db: Location,
     },
+    /// Copy every row of one database into a new, empty one, keeping ids (e.g.
+    /// a SQLite file to PostgreSQL); stop the servers on the source first.
+    Copy(CopyConfig),
     /// Create, list or revoke bearer tokens (with any active token, `/v1` needs one).
     #[command(subcommand)]
     Token(TokenCommand),
@@ -64,10 +68,28 @@ fn main() -> anyhow::Result<()> {
                 println!("{db}: {applied} migrations applied");
                 Ok(())
             }
+            Command::Copy(config) => copy(config).await,
             Command::Token(command) => token(command).await,
             Command::Demo(config) => apprentice::demo::demo(config).await,
         }
     })
+}
+
+/// Runs `apprentice copy`: one line per table, then a summary.
+async fn copy(config: CopyConfig) -> anyhow::Result<()> {
+    let copied = apprentice::store::copy::copy(&config.from, &config.to).await?;
+    for table in &copied {
+        println!("{}: {} rows", table.table, table.rows);
+        for column in &table.source_only {
+            eprintln!(
+                "warning: {}.{column} is not in the target's schema and was not copied",
+                table.table
+            );
+        }
+    }
+    let rows: u64 = copied.iter().map(|t| t.rows).sum();
+    println!("copied {rows} rows from {} to {}", config.from, config.to);
+    Ok(())
 }
 
 /// Runs an `apprentice token` command against its database file.

@@ -19,10 +19,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::load::{episode, load_runs, worker_client};
 use common::{create_run, create_task, raw_task, Server};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{json, Value};
+use serde_json::json;
 
 /// Set (to the worker's index) in the environment of a worker process.
 const CRASH_WORKER_ENV: &str = "APPRENTICE_CRASH_WORKER";
@@ -59,22 +60,9 @@ async fn acknowledged_tells_survive_repeated_sigkills() {
     publish_base(dir.path(), &server.base);
 
     let task = create_task(&server, raw_task()).await;
-    let random = create_run(
-        &server,
-        task,
-        json!({"optimizer": {"kind": "random"}, "seed": 3, "lease_seconds": LEASE_SECONDS}),
-    )
-    .await;
-    let ccmaes = create_run(
-        &server,
-        task,
-        json!({
-            "optimizer": {"kind": "ccmaes", "mean": [0, 0, 0], "sigma": 1.0, "population": POPULATION},
-            "seed": 4,
-            "lease_seconds": LEASE_SECONDS
-        }),
-    )
-    .await;
+    let [random_run, ccmaes_run] = load_runs(LEASE_SECONDS, POPULATION);
+    let random = create_run(&server, task, random_run).await;
+    let ccmaes = create_run(&server, task, ccmaes_run).await;
 
     let mut workers: Vec<Child> = (0..WORKERS)
         .map(|i| spawn_worker(i, dir.path(), &[random, ccmaes]))
@@ -329,7 +317,8 @@ fn read_logs(dir: &Path, kind: &str) -> Vec<(usize, Vec<String>)> {
     lines
 }
 
-/// One worker process: ask, run a short "episode", tell, until the stop file appears.
+/// One worker process: episodes until the stop file appears, logging each
+/// acknowledged ask and tell.
 async fn worker(index: usize) {
     let dir = PathBuf::from(std::env::var(CRASH_DIR_ENV).expect("crash dir"));
     let runs: Vec<i64> = std::env::var(CRASH_RUNS_ENV)
@@ -337,42 +326,23 @@ async fn worker(index: usize) {
         .split(',')
         .map(|r| r.parse().expect("run id"))
         .collect();
-    let client = reqwest::Client::builder()
-        .timeout(Duration::from_secs(5))
-        .connect_timeout(Duration::from_secs(1))
-        .build()
-        .expect("client");
+    let client = worker_client();
     let mut asks_log = append(&dir.join(format!("asks-{index}.log")));
     let mut tells_log = append(&dir.join(format!("tells-{index}.log")));
     let mut rng = ChaCha8Rng::seed_from_u64(100 + index as u64);
+    let mut base = || std::fs::read_to_string(dir.join("base_url")).expect("base url");
     let mut iteration = 0;
     while !dir.join("stop").exists() {
         let run = runs[iteration % runs.len()];
         iteration += 1;
-        let context = 1.0 + rng.random::<f64>();
-        let ask = json!({"context": [context], "worker": format!("w{index}")});
-        let trial = post_until_answered(&client, &dir, &format!("/v1/runs/{run}/ask"), &ask).await;
-        let id = trial["id"].as_i64().expect("trial id");
-        writeln!(asks_log, "{run} {id}").expect("log ask");
+        let done = episode(&client, &mut base, index, run, &mut rng, 10).await;
+        writeln!(asks_log, "{run} {}", done.trial).expect("log ask");
         asks_log.flush().expect("flush");
-        tokio::time::sleep(Duration::from_millis(rng.random_range(0..10))).await;
-        if rng.random::<f64>() < 0.03 {
-            continue; // the worker gives up silently: the lease must lapse
+        if let Some(reward) = done.reward {
+            writeln!(tells_log, "{run} {} {:016x}", done.trial, reward.to_bits())
+                .expect("log tell");
+            tells_log.flush().expect("flush");
         }
-        let reward = -context
-            * trial["weights"]
-                .as_array()
-                .expect("weights")
-                .iter()
-                .map(|w| (w.as_f64().unwrap() - 0.5).powi(2))
-                .sum::<f64>();
-        let tell = json!({"reward": reward});
-        let path = format!("/v1/runs/{run}/trials/{id}/tell");
-        let told = post_until_answered(&client, &dir, &path, &tell).await;
-        assert_eq!(told["state"], "completed");
-        assert_eq!(told["reward"].as_f64(), Some(reward));
-        writeln!(tells_log, "{run} {id} {:016x}", reward.to_bits()).expect("log tell");
-        tells_log.flush().expect("flush");
     }
 }
 
@@ -382,32 +352,4 @@ fn append(path: &Path) -> std::fs::File {
         .append(true)
         .open(path)
         .expect("log file")
-}
-
-/// POSTs `body` until the server answers, re-reading its address after every
-/// connection error; the answer must be 200.
-async fn post_until_answered(
-    client: &reqwest::Client,
-    dir: &Path,
-    path: &str,
-    body: &Value,
-) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        assert!(Instant::now() < deadline, "server unreachable for 60 s");
-        let base = std::fs::read_to_string(dir.join("base_url")).expect("base url");
-        let response = match client.post(format!("{base}{path}")).json(body).send().await {
-            Ok(response) => response,
-            Err(_) => {
-                tokio::time::sleep(Duration::from_millis(20)).await;
-                continue;
-            }
-        };
-        let status = response.status().as_u16();
-        let Ok(text) = response.text().await else {
-            continue; // killed mid-response
-        };
-        assert_eq!(status, 200, "{path}: {text}");
-        return serde_json::from_str(&text).expect("json");
-    }
 }

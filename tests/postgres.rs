@@ -16,34 +16,12 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::ops::cli;
+use common::load::{episode, load_runs, worker_client};
+use common::ops::{cli, fresh_postgres_database};
 use common::{create_run, create_task, raw_task, Server};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{json, Value};
 use sqlx::Connection as _;
-
-const TEST_POSTGRES: &str = "APPRENTICE_TEST_POSTGRES";
-
-/// A new empty database on the test server: its URL, or `None` (said on
-/// stderr) without a test server.
-async fn fresh_database() -> Option<String> {
-    let Ok(admin) = std::env::var(TEST_POSTGRES) else {
-        eprintln!("SKIPPED: needs {TEST_POSTGRES}=postgres://… (scripts/test.sh starts a server)");
-        return None;
-    };
-    let name = format!(
-        "apprentice_bb_{:016x}",
-        getrandom::u64().expect("OS randomness")
-    );
-    let mut conn = sqlx::PgConnection::connect(&admin).await.expect("admin");
-    sqlx::raw_sql(&format!("CREATE DATABASE {name}"))
-        .execute(&mut conn)
-        .await
-        .expect("create database");
-    let base = admin.split('?').next().unwrap();
-    Some(format!("{}/{name}", base.rsplit_once('/').unwrap().0))
-}
 
 #[test]
 fn a_malformed_or_unreachable_database_url_fails_fast_with_a_message() {
@@ -107,7 +85,7 @@ async fn a_database_migrated_by_a_newer_binary_is_refused() {
     sqlite.close().await.unwrap();
     assert_refused_as_newer(file);
 
-    let Some(url) = fresh_database().await else {
+    let Some(url) = fresh_postgres_database().await else {
         return;
     };
     let migrated = cli(&["migrate", "--db", &url]);
@@ -120,7 +98,7 @@ async fn a_database_migrated_by_a_newer_binary_is_refused() {
 
 #[tokio::test]
 async fn the_token_cli_works_on_postgres() {
-    let Some(url) = fresh_database().await else {
+    let Some(url) = fresh_postgres_database().await else {
         return;
     };
     let created = cli(&[
@@ -161,7 +139,7 @@ struct Acknowledged {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_instances_share_one_database_through_sigkills() {
-    let Some(url) = fresh_database().await else {
+    let Some(url) = fresh_postgres_database().await else {
         return;
     };
     let started = Instant::now();
@@ -174,22 +152,9 @@ async fn three_instances_share_one_database_through_sigkills() {
         Arc::new(Mutex::new(servers.iter().map(|s| s.base.clone()).collect()));
 
     let task = create_task(&servers[0], raw_task()).await;
-    let random = create_run(
-        &servers[1],
-        task,
-        json!({"optimizer": {"kind": "random"}, "seed": 3, "lease_seconds": LEASE_SECONDS}),
-    )
-    .await;
-    let ccmaes = create_run(
-        &servers[2],
-        task,
-        json!({
-            "optimizer": {"kind": "ccmaes", "mean": [0, 0, 0], "sigma": 1.0, "population": POPULATION},
-            "seed": 4,
-            "lease_seconds": LEASE_SECONDS
-        }),
-    )
-    .await;
+    let [random_run, ccmaes_run] = load_runs(LEASE_SECONDS, POPULATION);
+    let random = create_run(&servers[1], task, random_run).await;
+    let ccmaes = create_run(&servers[2], task, ccmaes_run).await;
 
     let acknowledged = Arc::new(Mutex::new(Acknowledged::default()));
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -312,9 +277,9 @@ async fn three_instances_share_one_database_through_sigkills() {
     );
 }
 
-/// One worker: ask and tell in turn on the runs, sending each request to the
-/// next instance (round robin) and moving on to the next one when an instance
-/// does not answer; records what was acknowledged.
+/// One worker: episodes on the runs in turn until `stop`, sending each request
+/// to the next instance (round robin) and moving on to the next one when an
+/// instance does not answer; records what was acknowledged.
 async fn worker(
     index: usize,
     runs: [i64; 2],
@@ -322,77 +287,23 @@ async fn worker(
     acknowledged: Arc<Mutex<Acknowledged>>,
     stop: Arc<std::sync::atomic::AtomicBool>,
 ) {
-    let client = reqwest::Client::builder()
-        .timeout(Duration::from_secs(5))
-        .connect_timeout(Duration::from_secs(1))
-        .build()
-        .unwrap();
+    let client = worker_client();
     let mut rng = ChaCha8Rng::seed_from_u64(100 + index as u64);
     let mut turn = index;
+    let mut round_robin = || {
+        let bases = bases.lock().unwrap();
+        turn = (turn + 1) % bases.len();
+        bases[turn].clone()
+    };
     let mut iteration = 0;
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
         let run = runs[iteration % runs.len()];
         iteration += 1;
-        let context = 1.0 + rng.random::<f64>();
-        let ask = json!({"context": [context], "worker": format!("w{index}")});
-        let trial = post_round_robin(
-            &client,
-            &bases,
-            &mut turn,
-            &format!("/v1/runs/{run}/ask"),
-            &ask,
-        )
-        .await;
-        let id = trial["id"].as_i64().unwrap();
-        acknowledged.lock().unwrap().asks.push((run, id));
-        if rng.random::<f64>() < 0.03 {
-            continue; // the worker gives up silently: the lease must lapse
+        let done = episode(&client, &mut round_robin, index, run, &mut rng, 0).await;
+        let mut acknowledged = acknowledged.lock().unwrap();
+        acknowledged.asks.push((run, done.trial));
+        if let Some(reward) = done.reward {
+            acknowledged.tells.insert(done.trial, reward);
         }
-        let reward = -context
-            * trial["weights"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|w| (w.as_f64().unwrap() - 0.5).powi(2))
-                .sum::<f64>();
-        let path = format!("/v1/runs/{run}/trials/{id}/tell");
-        let told = post_round_robin(
-            &client,
-            &bases,
-            &mut turn,
-            &path,
-            &json!({"reward": reward}),
-        )
-        .await;
-        assert_eq!(told["state"], "completed");
-        acknowledged.lock().unwrap().tells.insert(id, reward);
-    }
-}
-
-/// POSTs `body` to the instances in turn until one answers; the answer must be 200.
-async fn post_round_robin(
-    client: &reqwest::Client,
-    bases: &Mutex<Vec<String>>,
-    turn: &mut usize,
-    path: &str,
-    body: &Value,
-) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        assert!(Instant::now() < deadline, "no instance answered for 60 s");
-        let base = {
-            let bases = bases.lock().unwrap();
-            *turn = (*turn + 1) % bases.len();
-            bases[*turn].clone()
-        };
-        let Ok(response) = client.post(format!("{base}{path}")).json(body).send().await else {
-            continue;
-        };
-        let status = response.status().as_u16();
-        let Ok(text) = response.text().await else {
-            continue; // killed mid-response
-        };
-        assert_eq!(status, 200, "{path}: {text}");
-        return serde_json::from_str(&text).unwrap();
     }
 }

@@ -18,6 +18,7 @@
 
 #[cfg(test)]
 pub(crate) mod contract;
+pub mod copy;
 pub mod demonstrations;
 pub mod fit_status;
 pub mod models;

@@ -64,6 +64,7 @@ macro_rules! to_param {
 }
 
 to_param! {
+    Param => |v| v;
     i64 => |v| Param::Int(Some(v));
     Option<i64> => |v| Param::Int(v);
     bool => |v| Param::Int(Some(i64::from(v)));

@@ -2,6 +2,7 @@
 //! SQLite file in a temporary directory, driven over HTTP with reqwest.
 #![allow(dead_code)] // each test binary uses a different part of the harness
 
+pub mod load;
 pub mod ops;
 
 use std::io::{BufRead, BufReader};

@@ -1,5 +1,6 @@
-//! Operator-side helpers: the `apprentice` CLI (tokens), requests with a bearer
-//! token and their headers, and signals without waiting.
+//! Operator-side helpers: the `apprentice` CLI (tokens), a new database on the
+//! test PostgreSQL server, requests with a bearer token and their headers, and
+//! signals without waiting.
 
 use std::path::Path;
 use std::process::{Command, ExitStatus, Output};
@@ -35,6 +36,31 @@ pub fn create_token(db: &Path, args: &[&str]) -> (i64, String) {
         .and_then(|id| id.parse().ok())
         .unwrap_or_else(|| panic!("no token id in {stderr:?}"));
     (id, lines[0].to_owned())
+}
+
+/// The environment variable naming the test PostgreSQL server: a URL of a
+/// role that may create databases (scripts/lib/postgres.sh sets it).
+pub const TEST_POSTGRES: &str = "APPRENTICE_TEST_POSTGRES";
+
+/// A new empty database on the test PostgreSQL server: its URL, or `None`
+/// (said on stderr) without a test server.
+pub async fn fresh_postgres_database() -> Option<String> {
+    use sqlx::Connection as _;
+    let Ok(admin) = std::env::var(TEST_POSTGRES) else {
+        eprintln!("SKIPPED: needs {TEST_POSTGRES}=postgres://… (scripts/test.sh starts a server)");
+        return None;
+    };
+    let name = format!(
+        "apprentice_bb_{:016x}",
+        getrandom::u64().expect("OS randomness")
+    );
+    let mut conn = sqlx::PgConnection::connect(&admin).await.expect("admin");
+    sqlx::raw_sql(&format!("CREATE DATABASE {name}"))
+        .execute(&mut conn)
+        .await
+        .expect("create database");
+    let base = admin.split('?').next().unwrap();
+    Some(format!("{}/{name}", base.rsplit_once('/').unwrap().0))
 }
 
 impl Server {

@@ -58,6 +58,20 @@ pub fn redacted(url: &str) -> String {
     }
 }
 
+/// A pool of up to `connections` on the database at `url`, not migrated; the
+/// first connection fails within seconds when the server does not answer.
+pub async fn pool(url: &str, connections: u32, durability: Durability) -> StoreResult<PgPool> {
+    let mut options = PgConnectOptions::from_str(url)?;
+    if durability == Durability::Normal {
+        options = options.options([("synchronous_commit", "off")]);
+    }
+    Ok(PgPoolOptions::new()
+        .max_connections(connections)
+        .acquire_timeout(Duration::from_secs(10))
+        .connect_with(options)
+        .await?)
+}
+
 impl Database {
     /// Connects to the database at `url` (failing within seconds when it does
     /// not answer) and applies pending migrations; concurrent instances
@@ -67,17 +81,9 @@ impl Database {
         read_connections: u32,
         durability: Durability,
     ) -> StoreResult<Database> {
-        let mut options = PgConnectOptions::from_str(url)?;
-        if durability == Durability::Normal {
-            options = options.options([("synchronous_commit", "off")]);
-        }
         // Reads and writes share the pool; writes wait on the lock, not on the
         // pool, so a few connections beyond the readers keep them apart.
-        let pool = PgPoolOptions::new()
-            .max_connections(read_connections.max(1) + 4)
-            .acquire_timeout(Duration::from_secs(10))
-            .connect_with(options)
-            .await?;
+        let pool = pool(url, read_connections.max(1) + 4, durability).await?;
         MIGRATOR.run(&pool).await?;
         Ok(Database { pool })
     }

@@ -51,6 +51,19 @@ fn connect_options(path: &Path, durability: Durability) -> SqliteConnectOptions 
         .foreign_keys(true)
 }
 
+/// A read-only pool of one connection on the existing database at `path`,
+/// neither created nor migrated (the source of a copy).
+pub async fn read_only_pool(path: &Path) -> StoreResult<SqlitePool> {
+    let options = connect_options(path, Durability::Full)
+        .create_if_missing(false)
+        .read_only(true);
+    Ok(SqlitePoolOptions::new()
+        .max_connections(1)
+        .acquire_timeout(Duration::from_secs(30))
+        .connect_with(options)
+        .await?)
+}
+
 impl Database {
     /// Opens (creating if missing) the database at `path` and applies pending migrations.
     pub async fn open(

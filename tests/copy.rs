@@ -74,8 +74,8 @@ async fn sqlite_tables(db: &Path) -> BTreeMap<&'static str, Rows> {
     let mut tables = BTreeMap::new();
     for table in TABLES {
         let rows = sqlx::query(&select_all(table)).fetch_all(&mut conn).await;
-        let rows = rows.expect("read").iter().map(|r| stored_row(r, table));
-        tables.insert(table, rows.collect());
+        let rows = rows.expect("read");
+        tables.insert(table, rows.iter().map(|r| stored_row(r, table)).collect());
     }
     conn.close().await.unwrap();
     tables
@@ -87,8 +87,8 @@ async fn postgres_tables(url: &str) -> BTreeMap<&'static str, Rows> {
     let mut tables = BTreeMap::new();
     for table in TABLES {
         let rows = sqlx::query(&select_all(table)).fetch_all(&mut conn).await;
-        let rows = rows.expect("read").iter().map(|r| stored_row(r, table));
-        tables.insert(table, rows.collect());
+        let rows = rows.expect("read");
+        tables.insert(table, rows.iter().map(|r| stored_row(r, table)).collect());
     }
     conn.close().await.unwrap();
     tables

@@ -268,16 +268,7 @@ impl Server {
             .await
             .expect("open db");
         let mut counts = Vec::new();
-        for table in [
-            "tasks",
-            "demonstrations",
-            "models",
-            "perception_models",
-            "runs",
-            "trials",
-            "trial_events",
-            "optimizer_states",
-        ] {
+        for table in apprentice::store::copy::TABLES {
             let n: i64 = sqlx::query_scalar(&format!("SELECT count(*) FROM {table}"))
                 .fetch_one(&pool)
                 .await

@@ -2,6 +2,7 @@
 //! SQLite file in a temporary directory, driven over HTTP with reqwest.
 #![allow(dead_code)] // each test binary uses a different part of the harness
 
+pub mod load;
 pub mod ops;
 pub mod sphere;
 
@@ -273,16 +274,7 @@ impl Server {
             .await
             .expect("open db");
         let mut counts = Vec::new();
-        for table in [
-            "tasks",
-            "demonstrations",
-            "models",
-            "perception_models",
-            "runs",
-            "trials",
-            "trial_events",
-            "optimizer_states",
-        ] {
+        for table in apprentice::store::copy::TABLES {
             let n: i64 = sqlx::query_scalar(&format!("SELECT count(*) FROM {table}"))
                 .fetch_one(&pool)
                 .await

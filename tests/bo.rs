@@ -232,13 +232,7 @@ async fn rewarded_demonstrations_seed_the_surrogate_and_the_first_ask() {
         .iter()
         .map(|(s, w)| json!({"context": [s], "weights": w, "reward": reward(w, *s)}))
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": demonstrations }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations).await;
     let run = create_run(
         &server,
         task,

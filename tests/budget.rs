@@ -173,13 +173,7 @@ async fn latent_fits_are_held_to_the_fit_time_budget() {
             json!({"context": [y], "trajectory": min_jerk(&[0.0, 0.0], &[1.0, y], 20)})
         })
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({"demonstrations": demonstrations}),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations).await;
     let path = format!("/v1/tasks/{task}/models");
     // A GPLVM on 6 demonstrations: about 4 starts × 600 iterations of a few
     // thousand operations each, within 0.01 s at 1 GFLOP/s; 100,000 iterations are not.

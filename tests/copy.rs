@@ -140,13 +140,7 @@ async fn build_original() -> (i64, Served, Arc<tempfile::TempDir>) {
             })
         })
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": demonstrations }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations).await;
     let model = server
         .ready_model(task, json!({"kind": "pca", "latent_dim": 2}))
         .await;

@@ -51,13 +51,7 @@ async fn setup(server: &Server, n: usize) -> i64 {
             json!({"context": [goal], "trajectory": rows})
         })
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{id}/demonstrations"),
-            json!({ "demonstrations": demonstrations }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(id, demonstrations).await;
     id
 }
 
@@ -231,13 +225,7 @@ async fn a_raw_task_encodes_weights_only_and_a_model_in_fitting_is_409() {
             json!({"context": vec![1.5; c], "weights": w})
         })
         .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": demonstrations }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations).await;
     let model = server
         .ready_model(task, json!({"kind": "pca", "latent_dim": 1}))
         .await;

@@ -277,13 +277,7 @@ async fn es_runs_start_from_demonstrations() {
     .iter()
     .map(|s| json!({"context": s, "weights": optimum(s)}))
     .collect();
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({"demonstrations": demos}),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demos).await;
     let run = create_run(&server, task, json!({"optimizer": {"kind": "creps"}})).await;
     // K by ridge regression on the demonstrations: the greedy policy is already optimal.
     let regret = greedy_regret(&server, run).await;

@@ -41,13 +41,7 @@ fn demonstrations(n: usize) -> Vec<Value> {
 }
 
 async fn upload(server: &Server, task: i64, n: usize) {
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": demonstrations(n) }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations(n)).await;
 }
 
 #[tokio::test]
@@ -360,12 +354,8 @@ async fn eigenforce_libraries_fit_summarize_decode_and_run() {
     let server = Server::start();
     let task = create_task(&server, dmp_task()).await;
     server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": dmp_demonstrations(30) }),
-        )
-        .await
-        .expect(201);
+        .add_demonstrations(task, dmp_demonstrations(30))
+        .await;
     for (body, groups) in [
         (json!({"kind": "eigenforce", "latent_dim": 3}), 1),
         (
@@ -445,13 +435,7 @@ async fn bad_eigenforce_requests_are_refused_and_change_nothing() {
     // Six demonstrations that are two distinct ones: centred rank 1.
     let two = dmp_demonstrations(2);
     let six: Vec<Value> = (0..6).map(|i| two[i % 2].clone()).collect();
-    server
-        .post(
-            &format!("/v1/tasks/{dmp}/demonstrations"),
-            json!({ "demonstrations": six }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(dmp, six).await;
     let before = server.row_counts().await;
     for (task, body, field) in [
         (
@@ -539,13 +523,7 @@ async fn eigenforce_fits_over_the_budget_are_refused_with_nothing_stored() {
         &["--max-fit-seconds", "0.01"],
     );
     let task = create_task(&server, dmp_task()).await;
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": dmp_demonstrations(6) }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, dmp_demonstrations(6)).await;
     let path = format!("/v1/tasks/{task}/models");
     // T = 100 forcing samples: a few hundred thousand operations. T = 10,000:
     // Φ⁺ and the eigenforces cost ~10⁹, over 0.01 s at 1 GFLOP/s.

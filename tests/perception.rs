@@ -60,13 +60,7 @@ async fn library(server: &Server, demos: usize) -> (i64, i64) {
 /// library: (task id, model id).
 async fn library_of(server: &Server, demonstrations: Vec<Value>) -> (i64, i64) {
     let task = create_task(server, perceive_task()).await;
-    server
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({ "demonstrations": demonstrations }),
-        )
-        .await
-        .expect(201);
+    server.add_demonstrations(task, demonstrations).await;
     let created = server
         .post(
             &format!("/v1/tasks/{task}/models"),

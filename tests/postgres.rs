@@ -390,12 +390,8 @@ async fn queued_fits_finish_once_through_sigkills_of_the_instances_fitting_them(
         .collect();
     let task = create_task(&servers[0], common::promp_task()).await;
     servers[1]
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({"demonstrations": reaches(FIT_DEMONSTRATIONS)}),
-        )
-        .await
-        .expect(201);
+        .add_demonstrations(task, reaches(FIT_DEMONSTRATIONS))
+        .await;
     // The same request queued on every instance in turn: every fit must end
     // with the same result, wherever and however often it ran.
     let request = json!({"kind": "cgplvm", "latent_dim": 2, "max_iters": 200, "seed": 5});
@@ -409,13 +405,7 @@ async fn queued_fits_finish_once_through_sigkills_of_the_instances_fitting_them(
         ids.push(created["id"].as_i64().unwrap());
     }
     // Demonstrations added after the fits were queued are not in them.
-    servers[2]
-        .post(
-            &format!("/v1/tasks/{task}/demonstrations"),
-            json!({"demonstrations": reaches(5)}),
-        )
-        .await
-        .expect(201);
+    servers[2].add_demonstrations(task, reaches(5)).await;
 
     let mut db = sqlx::PgConnection::connect(&url).await.unwrap();
     let mut interrupted = BTreeSet::new();

@@ -180,6 +180,19 @@ impl Server {
         self.send("POST", path, Some(&body)).await
     }
 
+    /// Uploads demonstrations to a task (must answer 201); returns the answer.
+    pub async fn add_demonstrations(
+        &self,
+        task: i64,
+        demonstrations: impl serde::Serialize,
+    ) -> Value {
+        let body = json!({ "demonstrations": demonstrations });
+        self.post(&format!("/v1/tasks/{task}/demonstrations"), body)
+            .await
+            .expect(201)
+            .json
+    }
+
     /// GET that must answer 200; returns the JSON body.
     pub async fn get_json(&self, path: &str) -> Value {
         self.get(path).await.expect(200).json

@@ -8,10 +8,11 @@
 //! connection handling: the repositories are shared by both backends (their SQL
 //! goes through [`sql`], which dispatches to the connection's native driver),
 //! and each backend module holds its connection handling. [`sqlite`]: one SQLite
-//! file with one writer connection (every read-modify-write runs on it, and
-//! concurrent ones share one commit) and a small pool of read connections. [`postgres`]:
-//! a pool on a PostgreSQL database shared by any number of server instances,
-//! whose write transactions serialize on one advisory lock. [`Location`] picks
+//! file with one writer connection (every read-modify-write runs on it) and a
+//! small pool of read connections. [`postgres`]: a pool on a PostgreSQL
+//! database shared by any number of server instances, whose write transactions
+//! serialize on one advisory lock. On both, a process's concurrent write
+//! transactions share one commit ([`group_commit`]). [`Location`] picks
 //! the backend at run time (see docs/ARCHITECTURE.md, "Storage"); the contract
 //! suite in `contract.rs` runs against each one. Nothing outside `store` names a
 //! sqlx type.
@@ -21,6 +22,7 @@ pub(crate) mod contract;
 pub mod copy;
 pub mod demonstrations;
 pub mod fit_status;
+pub mod group_commit;
 pub mod models;
 pub mod optimizer_states;
 pub mod perception;
@@ -129,6 +131,7 @@ enum Handle {
     SqliteWrite(sqlite::WriteTransaction),
     PostgresRead(postgres::ReadConnection),
     PostgresWrite(postgres::WriteTransaction),
+    PostgresRowLocked(postgres::RowLockedTransaction),
 }
 
 /// The native connection a statement runs on (see [`sql`]).
@@ -142,7 +145,9 @@ impl Connection {
     pub fn dialect(&self) -> Dialect {
         match self.0 {
             Handle::SqliteRead(_) | Handle::SqliteWrite(_) => Dialect::Sqlite,
-            Handle::PostgresRead(_) | Handle::PostgresWrite(_) => Dialect::Postgres,
+            Handle::PostgresRead(_) | Handle::PostgresWrite(_) | Handle::PostgresRowLocked(_) => {
+                Dialect::Postgres
+            }
         }
     }
 
@@ -151,7 +156,8 @@ impl Connection {
             Handle::SqliteRead(c) => Native::Sqlite(c),
             Handle::SqliteWrite(c) => Native::Sqlite(c),
             Handle::PostgresRead(c) => Native::Postgres(c),
-            Handle::PostgresWrite(c) => Native::Postgres(&mut c.tx),
+            Handle::PostgresWrite(c) => Native::Postgres(c),
+            Handle::PostgresRowLocked(c) => Native::Postgres(&mut c.tx),
         }
     }
 }
@@ -242,7 +248,7 @@ impl Store {
     pub async fn begin_row_locked(&self) -> StoreResult<WriteTransaction> {
         Ok(WriteTransaction(Connection(match &self.0 {
             Database::Sqlite(db) => Handle::SqliteWrite(db.begin_write().await?),
-            Database::Postgres(db) => Handle::PostgresWrite(db.begin_row_locked().await?),
+            Database::Postgres(db) => Handle::PostgresRowLocked(db.begin_row_locked().await?),
         })))
     }
 
@@ -295,7 +301,8 @@ impl WriteTransaction {
     pub async fn commit(self) -> StoreResult<()> {
         match (self.0).0 {
             Handle::SqliteWrite(tx) => tx.commit().await?,
-            Handle::PostgresWrite(tx) => tx.tx.commit().await?,
+            Handle::PostgresWrite(tx) => tx.commit().await?,
+            Handle::PostgresRowLocked(tx) => tx.tx.commit().await?,
             Handle::SqliteRead(_) | Handle::PostgresRead(_) => {
                 unreachable!("a write transaction holds a write handle")
             }
@@ -311,7 +318,8 @@ impl WriteTransaction {
     /// database, the process clock now.
     pub fn now(&self) -> Timestamp {
         match &(self.0).0 {
-            Handle::PostgresWrite(tx) => tx.now,
+            Handle::PostgresWrite(tx) => tx.database_clock().unwrap_or_else(Timestamp::now),
+            Handle::PostgresRowLocked(tx) => tx.now,
             _ => Timestamp::now(),
         }
     }

@@ -1,22 +1,29 @@
 //! The PostgreSQL backend: sqlx over a pool on one database that any number of
 //! server instances share.
 //!
-//! Every write transaction first takes one transaction-scoped advisory lock
+//! Every write transaction runs under one transaction-scoped advisory lock
 //! ([`WRITE_LOCK`]), so the writes of all instances run one at a time, as on
 //! SQLite's single writer: each read-modify-write (the next trial number, a tell,
-//! an optimiser's generation update, lease expiry, a fit's claim) sees every
-//! write committed before it, and no two writers can deadlock (the lock is the
-//! first one every write takes). Reads run in parallel on any instance.
+//! an optimiser's generation update, lease expiry) sees every write committed
+//! before it, and no two writers can deadlock (the lock is the first one every
+//! write takes). Within an instance, concurrent write transactions share one
+//! lock hold and one `COMMIT` ([`super::group_commit`]): the group's first
+//! takes the lock, the others run under a savepoint each in the same
+//! transaction. Reads run in parallel on any instance; the fit queue's claims
+//! and heartbeats lock their own rows instead ([`Database::begin_row_locked`]).
 //! `Durability::Normal` turns `synchronous_commit` off for the sessions.
 
 use std::str::FromStr;
 use std::time::Duration;
 
+use std::future::Future;
+
 use sqlx::migrate::Migrator;
 use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
-use sqlx::{Postgres, Transaction};
+use sqlx::{Postgres, Row, Transaction};
 
+use super::group_commit::{self, GroupWriter};
 use super::{Durability, StoreError, StoreResult, Timestamp};
 
 /// The schema migrations, embedded from `migrations/postgres/` at compile time.
@@ -28,10 +35,12 @@ pub const WRITE_LOCK: i64 = 0x4150_5052_454e_5449; // "APPRENTI"
 /// A connection borrowed from the pool.
 pub type ReadConnection = PoolConnection<Postgres>;
 
-/// A write transaction and the database's time when it began (after it took
-/// the write lock, if it takes it).
+/// A write transaction under the write lock, in its instance's group.
+pub type WriteTransaction = group_commit::WriteTransaction<GroupBackend>;
+
+/// A transaction without the write lock and the database's time when it began.
 #[derive(Debug)]
-pub struct WriteTransaction {
+pub struct RowLockedTransaction {
     /// The transaction.
     pub tx: Transaction<'static, Postgres>,
     /// The database's `clock_timestamp()` as the transaction began.
@@ -40,13 +49,69 @@ pub struct WriteTransaction {
 
 /// The database's current time (`clock_timestamp()`, not the transaction's
 /// start) as the schema's RFC 3339 UTC text with milliseconds.
-const CLOCK: &str =
-    r#"to_char(clock_timestamp() AT TIME ZONE 'UTC', 'YYYY-MM-DD"T"HH24:MI:SS.MS"Z"')"#;
+macro_rules! clock {
+    () => {
+        r#"to_char(clock_timestamp() AT TIME ZONE 'UTC', 'YYYY-MM-DD"T"HH24:MI:SS.MS"Z"')"#
+    };
+}
 
-/// An open PostgreSQL database.
+/// Opens a group: the transaction, then the write lock, then the clock once
+/// the lock is held (the fenced subquery takes the lock before the clock is
+/// read), in one round trip, so the times of successive writes follow their
+/// commit order on every instance. The key is [`WRITE_LOCK`].
+const BEGIN_GROUP: &str = concat!(
+    "BEGIN; SELECT ",
+    clock!(),
+    " FROM (SELECT pg_advisory_xact_lock(4706349924882469961) OFFSET 0) AS locked"
+);
+
+/// Opens a member of an open group, under the lock the group holds, with the clock.
+const BEGIN_MEMBER: &str = concat!("SAVEPOINT member; SELECT ", clock!());
+
+/// PostgreSQL's side of the group commit.
+#[derive(Debug)]
+pub struct GroupBackend;
+
+impl group_commit::Backend for GroupBackend {
+    type Db = Postgres;
+
+    fn execute<'c>(
+        conn: &'c mut PoolConnection<Postgres>,
+        sql: &'static str,
+    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
+        async move { sqlx::query(sql).execute(&mut **conn).await.map(drop) }
+    }
+
+    fn begin<'c>(
+        conn: &'c mut PoolConnection<Postgres>,
+        first: bool,
+    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c {
+        let sql = if first { BEGIN_GROUP } else { BEGIN_MEMBER };
+        async move {
+            let text = begin_with_clock(conn, sql).await?;
+            parse_clock(&text)
+                .map(Some)
+                .map_err(|error| sqlx::Error::Decode(error.to_string().into()))
+        }
+    }
+}
+
+/// Runs `sql` (statements, the last one reading the clock) in one round trip
+/// and returns the clock's text.
+async fn begin_with_clock(
+    conn: &mut sqlx::PgConnection,
+    sql: &'static str,
+) -> Result<String, sqlx::Error> {
+    sqlx::Executor::fetch_one(conn, sqlx::raw_sql(sql))
+        .await?
+        .try_get(0)
+}
+
+/// An open PostgreSQL database: the pool and this instance's group writer.
 #[derive(Clone, Debug)]
 pub struct Database {
     pool: PgPool,
+    pub(super) writer: GroupWriter<GroupBackend>,
 }
 
 /// Checks that `url` is a PostgreSQL connection URL sqlx can use.
@@ -97,7 +162,8 @@ impl Database {
         // pool, so a few connections beyond the readers keep them apart.
         let pool = pool(url, read_connections.max(1) + 4, durability).await?;
         MIGRATOR.run(&pool).await?;
-        Ok(Database { pool })
+        let writer = GroupWriter::new(pool.clone());
+        Ok(Database { pool, writer })
     }
 
     /// How many migrations the database has applied.
@@ -109,33 +175,22 @@ impl Database {
         Ok(applied as usize)
     }
 
-    /// Starts a transaction, takes the write lock and reads the database's
-    /// clock once the lock is held (one round trip: the fenced subquery takes
-    /// the lock before the clock is read), so the times of successive writes
-    /// follow their commit order on every instance.
+    /// Starts a write transaction in this instance's group: the group's first
+    /// opens a transaction and takes the write lock, the others join it under
+    /// a savepoint; each reads the database's clock as it begins.
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
-        let mut tx = self.pool.begin().await?;
-        let now: String = sqlx::query_scalar(&format!(
-            "SELECT {CLOCK} FROM (SELECT pg_advisory_xact_lock($1) OFFSET 0) AS locked"
-        ))
-        .bind(WRITE_LOCK)
-        .fetch_one(&mut *tx)
-        .await?;
-        Ok(WriteTransaction {
-            tx,
-            now: parse_clock(&now)?,
-        })
+        Ok(self.writer.begin().await?)
     }
 
     /// Starts a transaction without the write lock, with the database's time:
     /// for statements that lock the one row they change themselves (the fit
     /// queue's claim with `FOR UPDATE SKIP LOCKED`, its guarded heartbeats).
-    pub async fn begin_row_locked(&self) -> StoreResult<WriteTransaction> {
+    pub async fn begin_row_locked(&self) -> StoreResult<RowLockedTransaction> {
         let mut tx = self.pool.begin().await?;
-        let now: String = sqlx::query_scalar(&format!("SELECT {CLOCK}"))
+        let now: String = sqlx::query_scalar(concat!("SELECT ", clock!()))
             .fetch_one(&mut *tx)
             .await?;
-        Ok(WriteTransaction {
+        Ok(RowLockedTransaction {
             tx,
             now: parse_clock(&now)?,
         })
@@ -151,8 +206,9 @@ impl Database {
         matches!(self.applied_migrations().await, Ok(n) if n == MIGRATOR.iter().count())
     }
 
-    /// Closes every connection.
+    /// Commits the open group, then closes every connection.
     pub async fn close(&self) {
+        self.writer.close().await;
         self.pool.close().await;
         tracing::info!("PostgreSQL connections closed");
     }
@@ -168,7 +224,7 @@ fn parse_clock(text: &str) -> StoreResult<Timestamp> {
 
 #[cfg(test)]
 mod tests {
-    use super::redacted;
+    use super::{redacted, BEGIN_GROUP, WRITE_LOCK};
     use crate::store::test_support::{fresh_postgres_database, run_fixture_lease};
     use crate::store::{trials, Durability, Location, Store, Timestamp};
 
@@ -224,6 +280,11 @@ mod tests {
         assert_eq!(trial.state, crate::api::TrialState::Expired);
         drop(conn);
         store.close().await;
+    }
+
+    #[test]
+    fn the_group_takes_the_write_lock() {
+        assert!(BEGIN_GROUP.contains(&format!("pg_advisory_xact_lock({WRITE_LOCK})")));
     }
 
     #[test]

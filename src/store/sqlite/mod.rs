@@ -2,13 +2,12 @@
 //!
 //! One writer connection (every read-modify-write runs on it, concurrent ones
 //! sharing one `BEGIN IMMEDIATE … COMMIT` with a savepoint each: see
-//! [`group_commit`]) and a small pool of read connections, all in WAL mode with `busy_timeout`,
+//! [`super::group_commit`]) and a small pool of read connections, all in WAL mode with `busy_timeout`,
 //! foreign keys on and, by default, `synchronous = FULL`, so an acknowledged
 //! commit survives a crash of the process or the machine (see [`Durability`]).
 //! The repositories (shared with PostgreSQL, in `store`) hold the SQL.
 
-mod group_commit;
-
+use std::future::Future;
 use std::path::Path;
 use std::time::Duration;
 
@@ -19,7 +18,8 @@ use sqlx::sqlite::{
 };
 use sqlx::Sqlite;
 
-use super::{Durability, StoreResult};
+use super::group_commit::{self, GroupWriter};
+use super::{Durability, StoreResult, Timestamp};
 
 /// The schema migrations, embedded from `migrations/` at compile time.
 pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
@@ -27,14 +27,44 @@ pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations");
 /// A connection borrowed from the read pool.
 pub type ReadConnection = PoolConnection<Sqlite>;
 
-pub use group_commit::WriteTransaction;
+/// A write transaction on the writer connection, in its group.
+pub type WriteTransaction = group_commit::WriteTransaction<GroupBackend>;
+
+/// SQLite's side of the group commit.
+#[derive(Debug)]
+pub struct GroupBackend;
+
+impl group_commit::Backend for GroupBackend {
+    type Db = Sqlite;
+
+    fn execute<'c>(
+        conn: &'c mut PoolConnection<Sqlite>,
+        sql: &'static str,
+    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
+        async move { sqlx::query(sql).execute(&mut **conn).await.map(drop) }
+    }
+
+    /// `BEGIN IMMEDIATE` or `SAVEPOINT member`; SQLite has no clock of its own
+    /// (one machine's database: the process clock decides).
+    fn begin<'c>(
+        conn: &'c mut PoolConnection<Sqlite>,
+        first: bool,
+    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c {
+        let sql = if first {
+            "BEGIN IMMEDIATE"
+        } else {
+            "SAVEPOINT member"
+        };
+        async move { Self::execute(conn, sql).await.map(|()| None) }
+    }
+}
 
 /// An open SQLite database: the writer connection (its one-connection pool,
-/// and the group committer holding it) and the read pool.
+/// and the group committer that holds it) and the read pool.
 #[derive(Clone, Debug)]
 pub struct Database {
     writer_pool: SqlitePool,
-    writer: group_commit::GroupWriter,
+    pub(super) writer: GroupWriter<GroupBackend>,
     reader: SqlitePool,
 }
 
@@ -81,7 +111,7 @@ impl Database {
             .connect_with(connect_options(path, durability))
             .await?;
         MIGRATOR.run(&writer).await?;
-        let group_writer = group_commit::GroupWriter::new(writer.acquire().await?);
+        let group_writer = GroupWriter::new(writer.clone());
         let reader = SqlitePoolOptions::new()
             .max_connections(read_connections.max(1))
             .test_before_acquire(false)
@@ -110,7 +140,7 @@ impl Database {
         Ok(self.writer.begin().await?)
     }
 
-    /// How many rollbacks the writer has done (see [`group_commit::GroupWriter::rollbacks`]).
+    /// How many rollbacks the writer has done (see [`GroupWriter::rollbacks`]).
     pub fn rollbacks(&self) -> u64 {
         self.writer.rollbacks()
     }
@@ -130,8 +160,8 @@ impl Database {
     /// `-wal` file), logs the outcome and closes the writer.
     pub async fn close(&self) {
         self.reader.close().await;
-        // Dropped back into its pool, which the checkpoint then borrows it from.
-        drop(self.writer.close().await);
+        // Gives the connection back to its pool, which the checkpoint then borrows it from.
+        self.writer.close().await;
         let checkpoint: Result<(i64, i64, i64), _> =
             sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
                 .fetch_one(&self.writer_pool)

@@ -1,9 +1,11 @@
-//! Group commit on the single writer connection.
+//! Group commit on one writer connection per process, for both backends.
 //!
-//! Write transactions are still serialised, one at a time on the one writer
-//! connection, but they no longer each pay a `COMMIT` (an fsync under
-//! `synchronous = FULL`). The first transaction of a group opens an outer
-//! `BEGIN IMMEDIATE`; each later one runs inside it under its own
+//! Write transactions are serialised, one at a time on the process's one
+//! writer connection, but they do not each pay a `COMMIT` (an fsync under
+//! SQLite's `synchronous = FULL` or PostgreSQL's `synchronous_commit = on`).
+//! The first transaction of a group opens the outer transaction (SQLite:
+//! `BEGIN IMMEDIATE`; PostgreSQL: `BEGIN` and the write lock every instance
+//! takes, see [`super::postgres`]); each later one runs inside it under its own
 //! `SAVEPOINT member`. A transaction's [`WriteTransaction::commit`] ends its
 //! part (nothing for the first, `RELEASE member` for the others), hands the
 //! connection to the next queued transaction and waits: a committer task queues
@@ -11,37 +13,66 @@
 //! FIFO), so when it gets the connection the group is everyone who was queued,
 //! and it runs one `COMMIT` for all of them. Only after that `COMMIT` succeeded
 //! does any member's `commit` return `Ok`, so an acknowledged write is on disk
-//! and visible to every read connection, exactly as with one commit each.
+//! and visible to every read connection (and every other instance), exactly as
+//! with one commit each. On PostgreSQL the write lock is held from the group's
+//! first statement to its `COMMIT`, so the other instances' groups wait for it
+//! and grow meanwhile: one lock hold and one commit serve a batch of writes.
 //!
 //! A member that fails or is dropped rolls back its own part only (`ROLLBACK TO
 //! member`, or the whole outer transaction when it is the group's first and
 //! only member); the others are unaffected. A failed `COMMIT`, or a savepoint
-//! statement that fails (SQLite rolled the outer transaction back by itself),
-//! rolls the group back and fails every member still waiting.
+//! statement that fails (SQLite rolled the outer transaction back by itself, or
+//! the connection broke), rolls the group back and fails every member still
+//! waiting; the connection then goes back to its pool, and the next group takes
+//! a connection from the pool again (a fresh one, when that one was broken).
 //!
 //! Inside a group a member sees the writes of the members before it, as it
 //! would if they had committed just before it began; if the group then fails,
 //! it fails with them, so no acknowledged write ever depended on a lost one.
 
+use std::future::Future;
 use std::ops::{Deref, DerefMut};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Weak};
 
 use sqlx::pool::PoolConnection;
-use sqlx::Sqlite;
+use sqlx::Pool;
 use tokio::sync::{oneshot, Mutex, Notify, OwnedMutexGuard};
 
-/// The writer connection's native type.
-type Connection = sqlx::SqliteConnection;
+use super::Timestamp;
 
 /// What a member waiting for its group's `COMMIT` is told.
 type Verdict = Result<(), String>;
 
+/// How a backend's writer connection opens a group and a member.
+pub trait Backend: Send + Sync + 'static {
+    /// The sqlx database.
+    type Db: sqlx::Database;
+
+    /// Runs one statement that returns no rows.
+    fn execute<'c>(
+        conn: &'c mut PoolConnection<Self::Db>,
+        sql: &'static str,
+    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c;
+
+    /// Opens the group's outer transaction (`first`) or a member's savepoint
+    /// in it, and returns the database's clock as the member began when the
+    /// backend has one that decides leases (PostgreSQL), else `None`.
+    fn begin<'c>(
+        conn: &'c mut PoolConnection<Self::Db>,
+        first: bool,
+    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c;
+}
+
 /// The writer connection with its group state, behind the FIFO lock.
 #[derive(Debug)]
-struct Group {
-    /// The writer connection; `None` once the database is closed.
-    conn: Option<PoolConnection<Sqlite>>,
+struct Group<B: Backend> {
+    /// The writer connection, taken from `pool` when a group begins without one.
+    conn: Option<PoolConnection<B::Db>>,
+    /// Where the writer connection comes from and goes back to.
+    pool: Pool<B::Db>,
+    /// The writer was closed: transactions fail with `PoolClosed`.
+    closed: bool,
     /// An outer transaction is open on `conn`.
     open: bool,
     /// Members whose part is done and who wait for the group's `COMMIT`.
@@ -63,27 +94,35 @@ pub struct Tally {
 
 /// The shared half of the writer: the lock and the committer's wake-up.
 #[derive(Debug)]
-struct Shared {
-    group: Arc<Mutex<Group>>,
+struct Shared<B: Backend> {
+    group: Arc<Mutex<Group<B>>>,
     /// Woken whenever a member starts waiting for a `COMMIT`.
     commit_due: Arc<Notify>,
     /// The group's rollback count, readable without the lock.
     rollbacks: Arc<AtomicU64>,
 }
 
-/// The single writer connection, shared by every write transaction, with its
-/// committer task.
-#[derive(Debug, Clone)]
-pub struct GroupWriter(Arc<Shared>);
+/// The process's writer connection, shared by every write transaction, with
+/// its committer task.
+#[derive(Debug)]
+pub struct GroupWriter<B: Backend>(Arc<Shared<B>>);
+
+impl<B: Backend> Clone for GroupWriter<B> {
+    fn clone(&self) -> Self {
+        GroupWriter(self.0.clone())
+    }
+}
 
 /// A write transaction: the writer connection until [`WriteTransaction::commit`];
 /// dropping it rolls its own writes back.
 #[derive(Debug)]
-pub struct WriteTransaction {
-    guard: Option<OwnedMutexGuard<Group>>,
+pub struct WriteTransaction<B: Backend> {
+    guard: Option<OwnedMutexGuard<Group<B>>>,
     /// Whether this transaction opened the outer transaction (and so has no savepoint).
     first: bool,
-    writer: GroupWriter,
+    /// The database's clock as this transaction began, where the backend has one.
+    database_clock: Option<Timestamp>,
+    writer: GroupWriter<B>,
 }
 
 /// The error a member gets when its group failed after its own part succeeded.
@@ -93,13 +132,9 @@ fn group_failed(reason: &str) -> sqlx::Error {
     )))
 }
 
-async fn run(conn: &mut Connection, sql: &'static str) -> Result<(), sqlx::Error> {
-    sqlx::query(sql).execute(conn).await.map(|_| ())
-}
-
-impl Group {
-    fn conn(&mut self) -> Result<&mut Connection, sqlx::Error> {
-        self.conn.as_deref_mut().ok_or(sqlx::Error::PoolClosed)
+impl<B: Backend> Group<B> {
+    fn conn(&mut self) -> Result<&mut PoolConnection<B::Db>, sqlx::Error> {
+        self.conn.as_mut().ok_or(sqlx::Error::PoolClosed)
     }
 
     /// Commits the open outer transaction and tells every waiting member.
@@ -108,7 +143,7 @@ impl Group {
             return;
         }
         let outcome = match self.conn() {
-            Ok(conn) => run(conn, "COMMIT").await,
+            Ok(conn) => B::execute(conn, "COMMIT").await,
             Err(e) => Err(e),
         };
         self.open = false;
@@ -140,12 +175,14 @@ impl Group {
         }
     }
 
+    /// Rolls the outer transaction back and gives the connection back to its
+    /// pool (a broken one is replaced there): the next group takes one anew.
     async fn roll_back_outer(&mut self) {
         self.rollbacks.fetch_add(1, Ordering::SeqCst);
         self.open = false;
-        if let Ok(conn) = self.conn() {
+        if let Some(mut conn) = self.conn.take() {
             // Fails harmlessly when SQLite already rolled the transaction back.
-            let _ = run(conn, "ROLLBACK").await;
+            let _ = B::execute(&mut conn, "ROLLBACK").await;
         }
     }
 
@@ -158,8 +195,8 @@ impl Group {
         }
         self.rollbacks.fetch_add(1, Ordering::SeqCst);
         let outcome = match self.conn() {
-            Ok(conn) => match run(conn, "ROLLBACK TO member").await {
-                Ok(()) => run(conn, "RELEASE member").await,
+            Ok(conn) => match B::execute(conn, "ROLLBACK TO member").await {
+                Ok(()) => B::execute(conn, "RELEASE member").await,
                 Err(e) => Err(e),
             },
             Err(e) => Err(e),
@@ -170,12 +207,15 @@ impl Group {
     }
 }
 
-impl GroupWriter {
-    /// Takes `conn` as the writer connection and starts the committer task.
-    pub fn new(conn: PoolConnection<Sqlite>) -> GroupWriter {
+impl<B: Backend> GroupWriter<B> {
+    /// Takes its connections from `pool` (one at a time) and starts the
+    /// committer task.
+    pub fn new(pool: Pool<B::Db>) -> GroupWriter<B> {
         let rollbacks = Arc::new(AtomicU64::new(0));
         let group = Arc::new(Mutex::new(Group {
-            conn: Some(conn),
+            conn: None,
+            pool,
+            closed: false,
             open: false,
             waiting: Vec::new(),
             committed: Tally::default(),
@@ -193,17 +233,22 @@ impl GroupWriter {
 
     /// How many rollbacks (of one member's part or of a whole group) this
     /// writer has done. Row ids that a rolled-back write took may be handed out
-    /// again, so a value cached from a read inside a write transaction is only
-    /// known to be committed while this count has not moved.
+    /// again (SQLite), so a value cached from a read inside a write transaction
+    /// is only known to be committed while this count has not moved.
     pub fn rollbacks(&self) -> u64 {
         self.0.rollbacks.load(Ordering::SeqCst)
     }
 
     /// Starts a write transaction: waits for the writer connection, then opens
     /// the group's outer transaction or a savepoint inside it.
-    pub async fn begin(&self) -> Result<WriteTransaction, sqlx::Error> {
+    pub async fn begin(&self) -> Result<WriteTransaction<B>, sqlx::Error> {
         let mut guard = self.0.group.clone().lock_owned().await;
-        guard.conn()?;
+        if guard.closed {
+            return Err(sqlx::Error::PoolClosed);
+        }
+        if guard.conn.is_none() {
+            guard.conn = Some(guard.pool.acquire().await?);
+        }
         let first = !guard.open;
         // Marked open before the statement runs: if this future is dropped
         // mid-statement, the transaction's drop rolls back whatever ran.
@@ -211,36 +256,34 @@ impl GroupWriter {
         let mut tx = WriteTransaction {
             guard: Some(guard),
             first,
+            database_clock: None,
             writer: self.clone(),
         };
-        run(
-            &mut tx,
-            if first {
-                "BEGIN IMMEDIATE"
-            } else {
-                "SAVEPOINT member"
-            },
-        )
-        .await?;
+        tx.database_clock = B::begin(tx.pool_connection(), first).await?;
         Ok(tx)
     }
 
     /// Waits for the transactions in flight, commits a group still open, logs
-    /// the tally and takes the writer connection out, so that later
-    /// transactions fail with `PoolClosed`; the caller gives it back to its
-    /// pool by dropping it.
-    pub async fn close(&self) -> Option<PoolConnection<Sqlite>> {
+    /// the tally and gives the writer connection back to its pool; later
+    /// transactions fail with `PoolClosed`.
+    pub async fn close(&self) {
         let mut group = self.0.group.lock().await;
         group.commit_waiting().await;
         let Tally { groups, members } = group.committed;
         tracing::info!(groups, members, "writer closed: group commits");
-        let conn = group.conn.take();
+        group.closed = true;
+        group.conn = None;
         self.0.commit_due.notify_one();
-        conn
+    }
+
+    /// The groups and members committed so far.
+    #[cfg(test)]
+    async fn tally(&self) -> Tally {
+        self.0.group.lock().await.committed
     }
 }
 
-impl Drop for Shared {
+impl<B: Backend> Drop for Shared<B> {
     fn drop(&mut self) {
         // Lets the committer see that the writer is gone.
         self.commit_due.notify_one();
@@ -253,28 +296,32 @@ impl Drop for Shared {
 /// left). It keeps one handle on the group for its whole life, so the handles
 /// on the group are the writer's, the committer's and those of the
 /// transactions holding or queued for the lock.
-async fn committer(group: Arc<Mutex<Group>>, writer: Weak<Shared>, commit_due: Arc<Notify>) {
+async fn committer<B: Backend>(
+    group: Arc<Mutex<Group<B>>>,
+    writer: Weak<Shared<B>>,
+    commit_due: Arc<Notify>,
+) {
     loop {
         commit_due.notified().await;
         if writer.strong_count() == 0 {
             return;
         }
         let mut group = group.lock().await;
-        if group.conn.is_none() {
+        if group.closed {
             return;
         }
         group.commit_waiting().await;
     }
 }
 
-impl WriteTransaction {
+impl<B: Backend> WriteTransaction<B> {
     /// Ends this transaction's part and returns once the group holding it is
-    /// committed (on disk under `synchronous = FULL`).
+    /// committed (on disk under full durability).
     pub async fn commit(mut self) -> Result<(), sqlx::Error> {
         if !self.first {
             // On failure (SQLite rolled the outer transaction back, or the
             // connection broke) the drop of `self` fails the whole group.
-            run(&mut self, "RELEASE member").await?;
+            B::execute(self.pool_connection(), "RELEASE member").await?;
         }
         let mut guard = self
             .guard
@@ -291,14 +338,23 @@ impl WriteTransaction {
         }
     }
 
-    fn conn_ref(&self) -> &Group {
+    /// The database's clock as this transaction began, on a backend whose
+    /// clock decides leases (PostgreSQL); `None` on SQLite.
+    pub fn database_clock(&self) -> Option<Timestamp> {
+        self.database_clock
+    }
+
+    fn pool_connection(&mut self) -> &mut PoolConnection<B::Db> {
         self.guard
-            .as_ref()
+            .as_mut()
             .expect("a live transaction holds the writer")
+            .conn
+            .as_mut()
+            .expect("a transaction began on an open writer")
     }
 }
 
-impl Drop for WriteTransaction {
+impl<B: Backend> Drop for WriteTransaction<B> {
     fn drop(&mut self) {
         let Some(mut guard) = self.guard.take() else {
             return;
@@ -312,24 +368,21 @@ impl Drop for WriteTransaction {
     }
 }
 
-impl Deref for WriteTransaction {
-    type Target = Connection;
-    fn deref(&self) -> &Connection {
-        self.conn_ref()
+impl<B: Backend> Deref for WriteTransaction<B> {
+    type Target = <B::Db as sqlx::Database>::Connection;
+    fn deref(&self) -> &Self::Target {
+        self.guard
+            .as_ref()
+            .expect("a live transaction holds the writer")
             .conn
             .as_deref()
             .expect("a transaction began on an open writer")
     }
 }
 
-impl DerefMut for WriteTransaction {
-    fn deref_mut(&mut self) -> &mut Connection {
-        self.guard
-            .as_mut()
-            .expect("a live transaction holds the writer")
-            .conn
-            .as_deref_mut()
-            .expect("a transaction began on an open writer")
+impl<B: Backend> DerefMut for WriteTransaction<B> {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        self.pool_connection()
     }
 }
 
@@ -338,20 +391,28 @@ mod tests {
     use std::sync::Arc;
     use std::time::{Duration, Instant};
 
-    use super::{GroupWriter, Tally};
+    use super::{Backend, GroupWriter, Tally};
     use crate::store::sql::{query, query_scalar};
-    use crate::store::test_support::fresh_store;
+    use crate::store::test_support::{fresh_postgres_store, fresh_store};
     use crate::store::{Database, Store};
 
-    fn writer(store: &Store) -> &GroupWriter {
-        match &store.0 {
-            Database::Sqlite(db) => &db.writer,
-            Database::Postgres(_) => unreachable!("fresh_store opens SQLite"),
-        }
-    }
-
-    async fn tally(store: &Store) -> Tally {
-        writer(store).0.group.lock().await.committed
+    /// Runs `check` with the writer of a fresh store of each backend (PostgreSQL
+    /// only where the test server is set).
+    macro_rules! on_both_backends {
+        ($check:ident) => {{
+            let (store, _dir) = fresh_store().await;
+            let Database::Sqlite(db) = &store.0 else {
+                unreachable!("fresh_store opens SQLite")
+            };
+            $check(&store, &db.writer).await;
+            if let Some((store, _guard)) = fresh_postgres_store().await {
+                let Database::Postgres(db) = &store.0 else {
+                    unreachable!("fresh_postgres_store opens PostgreSQL")
+                };
+                $check(&store, &db.writer).await;
+                store.close().await;
+            }
+        }};
     }
 
     async fn rows(store: &Store, table: &str) -> Vec<i64> {
@@ -367,9 +428,9 @@ mod tests {
     async fn scratch_tables(store: &Store) {
         let mut tx = store.begin_write().await.unwrap();
         for sql in [
-            "CREATE TABLE t (id INTEGER PRIMARY KEY)",
-            "CREATE TABLE child (id INTEGER PRIMARY KEY, \
-             t_id INTEGER REFERENCES t(id) DEFERRABLE INITIALLY DEFERRED)",
+            "CREATE TABLE t (id BIGINT PRIMARY KEY)",
+            "CREATE TABLE child (id BIGINT PRIMARY KEY, \
+             t_id BIGINT REFERENCES t(id) DEFERRABLE INITIALLY DEFERRED)",
         ] {
             query(sql).execute(&mut tx).await.unwrap();
         }
@@ -379,12 +440,13 @@ mod tests {
     /// Runs `members` concurrently, each queued for the writer while the test
     /// holds it, so that they all form one group; returns their outcomes in
     /// order.
-    async fn as_one_group(
+    async fn as_one_group<B: Backend>(
         store: &Store,
+        writer: &GroupWriter<B>,
         members: Vec<Vec<&'static str>>,
     ) -> Vec<Result<(), String>> {
-        let held = writer(store).0.group.clone().lock_owned().await;
-        let queued_before = Arc::strong_count(&writer(store).0.group);
+        let held = writer.0.group.clone().lock_owned().await;
+        let queued_before = Arc::strong_count(&writer.0.group);
         let count = members.len();
         let mut handles = Vec::new();
         for statements in members {
@@ -402,7 +464,7 @@ mod tests {
         }
         // Each member waiting for the lock holds a handle on it.
         let deadline = Instant::now() + Duration::from_secs(10);
-        while Arc::strong_count(&writer(store).0.group) < queued_before + count {
+        while Arc::strong_count(&writer.0.group) < queued_before + count {
             assert!(Instant::now() < deadline, "members never queued");
             tokio::task::yield_now().await;
         }
@@ -414,14 +476,13 @@ mod tests {
         outcomes
     }
 
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn queued_writers_share_one_commit_and_a_failed_one_rolls_back_alone() {
-        let (store, _dir) = fresh_store().await;
-        scratch_tables(&store).await;
-        let before = tally(&store).await;
+    async fn queued_writers_share_one_commit<B: Backend>(store: &Store, writer: &GroupWriter<B>) {
+        scratch_tables(store).await;
+        let before = writer.tally().await;
         let epoch = store.rollback_epoch();
         let outcomes = as_one_group(
-            &store,
+            store,
+            writer,
             vec![
                 vec!["INSERT INTO t (id) VALUES (1)"],
                 // Its first insert lands, its second fails whichever order the
@@ -435,17 +496,16 @@ mod tests {
         )
         .await;
         assert!(outcomes[0].is_ok() && outcomes[2].is_ok(), "{outcomes:?}");
-        assert!(
-            outcomes[1].as_ref().unwrap_err().contains("UNIQUE"),
-            "{outcomes:?}"
-        );
+        let error = outcomes[1].as_ref().unwrap_err().to_lowercase();
+        assert!(error.contains("unique"), "{error}");
         // Acknowledged means visible to every read connection.
-        assert_eq!(rows(&store, "t").await, vec![1, 3]);
-        // The failed member's rollback moves the epoch caches check.
-        assert_eq!(store.rollback_epoch(), epoch + 1);
-        let after = tally(&store).await;
+        assert_eq!(rows(store, "t").await, vec![1, 3]);
+        // On SQLite, whose row ids a rollback hands out again, the failed
+        // member's rollback moves the epoch caches check.
+        let moved = if store.is_shared() { 0 } else { 1 };
+        assert_eq!(store.rollback_epoch(), epoch + moved);
         assert_eq!(
-            after,
+            writer.tally().await,
             Tally {
                 groups: before.groups + 1,
                 members: before.members + 2
@@ -454,12 +514,19 @@ mod tests {
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn a_failed_commit_fails_every_member_and_keeps_nothing() {
-        let (store, _dir) = fresh_store().await;
-        scratch_tables(&store).await;
-        let epoch = store.rollback_epoch();
+    async fn queued_writers_share_one_commit_and_a_failed_one_rolls_back_alone() {
+        on_both_backends!(queued_writers_share_one_commit);
+    }
+
+    async fn a_failed_commit_fails_every_member<B: Backend>(
+        store: &Store,
+        writer: &GroupWriter<B>,
+    ) {
+        scratch_tables(store).await;
+        let rollbacks = writer.rollbacks();
         let outcomes = as_one_group(
-            &store,
+            store,
+            writer,
             vec![
                 vec!["INSERT INTO t (id) VALUES (1)"],
                 // A deferred foreign key is checked only by the group's COMMIT.
@@ -469,23 +536,27 @@ mod tests {
         )
         .await;
         for outcome in &outcomes {
-            let error = outcome.as_ref().unwrap_err();
+            let error = outcome.as_ref().unwrap_err().to_lowercase();
             assert!(error.contains("group commit failed"), "{error}");
-            assert!(error.contains("FOREIGN KEY"), "{error}");
+            assert!(error.contains("foreign key"), "{error}");
         }
-        assert!(rows(&store, "t").await.is_empty());
-        assert!(rows(&store, "child").await.is_empty());
-        assert!(store.rollback_epoch() > epoch);
+        assert!(rows(store, "t").await.is_empty());
+        assert!(rows(store, "child").await.is_empty());
+        assert!(writer.rollbacks() > rollbacks);
         // The writer carries on with the next group.
-        let outcomes = as_one_group(&store, vec![vec!["INSERT INTO t (id) VALUES (5)"]]).await;
+        let outcomes =
+            as_one_group(store, writer, vec![vec!["INSERT INTO t (id) VALUES (5)"]]).await;
         assert_eq!(outcomes, vec![Ok(())]);
-        assert_eq!(rows(&store, "t").await, vec![5]);
+        assert_eq!(rows(store, "t").await, vec![5]);
     }
 
-    #[tokio::test]
-    async fn a_dropped_first_member_rolls_back_and_close_refuses_later_writes() {
-        let (store, _dir) = fresh_store().await;
-        scratch_tables(&store).await;
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_failed_commit_fails_every_member_and_keeps_nothing() {
+        on_both_backends!(a_failed_commit_fails_every_member);
+    }
+
+    async fn a_dropped_first_member_rolls_back<B: Backend>(store: &Store, _: &GroupWriter<B>) {
+        scratch_tables(store).await;
         let mut tx = store.begin_write().await.unwrap();
         query("INSERT INTO t (id) VALUES (7)")
             .execute(&mut tx)
@@ -498,9 +569,49 @@ mod tests {
             .await
             .unwrap();
         tx.commit().await.unwrap();
-        assert_eq!(rows(&store, "t").await, vec![8]);
+        assert_eq!(rows(store, "t").await, vec![8]);
         store.close().await;
         let error = store.begin_write().await.unwrap_err();
         assert!(error.to_string().contains("closed"), "{error}");
+    }
+
+    #[tokio::test]
+    async fn a_dropped_first_member_rolls_back_and_close_refuses_later_writes() {
+        on_both_backends!(a_dropped_first_member_rolls_back);
+    }
+
+    /// A connection that breaks under an open group (its backend is
+    /// terminated) fails that group only: the next group runs on a fresh
+    /// connection from the pool.
+    #[tokio::test]
+    async fn a_broken_writer_connection_is_replaced_by_the_next_group() {
+        let Some((store, _guard)) = fresh_postgres_store().await else {
+            return;
+        };
+        scratch_tables(&store).await;
+        let mut tx = store.begin_write().await.unwrap();
+        let backend: i64 = query_scalar("SELECT pg_backend_pid()::bigint")
+            .fetch_one(&mut tx)
+            .await
+            .unwrap();
+        query("INSERT INTO t (id) VALUES (1)")
+            .execute(&mut tx)
+            .await
+            .unwrap();
+        let terminated: bool = query_scalar("SELECT pg_terminate_backend($1::integer)")
+            .bind(backend)
+            .fetch_one(&mut store.read().await.unwrap())
+            .await
+            .unwrap();
+        assert!(terminated);
+        assert!(tx.commit().await.is_err());
+        let mut tx = store.begin_write().await.unwrap();
+        query("INSERT INTO t (id) VALUES (2)")
+            .execute(&mut tx)
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(rows(&store, "t").await, vec![2]);
+        store.close().await;
     }
 }

@@ -75,11 +75,11 @@ pub struct GroupBackend;
 impl group_commit::Backend for GroupBackend {
     type Db = Postgres;
 
-    fn execute<'c>(
-        conn: &'c mut PoolConnection<Postgres>,
+    async fn execute(
+        conn: &mut PoolConnection<Postgres>,
         sql: &'static str,
-    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
-        async move { sqlx::query(sql).execute(&mut **conn).await.map(drop) }
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(sql).execute(&mut **conn).await.map(drop)
     }
 
     fn begin<'c>(

@@ -37,11 +37,11 @@ pub struct GroupBackend;
 impl group_commit::Backend for GroupBackend {
     type Db = Sqlite;
 
-    fn execute<'c>(
-        conn: &'c mut PoolConnection<Sqlite>,
+    async fn execute(
+        conn: &mut PoolConnection<Sqlite>,
         sql: &'static str,
-    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
-        async move { sqlx::query(sql).execute(&mut **conn).await.map(drop) }
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(sql).execute(&mut **conn).await.map(drop)
     }
 
     /// `BEGIN IMMEDIATE` or `SAVEPOINT member`; SQLite has no clock of its own

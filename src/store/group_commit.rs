@@ -56,12 +56,12 @@ pub trait Backend: Send + Sync + 'static {
     ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c;
 
     /// Opens the group's outer transaction (`first`) or a member's savepoint
-    /// in it, and returns the database's clock as the member began when the
-    /// backend has one that decides leases (PostgreSQL), else `None`.
+    /// in it, and returns the time the member began: the database's clock where
+    /// it decides leases (PostgreSQL), else the process clock.
     fn begin<'c>(
         conn: &'c mut PoolConnection<Self::Db>,
         first: bool,
-    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c;
+    ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c;
 }
 
 /// The writer connection with its group state, behind the FIFO lock.
@@ -120,8 +120,8 @@ pub struct WriteTransaction<B: Backend> {
     guard: Option<OwnedMutexGuard<Group<B>>>,
     /// Whether this transaction opened the outer transaction (and so has no savepoint).
     first: bool,
-    /// The database's clock as this transaction began, where the backend has one.
-    database_clock: Option<Timestamp>,
+    /// When this transaction began, by the backend's clock ([`Backend::begin`]).
+    began_at: Timestamp,
     writer: GroupWriter<B>,
 }
 
@@ -256,10 +256,11 @@ impl<B: Backend> GroupWriter<B> {
         let mut tx = WriteTransaction {
             guard: Some(guard),
             first,
-            database_clock: None,
+            // Replaced by the backend's time once the statement has run.
+            began_at: Timestamp::now(),
             writer: self.clone(),
         };
-        tx.database_clock = B::begin(tx.pool_connection(), first).await?;
+        tx.began_at = B::begin(tx.pool_connection(), first).await?;
         Ok(tx)
     }
 
@@ -338,10 +339,9 @@ impl<B: Backend> WriteTransaction<B> {
         }
     }
 
-    /// The database's clock as this transaction began, on a backend whose
-    /// clock decides leases (PostgreSQL); `None` on SQLite.
-    pub fn database_clock(&self) -> Option<Timestamp> {
-        self.database_clock
+    /// When this transaction began, by the backend's clock ([`Backend::begin`]).
+    pub fn began_at(&self) -> Timestamp {
+        self.began_at
     }
 
     fn pool_connection(&mut self) -> &mut PoolConnection<B::Db> {

@@ -315,12 +315,15 @@ impl WriteTransaction {
     /// The time that decides leases and stamps the rows this transaction
     /// writes: on PostgreSQL the database's clock as the transaction took the
     /// write lock (one clock for every instance); on SQLite, one machine's
-    /// database, the process clock now.
+    /// database, the process clock as the transaction began.
     pub fn now(&self) -> Timestamp {
         match &(self.0).0 {
-            Handle::PostgresWrite(tx) => tx.database_clock().unwrap_or_else(Timestamp::now),
+            Handle::SqliteWrite(tx) => tx.began_at(),
+            Handle::PostgresWrite(tx) => tx.began_at(),
             Handle::PostgresRowLocked(tx) => tx.now,
-            _ => Timestamp::now(),
+            Handle::SqliteRead(_) | Handle::PostgresRead(_) => {
+                unreachable!("a write transaction holds a write handle")
+            }
         }
     }
 }

@@ -33,9 +33,7 @@ impl Dialect {
             Dialect::Postgres => String::new(),
         }
     }
-}
 
-impl Dialect {
     /// The clause that makes a `SELECT` lock the rows it returns and pass over
     /// rows other transactions hold (PostgreSQL); nothing on SQLite, whose one
     /// writer runs one claim at a time.

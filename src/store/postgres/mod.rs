@@ -13,10 +13,9 @@
 //! and heartbeats lock their own rows instead ([`Database::begin_row_locked`]).
 //! `Durability::Normal` turns `synchronous_commit` off for the sessions.
 
+use std::future::Future;
 use std::str::FromStr;
 use std::time::Duration;
-
-use std::future::Future;
 
 use sqlx::migrate::Migrator;
 use sqlx::pool::PoolConnection;
@@ -85,13 +84,11 @@ impl group_commit::Backend for GroupBackend {
     fn begin<'c>(
         conn: &'c mut PoolConnection<Postgres>,
         first: bool,
-    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c {
+    ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
         let sql = if first { BEGIN_GROUP } else { BEGIN_MEMBER };
         async move {
             let text = begin_with_clock(conn, sql).await?;
-            parse_clock(&text)
-                .map(Some)
-                .map_err(|error| sqlx::Error::Decode(error.to_string().into()))
+            parse_clock(&text).map_err(|error| sqlx::Error::Decode(error.to_string().into()))
         }
     }
 }

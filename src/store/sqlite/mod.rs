@@ -44,18 +44,18 @@ impl group_commit::Backend for GroupBackend {
         sqlx::query(sql).execute(&mut **conn).await.map(drop)
     }
 
-    /// `BEGIN IMMEDIATE` or `SAVEPOINT member`; SQLite has no clock of its own
-    /// (one machine's database: the process clock decides).
+    /// `BEGIN IMMEDIATE` or `SAVEPOINT member`, then the process clock (one
+    /// machine's database: its clock decides).
     fn begin<'c>(
         conn: &'c mut PoolConnection<Sqlite>,
         first: bool,
-    ) -> impl Future<Output = Result<Option<Timestamp>, sqlx::Error>> + Send + 'c {
+    ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
         let sql = if first {
             "BEGIN IMMEDIATE"
         } else {
             "SAVEPOINT member"
         };
-        async move { Self::execute(conn, sql).await.map(|()| None) }
+        async move { Self::execute(conn, sql).await.map(|()| Timestamp::now()) }
     }
 }
 

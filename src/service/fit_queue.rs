@@ -73,6 +73,22 @@ impl FitStop {
         self.shutdown.is_cancelled() || self.lease_lost.is_cancelled()
     }
 
+    /// Runs `fit` on the blocking pool, handing it a clone of this stop to poll
+    /// between iterations; returns what it returned, or why it stopped early.
+    pub async fn run_blocking<T: Send + 'static>(
+        &self,
+        fit: impl FnOnce(FitStop) -> T + Send + 'static,
+    ) -> Result<T, FitEnd> {
+        let raised = self.clone();
+        let outcome = tokio::task::spawn_blocking(move || fit(raised))
+            .await
+            .map_err(|e| FitEnd::Failed(format!("the fit panicked: {e}")))?;
+        match self.end() {
+            Some(end) => Err(end),
+            None => Ok(outcome),
+        }
+    }
+
     /// Why the fit stopped, once it stopped early (or `None` to carry on).
     pub fn end(&self) -> Option<FitEnd> {
         if self.lease_lost.is_cancelled() {

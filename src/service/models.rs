@@ -273,26 +273,22 @@ impl App {
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, FitProgress::default());
         let progress = self.model_progress.clone();
-        let raised = stop.clone();
         let started = Instant::now();
-        let fit = tokio::task::spawn_blocking(move || {
-            fit_model(&settings, plan.margin, plan.seed, data, |step| {
-                progress.write().unwrap_or_else(|e| e.into_inner()).insert(
-                    id,
-                    FitProgress {
-                        iterations: step.step as i64,
-                        log_likelihood: step.objective.is_finite().then_some(step.objective),
-                        kl: step.kl.filter(|kl| kl.is_finite()),
-                    },
-                );
-                !raised.is_raised()
+        let fit = stop
+            .run_blocking(move |raised| {
+                fit_model(&settings, plan.margin, plan.seed, data, |step| {
+                    progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                        id,
+                        FitProgress {
+                            iterations: step.step as i64,
+                            log_likelihood: step.objective.is_finite().then_some(step.objective),
+                            kl: step.kl.filter(|kl| kl.is_finite()),
+                        },
+                    );
+                    !raised.is_raised()
+                })
             })
-        })
-        .await
-        .map_err(|e| format!("the fit panicked: {e}"))?;
-        if let Some(end) = stop.end() {
-            return Err(end);
-        }
+            .await?;
         let fit = fit?;
         let mut fitted = fit.stored;
         fitted.summary.trajectory_rmse = self

@@ -261,27 +261,23 @@ impl App {
         let seed = record.seed;
         let started = Instant::now();
         let progress = self.perception_progress.clone();
-        let raised = stop.clone();
         let (shape, images, latents) = (data.shape, data.images.clone(), data.latents.clone());
-        let fitted = tokio::task::spawn_blocking(move || {
-            perception::fit(&settings, shape, &images, &latents, seed, |step| {
-                progress.write().unwrap_or_else(|e| e.into_inner()).insert(
-                    id,
-                    PerceptionProgress {
-                        phase: step.phase.to_owned(),
-                        epoch: step.epoch as u64,
-                        epochs: step.epochs as u64,
-                        loss: step.loss.filter(|l| l.is_finite()),
-                    },
-                );
-                !raised.is_raised()
+        let fitted = stop
+            .run_blocking(move |raised| {
+                perception::fit(&settings, shape, &images, &latents, seed, |step| {
+                    progress.write().unwrap_or_else(|e| e.into_inner()).insert(
+                        id,
+                        PerceptionProgress {
+                            phase: step.phase.to_owned(),
+                            epoch: step.epoch as u64,
+                            epochs: step.epochs as u64,
+                            loss: step.loss.filter(|l| l.is_finite()),
+                        },
+                    );
+                    !raised.is_raised()
+                })
             })
-        })
-        .await
-        .map_err(|e| format!("the fit panicked: {e}"))?;
-        if let Some(end) = stop.end() {
-            return Err(end);
-        }
+            .await?;
         let (model, report) = fitted.map_err(|e| format!("the fit failed: {e}"))?;
         let summary = self.perception_summary(&task, &data, &report).await?;
         let fit_ms = started.elapsed().as_millis() as i64;

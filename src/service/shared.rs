@@ -295,13 +295,20 @@ impl App {
         .await?;
         drop(reader);
         // A transfer's cap is the `max_iters` its settings were given at creation.
-        let transfer_iters = base.as_ref().map(|_| {
-            settings
-                .options
-                .get("max_iters")
-                .and_then(Value::as_u64)
-                .unwrap_or(500) as usize
-        });
+        let transfer_iters = match base {
+            Some(_) => Some(
+                settings
+                    .options
+                    .get("max_iters")
+                    .and_then(Value::as_u64)
+                    .ok_or_else(|| {
+                        ServiceError::Internal(
+                            "a shared-gplvm transfer was queued without its max_iters".into(),
+                        )
+                    })? as usize,
+            ),
+            None => None,
+        };
         Ok(FitData {
             pairing: Some(Pairing {
                 source_task: source_id,

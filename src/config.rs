@@ -38,7 +38,8 @@ pub struct ServeConfig {
     /// Read connections in the pool (writes use one dedicated connection).
     #[arg(long, env = "APPRENTICE_READ_CONNECTIONS", default_value_t = 4)]
     pub read_connections: u32,
-    /// How often the reaper expires lapsed leases, in milliseconds.
+    /// How often the reaper expires lapsed leases (and, on PostgreSQL, checks
+    /// whether the trials table's planner statistics are due), in milliseconds.
     #[arg(long, env = "APPRENTICE_REAPER_INTERVAL_MS", default_value_t = 1000)]
     pub reaper_interval_ms: u64,
     /// Default trial lease in seconds, for runs that do not set `lease_seconds`.

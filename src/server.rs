@@ -116,7 +116,8 @@ pub async fn serve_until(
     Ok(())
 }
 
-/// Expires lapsed leases every `interval` until told to stop.
+/// Expires lapsed leases, and refreshes the trials table's planner statistics
+/// when due (PostgreSQL), every `interval` until told to stop.
 async fn reap_leases(app: App, interval: Duration, mut stop: watch::Receiver<bool>) {
     let mut ticker = tokio::time::interval(interval);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -125,6 +126,9 @@ async fn reap_leases(app: App, interval: Duration, mut stop: watch::Receiver<boo
             _ = ticker.tick() => {
                 if let Err(error) = app.expire_lapsed_leases().await {
                     tracing::warn!(%error, "lease reaper failed; retrying next tick");
+                }
+                if let Err(error) = app.refresh_statistics().await {
+                    tracing::warn!(%error, "statistics refresh failed; retrying next tick");
                 }
             }
             _ = stop.changed() => return,

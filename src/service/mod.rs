@@ -212,11 +212,23 @@ impl App {
         // Taken before the reads: a rollback after them moves it, and the
         // entry cached below is then never trusted.
         let epoch = self.store.rollback_epoch();
-        let id = store::optimizer_states::latest_id(conn, run_id)
-            .await?
-            .ok_or_else(|| {
-                ServiceError::Internal(format!("run {run_id} has no optimiser state"))
-            })?;
+        let id = store::optimizer_states::latest_id(conn, run_id).await?;
+        self.snapshot_state(conn, run_id, id, epoch).await
+    }
+
+    /// The state of a run's snapshot `id` (the newest, read on `conn` after the
+    /// store's rollback epoch was `epoch`), from the cache when it holds that
+    /// snapshot.
+    async fn snapshot_state(
+        &self,
+        conn: &mut store::Connection,
+        run_id: i64,
+        id: Option<i64>,
+        epoch: u64,
+    ) -> ServiceResult<(i64, Arc<OptimizerState>)> {
+        let id = id.ok_or_else(|| {
+            ServiceError::Internal(format!("run {run_id} has no optimiser state"))
+        })?;
         let cached = self
             .states
             .read()

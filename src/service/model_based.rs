@@ -212,8 +212,12 @@ impl App {
         let guard = slot.ask.clone().lock_owned().await;
         drop(slot.refit.lock().await);
         let mut conn = self.store.read().await?;
-        let state = self.optimizer_state(&mut conn, run_id).await?;
-        let number = store::trials::next_number(&mut conn, run_id).await?;
+        let epoch = self.store.rollback_epoch();
+        let position = store::trials::ask_position(&mut conn, run_id).await?;
+        let (_, state) = self
+            .snapshot_state(&mut conn, run_id, position.snapshot, epoch)
+            .await?;
+        let number = position.number;
         let data = self
             .observations(&mut conn, run_id, run, hooks.uses_demonstrations(&state))
             .await?;

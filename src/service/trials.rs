@@ -44,9 +44,11 @@ impl App {
                 ),
                 None => None,
             };
+            let epoch = self.store.rollback_epoch();
             let mut tx = self.store.begin_write().await?;
             let now = tx.now();
-            let number = store::trials::next_number(&mut tx, run_id).await?;
+            let position = store::trials::ask_position(&mut tx, run_id).await?;
+            let number = position.number;
             let proposal = match &model_proposal {
                 Some(model) if model.number != number => {
                     tracing::debug!(
@@ -61,7 +63,9 @@ impl App {
                     generation: model.generation,
                 },
                 None => {
-                    let state = self.optimizer_state(&mut tx, run_id).await?;
+                    let (_, state) = self
+                        .snapshot_state(&mut tx, run_id, position.snapshot, epoch)
+                        .await?;
                     state
                         .ask(run.seed, number as u64, &request.context)
                         .map_err(|e| {
@@ -136,13 +140,18 @@ impl App {
             errors.into_result()?;
         }
         let run = self.run_spec(run_id).await?;
+        let epoch = self.store.rollback_epoch();
         let mut tx = self.store.begin_write().await?;
         // Taken under the writer (on PostgreSQL the database's clock as the
         // write lock was taken), so completion times follow commit order and
         // a reader's (completed_at, id) cursor never skips a later commit.
         let now = tx.now();
-        let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
-        let state = self.optimizer_state(&mut tx, run_id).await?;
+        let (trial, snapshot) = store::trials::get_with_snapshot(&mut tx, run_id, trial_id)
+            .await?
+            .ok_or_else(|| no_trial(run_id, trial_id))?;
+        let (_, state) = self
+            .snapshot_state(&mut tx, run_id, snapshot, epoch)
+            .await?;
         if let Some(message) = state.reward_error(request.reward) {
             let mut errors = FieldErrors::default();
             errors.push("reward", message);
@@ -277,9 +286,7 @@ impl App {
         let run = self.run_spec(run_id).await?;
         let mut trial = store::trials::get(&mut *self.store.read().await?, run_id, trial_id)
             .await?
-            .ok_or_else(|| {
-                ServiceError::NotFound(format!("no trial {trial_id} in run {run_id}"))
-            })?;
+            .ok_or_else(|| no_trial(run_id, trial_id))?;
         if include_trajectory {
             trial.trajectory = self.trajectory_of(&run.task, &trial.weights).await?;
         }
@@ -321,6 +328,14 @@ impl App {
         Ok(expired)
     }
 
+    /// Refreshes the database's planner statistics of the trials table when
+    /// enough of it changed (the reaper calls this; see
+    /// [`store::Store::refresh_statistics`]).
+    pub async fn refresh_statistics(&self) -> ServiceResult<()> {
+        self.store.refresh_statistics().await?;
+        Ok(())
+    }
+
     async fn trial_in(
         &self,
         tx: &mut store::Connection,
@@ -329,8 +344,13 @@ impl App {
     ) -> ServiceResult<Trial> {
         store::trials::get(tx, run_id, trial_id)
             .await?
-            .ok_or_else(|| ServiceError::NotFound(format!("no trial {trial_id} in run {run_id}")))
+            .ok_or_else(|| no_trial(run_id, trial_id))
     }
+}
+
+/// The error for a trial id the run does not have.
+fn no_trial(run_id: i64, trial_id: i64) -> ServiceError {
+    ServiceError::NotFound(format!("no trial {trial_id} in run {run_id}"))
 }
 
 /// True when the trial's lease ended before `now`.

@@ -96,7 +96,7 @@ async fn lease_at(
     generation: i64,
 ) -> i64 {
     let mut tx = store.begin_write().await.unwrap();
-    let number = trials::next_number(&mut tx, run_id).await.unwrap();
+    let number = trials::ask_position(&mut tx, run_id).await.unwrap().number;
     let record = NewTrialRecord {
         run_id,
         number,
@@ -782,7 +782,13 @@ async fn trials_are_numbered_transitioned_and_listed(store: &Store) {
     drop(conn);
 
     let mut tx = store.begin_write().await.unwrap();
-    assert_eq!(trials::next_number(&mut tx, run_id).await.unwrap(), 4);
+    assert_eq!(
+        trials::ask_position(&mut tx, run_id).await.unwrap(),
+        trials::AskPosition {
+            number: 4,
+            snapshot: None
+        }
+    );
     let metadata = serde_json::Map::from_iter([("k".to_owned(), serde_json::json!(1))]);
     let told = Outcome::Completed {
         reward: -1.5,
@@ -953,6 +959,25 @@ async fn optimizer_state_snapshots_are_append_only(store: &Store) {
         .unwrap()
         .unwrap();
     assert_ne!(latest, first);
+    assert_eq!(
+        trials::ask_position(&mut conn, run_id).await.unwrap(),
+        trials::AskPosition {
+            number: 1,
+            snapshot: Some(latest)
+        }
+    );
+    drop(conn);
+    let trial_id = lease(store, run_id, Timestamp::now()).await;
+    let mut conn = store.read().await.unwrap();
+    let (trial, snapshot) = trials::get_with_snapshot(&mut conn, run_id, trial_id)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((trial.id, snapshot), (trial_id, Some(latest)));
+    assert!(trials::get_with_snapshot(&mut conn, run_id + 1, trial_id)
+        .await
+        .unwrap()
+        .is_none());
     assert_eq!(
         optimizer_states::get(&mut conn, first).await.unwrap(),
         Some((1, r#"{"g":0}"#.to_owned()))

@@ -7,8 +7,10 @@
 //! `BEGIN IMMEDIATE`; PostgreSQL: `BEGIN` and the write lock every instance
 //! takes, see [`super::postgres`]); each later one runs inside it under its own
 //! `SAVEPOINT member`. A transaction's [`WriteTransaction::commit`] ends its
-//! part (nothing for the first, `RELEASE member` for the others), hands the
-//! connection to the next queued transaction and waits: a committer task queues
+//! part, hands the connection to the next queued transaction and waits; the
+//! `RELEASE member` of its savepoint is sent with the statement that comes next
+//! on the connection (the next member's `SAVEPOINT`, or the `COMMIT`), so a
+//! member costs no round trip of its own to end. A committer task queues
 //! for the connection behind every transaction already waiting (the lock is
 //! FIFO), so when it gets the connection the group is everyone who was queued,
 //! and it runs one `COMMIT` for all of them. Only after that `COMMIT` succeeded
@@ -21,10 +23,14 @@
 //! A member that fails or is dropped rolls back its own part only (`ROLLBACK TO
 //! member`, or the whole outer transaction when it is the group's first and
 //! only member); the others are unaffected. A failed `COMMIT`, or a savepoint
-//! statement that fails (SQLite rolled the outer transaction back by itself, or
-//! the connection broke), rolls the group back and fails every member still
-//! waiting; the connection then goes back to its pool, and the next group takes
-//! a connection from the pool again (a fresh one, when that one was broken).
+//! statement that fails (SQLite rolled the outer transaction back by itself,
+//! PostgreSQL's transaction was aborted by an error somebody ignored, or the
+//! connection broke), rolls the group back and fails every member still
+//! waiting: a `RELEASE` that fails, whether it ran alone or ahead of the next
+//! member's `SAVEPOINT` or of the `COMMIT`, fails the whole group, because the
+//! savepoint it was to end may still be there for a `ROLLBACK TO` to undo. The
+//! connection then goes back to its pool, and the next group takes a
+//! connection from the pool again (a fresh one, when that one was broken).
 //!
 //! Inside a group a member sees the writes of the members before it, as it
 //! would if they had committed just before it began; if the group then fails,
@@ -55,13 +61,33 @@ pub trait Backend: Send + Sync + 'static {
         sql: &'static str,
     ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c;
 
-    /// Opens the group's outer transaction (`first`) or a member's savepoint
-    /// in it, and returns the time the member began: the database's clock where
-    /// it decides leases (PostgreSQL), else the process clock.
+    /// Opens the group's outer transaction or a member's savepoint in it, and
+    /// returns the time the member began: the database's clock where it decides
+    /// leases (PostgreSQL), else the process clock.
     fn begin<'c>(
         conn: &'c mut PoolConnection<Self::Db>,
-        first: bool,
+        opening: Opening,
     ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c;
+
+    /// `COMMIT`s the outer transaction, after `RELEASE member` when
+    /// `release_last` (the last member's savepoint is still open).
+    fn commit<'c>(
+        conn: &'c mut PoolConnection<Self::Db>,
+        release_last: bool,
+    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c;
+}
+
+/// What a write transaction's first statement opens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Opening {
+    /// The group's outer transaction.
+    Group,
+    /// A member's savepoint inside it; `release_previous`: the member before
+    /// it committed its part and its savepoint is released first.
+    Member {
+        /// `RELEASE member` comes first.
+        release_previous: bool,
+    },
 }
 
 /// The writer connection with its group state, behind the FIFO lock.
@@ -75,6 +101,9 @@ struct Group<B: Backend> {
     closed: bool,
     /// An outer transaction is open on `conn`.
     open: bool,
+    /// The last member committed its part and its savepoint is not released
+    /// yet: the next statement on `conn` releases it.
+    release_due: bool,
     /// Members whose part is done and who wait for the group's `COMMIT`.
     waiting: Vec<oneshot::Sender<Verdict>>,
     /// Groups committed, and the members they held, since the writer opened.
@@ -120,6 +149,9 @@ pub struct WriteTransaction<B: Backend> {
     guard: Option<OwnedMutexGuard<Group<B>>>,
     /// Whether this transaction opened the outer transaction (and so has no savepoint).
     first: bool,
+    /// Its opening statement releases the previous member's savepoint and has
+    /// not yet succeeded: if it fails or is dropped, the whole group fails.
+    releasing: bool,
     /// When this transaction began, by the backend's clock ([`Backend::begin`]).
     began_at: Timestamp,
     writer: GroupWriter<B>,
@@ -142,8 +174,9 @@ impl<B: Backend> Group<B> {
         if !self.open {
             return;
         }
+        let release_last = std::mem::take(&mut self.release_due);
         let outcome = match self.conn() {
-            Ok(conn) => B::execute(conn, "COMMIT").await,
+            Ok(conn) => B::commit(conn, release_last).await,
             Err(e) => Err(e),
         };
         self.open = false;
@@ -180,6 +213,7 @@ impl<B: Backend> Group<B> {
     async fn roll_back_outer(&mut self) {
         self.rollbacks.fetch_add(1, Ordering::SeqCst);
         self.open = false;
+        self.release_due = false;
         if let Some(mut conn) = self.conn.take() {
             // Fails harmlessly when SQLite already rolled the transaction back.
             let _ = B::execute(&mut conn, "ROLLBACK").await;
@@ -217,6 +251,7 @@ impl<B: Backend> GroupWriter<B> {
             pool,
             closed: false,
             open: false,
+            release_due: false,
             waiting: Vec::new(),
             committed: Tally::default(),
             rollbacks: rollbacks.clone(),
@@ -250,17 +285,29 @@ impl<B: Backend> GroupWriter<B> {
             guard.conn = Some(guard.pool.acquire().await?);
         }
         let first = !guard.open;
+        let opening = if first {
+            Opening::Group
+        } else {
+            Opening::Member {
+                release_previous: std::mem::take(&mut guard.release_due),
+            }
+        };
         // Marked open before the statement runs: if this future is dropped
         // mid-statement, the transaction's drop rolls back whatever ran.
         guard.open = true;
         let mut tx = WriteTransaction {
             guard: Some(guard),
             first,
+            releasing: opening
+                == Opening::Member {
+                    release_previous: true,
+                },
             // Replaced by the backend's time once the statement has run.
             began_at: Timestamp::now(),
             writer: self.clone(),
         };
-        tx.began_at = B::begin(tx.pool_connection(), first).await?;
+        tx.began_at = B::begin(tx.pool_connection(), opening).await?;
+        tx.releasing = false;
         Ok(tx)
     }
 
@@ -319,15 +366,12 @@ impl<B: Backend> WriteTransaction<B> {
     /// Ends this transaction's part and returns once the group holding it is
     /// committed (on disk under full durability).
     pub async fn commit(mut self) -> Result<(), sqlx::Error> {
-        if !self.first {
-            // On failure (SQLite rolled the outer transaction back, or the
-            // connection broke) the drop of `self` fails the whole group.
-            B::execute(self.pool_connection(), "RELEASE member").await?;
-        }
         let mut guard = self
             .guard
             .take()
             .expect("a live transaction holds the writer");
+        // Released by the next statement on the connection (see the module doc).
+        guard.release_due = !self.first;
         let (tell, verdict) = oneshot::channel();
         guard.waiting.push(tell);
         drop(guard);
@@ -359,11 +403,21 @@ impl<B: Backend> Drop for WriteTransaction<B> {
         let Some(mut guard) = self.guard.take() else {
             return;
         };
-        let first = self.first;
+        let (first, releasing) = (self.first, self.releasing);
         // The rollback needs the connection, which the guard keeps locked until
         // it is done; without a runtime (shutdown) the connection is closing anyway.
         if let Ok(runtime) = tokio::runtime::Handle::try_current() {
-            runtime.spawn(async move { guard.roll_back_member(first).await });
+            runtime.spawn(async move {
+                if releasing {
+                    // The previous member's savepoint may or may not have been
+                    // released: no `ROLLBACK TO` can be sure to undo only ours.
+                    guard
+                        .fail_group("a savepoint's release failed or was interrupted")
+                        .await;
+                } else {
+                    guard.roll_back_member(first).await;
+                }
+            });
         }
     }
 }
@@ -437,6 +491,9 @@ mod tests {
         tx.commit().await.unwrap();
     }
 
+    /// Marks a statement whose error the member ignores (an SQL comment).
+    const IGNORED: &str = "-- error ignored\n";
+
     /// Runs `members` concurrently, each queued for the writer while the test
     /// holds it, so that they all form one group; returns their outcomes in
     /// order.
@@ -454,10 +511,10 @@ mod tests {
             handles.push(tokio::spawn(async move {
                 let mut tx = store.begin_write().await.map_err(|e| e.to_string())?;
                 for sql in statements {
-                    query(sql)
-                        .execute(&mut tx)
-                        .await
-                        .map_err(|e| e.to_string())?;
+                    let outcome = query(sql).execute(&mut tx).await;
+                    if !sql.starts_with(IGNORED) {
+                        outcome.map_err(|e| e.to_string())?;
+                    }
                 }
                 tx.commit().await.map_err(|e| e.to_string())
             }));
@@ -578,6 +635,55 @@ mod tests {
     #[tokio::test]
     async fn a_dropped_first_member_rolls_back_and_close_refuses_later_writes() {
         on_both_backends!(a_dropped_first_member_rolls_back);
+    }
+
+    /// On PostgreSQL an error aborts the whole outer transaction, so a member
+    /// that ignores one and commits must not be acknowledged, nor may the
+    /// members around it (their writes went with the abort): the next
+    /// statement on the connection (the next member's `RELEASE` and
+    /// `SAVEPOINT`, or the `COMMIT`, which on an aborted transaction would
+    /// otherwise report a rollback as success) fails the whole group.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_ignored_error_on_postgres_fails_its_group_instead_of_a_silent_rollback() {
+        let Some((store, _guard)) = fresh_postgres_store().await else {
+            return;
+        };
+        let Database::Postgres(db) = &store.0 else {
+            unreachable!("fresh_postgres_store opens PostgreSQL")
+        };
+        scratch_tables(&store).await;
+        let ignored_duplicate = "-- error ignored\nINSERT INTO t (id) VALUES (2)";
+        // Alone: its COMMIT fails.
+        let outcomes = as_one_group(
+            &store,
+            &db.writer,
+            vec![vec!["INSERT INTO t (id) VALUES (2)", ignored_duplicate]],
+        )
+        .await;
+        assert!(outcomes[0].is_err(), "{outcomes:?}");
+        // In a group, first, in the middle or last (whichever order the members
+        // take the writer in): the whole group fails.
+        let outcomes = as_one_group(
+            &store,
+            &db.writer,
+            vec![
+                vec!["INSERT INTO t (id) VALUES (1)"],
+                vec!["INSERT INTO t (id) VALUES (2)", ignored_duplicate],
+                vec!["INSERT INTO t (id) VALUES (3)"],
+            ],
+        )
+        .await;
+        assert!(outcomes.iter().all(Result::is_err), "{outcomes:?}");
+        assert!(rows(&store, "t").await.is_empty());
+        let outcomes = as_one_group(
+            &store,
+            &db.writer,
+            vec![vec!["INSERT INTO t (id) VALUES (5)"]],
+        )
+        .await;
+        assert_eq!(outcomes, vec![Ok(())]);
+        assert_eq!(rows(&store, "t").await, vec![5]);
+        store.close().await;
     }
 
     /// A connection that breaks under an open group (its backend is

@@ -280,6 +280,17 @@ impl Store {
         }
     }
 
+    /// Keeps PostgreSQL's planner statistics of `trials` fresh enough to know
+    /// every busy run (see [`postgres::Database::refresh_statistics`]); `true`
+    /// when it analyzed. SQLite's planner reads no gathered statistics here:
+    /// the queries name their partial indexes.
+    pub async fn refresh_statistics(&self) -> StoreResult<bool> {
+        match &self.0 {
+            Database::Sqlite(_) => Ok(false),
+            Database::Postgres(db) => db.refresh_statistics().await,
+        }
+    }
+
     /// Whether several server instances may share this database (PostgreSQL),
     /// so start-up must leave other instances' work alone.
     pub fn is_shared(&self) -> bool {

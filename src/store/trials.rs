@@ -8,7 +8,7 @@
 
 use crate::store::sql::{query, query_scalar, Row};
 
-use super::sql::text_enum;
+use super::sql::{text_enum, Dialect};
 use crate::api::{Trial, TrialState};
 use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
 
@@ -33,9 +33,16 @@ pub struct NewTrialRecord {
     pub lease_expires_at: Timestamp,
 }
 
-const SELECT_TRIAL: &str = "SELECT id, run_id, number, state, context_json, latent_json,
+/// The columns [`trial_from_row`] reads, as a `SELECT` list.
+macro_rules! select_trial_columns {
+    () => {
+        "SELECT id, run_id, number, state, context_json, latent_json,
         weights_json, generation, worker, lease_expires_at, reward, success, late,
-        metadata_json, fail_reason, created_at, completed_at FROM trials";
+        metadata_json, fail_reason, created_at, completed_at"
+    };
+}
+const SELECT_TRIAL_COLUMNS: &str = select_trial_columns!();
+const SELECT_TRIAL: &str = concat!(select_trial_columns!(), " FROM trials");
 
 fn trial_from_row(row: &Row) -> StoreResult<Trial> {
     Ok(Trial {
@@ -60,47 +67,86 @@ fn trial_from_row(row: &Row) -> StoreResult<Trial> {
     })
 }
 
-/// The next ask number of a run (1 for the first trial).
-pub async fn next_number(conn: &mut Connection, run_id: i64) -> StoreResult<i64> {
-    query_scalar("SELECT coalesce(max(number), 0) + 1 FROM trials WHERE run_id = $1")
-        .bind(run_id)
-        .fetch_one(conn)
-        .await
+/// Where a run's next ask starts, read in one statement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AskPosition {
+    /// The next ask number (1 for the first trial).
+    pub number: i64,
+    /// Id of the run's newest optimiser snapshot, if it has one.
+    pub snapshot: Option<i64>,
 }
 
-/// Inserts a leased trial and its creation event; returns the trial id.
+/// The next ask number of a run and its newest optimiser snapshot.
+pub async fn ask_position(conn: &mut Connection, run_id: i64) -> StoreResult<AskPosition> {
+    let row = query(
+        // `ORDER BY number DESC LIMIT 1`, not `max(number)`: this form reads one
+        // entry of the `(run_id, number)` index under any statistics, where
+        // PostgreSQL planned the aggregate over `trials_by_run_state` (every
+        // trial of the run) while a new database had no statistics.
+        "SELECT coalesce((SELECT number FROM trials WHERE run_id = $1
+                          ORDER BY number DESC LIMIT 1), 0) + 1 AS number,
+                (SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1)
+                    AS snapshot",
+    )
+    .bind(run_id)
+    .fetch_one(conn)
+    .await?;
+    Ok(AskPosition {
+        number: row.try_get("number")?,
+        snapshot: row.try_get("snapshot")?,
+    })
+}
+
+/// Inserts a leased trial and its creation event; returns the trial id. On
+/// PostgreSQL both rows are written by one statement (one round trip under the
+/// write lock); SQLite, which has no writing `WITH`, runs two.
 pub async fn insert_leased(
     conn: &mut Connection,
     trial: &NewTrialRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    let id = query_scalar::<i64>(
+    const INSERT_TRIAL: &str =
         "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
                              generation, worker, lease_expires_at, created_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
-    )
-    .bind(trial.run_id)
-    .bind(trial.number)
-    .bind(TrialState::Leased.as_str())
-    .bind(to_json(&trial.context))
-    .bind(trial.latent.as_ref().map(to_json))
-    .bind(to_json(&trial.weights))
-    .bind(trial.generation)
-    .bind(&trial.worker)
-    .bind(trial.lease_expires_at.to_text())
-    .bind(now.to_text())
-    .fetch_one(&mut *conn)
-    .await?;
-    insert_event(
-        conn,
-        id,
-        None,
-        TrialState::Leased,
-        now,
-        trial.worker.as_deref(),
-        None,
-    )
-    .await?;
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id";
+    let dialect = conn.dialect();
+    let with_event;
+    let sql = match dialect {
+        Dialect::Sqlite => INSERT_TRIAL,
+        Dialect::Postgres => {
+            with_event = format!(
+                "WITH trial AS ({INSERT_TRIAL})
+                 INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
+                 SELECT id, NULL, $3, $10, $8, NULL FROM trial RETURNING trial_id"
+            );
+            with_event.as_str()
+        }
+    };
+    let id = query_scalar::<i64>(sql)
+        .bind(trial.run_id)
+        .bind(trial.number)
+        .bind(TrialState::Leased.as_str())
+        .bind(to_json(&trial.context))
+        .bind(trial.latent.as_ref().map(to_json))
+        .bind(to_json(&trial.weights))
+        .bind(trial.generation)
+        .bind(&trial.worker)
+        .bind(trial.lease_expires_at.to_text())
+        .bind(now.to_text())
+        .fetch_one(&mut *conn)
+        .await?;
+    if dialect == Dialect::Sqlite {
+        insert_event(
+            conn,
+            id,
+            None,
+            TrialState::Leased,
+            now,
+            trial.worker.as_deref(),
+            None,
+        )
+        .await?;
+    }
     Ok(id)
 }
 
@@ -131,12 +177,42 @@ async fn insert_event(
 
 /// The trial `trial_id` of run `run_id`.
 pub async fn get(conn: &mut Connection, run_id: i64, trial_id: i64) -> StoreResult<Option<Trial>> {
-    let row = query(&format!("{SELECT_TRIAL} WHERE id = $1 AND run_id = $2"))
+    // By id alone, the run checked here: with `run_id` in the WHERE clause
+    // PostgreSQL may find `trials_by_run_state` as cheap as the primary key
+    // while the table has no statistics yet (a new database), and a plan
+    // cached then scans every trial of the run on each call.
+    let row = query(&format!("{SELECT_TRIAL} WHERE id = $1"))
         .bind(trial_id)
-        .bind(run_id)
         .fetch_optional(conn)
         .await?;
-    row.as_ref().map(trial_from_row).transpose()
+    let trial = row.as_ref().map(trial_from_row).transpose()?;
+    Ok(trial.filter(|trial| trial.run_id == run_id))
+}
+
+/// The trial `trial_id` of run `run_id` with the id of the run's newest
+/// optimiser snapshot, in one statement (what a tell reads first).
+pub async fn get_with_snapshot(
+    conn: &mut Connection,
+    run_id: i64,
+    trial_id: i64,
+) -> StoreResult<Option<(Trial, Option<i64>)>> {
+    // By id alone, as [`get`].
+    let row = query(&format!(
+        "{SELECT_TRIAL_COLUMNS},
+                (SELECT s.id FROM optimizer_states s WHERE s.run_id = $2 ORDER BY s.id DESC LIMIT 1)
+                    AS snapshot
+         FROM trials WHERE id = $1"
+    ))
+    .bind(trial_id)
+    .bind(run_id)
+    .fetch_optional(conn)
+    .await?;
+    let Some(row) = row else {
+        return Ok(None);
+    };
+    let trial = trial_from_row(&row)?;
+    let snapshot: Option<i64> = row.try_get("snapshot")?;
+    Ok((trial.run_id == run_id).then_some((trial, snapshot)))
 }
 
 /// Up to `limit` trials of a run with ids greater than `after`, optionally of one state.
@@ -182,7 +258,8 @@ pub enum Outcome<'a> {
     },
 }
 
-/// Moves a trial from `from_state` to completed or failed, with its event row.
+/// Moves a trial from `from_state` to completed or failed, with its event row:
+/// one statement on PostgreSQL, two on SQLite (as [`insert_leased`]).
 pub async fn transition(
     conn: &mut Connection,
     trial_id: i64,
@@ -190,56 +267,78 @@ pub async fn transition(
     outcome: &Outcome<'_>,
     now: Timestamp,
 ) -> StoreResult<()> {
-    let to_state = match outcome {
+    const COMPLETE: &str = "UPDATE trials SET state = $1, reward = $2, success = $3,
+                metadata_json = $4, late = $5, completed_at = $6 WHERE id = $7";
+    // The event of a completion: $8 its from_state, $9 its detail.
+    const COMPLETE_WITH_EVENT: &str = "SELECT id, $8, $1, $6, NULL, $9 FROM moved";
+    const FAIL: &str =
+        "UPDATE trials SET state = $1, fail_reason = $2, completed_at = $3 WHERE id = $4";
+    // The event of a fail: $5 its from_state, the reason its detail.
+    const FAIL_WITH_EVENT: &str = "SELECT id, $5, $1, $3, NULL, $2 FROM moved";
+    let (to_state, detail, update, event) = match outcome {
+        Outcome::Completed { late, .. } => (
+            TrialState::Completed,
+            late.then_some("late"),
+            COMPLETE,
+            COMPLETE_WITH_EVENT,
+        ),
+        Outcome::Failed { reason } => (TrialState::Failed, Some(*reason), FAIL, FAIL_WITH_EVENT),
+    };
+    let dialect = conn.dialect();
+    let with_event = format!(
+        "WITH moved AS ({update} RETURNING id)
+         INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail) {event}"
+    );
+    let sql = match dialect {
+        Dialect::Sqlite => update,
+        Dialect::Postgres => with_event.as_str(),
+    };
+    let statement = match outcome {
         Outcome::Completed {
             reward,
             success,
             metadata,
             late,
         } => {
-            query(
-                "UPDATE trials SET state = $1, reward = $2, success = $3, metadata_json = $4,
-                        late = $5, completed_at = $6 WHERE id = $7",
-            )
-            .bind(TrialState::Completed.as_str())
-            .bind(reward)
-            .bind(success.map(i64::from))
-            .bind(metadata.map(to_json))
-            .bind(i64::from(*late))
-            .bind(now.to_text())
-            .bind(trial_id)
-            .execute(&mut *conn)
-            .await?;
-            TrialState::Completed
+            let statement = query(sql)
+                .bind(to_state.as_str())
+                .bind(reward)
+                .bind(success.map(i64::from))
+                .bind(metadata.map(to_json))
+                .bind(i64::from(*late))
+                .bind(now.to_text())
+                .bind(trial_id);
+            match dialect {
+                Dialect::Sqlite => statement,
+                Dialect::Postgres => statement.bind(from_state.as_str()).bind(detail),
+            }
         }
         Outcome::Failed { reason } => {
-            query(
-                "UPDATE trials SET state = $1, fail_reason = $2, completed_at = $3 WHERE id = $4",
-            )
-            .bind(TrialState::Failed.as_str())
-            .bind(reason)
-            .bind(now.to_text())
-            .bind(trial_id)
-            .execute(&mut *conn)
-            .await?;
-            TrialState::Failed
+            let statement = query(sql)
+                .bind(to_state.as_str())
+                .bind(reason)
+                .bind(now.to_text())
+                .bind(trial_id);
+            match dialect {
+                Dialect::Sqlite => statement,
+                Dialect::Postgres => statement.bind(from_state.as_str()),
+            }
         }
     };
-    let detail = match outcome {
-        Outcome::Completed { late: true, .. } => Some("late"),
-        Outcome::Failed { reason } => Some(*reason),
-        Outcome::Completed { .. } => None,
-    };
-    insert_event(
-        conn,
-        trial_id,
-        Some(from_state),
-        to_state,
-        now,
-        None,
-        detail,
-    )
-    .await
+    statement.execute(&mut *conn).await?;
+    if dialect == Dialect::Sqlite {
+        insert_event(
+            conn,
+            trial_id,
+            Some(from_state),
+            to_state,
+            now,
+            None,
+            detail,
+        )
+        .await?;
+    }
+    Ok(())
 }
 
 /// Extends the lease of a leased trial.
@@ -526,24 +625,35 @@ mod tests {
     use super::*;
     use crate::store::contract::{lease, run_fixture};
     use crate::store::sql::query_as;
-    use crate::store::test_support::fresh_store;
-    use crate::store::StoreError;
+    use crate::store::test_support::{fresh_postgres_store, fresh_store};
+    use crate::store::{Store, StoreError};
 
-    async fn events(conn: &mut Connection) -> Vec<(Option<String>, String, Option<String>)> {
-        query_as("SELECT from_state, to_state, detail FROM trial_events ORDER BY id")
+    /// Every event row: (trial, from, to, at, worker, detail).
+    type Event = (
+        i64,
+        Option<String>,
+        String,
+        String,
+        Option<String>,
+        Option<String>,
+    );
+
+    async fn events(conn: &mut Connection) -> Vec<Event> {
+        query_as("SELECT trial_id, from_state, to_state, at, worker, detail FROM trial_events ORDER BY id")
             .fetch_all(conn)
             .await
             .unwrap()
     }
 
-    #[tokio::test]
-    async fn every_transition_writes_one_event() {
-        let (store, _dir) = fresh_store().await;
-        let run_id = run_fixture(&store).await;
+    /// Each transition writes its trial row and one event row with the
+    /// transition's time, worker and detail (one statement on PostgreSQL, two
+    /// on SQLite).
+    async fn every_transition_writes_one_event(store: &Store) {
+        let run_id = run_fixture(store).await;
         let later = Timestamp::now().plus_seconds(60);
-        let a = lease(&store, run_id, later).await;
-        let b = lease(&store, run_id, later).await;
-        let c = lease(&store, run_id, Timestamp::now().plus_seconds(-1)).await;
+        let a = lease(store, run_id, later).await;
+        let b = lease(store, run_id, later).await;
+        let c = lease(store, run_id, Timestamp::now().plus_seconds(-1)).await;
         let mut tx = store.begin_write().await.unwrap();
         let told = Outcome::Completed {
             reward: 1.0,
@@ -551,31 +661,71 @@ mod tests {
             metadata: None,
             late: true,
         };
-        transition(&mut tx, a, TrialState::Leased, &told, Timestamp::now())
+        let told_at = Timestamp::now();
+        transition(&mut tx, a, TrialState::Leased, &told, told_at)
             .await
             .unwrap();
         let failed = Outcome::Failed { reason: "fault" };
-        transition(&mut tx, b, TrialState::Leased, &failed, Timestamp::now())
+        let failed_at = told_at.plus_seconds(1);
+        transition(&mut tx, b, TrialState::Leased, &failed, failed_at)
             .await
             .unwrap();
-        assert_eq!(expire_lapsed(&mut tx, Timestamp::now()).await.unwrap(), 1);
+        let expired_at = told_at.plus_seconds(2);
+        assert_eq!(expire_lapsed(&mut tx, expired_at).await.unwrap(), 1);
         tx.commit().await.unwrap();
+        let mut conn = store.read().await.unwrap();
+        let created = |id| async move {
+            let trial = get(&mut store.read().await.unwrap(), run_id, id)
+                .await
+                .unwrap()
+                .unwrap();
+            (
+                id,
+                None,
+                "leased".into(),
+                trial.created_at,
+                Some("w".into()),
+                None,
+            )
+        };
         let text = |s: &str| Some(s.to_owned());
+        let ended = |id, to: &str, at: Timestamp, detail: Option<&str>| {
+            (
+                id,
+                text("leased"),
+                to.into(),
+                at.to_text(),
+                None,
+                detail.map(str::to_owned),
+            )
+        };
         assert_eq!(
-            events(&mut store.read().await.unwrap()).await,
+            events(&mut conn).await,
             vec![
-                (None, "leased".into(), None),
-                (None, "leased".into(), None),
-                (None, "leased".into(), None),
-                (text("leased"), "completed".into(), text("late")),
-                (text("leased"), "failed".into(), text("fault")),
-                (text("leased"), "expired".into(), None),
+                created(a).await,
+                created(b).await,
+                created(c).await,
+                ended(a, "completed", told_at, Some("late")),
+                ended(b, "failed", failed_at, Some("fault")),
+                ended(c, "expired", expired_at, None),
             ]
         );
-        assert!(get(&mut store.read().await.unwrap(), run_id, c)
+        let trial_a = get(&mut conn, run_id, a).await.unwrap().unwrap();
+        assert_eq!((trial_a.reward, trial_a.late), (Some(1.0), true));
+        assert!(get(&mut conn, run_id, c)
             .await
             .unwrap()
             .is_some_and(|t| t.state == TrialState::Expired));
+    }
+
+    #[tokio::test]
+    async fn every_transition_writes_one_event_on_both_backends() {
+        let (store, _dir) = fresh_store().await;
+        every_transition_writes_one_event(&store).await;
+        if let Some((store, _guard)) = fresh_postgres_store().await {
+            every_transition_writes_one_event(&store).await;
+            store.close().await;
+        }
     }
 
     #[tokio::test]

@@ -22,7 +22,7 @@ use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Postgres, Row, Transaction};
 
-use super::group_commit::{self, GroupWriter};
+use super::group_commit::{self, GroupWriter, Opening};
 use super::{Durability, StoreError, StoreResult, Timestamp};
 
 /// The schema migrations, embedded from `migrations/postgres/` at compile time.
@@ -67,6 +67,10 @@ const BEGIN_GROUP: &str = concat!(
 /// Opens a member of an open group, under the lock the group holds, with the clock.
 const BEGIN_MEMBER: &str = concat!("SAVEPOINT member; SELECT ", clock!());
 
+/// [`BEGIN_MEMBER`] after releasing the savepoint of the member before.
+const RELEASE_AND_BEGIN_MEMBER: &str =
+    concat!("RELEASE member; SAVEPOINT member; SELECT ", clock!());
+
 /// PostgreSQL's side of the group commit.
 #[derive(Debug)]
 pub struct GroupBackend;
@@ -83,13 +87,39 @@ impl group_commit::Backend for GroupBackend {
 
     fn begin<'c>(
         conn: &'c mut PoolConnection<Postgres>,
-        first: bool,
+        opening: Opening,
     ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
-        let sql = if first { BEGIN_GROUP } else { BEGIN_MEMBER };
+        let sql = match opening {
+            Opening::Group => BEGIN_GROUP,
+            Opening::Member {
+                release_previous: false,
+            } => BEGIN_MEMBER,
+            Opening::Member {
+                release_previous: true,
+            } => RELEASE_AND_BEGIN_MEMBER,
+        };
         async move {
             let text = begin_with_clock(conn, sql).await?;
             parse_clock(&text).map_err(|error| sqlx::Error::Decode(error.to_string().into()))
         }
+    }
+
+    /// One round trip. A `COMMIT` of a transaction an error aborted ends it
+    /// with a rollback and no error, so a statement that fails on an aborted
+    /// transaction goes first (the last member's `RELEASE`, else a `SELECT`):
+    /// its error skips the `COMMIT`, and the group is rolled back and failed.
+    async fn commit(
+        conn: &mut PoolConnection<Postgres>,
+        release_last: bool,
+    ) -> Result<(), sqlx::Error> {
+        let sql = if release_last {
+            "RELEASE member; COMMIT"
+        } else {
+            "SELECT 1; COMMIT"
+        };
+        sqlx::Executor::execute(&mut **conn, sqlx::raw_sql(sql))
+            .await
+            .map(drop)
     }
 }
 
@@ -110,6 +140,14 @@ pub struct Database {
     pool: PgPool,
     pub(super) writer: GroupWriter<GroupBackend>,
 }
+
+/// Changes to `trials` after which [`Database::refresh_statistics`] analyzes
+/// it at the least (autovacuum's own threshold is 50 + 10 % of the rows).
+const REANALYZE_CHANGES: i64 = 500;
+
+/// The fraction of `trials`' rows whose change makes
+/// [`Database::refresh_statistics`] analyze it.
+const REANALYZE_FRACTION: f64 = 0.05;
 
 /// Checks that `url` is a PostgreSQL connection URL sqlx can use.
 pub fn check_url(url: &str) -> Result<(), String> {
@@ -203,6 +241,35 @@ impl Database {
         matches!(self.applied_migrations().await, Ok(n) if n == MIGRATOR.iter().count())
     }
 
+    /// Analyzes `trials` when the changes since its last `ANALYZE` (by
+    /// anyone: autovacuum, an operator, another instance) reach
+    /// [`REANALYZE_CHANGES`] or [`REANALYZE_FRACTION`] of its rows, whichever
+    /// is more; `true` when this call ran `ANALYZE`.
+    ///
+    /// Where the statistics do not know a run (a new database, or a run that
+    /// began after the last `ANALYZE`), the planner estimates one row for it,
+    /// every index that matches a hot statement then costs the same, and the
+    /// one it picks may read every trial of the run (measured: the tell's
+    /// count of a generation's tells read all completed trials of the run
+    /// through `trials_completed_by_reward`). Autovacuum analyzes after 10 %
+    /// of the table changed and looks once a minute: on a table of a million
+    /// trials a new run would have grown to a hundred thousand first.
+    pub async fn refresh_statistics(&self) -> StoreResult<bool> {
+        let (changes, rows): (i64, f32) = sqlx::query_as(
+            "SELECT s.n_mod_since_analyze, c.reltuples FROM pg_stat_user_tables s
+             JOIN pg_class c ON c.oid = s.relid WHERE s.relid = 'trials'::regclass",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        let due = REANALYZE_CHANGES.max((f64::from(rows.max(0.0)) * REANALYZE_FRACTION) as i64);
+        if changes < due {
+            return Ok(false);
+        }
+        sqlx::query("ANALYZE trials").execute(&self.pool).await?;
+        tracing::debug!(changes, rows, "analyzed trials");
+        Ok(true)
+    }
+
     /// Commits the open group, then closes every connection.
     pub async fn close(&self) {
         self.writer.close().await;
@@ -221,9 +288,9 @@ fn parse_clock(text: &str) -> StoreResult<Timestamp> {
 
 #[cfg(test)]
 mod tests {
-    use super::{redacted, BEGIN_GROUP, WRITE_LOCK};
+    use super::{redacted, BEGIN_GROUP, REANALYZE_CHANGES, WRITE_LOCK};
     use crate::store::test_support::{fresh_postgres_database, run_fixture_lease};
-    use crate::store::{trials, Durability, Location, Store, Timestamp};
+    use crate::store::{trials, Database, Durability, Location, Store, Timestamp};
 
     /// The times that decide leases follow the database's clock, not the
     /// process's: with the database's clock an hour ahead (a
@@ -276,6 +343,53 @@ mod tests {
             .unwrap();
         assert_eq!(trial.state, crate::api::TrialState::Expired);
         drop(conn);
+        store.close().await;
+    }
+
+    /// Inserts `rows` leased trials of the run numbered from `first`; the
+    /// counts reach the shared statistics as the transaction ends.
+    async fn insert_trials(conn: &mut sqlx::PgConnection, run_id: i64, first: i64, rows: i64) {
+        let sql = format!(
+            "SELECT pg_stat_force_next_flush();
+             INSERT INTO trials (run_id, number, state, context_json, weights_json,
+                                 lease_expires_at, created_at)
+             SELECT {run_id}, n, 'leased', '[]', '[0]', 'x', 'x'
+             FROM generate_series({first}, {}) AS n",
+            first + rows - 1
+        );
+        sqlx::raw_sql(&sql).execute(conn).await.unwrap();
+    }
+
+    /// `trials` is analyzed once [`REANALYZE_CHANGES`] rows changed since its
+    /// last `ANALYZE`, and not again until as many more changed.
+    #[tokio::test]
+    async fn trials_are_analyzed_when_enough_of_them_changed() {
+        use sqlx::Connection as _;
+        let Some((url, _guard)) = fresh_postgres_database().await else {
+            return;
+        };
+        let store = Store::open(&Location::Postgres(url.clone()), 1, Durability::Full)
+            .await
+            .unwrap();
+        let Database::Postgres(db) = &store.0 else {
+            unreachable!("a postgres:// location opens PostgreSQL")
+        };
+        let (run_id, _) = run_fixture_lease(&store, Timestamp::now()).await;
+        let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
+        let last_analyze = |conn: &mut sqlx::PgConnection| {
+            sqlx::query_scalar::<_, Option<String>>(
+                "SELECT last_analyze::text FROM pg_stat_user_tables WHERE relname = 'trials'",
+            )
+            .fetch_one(conn)
+        };
+        insert_trials(&mut conn, run_id, 2, REANALYZE_CHANGES - 10).await;
+        assert!(!db.refresh_statistics().await.unwrap());
+        assert_eq!(last_analyze(&mut conn).await.unwrap(), None);
+        insert_trials(&mut conn, run_id, REANALYZE_CHANGES - 8, 10).await;
+        assert!(db.refresh_statistics().await.unwrap());
+        assert!(last_analyze(&mut conn).await.unwrap().is_some());
+        assert!(!db.refresh_statistics().await.unwrap());
+        conn.close().await.unwrap();
         store.close().await;
     }
 

@@ -18,7 +18,7 @@ use sqlx::sqlite::{
 };
 use sqlx::Sqlite;
 
-use super::group_commit::{self, GroupWriter};
+use super::group_commit::{self, GroupWriter, Opening};
 use super::{Durability, StoreResult, Timestamp};
 
 /// The schema migrations, embedded from `migrations/` at compile time.
@@ -44,18 +44,36 @@ impl group_commit::Backend for GroupBackend {
         sqlx::query(sql).execute(&mut **conn).await.map(drop)
     }
 
-    /// `BEGIN IMMEDIATE` or `SAVEPOINT member`, then the process clock (one
-    /// machine's database: its clock decides).
+    /// `BEGIN IMMEDIATE` or `SAVEPOINT member` (after `RELEASE member` when
+    /// due), then the process clock (one machine's database: its clock decides).
     fn begin<'c>(
         conn: &'c mut PoolConnection<Sqlite>,
-        first: bool,
+        opening: Opening,
     ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
-        let sql = if first {
-            "BEGIN IMMEDIATE"
-        } else {
-            "SAVEPOINT member"
-        };
-        async move { Self::execute(conn, sql).await.map(|()| Timestamp::now()) }
+        async move {
+            match opening {
+                Opening::Group => Self::execute(conn, "BEGIN IMMEDIATE").await?,
+                Opening::Member { release_previous } => {
+                    if release_previous {
+                        Self::execute(conn, "RELEASE member").await?;
+                    }
+                    Self::execute(conn, "SAVEPOINT member").await?;
+                }
+            }
+            Ok(Timestamp::now())
+        }
+    }
+
+    fn commit<'c>(
+        conn: &'c mut PoolConnection<Sqlite>,
+        release_last: bool,
+    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
+        async move {
+            if release_last {
+                Self::execute(conn, "RELEASE member").await?;
+            }
+            Self::execute(conn, "COMMIT").await
+        }
     }
 }
 

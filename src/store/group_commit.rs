@@ -494,19 +494,20 @@ mod tests {
     /// Marks a statement whose error the member ignores (an SQL comment).
     const IGNORED: &str = "-- error ignored\n";
 
-    /// Runs `members` concurrently, each queued for the writer while the test
-    /// holds it, so that they all form one group; returns their outcomes in
-    /// order.
+    /// Runs `members` concurrently, queued for the writer in their order while
+    /// the test holds it, so that they all form one group (unless one's failure
+    /// ends it); returns their outcomes in order.
     async fn as_one_group<B: Backend>(
         store: &Store,
         writer: &GroupWriter<B>,
         members: Vec<Vec<&'static str>>,
     ) -> Vec<Result<(), String>> {
         let held = writer.0.group.clone().lock_owned().await;
-        let queued_before = Arc::strong_count(&writer.0.group);
-        let count = members.len();
         let mut handles = Vec::new();
         for statements in members {
+            // Each member waiting for the lock holds a handle on it; the lock
+            // is FIFO, so the members take it in this order.
+            let queued_before = Arc::strong_count(&writer.0.group);
             let store = store.clone();
             handles.push(tokio::spawn(async move {
                 let mut tx = store.begin_write().await.map_err(|e| e.to_string())?;
@@ -518,12 +519,11 @@ mod tests {
                 }
                 tx.commit().await.map_err(|e| e.to_string())
             }));
-        }
-        // Each member waiting for the lock holds a handle on it.
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Arc::strong_count(&writer.0.group) < queued_before + count {
-            assert!(Instant::now() < deadline, "members never queued");
-            tokio::task::yield_now().await;
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while Arc::strong_count(&writer.0.group) <= queued_before {
+                assert!(Instant::now() < deadline, "a member never queued");
+                tokio::task::yield_now().await;
+            }
         }
         drop(held);
         let mut outcomes = Vec::new();
@@ -661,20 +661,35 @@ mod tests {
         )
         .await;
         assert!(outcomes[0].is_err(), "{outcomes:?}");
-        // In a group, first, in the middle or last (whichever order the members
-        // take the writer in): the whole group fails.
-        let outcomes = as_one_group(
-            &store,
-            &db.writer,
-            vec![
+        // In a group. First: the next member's SAVEPOINT fails and its rollback
+        // ends the group; the member after it opens a new one. In the middle or
+        // last: the next member's RELEASE, or the COMMIT's, fails the group.
+        for (position, expected) in [
+            (0, vec![Err(()), Err(()), Ok(())]),
+            (1, vec![Err(()), Err(()), Err(())]),
+            (2, vec![Err(()), Err(()), Err(())]),
+        ] {
+            let mut members = vec![
                 vec!["INSERT INTO t (id) VALUES (1)"],
-                vec!["INSERT INTO t (id) VALUES (2)", ignored_duplicate],
                 vec!["INSERT INTO t (id) VALUES (3)"],
-            ],
-        )
-        .await;
-        assert!(outcomes.iter().all(Result::is_err), "{outcomes:?}");
-        assert!(rows(&store, "t").await.is_empty());
+            ];
+            members.insert(
+                position,
+                vec!["INSERT INTO t (id) VALUES (2)", ignored_duplicate],
+            );
+            let outcomes = as_one_group(&store, &db.writer, members).await;
+            let acknowledged: Vec<Result<(), ()>> = outcomes
+                .iter()
+                .map(|o| o.as_ref().map(drop).map_err(drop))
+                .collect();
+            assert_eq!(acknowledged, expected, "at {position}: {outcomes:?}");
+            // What was acknowledged is stored; nothing else is.
+            let stored = if position == 0 { vec![3] } else { vec![] };
+            assert_eq!(rows(&store, "t").await, stored, "at {position}");
+            let mut tx = store.begin_write().await.unwrap();
+            query("DELETE FROM t").execute(&mut tx).await.unwrap();
+            tx.commit().await.unwrap();
+        }
         let outcomes = as_one_group(
             &store,
             &db.writer,

@@ -624,7 +624,6 @@ pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> Store
 mod tests {
     use super::*;
     use crate::store::contract::{lease, run_fixture};
-    use crate::store::sql::query_as;
     use crate::store::test_support::{fresh_postgres_store, fresh_store};
     use crate::store::{Store, StoreError};
 
@@ -639,10 +638,23 @@ mod tests {
     );
 
     async fn events(conn: &mut Connection) -> Vec<Event> {
-        query_as("SELECT trial_id, from_state, to_state, at, worker, detail FROM trial_events ORDER BY id")
-            .fetch_all(conn)
-            .await
-            .unwrap()
+        let rows = query(
+            "SELECT trial_id, from_state, to_state, at, worker, detail FROM trial_events ORDER BY id",
+        )
+        .fetch_all(conn)
+        .await
+        .unwrap();
+        let event = |row: &Row| -> StoreResult<Event> {
+            Ok((
+                row.try_get("trial_id")?,
+                row.try_get("from_state")?,
+                row.try_get("to_state")?,
+                row.try_get("at")?,
+                row.try_get("worker")?,
+                row.try_get("detail")?,
+            ))
+        };
+        rows.iter().map(|row| event(row).unwrap()).collect()
     }
 
     /// Each transition writes its trial row and one event row with the

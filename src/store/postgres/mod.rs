@@ -360,6 +360,15 @@ mod tests {
         sqlx::raw_sql(&sql).execute(conn).await.unwrap();
     }
 
+    /// When `trials` was last analyzed by hand (not by autovacuum).
+    async fn last_analyze(conn: &mut sqlx::PgConnection) -> Result<Option<String>, sqlx::Error> {
+        sqlx::query_scalar(
+            "SELECT last_analyze::text FROM pg_stat_user_tables WHERE relname = 'trials'",
+        )
+        .fetch_one(conn)
+        .await
+    }
+
     /// `trials` is analyzed once [`REANALYZE_CHANGES`] rows changed since its
     /// last `ANALYZE`, and not again until as many more changed.
     #[tokio::test]
@@ -376,12 +385,6 @@ mod tests {
         };
         let (run_id, _) = run_fixture_lease(&store, Timestamp::now()).await;
         let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
-        let last_analyze = |conn: &mut sqlx::PgConnection| {
-            sqlx::query_scalar::<_, Option<String>>(
-                "SELECT last_analyze::text FROM pg_stat_user_tables WHERE relname = 'trials'",
-            )
-            .fetch_one(conn)
-        };
         insert_trials(&mut conn, run_id, 2, REANALYZE_CHANGES - 10).await;
         assert!(!db.refresh_statistics().await.unwrap());
         assert_eq!(last_analyze(&mut conn).await.unwrap(), None);

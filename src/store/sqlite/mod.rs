@@ -7,7 +7,6 @@
 //! commit survives a crash of the process or the machine (see [`Durability`]).
 //! The repositories (shared with PostgreSQL, in `store`) hold the SQL.
 
-use std::future::Future;
 use std::path::Path;
 use std::time::Duration;
 
@@ -46,34 +45,30 @@ impl group_commit::Backend for GroupBackend {
 
     /// `BEGIN IMMEDIATE` or `SAVEPOINT member` (after `RELEASE member` when
     /// due), then the process clock (one machine's database: its clock decides).
-    fn begin<'c>(
-        conn: &'c mut PoolConnection<Sqlite>,
+    async fn begin(
+        conn: &mut PoolConnection<Sqlite>,
         opening: Opening,
-    ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
-        async move {
-            match opening {
-                Opening::Group => Self::execute(conn, "BEGIN IMMEDIATE").await?,
-                Opening::Member { release_previous } => {
-                    if release_previous {
-                        Self::execute(conn, "RELEASE member").await?;
-                    }
-                    Self::execute(conn, "SAVEPOINT member").await?;
+    ) -> Result<Timestamp, sqlx::Error> {
+        match opening {
+            Opening::Group => Self::execute(conn, "BEGIN IMMEDIATE").await?,
+            Opening::Member { release_previous } => {
+                if release_previous {
+                    Self::execute(conn, "RELEASE member").await?;
                 }
+                Self::execute(conn, "SAVEPOINT member").await?;
             }
-            Ok(Timestamp::now())
         }
+        Ok(Timestamp::now())
     }
 
-    fn commit<'c>(
-        conn: &'c mut PoolConnection<Sqlite>,
+    async fn commit(
+        conn: &mut PoolConnection<Sqlite>,
         release_last: bool,
-    ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c {
-        async move {
-            if release_last {
-                Self::execute(conn, "RELEASE member").await?;
-            }
-            Self::execute(conn, "COMMIT").await
+    ) -> Result<(), sqlx::Error> {
+        if release_last {
+            Self::execute(conn, "RELEASE member").await?;
         }
+        Self::execute(conn, "COMMIT").await
     }
 }
 

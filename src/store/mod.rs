@@ -282,8 +282,9 @@ impl Store {
 
     /// Keeps PostgreSQL's planner statistics of `trials` fresh enough to know
     /// every busy run (see [`postgres::Database::refresh_statistics`]); `true`
-    /// when it analyzed. SQLite's planner reads no gathered statistics here:
-    /// the queries name their partial indexes.
+    /// when it analyzed. Nothing on SQLite, where none are gathered: its
+    /// planner ranks indexes by how many of their columns a query constrains,
+    /// and where that chose badly the query names its index (`INDEXED BY`).
     pub async fn refresh_statistics(&self) -> StoreResult<bool> {
         match &self.0 {
             Database::Sqlite(_) => Ok(false),

@@ -80,7 +80,8 @@ pub struct AskPosition {
 pub async fn ask_position(conn: &mut Connection, run_id: i64) -> StoreResult<AskPosition> {
     let row = query(
         // `ORDER BY number DESC LIMIT 1`, not `max(number)`: this form reads one
-        // entry of the `(run_id, number)` index under any statistics, where
+        // entry of the `(run_id, number)` index (a plan over another index must
+        // read and sort every trial of the run, so it never costs less), where
         // PostgreSQL planned the aggregate over `trials_by_run_state` (every
         // trial of the run) while a new database had no statistics.
         "SELECT coalesce((SELECT number FROM trials WHERE run_id = $1

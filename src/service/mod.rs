@@ -218,7 +218,8 @@ impl App {
 
     /// The state of a run's snapshot `id` (the newest, read on `conn` after the
     /// store's rollback epoch was `epoch`), from the cache when it holds that
-    /// snapshot.
+    /// snapshot. Read `epoch` just before `id`, and when `id` is read in a write
+    /// transaction, inside it: rollbacks hold the writer, so none comes between.
     async fn snapshot_state(
         &self,
         conn: &mut store::Connection,

@@ -44,9 +44,11 @@ impl App {
                 ),
                 None => None,
             };
-            let epoch = self.store.rollback_epoch();
             let mut tx = self.store.begin_write().await?;
             let now = tx.now();
+            // Under the writer, which every rollback holds: none can come
+            // between this and the snapshot id's read (see `snapshot_state`).
+            let epoch = self.store.rollback_epoch();
             let position = store::trials::ask_position(&mut tx, run_id).await?;
             let number = position.number;
             let proposal = match &model_proposal {
@@ -140,12 +142,12 @@ impl App {
             errors.into_result()?;
         }
         let run = self.run_spec(run_id).await?;
-        let epoch = self.store.rollback_epoch();
         let mut tx = self.store.begin_write().await?;
         // Taken under the writer (on PostgreSQL the database's clock as the
         // write lock was taken), so completion times follow commit order and
         // a reader's (completed_at, id) cursor never skips a later commit.
         let now = tx.now();
+        let epoch = self.store.rollback_epoch();
         let (trial, snapshot) = store::trials::get_with_snapshot(&mut tx, run_id, trial_id)
             .await?
             .ok_or_else(|| no_trial(run_id, trial_id))?;

@@ -275,7 +275,8 @@ impl App {
         .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot answer its policy: {e}")))
     }
 
-    /// The run summary's telemetry of a model-based run, with `refit_pending`.
+    /// The run summary's telemetry of a model-based run, with `refit_pending`
+    /// (taken before `state` was read).
     pub(super) async fn model_telemetry(
         &self,
         conn: &mut store::Connection,
@@ -283,12 +284,13 @@ impl App {
         run: &RunSpec,
         hooks: &Arc<dyn ModelBasedHooks>,
         state: &OptimizerState,
+        refit_pending: bool,
     ) -> ServiceResult<serde_json::Value> {
         let data = self
             .observations(conn, run_id, run, hooks.uses_demonstrations(state))
             .await?;
         let mut telemetry = hooks.telemetry(run_id, state, data.observations.len());
-        telemetry["refit_pending"] = self.model_based.refit_pending(run_id).into();
+        telemetry["refit_pending"] = refit_pending.into();
         Ok(telemetry)
     }
 

@@ -197,6 +197,9 @@ impl App {
 
     async fn summarize(&self, record: RunRecord) -> ServiceResult<Run> {
         let stats = store::runs::stats(&mut *self.store.read().await?, record.id).await?;
+        // Before the state is read: `refit_pending: false` then promises that
+        // the state shown is at least as new as every refit that was due.
+        let refit_pending = self.model_based.refit_pending(record.id);
         let mut conn = self.store.read().await?;
         let state = self.optimizer_state(&mut conn, record.id).await?;
         let serialize = |value: Result<serde_json::Value, serde_json::Error>| {
@@ -205,7 +208,7 @@ impl App {
         let run = self.run_spec(record.id).await?;
         let telemetry = match (&run.model, state.telemetry()) {
             (Some(hooks), _) => {
-                self.model_telemetry(&mut conn, record.id, &run, hooks, &state)
+                self.model_telemetry(&mut conn, record.id, &run, hooks, &state, refit_pending)
                     .await?
             }
             (None, Some(telemetry)) => serialize(serde_json::to_value(telemetry))?,

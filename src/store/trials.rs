@@ -6,6 +6,8 @@
 //! (`state = 'completed'`), because SQLite uses a partial index only for a query
 //! whose WHERE clause names the index's literal.
 
+use std::borrow::Cow;
+
 use crate::store::sql::{query, query_scalar, Row};
 
 use super::sql::{text_enum, Dialect};
@@ -111,19 +113,8 @@ pub async fn insert_leased(
                              generation, worker, lease_expires_at, created_at)
          VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id";
     let dialect = conn.dialect();
-    let with_event;
-    let sql = match dialect {
-        Dialect::Sqlite => INSERT_TRIAL,
-        Dialect::Postgres => {
-            with_event = format!(
-                "WITH trial AS ({INSERT_TRIAL})
-                 INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
-                 SELECT id, NULL, $3, $10, $8, NULL FROM trial RETURNING trial_id"
-            );
-            with_event.as_str()
-        }
-    };
-    let id = query_scalar::<i64>(sql)
+    let sql = with_event_row(dialect, INSERT_TRIAL, "NULL, $3, $10, $8, NULL");
+    let id = query_scalar::<i64>(&sql)
         .bind(trial.run_id)
         .bind(trial.number)
         .bind(TrialState::Leased.as_str())
@@ -149,6 +140,23 @@ pub async fn insert_leased(
         .await?;
     }
     Ok(id)
+}
+
+/// `statement`, which writes one trial and ends in `RETURNING id`, as it runs
+/// on `dialect`: on PostgreSQL the same statement also appends the trial's
+/// event row, whose `from_state, to_state, at, worker, detail` are the SQL
+/// expressions `event` (in the statement's parameters), and returns the
+/// trial's id; SQLite has no writing `WITH`, so there the caller appends the
+/// event with [`insert_event`].
+fn with_event_row(dialect: Dialect, statement: &'static str, event: &str) -> Cow<'static, str> {
+    match dialect {
+        Dialect::Sqlite => Cow::Borrowed(statement),
+        Dialect::Postgres => Cow::Owned(format!(
+            "WITH written AS ({statement})
+             INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
+             SELECT id, {event} FROM written RETURNING trial_id"
+        )),
+    }
 }
 
 /// Appends one row to the event log.
@@ -269,31 +277,25 @@ pub async fn transition(
     now: Timestamp,
 ) -> StoreResult<()> {
     const COMPLETE: &str = "UPDATE trials SET state = $1, reward = $2, success = $3,
-                metadata_json = $4, late = $5, completed_at = $6 WHERE id = $7";
+                metadata_json = $4, late = $5, completed_at = $6 WHERE id = $7 RETURNING id";
     // The event of a completion: $8 its from_state, $9 its detail.
-    const COMPLETE_WITH_EVENT: &str = "SELECT id, $8, $1, $6, NULL, $9 FROM moved";
-    const FAIL: &str =
-        "UPDATE trials SET state = $1, fail_reason = $2, completed_at = $3 WHERE id = $4";
+    const COMPLETE_EVENT: &str = "$8, $1, $6, NULL, $9";
+    const FAIL: &str = "UPDATE trials SET state = $1, fail_reason = $2, completed_at = $3
+                WHERE id = $4 RETURNING id";
     // The event of a fail: $5 its from_state, the reason its detail.
-    const FAIL_WITH_EVENT: &str = "SELECT id, $5, $1, $3, NULL, $2 FROM moved";
+    const FAIL_EVENT: &str = "$5, $1, $3, NULL, $2";
     let (to_state, detail, update, event) = match outcome {
         Outcome::Completed { late, .. } => (
             TrialState::Completed,
             late.then_some("late"),
             COMPLETE,
-            COMPLETE_WITH_EVENT,
+            COMPLETE_EVENT,
         ),
-        Outcome::Failed { reason } => (TrialState::Failed, Some(*reason), FAIL, FAIL_WITH_EVENT),
+        Outcome::Failed { reason } => (TrialState::Failed, Some(*reason), FAIL, FAIL_EVENT),
     };
     let dialect = conn.dialect();
-    let with_event = format!(
-        "WITH moved AS ({update} RETURNING id)
-         INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail) {event}"
-    );
-    let sql = match dialect {
-        Dialect::Sqlite => update,
-        Dialect::Postgres => with_event.as_str(),
-    };
+    let sql = with_event_row(dialect, update, event);
+    let sql = sql.as_ref();
     let statement = match outcome {
         Outcome::Completed {
             reward,

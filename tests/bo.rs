@@ -126,6 +126,46 @@ async fn same_seed_same_tells_give_the_same_suggestions() {
     assert_eq!(sequences[0], sequences[1]);
 }
 
+/// Between refits an ask extends the cached surrogate by the trials told since
+/// it was built; after a refit (a new kernel) it factors the surrogate anew.
+#[tokio::test]
+async fn asks_between_refits_extend_the_cached_surrogate() {
+    let server = Server::start();
+    let task = create_task(&server, sphere_task()).await;
+    let last_ask = |run: i64| {
+        let server = &server;
+        async move {
+            let summary = server.get_json(&format!("/v1/runs/{run}")).await;
+            summary["telemetry"]["last_ask"].clone()
+        }
+    };
+    // No refit before 100 observations: the kernel of the run's creation stays.
+    let steady = create_run(
+        &server,
+        task,
+        json!({"optimizer": {"kind": "bo-ucb", "refit_every_tell_below": 1, "refit_every": 100}, "seed": 4}),
+    )
+    .await;
+    optimize_sequentially(&[&server], steady, 8, 6).await;
+    server.ask(steady, json!({"context": [1.4]})).await;
+    let ask = last_ask(steady).await;
+    assert_eq!(ask["observations"], 8, "{ask}");
+    assert_eq!(ask["surrogate"], "extended", "{ask}");
+
+    // The default schedule refits after every tell below 50 observations.
+    let refitting = create_run(
+        &server,
+        task,
+        json!({"optimizer": {"kind": "bo-ucb"}, "seed": 4}),
+    )
+    .await;
+    optimize_sequentially(&[&server], refitting, 8, 6).await;
+    server.ask(refitting, json!({"context": [1.4]})).await;
+    let ask = last_ask(refitting).await;
+    assert_eq!(ask["observations"], 8, "{ask}");
+    assert_eq!(ask["surrogate"], "built", "{ask}");
+}
+
 #[tokio::test]
 async fn summary_reports_the_surrogate_and_the_policy_predicts_its_reward() {
     let server = Server::start();
@@ -149,6 +189,7 @@ async fn summary_reports_the_surrogate_and_the_policy_predicts_its_reward() {
     assert!(telemetry["hyperparameters"].is_object(), "{telemetry}");
     assert_eq!(telemetry["last_ask"]["pending"], 0, "{telemetry}");
     assert!(telemetry["last_ask"]["acquisition"].is_f64(), "{telemetry}");
+    assert_eq!(telemetry["last_ask"]["surrogate"], "built", "{telemetry}");
     // The ask waited for the refit after the 12th tell, and asked on that kernel.
     assert_eq!(telemetry["fitted_on"], 12, "{telemetry}");
     assert_eq!(telemetry["refit_pending"], false, "{telemetry}");

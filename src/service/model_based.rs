@@ -163,25 +163,11 @@ impl App {
         run: &RunSpec,
         uses_demonstrations: bool,
     ) -> ServiceResult<Observations> {
-        let mut observations = Vec::new();
-        let mut keys = Vec::new();
-        if uses_demonstrations {
-            for (id, context, weights, reward) in
-                store::demonstrations::rewarded_points(&mut *conn, run.task.id).await?
-            {
-                // In a latent space a demonstration is its fitted latent point
-                // (demonstrations added after the fit are not in the model).
-                let x = match &run.space {
-                    RunSpace::Weights => weights,
-                    RunSpace::Latent(stored) => match stored.latent_of(id) {
-                        Some(x) => x.to_vec(),
-                        None => continue,
-                    },
-                };
-                keys.push(-id);
-                observations.push(Observation { x, context, reward });
-            }
-        }
+        let (mut keys, mut observations) = if uses_demonstrations {
+            demonstration_observations(conn, run).await?
+        } else {
+            Default::default()
+        };
         let demonstrations = observations.len();
         for point in store::trials::completed_points(&mut *conn, run_id).await? {
             keys.push(point.id);
@@ -196,6 +182,23 @@ impl App {
             observations,
             keys,
         })
+    }
+
+    /// How many observations [`App::observations`] would read, without reading
+    /// the trials.
+    async fn observation_count(
+        &self,
+        conn: &mut store::Connection,
+        run_id: i64,
+        run: &RunSpec,
+        uses_demonstrations: bool,
+    ) -> ServiceResult<usize> {
+        let demonstrations = if uses_demonstrations {
+            demonstration_observations(conn, run).await?.0.len()
+        } else {
+            0
+        };
+        Ok(demonstrations + store::trials::count_completed(conn, run_id).await?)
     }
 
     /// The next point of a model-based run at `context`: under the run's ask lock,
@@ -348,19 +351,25 @@ impl App {
         let Some(hooks) = run.model.clone() else {
             return Ok(());
         };
-        // Read the state and the observations on the writer (a short read-only
-        // transaction, rolled back on drop): a pooled read connection can still
-        // hold a snapshot from before the last refit's commit, and a refit from
-        // that stale state would then be refused below and the newest data lost.
-        let mut fresh = self.store.begin_write().await?;
-        let (snapshot, state) = self.optimizer_snapshot(&mut fresh, run_id).await?;
-        let data = self
-            .observations(&mut fresh, run_id, &run, hooks.uses_demonstrations(&state))
+        // Whether a refit is due needs the state and a count; the observations
+        // are read only when it is. A read connection sees every commit before
+        // its read began (the tell that scheduled this refit included); a refit
+        // from a state that moved meanwhile is refused below and runs again.
+        // (A read on the writer, rolled back, would move the store's rollback
+        // epoch on every tell and void the cached states and surrogates.)
+        let mut conn = self.store.read().await?;
+        let (snapshot, state) = self.optimizer_snapshot(&mut conn, run_id).await?;
+        let uses_demonstrations = hooks.uses_demonstrations(&state);
+        let count = self
+            .observation_count(&mut conn, run_id, &run, uses_demonstrations)
             .await?;
-        drop(fresh);
-        if !hooks.refit_due(&state, data.observations.len()) {
+        if !hooks.refit_due(&state, count) {
             return Ok(());
         }
+        let data = self
+            .observations(&mut conn, run_id, &run, uses_demonstrations)
+            .await?;
+        drop(conn);
         let seed = run.seed;
         let refitted = self
             .on_blocking_pool("a refit", move || {
@@ -397,4 +406,29 @@ impl App {
         tracing::info!(run_id, generation = refitted.generation(), "model refitted");
         Ok(())
     }
+}
+
+/// A run's rewarded demonstrations as observations, in id order, with their
+/// keys (−id). In a latent space a demonstration is its fitted latent point, and
+/// demonstrations added after the fit are not in the model.
+async fn demonstration_observations(
+    conn: &mut store::Connection,
+    run: &RunSpec,
+) -> ServiceResult<(Vec<i64>, Vec<Observation>)> {
+    let mut keys = Vec::new();
+    let mut observations = Vec::new();
+    for (id, context, weights, reward) in
+        store::demonstrations::rewarded_points(&mut *conn, run.task.id).await?
+    {
+        let x = match &run.space {
+            RunSpace::Weights => weights,
+            RunSpace::Latent(stored) => match stored.latent_of(id) {
+                Some(x) => x.to_vec(),
+                None => continue,
+            },
+        };
+        keys.push(-id);
+        observations.push(Observation { x, context, reward });
+    }
+    Ok((keys, observations))
 }

@@ -16,7 +16,8 @@ use crate::core::optimizer::OptimizerState;
 /// Stream of the policy query's RNG (asks use their trial number ≥ 1).
 const POLICY_STREAM: u64 = 0;
 
-/// A run's surrogate built on the observations with these keys, for one state.
+/// A run's surrogate built on the observations with these keys, for one state
+/// (any snapshot holding an equal state may reuse it).
 #[derive(Debug)]
 struct CachedSurrogate {
     /// The optimiser state (one snapshot) the GP was built with.
@@ -31,7 +32,26 @@ struct CachedSurrogate {
 #[derive(Debug, Default)]
 pub(super) struct BoUcbHooks {
     surrogates: Mutex<HashMap<i64, CachedSurrogate>>,
-    last_asks: Mutex<HashMap<i64, AskReport>>,
+    last_asks: Mutex<HashMap<i64, (AskReport, SurrogateUse)>>,
+}
+
+/// How an ask got its surrogate, for the run's telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SurrogateUse {
+    /// Factored anew (a refit changed the kernel, or the data is not an
+    /// extension of the cached GP's).
+    Built,
+    /// The cached GP, extended by the observations told since.
+    Extended,
+}
+
+impl SurrogateUse {
+    fn name(self) -> &'static str {
+        match self {
+            SurrogateUse::Built => "built",
+            SurrogateUse::Extended => "extended",
+        }
+    }
 }
 
 fn bo_ucb(state: &OptimizerState) -> Result<&BoUcbState, String> {
@@ -53,18 +73,20 @@ impl BoUcbHooks {
         bo: &BoUcbState,
         data: &Observations,
         use_gp: impl FnOnce(Option<&GaussianProcess>) -> T,
-    ) -> Result<T, String> {
+    ) -> Result<(T, SurrogateUse), String> {
         let cached = self
             .surrogates
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .remove(&run_id);
+        // The same state by value: a state read again (another snapshot id,
+        // or after a rollback elsewhere) that the GP was built for.
         let reusable = cached.filter(|c| {
-            Arc::ptr_eq(&c.state, state)
+            (Arc::ptr_eq(&c.state, state) || c.state == *state)
                 && c.keys.len() <= data.keys.len()
                 && c.keys[..] == data.keys[..c.keys.len()]
         });
-        let mut gp = match reusable {
+        let (mut gp, used) = match reusable {
             Some(CachedSurrogate {
                 gp: Some(mut gp),
                 keys,
@@ -72,11 +94,13 @@ impl BoUcbHooks {
             }) => {
                 bo.extend(&mut gp, &data.observations[keys.len()..])
                     .map_err(|e| format!("surrogate: {e}"))?;
-                Some(gp)
+                (Some(gp), SurrogateUse::Extended)
             }
-            _ => bo
-                .surrogate(&data.observations)
-                .map_err(|e| format!("surrogate: {e}"))?,
+            _ => (
+                bo.surrogate(&data.observations)
+                    .map_err(|e| format!("surrogate: {e}"))?,
+                SurrogateUse::Built,
+            ),
         };
         let answer = use_gp(gp.as_ref());
         self.surrogates
@@ -90,7 +114,7 @@ impl BoUcbHooks {
                     gp: gp.take(),
                 },
             );
-        Ok(answer)
+        Ok((answer, used))
     }
 }
 
@@ -104,8 +128,8 @@ impl ModelBasedHooks for BoUcbHooks {
         let first = ask.data.completed == 0 && ask.pending.is_empty();
         let mut rng = ChaCha8Rng::seed_from_u64(ask.seed);
         rng.set_stream(ask.number as u64);
-        let (x, report) = self
-            .with_surrogate(ask.run_id, &ask.state, bo, &ask.data, |gp| {
+        let (suggestion, used) =
+            self.with_surrogate(ask.run_id, &ask.state, bo, &ask.data, |gp| {
                 bo.suggest(
                     gp,
                     &ask.data.observations,
@@ -114,18 +138,19 @@ impl ModelBasedHooks for BoUcbHooks {
                     first,
                     &mut rng,
                 )
-            })?
-            .map_err(|e| e.to_string())?;
+            })?;
+        let (x, report) = suggestion.map_err(|e| e.to_string())?;
         tracing::debug!(
             run_id = ask.run_id,
             chosen_by = %report.chosen_by,
+            surrogate = used.name(),
             milliseconds = report.milliseconds,
             "bo-ucb suggestion"
         );
         self.last_asks
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .insert(ask.run_id, report);
+            .insert(ask.run_id, (report, used));
         Ok(x)
     }
 
@@ -167,8 +192,9 @@ impl ModelBasedHooks for BoUcbHooks {
             .unwrap_or_else(|e| e.into_inner())
             .get(&run_id)
             .cloned();
-        if let Some(ask) = last_ask {
+        if let Some((ask, used)) = last_ask {
             telemetry["last_ask"] = serde_json::to_value(ask).unwrap_or_default();
+            telemetry["last_ask"]["surrogate"] = used.name().into();
         }
         telemetry
     }
@@ -187,6 +213,7 @@ impl ModelBasedHooks for BoUcbHooks {
         self.with_surrogate(run_id, state, bo, data, |gp| {
             bo.greedy(gp, &data.observations, context, &mut rng)
         })?
+        .0
         .map_err(|e| e.to_string())
     }
 }

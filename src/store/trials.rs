@@ -444,6 +444,16 @@ pub struct PendingPoint {
     pub weights: Vec<f64>,
 }
 
+/// Number of completed trials of a run.
+pub async fn count_completed(conn: &mut Connection, run_id: i64) -> StoreResult<usize> {
+    let n: i64 =
+        query_scalar("SELECT count(*) FROM trials WHERE run_id = $1 AND state = 'completed'")
+            .bind(run_id)
+            .fetch_one(conn)
+            .await?;
+    Ok(n as usize)
+}
+
 /// Number of completed trials of a run sampled in `generation`.
 pub async fn count_completed_in_generation(
     conn: &mut Connection,

@@ -92,6 +92,55 @@ struct RunSlot {
     refit: Arc<tokio::sync::Mutex<()>>,
     /// Set when new data arrived that a refit has not read yet.
     refit_again: AtomicBool,
+    /// The run's completed trials as last read (each read adds the newer ones).
+    told: tokio::sync::Mutex<ToldTrials>,
+}
+
+/// A run's completed trials as observations, in tell order (completion time,
+/// then id): what a full read returns, kept so the next read fetches only the
+/// trials told since. A completed trial stays completed, so a read at or after
+/// the last completion time, checked against the run's count of completed
+/// trials in the same statement, finds everything that is new.
+#[derive(Debug, Default)]
+struct ToldTrials {
+    keys: Vec<i64>,
+    observations: Vec<Observation>,
+    /// Completion time of the last one (`""` when empty).
+    last_at: String,
+    /// The trials told at `last_at` (a read from `last_at` returns them again).
+    at_last: Vec<i64>,
+}
+
+impl ToldTrials {
+    /// Adds what a read at or after `last_at` returned; `false` when that does
+    /// not extend these trials in tell order to the run's count (a trial told
+    /// at an earlier time than the last one here), and a full read must
+    /// replace them.
+    fn extend(&mut self, read: store::trials::CompletedSince) -> bool {
+        for point in read.points {
+            let at_last = point.completed_at == self.last_at;
+            if at_last && self.at_last.contains(&point.id) {
+                continue;
+            }
+            if let Some(&last_id) = self.keys.last() {
+                if (point.completed_at.as_str(), point.id) < (self.last_at.as_str(), last_id) {
+                    return false;
+                }
+            }
+            if !at_last {
+                self.last_at = point.completed_at;
+                self.at_last.clear();
+            }
+            self.at_last.push(point.id);
+            self.keys.push(point.id);
+            self.observations.push(Observation {
+                x: point.latent.unwrap_or(point.weights),
+                context: point.context,
+                reward: point.reward,
+            });
+        }
+        self.keys.len() == read.total
+    }
 }
 
 /// The model-based optimisers the service serves, and their runs' slots.
@@ -155,10 +204,12 @@ pub(super) struct ModelProposal {
 
 impl App {
     /// Reads a run's observations: rewarded demonstrations (if the optimiser uses
-    /// them) in id order, then completed trials in tell order.
+    /// them) in id order, then completed trials in tell order. The trials are
+    /// kept per run, and each read fetches only those told since the last; the
+    /// read connection sees committed trials only, so none is ever undone.
     pub(super) async fn observations(
         &self,
-        conn: &mut store::Connection,
+        conn: &mut store::ReadConnection,
         run_id: i64,
         run: &RunSpec,
         uses_demonstrations: bool,
@@ -169,14 +220,20 @@ impl App {
             Default::default()
         };
         let demonstrations = observations.len();
-        for point in store::trials::completed_points(&mut *conn, run_id).await? {
-            keys.push(point.id);
-            observations.push(Observation {
-                x: point.latent.unwrap_or(point.weights),
-                context: point.context,
-                reward: point.reward,
-            });
+        let slot = self.model_based.slot(run_id);
+        let mut told = slot.told.lock().await;
+        let since = store::trials::completed_points_since(conn, run_id, &told.last_at).await?;
+        if !told.extend(since) {
+            tracing::debug!(
+                run_id,
+                "a trial was told out of time order; reading all again"
+            );
+            *told = ToldTrials::default();
+            // From nothing, one read (one snapshot) always reaches its count.
+            told.extend(store::trials::completed_points_since(conn, run_id, "").await?);
         }
+        keys.extend_from_slice(&told.keys);
+        observations.extend_from_slice(&told.observations);
         Ok(Observations {
             completed: observations.len() - demonstrations,
             observations,
@@ -289,10 +346,10 @@ impl App {
         state: &OptimizerState,
         refit_pending: bool,
     ) -> ServiceResult<serde_json::Value> {
-        let data = self
-            .observations(conn, run_id, run, hooks.uses_demonstrations(state))
+        let observations = self
+            .observation_count(conn, run_id, run, hooks.uses_demonstrations(state))
             .await?;
-        let mut telemetry = hooks.telemetry(run_id, state, data.observations.len());
+        let mut telemetry = hooks.telemetry(run_id, state, observations);
         telemetry["refit_pending"] = refit_pending.into();
         Ok(telemetry)
     }
@@ -431,4 +488,57 @@ async fn demonstration_observations(
         observations.push(Observation { x, context, reward });
     }
     Ok((keys, observations))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use store::trials::{CompletedPoint, CompletedSince};
+
+    fn point(id: i64, at: &str) -> CompletedPoint {
+        CompletedPoint {
+            id,
+            context: vec![0.0],
+            latent: None,
+            weights: vec![id as f64],
+            reward: -1.0,
+            completed_at: at.into(),
+        }
+    }
+
+    fn read(total: usize, points: &[(i64, &str)]) -> CompletedSince {
+        CompletedSince {
+            total,
+            points: points.iter().map(|&(id, at)| point(id, at)).collect(),
+        }
+    }
+
+    #[test]
+    fn told_trials_grow_by_what_was_told_since_the_last() {
+        let mut told = ToldTrials::default();
+        assert!(told.extend(read(3, &[(1, "a"), (4, "b"), (2, "c")])));
+        // A read from "c" returns trial 2 again, then a trial told at "c" with
+        // a larger id and a later one.
+        assert!(told.extend(read(5, &[(2, "c"), (7, "c"), (3, "d")])));
+        assert_eq!(told.keys, [1, 4, 2, 7, 3]);
+        let xs: Vec<f64> = told.observations.iter().map(|o| o.x[0]).collect();
+        assert_eq!(xs, [1.0, 4.0, 2.0, 7.0, 3.0]);
+        assert_eq!(told.last_at, "d");
+        assert!(told.extend(read(5, &[(3, "d")])));
+        assert_eq!(told.keys.len(), 5);
+    }
+
+    #[test]
+    fn a_trial_told_out_of_time_order_asks_for_a_full_read() {
+        // Told at the last time but with a smaller id than the last one there:
+        // a full read sorts it before that one.
+        let mut told = ToldTrials::default();
+        assert!(told.extend(read(2, &[(1, "a"), (5, "b")])));
+        assert!(!told.extend(read(3, &[(5, "b"), (3, "b")])));
+        // Told at an earlier time than the last, it is not even returned: the
+        // count shows it is missing.
+        let mut told = ToldTrials::default();
+        assert!(told.extend(read(2, &[(1, "a"), (5, "b")])));
+        assert!(!told.extend(read(3, &[(5, "b")])));
+    }
 }

@@ -29,6 +29,7 @@ macro_rules! contract_suite {
             runs_are_stored_and_record_progress,
             trials_are_numbered_transitioned_and_listed,
             optimizer_samples_follow_the_selection,
+            completed_points_since_a_time_come_with_the_run_count,
             only_lapsed_leases_expire_and_live_ones_extend,
             optimizer_state_snapshots_are_append_only,
             tokens_are_listed_and_revoked_once,
@@ -894,6 +895,46 @@ async fn optimizer_samples_follow_the_selection(store: &Store) {
     let points = trials::completed_points(&mut tx, run_id).await.unwrap();
     assert_eq!(points.iter().map(|p| p.id).collect::<Vec<_>>(), told);
     assert!(!points.iter().any(|p| p.id == untold));
+}
+
+async fn completed_points_since_a_time_come_with_the_run_count(store: &Store) {
+    let run_id = run_fixture(store).await;
+    let mut conn = store.read().await.unwrap();
+    let empty = trials::completed_points_since(&mut conn, run_id, "")
+        .await
+        .unwrap();
+    assert_eq!((empty.total, empty.points.len()), (0, 0));
+    drop(conn);
+    let later = Timestamp::now().plus_seconds(60);
+    let start = Timestamp::now();
+    let mut told = Vec::new();
+    for seconds in [0, 1, 1, 2] {
+        let id = lease_at(store, run_id, later, vec![seconds as f64, 0.0], 0).await;
+        tell(store, id, -1.0, None, start.plus_seconds(seconds)).await;
+        told.push(id);
+    }
+    lease_at(store, run_id, later, vec![9.0, 0.0], 0).await;
+    let mut conn = store.read().await.unwrap();
+    let all = trials::completed_points_since(&mut conn, run_id, "")
+        .await
+        .unwrap();
+    assert_eq!(all.total, 4);
+    assert_eq!(all.points.iter().map(|p| p.id).collect::<Vec<_>>(), told);
+    assert_eq!(all.points[1].completed_at, all.points[2].completed_at);
+    // From a time on: the trials told at it again, and every later one.
+    let since = trials::completed_points_since(&mut conn, run_id, &all.points[1].completed_at)
+        .await
+        .unwrap();
+    assert_eq!(since.total, 4);
+    assert_eq!(
+        since.points.iter().map(|p| p.id).collect::<Vec<_>>(),
+        told[1..]
+    );
+    let after_last = start.plus_seconds(3).to_text();
+    let none = trials::completed_points_since(&mut conn, run_id, &after_last)
+        .await
+        .unwrap();
+    assert_eq!((none.total, none.points.len()), (4, 0));
 }
 
 async fn only_lapsed_leases_expire_and_live_ones_extend(store: &Store) {

@@ -392,24 +392,63 @@ pub async fn completed_points(
     conn: &mut Connection,
     run_id: i64,
 ) -> StoreResult<Vec<CompletedPoint>> {
+    Ok(completed_points_since(conn, run_id, "").await?.points)
+}
+
+/// The completed trials of a run told at or after `since` (a completion time;
+/// `""` for all), in tell order, and how many completed trials the run has,
+/// read in one statement (one snapshot), from the partial index of completed
+/// trials by completion time.
+pub async fn completed_points_since(
+    conn: &mut Connection,
+    run_id: i64,
+    since: &str,
+) -> StoreResult<CompletedSince> {
     let rows = query(
-        "SELECT id, context_json, latent_json, weights_json, reward FROM trials
-         WHERE run_id = $1 AND state = 'completed' ORDER BY completed_at, id",
+        "SELECT total.n AS total, t.id, t.context_json, t.latent_json, t.weights_json,
+                t.reward, t.completed_at
+         FROM (SELECT count(*) AS n FROM trials WHERE run_id = $1 AND state = 'completed')
+              AS total
+         LEFT JOIN trials AS t
+                ON t.run_id = $1 AND t.state = 'completed' AND t.completed_at >= $2
+         ORDER BY t.completed_at, t.id",
     )
     .bind(run_id)
+    .bind(since)
     .fetch_all(conn)
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok(CompletedPoint {
-                id: row.try_get("id")?,
-                context: from_json("trials.context_json", row.try_get("context_json")?)?,
-                latent: from_json_opt("trials.latent_json", row.try_get("latent_json")?)?,
-                weights: from_json("trials.weights_json", row.try_get("weights_json")?)?,
-                reward: row.try_get("reward")?,
-            })
-        })
-        .collect()
+    let total: i64 = match rows.first() {
+        Some(row) => row.try_get("total")?,
+        None => 0,
+    };
+    let mut points = Vec::with_capacity(rows.len());
+    for row in &rows {
+        // The one row of a run with nothing told since carries only the total.
+        let Some(id) = row.try_get::<Option<i64>, _>("id")? else {
+            continue;
+        };
+        points.push(CompletedPoint {
+            id,
+            context: from_json("trials.context_json", row.try_get("context_json")?)?,
+            latent: from_json_opt("trials.latent_json", row.try_get("latent_json")?)?,
+            weights: from_json("trials.weights_json", row.try_get("weights_json")?)?,
+            reward: row.try_get("reward")?,
+            completed_at: row.try_get("completed_at")?,
+        });
+    }
+    Ok(CompletedSince {
+        total: total as usize,
+        points,
+    })
+}
+
+/// What [`completed_points_since`] read.
+#[derive(Debug, Clone)]
+pub struct CompletedSince {
+    /// Completed trials of the run, all of them.
+    pub total: usize,
+    /// Those told at or after the time asked for, in tell order.
+    pub points: Vec<CompletedPoint>,
 }
 
 /// Trials of a run that are leased and not yet told, as (context, latent, weights)
@@ -564,6 +603,8 @@ pub struct CompletedPoint {
     pub weights: Vec<f64>,
     /// Reward.
     pub reward: f64,
+    /// Tell time.
+    pub completed_at: String,
 }
 
 /// One completed trial on a learning curve.

@@ -16,10 +16,8 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 
 source scripts/lib/venv.sh
-ensure_venv "$venv" optuna
 # CmaEsSampler needs the cmaes package.
-"$venv/bin/python" -c "import cmaes" 2>/dev/null ||
-    "$venv/bin/pip" install --quiet --disable-pip-version-check cmaes
+ensure_venv "$venv" optuna cmaes
 
 cargo build --release --bin apprentice
 servers=(after="$PWD/target/release/apprentice")

@@ -144,8 +144,11 @@ impl App {
         let run = self.run_spec(run_id).await?;
         let mut tx = self.store.begin_write().await?;
         // Taken under the writer (on PostgreSQL the database's clock as the
-        // write lock was taken), so completion times follow commit order and
-        // a reader's (completed_at, id) cursor never skips a later commit.
+        // write lock was taken), so completion times follow commit order to
+        // the millisecond. Two commits in one millisecond stamp the same time,
+        // and a reader's (completed_at, id) cursor can then skip the later
+        // trial when its id is the smaller: the told-trials cache of
+        // model-based runs checks a count for that; the learning curve does not.
         let now = tx.now();
         let epoch = self.store.rollback_epoch();
         let (trial, snapshot) = store::trials::get_with_snapshot(&mut tx, run_id, trial_id)

@@ -132,36 +132,24 @@ async fn same_seed_same_tells_give_the_same_suggestions() {
 async fn asks_between_refits_extend_the_cached_surrogate() {
     let server = Server::start();
     let task = create_task(&server, sphere_task()).await;
-    let last_ask = |run: i64| {
+    // `last_ask` of the summary after 8 trials and one more ask of a new run.
+    let last_ask_after_eight = |optimizer: Value| {
         let server = &server;
         async move {
+            let run = create_run(server, task, json!({"optimizer": optimizer, "seed": 4})).await;
+            optimize_sequentially(&[server], run, 8, 6).await;
+            server.ask(run, json!({"context": [1.4]})).await;
             let summary = server.get_json(&format!("/v1/runs/{run}")).await;
             summary["telemetry"]["last_ask"].clone()
         }
     };
     // No refit before 100 observations: the kernel of the run's creation stays.
-    let steady = create_run(
-        &server,
-        task,
-        json!({"optimizer": {"kind": "bo-ucb", "refit_every_tell_below": 1, "refit_every": 100}, "seed": 4}),
-    )
-    .await;
-    optimize_sequentially(&[&server], steady, 8, 6).await;
-    server.ask(steady, json!({"context": [1.4]})).await;
-    let ask = last_ask(steady).await;
+    let steady = json!({"kind": "bo-ucb", "refit_every_tell_below": 1, "refit_every": 100});
+    let ask = last_ask_after_eight(steady).await;
     assert_eq!(ask["observations"], 8, "{ask}");
     assert_eq!(ask["surrogate"], "extended", "{ask}");
-
     // The default schedule refits after every tell below 50 observations.
-    let refitting = create_run(
-        &server,
-        task,
-        json!({"optimizer": {"kind": "bo-ucb"}, "seed": 4}),
-    )
-    .await;
-    optimize_sequentially(&[&server], refitting, 8, 6).await;
-    server.ask(refitting, json!({"context": [1.4]})).await;
-    let ask = last_ask(refitting).await;
+    let ask = last_ask_after_eight(json!({"kind": "bo-ucb"})).await;
     assert_eq!(ask["observations"], 8, "{ask}");
     assert_eq!(ask["surrogate"], "built", "{ask}");
 }

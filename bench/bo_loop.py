@@ -22,6 +22,8 @@ Each level L of BO_LEVELS reports the asks made with N in [L - w, L) observation
 w = max(5, L / 10): ask p50 and p90 and the mean regret.
 
 Usage: bo_loop.py BASE_URL [out.json]. BO_OURS_ONLY=1 runs Apprentice's side only.
+BO_SPLIT=1 also reads the run summary after each ask (outside the timed ask) and
+reports the p50 of `last_ask.milliseconds`, the acquisition search alone.
 Prints a markdown table.
 """
 
@@ -39,6 +41,7 @@ LEVELS = [int(v) for v in os.environ.get("BO_LEVELS", "10,50,100,200,500,1000,20
 OURS_ONLY = os.environ.get("BO_OURS_ONLY") == "1"
 OPTUNA_LOOP = int(os.environ.get("BO_OPTUNA_LOOP", "200"))
 OPTUNA_FIXED_ASKS = int(os.environ.get("BO_OPTUNA_FIXED_ASKS", "3"))
+SPLIT = os.environ.get("BO_SPLIT") == "1"
 GRID = np.linspace(0.0, 1.0, 200_001)
 
 
@@ -55,7 +58,8 @@ def window(level):
 
 
 def apprentice_loop(api, n_max):
-    """(n, ask ms, regret) per step, and the observations (x, s, f)."""
+    """(n, ask ms, regret) per step, the acquisition ms per step (BO_SPLIT, else
+    empty), and the observations (x, s, f)."""
     task = api.call("POST", "/v1/tasks", {
         "name": "bo-loop",
         "context": [{"name": f"s{i}", "lower": 0.0, "upper": 1.0} for i in range(4)],
@@ -64,18 +68,21 @@ def apprentice_loop(api, n_max):
     })
     run = api.call("POST", f"/v1/tasks/{task['id']}/runs", {"optimizer": {"kind": "bo-ucb"}, "seed": 1})
     rng = np.random.default_rng(1)
-    steps, data = [], []
+    steps, acquisitions, data = [], [], []
     for n in range(n_max):
         s = rng.random(4)
         start = time.perf_counter()
         trial = api.call("POST", f"/v1/runs/{run['id']}/ask", {"context": s.tolist()})
         ms = (time.perf_counter() - start) * 1e3
+        if SPLIT:
+            summary = api.call("GET", f"/v1/runs/{run['id']}")
+            acquisitions.append((n, summary["telemetry"]["last_ask"]["milliseconds"]))
         x = np.asarray(trial["weights"])
         r = reward(x, s)
         api.call("POST", f"/v1/runs/{run['id']}/trials/{trial['id']}/tell", {"reward": r})
         steps.append((n, ms, best_reward(s) - r))
         data.append((x, s, r))
-    return steps, data
+    return steps, acquisitions, data
 
 
 def optuna_study():
@@ -133,7 +140,7 @@ def main():
     api = Api(sys.argv[1])
     n_max = max(LEVELS)
     start = time.perf_counter()
-    ours, data = apprentice_loop(api, n_max)
+    ours, acquisitions, data = apprentice_loop(api, n_max)
     ours_s = time.perf_counter() - start
     theirs, theirs_s = [], None
     if not OURS_ONLY:
@@ -142,6 +149,10 @@ def main():
         theirs_s = time.perf_counter() - start
     print(f"Apprentice loop of {n_max} steps: {ours_s:.1f} s"
           + ("" if theirs_s is None else f"; Optuna loop of {len(theirs)} steps: {theirs_s:.1f} s"))
+    if SPLIT:
+        print("acquisition p50 ms (`last_ask.milliseconds`): " + ", ".join(
+            f"N = {level}: {statistics.median(ms for n, ms in acquisitions if level - window(level) <= n < level):.2f}"
+            for level in LEVELS))
     print("| N | Apprentice ask p50 ms | p90 ms | mean regret | Optuna ask p50 ms | p90 ms "
           "| Optuna mean regret | Optuna / Apprentice (p50) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")

@@ -2,7 +2,8 @@
 # bo-ucb in the sequential ask -> tell loop (bench/bo_loop.py) through the release
 # server, against Optuna's GPSampler in the same loop; N = 10..2000 completed
 # trials on a 2 + 4-D problem. BO_LEVELS (default 10,50,100,200,500,1000,2000),
-# BO_OPTUNA_LOOP and BO_OPTUNA_FIXED_ASKS tune the run; BO_OURS_ONLY=1 runs
+# BO_OPTUNA_LOOP and BO_OPTUNA_FIXED_ASKS tune the run; BO_SPLIT=1 adds the
+# acquisition's own p50 (read from the run summary); BO_OURS_ONLY=1 runs
 # Apprentice's side only (numpy only), against $APPRENTICE_BIN if set. Writes
 # /tmp/bo_loop.json.
 set -euo pipefail

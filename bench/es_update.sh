@@ -14,9 +14,13 @@ ours = json.load(open("/tmp/apprentice_es_update.json"))
 peer = json.load(open("/tmp/pycma_update.json"))
 print()
 print(f"pycma {peer['20']['version']}")
-print("| n | pycma ms/generation | apprentice ccmaes ms/generation | speed-up |")
-print("|---|---|---|---|")
+print("| n | what | pycma ms | apprentice ccmaes ms | speed-up |")
+print("|---|---|---|---|---|")
 for n in ["20", "105"]:
-    p, a = peer[n]["ms"], ours[f"ccmaes/{n}"]
-    print(f"| {n} | {p:.3f} | {a:.4f} | {p / a:.1f}x |")
+    for what, theirs, mine in [
+        ("update (tell)", "ms", f"ccmaes/{n}"),
+        ("generation (ask + tell)", "generation_ms", f"ccmaes/{n}/generation"),
+    ]:
+        p, a = peer[n][theirs], ours[mine]
+        print(f"| {n} | {what} | {p:.3f} | {a:.4f} | {p / a:.1f}x |")
 PY

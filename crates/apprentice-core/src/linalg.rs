@@ -148,22 +148,50 @@ pub fn solve_lower(l: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
     x
 }
 
+/// Defines a function whose body is compiled twice: for the portable x86-64
+/// baseline (two f64 lanes) and with AVX2 (four lanes), picked at run time by
+/// what the CPU has (detected once, then a cached flag). The arithmetic is the
+/// same in both (no fused multiply-adds), so are the results.
+macro_rules! widest_simd {
+    ($(#[$doc:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$doc])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn portable($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
+                    portable($($arg),*)
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: this CPU has AVX2, checked just above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            portable($($arg),*)
+        }
+    };
+}
+
 /// Solves `L x = b` in place; `l` is an n×n column-major lower-triangular factor
 /// as a plain buffer (the hot loops keep their factors in `Vec<f64>`).
 pub(crate) fn forward_solve(l: &[f64], b: &mut [f64]) {
     forward_solve_strided(l, b.len(), b);
 }
 
-/// [`forward_solve`] with column `j` of the factor at `l[j * stride..]`
-/// (`stride` ≥ n: a factor stored with room for more rows).
-pub(crate) fn forward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
-    let n = b.len();
-    for j in 0..n {
-        let col = &l[j * stride..j * stride + n];
-        b[j] /= col[j];
-        let bj = b[j];
-        for (bi, lij) in b[j + 1..].iter_mut().zip(&col[j + 1..]) {
-            *bi -= lij * bj;
+widest_simd! {
+    /// [`forward_solve`] with column `j` of the factor at `l[j * stride..]`
+    /// (`stride` ≥ n: a factor stored with room for more rows).
+    pub(crate) fn forward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
+        let n = b.len();
+        for j in 0..n {
+            let col = &l[j * stride..j * stride + n];
+            b[j] /= col[j];
+            let bj = b[j];
+            for (bi, lij) in b[j + 1..].iter_mut().zip(&col[j + 1..]) {
+                *bi -= lij * bj;
+            }
         }
     }
 }
@@ -173,17 +201,27 @@ pub(crate) fn backward_solve(l: &[f64], b: &mut [f64]) {
     backward_solve_strided(l, b.len(), b);
 }
 
-/// [`backward_solve`] with column `j` of the factor at `l[j * stride..]`.
-pub(crate) fn backward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
-    let n = b.len();
-    for j in (0..n).rev() {
-        let col = &l[j * stride..j * stride + n];
-        b[j] = (b[j] - dot(&b[j + 1..], &col[j + 1..])) / col[j];
+widest_simd! {
+    /// [`backward_solve`] with column `j` of the factor at `l[j * stride..]`.
+    pub(crate) fn backward_solve_strided(l: &[f64], stride: usize, b: &mut [f64]) {
+        let n = b.len();
+        for j in (0..n).rev() {
+            let col = &l[j * stride..j * stride + n];
+            b[j] = (b[j] - dot_portable(&b[j + 1..], &col[j + 1..])) / col[j];
+        }
     }
 }
 
-/// Dot product (four partial sums, so that the loop vectorizes).
-pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+widest_simd! {
+    /// Dot product (four partial sums, so that the loop vectorizes).
+    pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+        dot_portable(a, b)
+    }
+}
+
+/// [`dot`]'s loop, for inlining into other vectorized loops.
+#[inline(always)]
+fn dot_portable(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0.0; 4];
@@ -200,6 +238,45 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
         }
     }
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+widest_simd! {
+    /// Rank-m update of a Cholesky factor in place: `l` (n×n column-major,
+    /// lower) becomes the factor of `L Lᵀ + Σ_r v_r v_rᵀ` for the m vectors
+    /// `vs` holds one after the other (length m·n), in O(mn²): each v_r is
+    /// rotated into the factor column by column (Golub & Van Loan §6.5.4), all
+    /// of them while a column is at hand. `vs` is overwritten. Returns false
+    /// (and leaves `l` partly updated) if a diagonal entry stops being a
+    /// positive finite number; the caller then factors the matrix anew.
+    pub(crate) fn cholesky_rank_update(l: &mut [f64], vs: &mut [f64]) -> bool {
+        let n = l.len().isqrt();
+        for k in 0..n {
+            let col = &mut l[k * n..(k + 1) * n];
+            for v in vs.chunks_exact_mut(n) {
+                let (diag, vk) = (col[k], v[k]);
+                let r = (diag * diag + vk * vk).sqrt();
+                if !(r.is_finite() && diag > 0.0) {
+                    return false;
+                }
+                let (c, s, inv_c) = (r / diag, vk / diag, diag / r);
+                col[k] = r;
+                for (lik, vi) in col[k + 1..].iter_mut().zip(&mut v[k + 1..]) {
+                    *lik = (*lik + s * *vi) * inv_c;
+                    *vi = c * *vi - s * *lik;
+                }
+            }
+        }
+        true
+    }
+}
+
+widest_simd! {
+    /// `y += alpha · x` over the common length.
+    pub(crate) fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+        for (yi, xi) in y.iter_mut().zip(x) {
+            *yi += alpha * xi;
+        }
+    }
 }
 
 /// Differential entropy ½(D ln 2πe + ln det Σ) of a D-dimensional Gaussian, from
@@ -381,6 +458,35 @@ mod tests {
         let mut x: Vec<f64> = (0..6).map(|i| rhs[(i, 0)]).collect();
         forward_solve(&buffer, &mut x);
         assert!((0..6).all(|i| (x[i] - expected[(i, 0)]).abs() < 1e-12));
+    }
+
+    #[test]
+    fn rank_updates_match_a_fresh_factorization() {
+        let n = 9;
+        let a = spd(n);
+        let (chol, _) = jittered_cholesky(a.as_ref()).unwrap();
+        let mut factor: Vec<f64> = (0..n * n).map(|k| chol[(k % n, k / n)]).collect();
+        let mut updated = a.clone();
+        let mut vs = Vec::new();
+        for round in 0..3 {
+            let v: Vec<f64> = (0..n)
+                .map(|i| ((i * 5 + round * 3) % 7) as f64 - 3.0)
+                .collect();
+            for i in 0..n {
+                for j in 0..n {
+                    updated[(i, j)] += v[i] * v[j];
+                }
+            }
+            vs.extend_from_slice(&v);
+        }
+        assert!(cholesky_rank_update(&mut factor, &mut vs));
+        let (expected, jitter) = jittered_cholesky(updated.as_ref()).unwrap();
+        assert_eq!(jitter, 0.0);
+        let ours = MatRef::from_column_major_slice(&factor, n, n);
+        assert!(max_abs_diff(ours, expected.as_ref()) < 1e-12);
+        // A factor with a zero on its diagonal cannot be updated.
+        let mut singular = vec![0.0; 4];
+        assert!(!cholesky_rank_update(&mut singular, &mut [1.0, 1.0]));
     }
 
     #[test]

@@ -10,8 +10,9 @@
 //! All constants are Hansen's tutorial ones with n = parameter dimension
 //! (`Strategy`). With zero context dimensions this is plain CMA-ES.
 //!
-//! C is kept with its lower Cholesky factor A (C = AAᵀ), refactored after every
-//! update: samples are Kφ(s) + σAz and the σ path whitens the mean shift with
+//! C is kept with its lower Cholesky factor A (C = AAᵀ), carried through each
+//! update by μ + 1 rank-one updates and factored anew every n generations:
+//! samples are Kφ(s) + σAz and the σ path whitens the mean shift with
 //! A⁻¹ instead of the symmetric C^{-1/2} (same distribution under random
 //! selection, Krause et al. 2016). A Cholesky costs far less than the
 //! eigendecomposition pycma uses (n = 105: 0.06 ms against 1.7 ms with faer).
@@ -19,7 +20,8 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
-use faer::{Mat, MatMut, MatRef, Par};
+use faer::linalg::matmul::triangular::{self, BlockStructure};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
@@ -350,11 +352,8 @@ impl CcmaesState {
         let mut theta = self.mean(context);
         // θ += σ Σ_j z_j A[:, j], column j of the lower factor nonzero from row j.
         for (j, zj) in z.iter().enumerate() {
-            let scaled = self.sigma * zj;
             let col = &self.chol[j * n..(j + 1) * n];
-            for (t, a) in theta[j..].iter_mut().zip(&col[j..]) {
-                *t += scaled * a;
-            }
+            linalg::axpy(self.sigma * zj, &col[j..], &mut theta[j..]);
         }
         theta
     }
@@ -499,31 +498,58 @@ impl CcmaesState {
             return self.refuse("cancelled".into());
         }
         // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ,
-        // column by column on the lower triangle (axpys over contiguous columns),
-        // then mirrored: C is symmetric, so its row-major and column-major
-        // layouts are the same array.
+        // i.e. decay·C + V diag(c1, cμ w) Vᵀ for V = [p_c, y_1 … y_μ], as one
+        // product on the lower triangle, then mirrored: C is symmetric, so its
+        // row-major and column-major layouts are the same array.
         let delta_h = (1.0 - h) * st.c_c * (2.0 - st.c_c);
         let decay = 1.0 - st.c_1 - st.c_mu + st.c_1 * delta_h;
         for col in 0..n {
-            let lower = &mut self.cov[col * n + col..(col + 1) * n];
-            let scale = st.c_1 * self.path_c[col];
-            for (c, p) in lower.iter_mut().zip(&self.path_c[col..]) {
-                *c = decay * *c + scale * p;
-            }
-            for (w, y) in st.weights.iter().zip(steps.chunks_exact(n)) {
-                let scale = st.c_mu * w * y[col];
-                for (c, yi) in lower.iter_mut().zip(&y[col..]) {
-                    *c += scale * yi;
-                }
-            }
+            self.cov[col * n + col..(col + 1) * n]
+                .iter_mut()
+                .for_each(|c| *c *= decay);
         }
+        let terms = st.mu + 1;
+        let mut vectors = Vec::with_capacity(terms * n);
+        vectors.extend_from_slice(&self.path_c);
+        vectors.extend_from_slice(&steps);
+        let mut weighted = Vec::with_capacity(terms * n);
+        weighted.extend(self.path_c.iter().map(|p| st.c_1 * p));
+        for (w, y) in st.weights.iter().zip(steps.chunks_exact(n)) {
+            weighted.extend(y.iter().map(|y| st.c_mu * w * y));
+        }
+        triangular::matmul(
+            MatMut::from_column_major_slice_mut(&mut self.cov, n, n),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            MatRef::from_column_major_slice(&weighted, n, terms),
+            BlockStructure::Rectangular,
+            MatRef::from_column_major_slice(&vectors, n, terms).transpose(),
+            BlockStructure::Rectangular,
+            1.0,
+            Par::Seq,
+        );
         for col in 0..n {
             for row in col + 1..n {
                 self.cov[row * n + col] = self.cov[col * n + row];
             }
         }
-        if let Err(e) = cholesky_into(&self.cov, n, &mut self.chol) {
-            return self.refuse(format!("covariance lost positive definiteness: {e}"));
+        // Its factor: √decay·A through the same μ + 1 terms as rank-one updates
+        // (O(μn²)); factored anew from C every n generations, so that their
+        // rounding never builds up, and whenever an update fails.
+        let carried = (self.generation + 1) % n as i64 != 0 && {
+            let root = decay.sqrt();
+            self.chol.iter_mut().for_each(|a| *a *= root);
+            let weights = std::iter::once(st.c_1).chain(st.weights.iter().map(|w| st.c_mu * w));
+            for (v, weight) in vectors.chunks_exact_mut(n).zip(weights) {
+                let root = weight.sqrt();
+                v.iter_mut().for_each(|x| *x *= root);
+            }
+            linalg::cholesky_rank_update(&mut self.chol, &mut vectors)
+        };
+        if !carried {
+            if let Err(e) = cholesky_into(&self.cov, n, &mut self.chol) {
+                return self.refuse(format!("covariance lost positive definiteness: {e}"));
+            }
         }
 
         // Gain and step size.
@@ -968,6 +994,44 @@ mod tests {
             exact > 100.0 && (estimate / exact - 1.0).abs() < 0.01,
             "{estimate} vs {exact}"
         );
+    }
+
+    #[test]
+    fn the_carried_factor_stays_the_factor_of_c() {
+        // An ill-conditioned run (the ellipsoid above, κ → 1e3) for 3n
+        // generations: the rank-one updates' factor against a fresh Cholesky
+        // factorization of the updated C, generation by generation.
+        let n = 6;
+        let settings = CcmaesSettings::default();
+        let mut state = plain(&settings, &[3.0; 6], 1.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let ellipsoid = |_: &[f64], x: &[f64]| -> f64 {
+            -x.iter()
+                .enumerate()
+                .map(|(i, v)| 10f64.powf(3.0 * i as f64 / 5.0) * v * v)
+                .sum::<f64>()
+        };
+        let mut carried = 0;
+        for _ in 0..3 * n {
+            let samples = generation(&state, &settings, &mut rng, |_| vec![], ellipsoid);
+            state.update(&settings, &samples, &Cancel::new()).unwrap();
+            let mut fresh = vec![0.0; n * n];
+            cholesky_into(&state.cov, n, &mut fresh).unwrap();
+            let scale = fresh.iter().fold(0.0f64, |m, a| m.max(a.abs()));
+            let gap = fresh
+                .iter()
+                .zip(&state.chol)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                gap <= 1e-12 * scale,
+                "generation {}: {gap}",
+                state.generation
+            );
+            carried += usize::from(fresh != state.chol);
+        }
+        // Every generation but each n-th carried its factor by rank-one updates
+        // (which round differently from a factorization).
+        assert!(carried >= 2 * n, "{carried} carried factors");
     }
 
     #[test]

@@ -421,6 +421,16 @@ impl Kernel {
         out
     }
 
+    /// K(A, B) as [`Kernel::cross_raw`], and each stationary leaf's unscaled
+    /// k(A, B) in tree order: [`Kernel::backprop_cross_raw`] reads its values
+    /// from there instead of evaluating the exponentials again.
+    pub(crate) fn cross_with_leaves(&self, a: Rows<'_>, b: Rows<'_>) -> (Vec<f64>, Vec<Vec<f64>>) {
+        let mut out = vec![0.0; a.n * b.n];
+        let mut leaves = Vec::new();
+        self.eval_into(a, b, false, 1.0, &mut out, Some(&mut leaves));
+        (out, leaves)
+    }
+
     /// The value of a [`Kernel::Constant`] (products fold these into a scale).
     fn constant(&self) -> Option<f64> {
         match self {
@@ -431,8 +441,7 @@ impl Kernel {
 
     /// Adds `scale`·K(A, B) to `out` (na×nb column-major). `train`: `a` and `b` are
     /// the same training points (symmetric, white noise on the diagonal). With
-    /// `leaves` (training matrix only), every stationary leaf appends its
-    /// unscaled matrix.
+    /// `leaves`, every stationary leaf appends its unscaled matrix.
     fn eval_into(
         &self,
         a: Rows<'_>,
@@ -467,12 +476,20 @@ impl Kernel {
                 }
             } else {
                 let zb = ard.scaled(b);
+                let mut values = leaves.as_ref().map(|_| vec![0.0; na * nb]);
                 for j in 0..nb {
                     let zj = &zb[j * p..(j + 1) * p];
                     let col = &mut out[j * na..(j + 1) * na];
                     for (i, o) in col.iter_mut().enumerate() {
-                        *o += scale * shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
+                        let k = shape.eval(sq_dist(&za[i * p..(i + 1) * p], zj)).0;
+                        *o += scale * k;
+                        if let Some(values) = values.as_mut() {
+                            values[i + j * na] = k;
+                        }
                     }
+                }
+                if let (Some(leaves), Some(values)) = (leaves, values) {
+                    leaves.push(values);
                 }
             }
             return;
@@ -747,6 +764,8 @@ impl Kernel {
     /// `dtheta`, adds dL/dA and dL/dB (row-major, like `a` and `b`) to `da` and
     /// `db` when given, and returns L. Unlike [`Kernel::backprop_raw`] the two
     /// sides are distinct points (the inducing inputs of a sparse GP).
+    /// `leaves`: the leaf matrices of [`Kernel::cross_with_leaves`] at the same
+    /// `a` and `b`, read in tree order instead of evaluating k again.
     // The symmetric pass's arguments plus the second side's points and gradient.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn backprop_cross_raw(
@@ -758,11 +777,13 @@ impl Kernel {
         dtheta: &mut Vec<f64>,
         mut da: Option<&mut [f64]>,
         mut db: Option<&mut [f64]>,
+        mut leaves: Option<&mut std::slice::Iter<'_, Vec<f64>>>,
     ) -> f64 {
         let (na, nb) = (a.n, b.n);
         if let Some((ard, shape)) = self.leaf() {
             let p = ard.columns.len();
             let (za, zb) = (ard.scaled(a), ard.scaled(b));
+            let values = leaves.and_then(Iterator::next);
             let two_over: Vec<f64> = ard.lengthscales.iter().map(|l| 2.0 / l).collect();
             let mut dlog = vec![0.0; p];
             let mut contraction = 0.0;
@@ -771,7 +792,11 @@ impl Kernel {
                 for i in 0..na {
                     let zi = &za[i * p..(i + 1) * p];
                     let gs = scale * g[i + j * na];
-                    let (k, dk) = shape.eval(sq_dist(zi, zj));
+                    let u = sq_dist(zi, zj);
+                    let (k, dk) = match values {
+                        Some(v) => shape.slope_at(u, v[i + j * na]),
+                        None => shape.eval(u),
+                    };
                     contraction += gs * k;
                     let slope = gs * dk;
                     for c in 0..p {
@@ -812,6 +837,7 @@ impl Kernel {
                         dtheta,
                         da.as_deref_mut(),
                         db.as_deref_mut(),
+                        leaves.as_deref_mut(),
                     )
                 })
                 .sum(),
@@ -830,6 +856,7 @@ impl Kernel {
                         dtheta,
                         da.as_deref_mut(),
                         db.as_deref_mut(),
+                        leaves.as_deref_mut(),
                     )
                 },
             ),
@@ -1122,8 +1149,44 @@ pub(crate) mod tests {
                 &mut dtheta,
                 Some(&mut da),
                 Some(&mut db),
+                None,
             );
             assert!((value - contract(&kernel, &a, &b)).abs() < 1e-10 * value.abs().max(1.0));
+            // The same pass reading the forward pass's leaf values.
+            let (ka, kb) = (
+                Rows {
+                    data: &ra,
+                    n: na,
+                    d,
+                },
+                Rows {
+                    data: &rb,
+                    n: nb,
+                    d,
+                },
+            );
+            let (values, leaves) = kernel.cross_with_leaves(ka, kb);
+            assert_eq!(values, kernel.cross_raw(ka, kb));
+            let (mut dtheta_l, mut da_l, mut db_l) =
+                (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
+            let value_l = kernel.backprop_cross_raw(
+                ka,
+                kb,
+                &gc,
+                1.0,
+                &mut dtheta_l,
+                Some(&mut da_l),
+                Some(&mut db_l),
+                Some(&mut leaves.iter()),
+            );
+            let close = |x: &[f64], y: &[f64]| {
+                x.len() == y.len()
+                    && x.iter()
+                        .zip(y)
+                        .all(|(u, v)| (u - v).abs() <= 1e-12 * u.abs().max(1.0))
+            };
+            assert!((value_l - value).abs() <= 1e-12 * value.abs().max(1.0));
+            assert!(close(&dtheta_l, &dtheta) && close(&da_l, &da) && close(&db_l, &db));
             let theta = kernel.log_params();
             let numeric: Vec<f64> = (0..theta.len())
                 .map(|p| {

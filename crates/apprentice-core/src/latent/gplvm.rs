@@ -867,7 +867,7 @@ impl GpLatent {
                 let y = to_mat(&self.outputs, self.outputs[0].len());
                 if let Some(z) = &self.inducing {
                     let (x, z) = (dense::row_major(inputs.as_ref()), z.concat());
-                    let (terms, _) = SparseTerms::new(
+                    let (terms, _, _) = SparseTerms::new(
                         &self.kernel,
                         Rows {
                             data: &x,

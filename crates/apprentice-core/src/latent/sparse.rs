@@ -58,17 +58,18 @@ pub(super) struct SparseTerms {
 impl SparseTerms {
     /// The factors for inputs `x` (N rows), inducing inputs `z` (M rows),
     /// `kernel`, noise variance `noise` and outputs `y` (N × D); also returns
-    /// K_nm (column-major N × M), which the gradient needs.
+    /// K_nm (column-major N × M) and the kernel's leaf matrices of K_nm and
+    /// K_mm, which the gradient needs.
     pub(super) fn new(
         kernel: &Kernel,
         x: Rows<'_>,
         z: Rows<'_>,
         noise: f64,
         y: MatRef<'_, f64>,
-    ) -> Result<(SparseTerms, Vec<f64>), LatentError> {
+    ) -> Result<(SparseTerms, Vec<f64>, KernelLeaves), LatentError> {
         let m = z.n;
-        let knm = kernel.cross_raw(x, z);
-        let mut kmm = kernel.cross_raw(z, z);
+        let (knm, leaves_nm) = kernel.cross_with_leaves(x, z);
+        let (mut kmm, leaves_mm) = kernel.cross_with_leaves(z, z);
         for i in 0..m {
             kmm[i + i * m] += INDUCING_JITTER;
         }
@@ -89,7 +90,14 @@ impl SparseTerms {
         let (lb, _) = jittered_cholesky(b.as_ref())?;
         let mut c = &a * y;
         solve_lower_triangular_in_place(lb.as_ref(), c.as_mut(), Par::Seq);
-        Ok((SparseTerms { lm, a, lb, c }, knm))
+        Ok((
+            SparseTerms { lm, a, lb, c },
+            knm,
+            KernelLeaves {
+                nm: leaves_nm,
+                mm: leaves_mm,
+            },
+        ))
     }
 
     /// The DTC posterior over the inducing inputs at noise variance `noise`:
@@ -112,6 +120,13 @@ impl SparseTerms {
         solve_upper_triangular_in_place(self.lm.transpose(), out.as_mut(), Par::Seq);
         out
     }
+}
+
+/// Each stationary leaf's unscaled k(X, Z) and k(Z, Z), in the kernel's tree
+/// order ([`Kernel::cross_with_leaves`]).
+pub(super) struct KernelLeaves {
+    nm: Vec<Vec<f64>>,
+    mm: Vec<Vec<f64>>,
 }
 
 /// The sparse objective over p = [x (N·Q, row-major), Z (M·(Q+C), row-major),
@@ -193,7 +208,7 @@ impl Maximand for SparseObjective<'_> {
             n: m,
             d: w,
         };
-        let (t, knm) = SparseTerms::new(&kernel, x, z, noise, y)?;
+        let (t, knm, leaves) = SparseTerms::new(&kernel, x, z, noise, y)?;
         let prior_variance = kernel.prior_variance(false);
         let yy: f64 = (0..d).map(|j| y.col(j).squared_norm_l2()).sum();
         let cc = t.c.squared_norm_l2();
@@ -268,6 +283,7 @@ impl Maximand for SparseObjective<'_> {
             &mut dtheta,
             dx.as_deref_mut(),
             dz.as_deref_mut(),
+            Some(&mut leaves.nm.iter()),
         );
         let mut dtheta_mm = Vec::new();
         kernel.backprop_cross_raw(
@@ -278,6 +294,7 @@ impl Maximand for SparseObjective<'_> {
             &mut dtheta_mm,
             dz.as_deref_mut(),
             dz_right.as_deref_mut(),
+            Some(&mut leaves.mm.iter()),
         );
         // The trace term's −D N k(0)/(2σ²): k(0) from one point (stationary kernels).
         let first = Rows {
@@ -292,6 +309,7 @@ impl Maximand for SparseObjective<'_> {
             &[-0.5 * df * nf / noise],
             1.0,
             &mut dtheta_diag,
+            None,
             None,
             None,
         );

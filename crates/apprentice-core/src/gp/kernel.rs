@@ -1169,6 +1169,7 @@ pub(crate) mod tests {
             assert_eq!(values, kernel.cross_raw(ka, kb));
             let (mut dtheta_l, mut da_l, mut db_l) =
                 (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
+            let mut iter = leaves.iter();
             let value_l = kernel.backprop_cross_raw(
                 ka,
                 kb,
@@ -1177,8 +1178,9 @@ pub(crate) mod tests {
                 &mut dtheta_l,
                 Some(&mut da_l),
                 Some(&mut db_l),
-                Some(&mut leaves.iter()),
+                Some(&mut iter),
             );
+            assert!(iter.next().is_none(), "{kernel:?}: every leaf read");
             let close = |x: &[f64], y: &[f64]| {
                 x.len() == y.len()
                     && x.iter()

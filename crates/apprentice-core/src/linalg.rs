@@ -271,10 +271,17 @@ widest_simd! {
 }
 
 widest_simd! {
-    /// `y += alpha · x` over the common length.
-    pub(crate) fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
-        for (yi, xi) in y.iter_mut().zip(x) {
-            *yi += alpha * xi;
+    /// `y += alpha · L x` for an n×n column-major lower-triangular `l` (its
+    /// upper triangle is not read), n = `x.len()` = `y.len()`: one axpy per
+    /// column, column j from row j on.
+    pub(crate) fn lower_matvec_add(l: &[f64], alpha: f64, x: &[f64], y: &mut [f64]) {
+        let n = x.len();
+        for (j, xj) in x.iter().enumerate() {
+            let scaled = alpha * xj;
+            let col = &l[j * n + j..(j + 1) * n];
+            for (yi, lij) in y[j..].iter_mut().zip(col) {
+                *yi += scaled * lij;
+            }
         }
     }
 }
@@ -487,6 +494,18 @@ mod tests {
         // A factor with a zero on its diagonal cannot be updated.
         let mut singular = vec![0.0; 4];
         assert!(!cholesky_rank_update(&mut singular, &mut [1.0, 1.0]));
+    }
+
+    #[test]
+    fn lower_matvec_add_matches_faer() {
+        let n = 7;
+        let (chol, _) = jittered_cholesky(spd(n).as_ref()).unwrap();
+        let buffer: Vec<f64> = (0..n * n).map(|k| chol[(k % n, k / n)]).collect();
+        let x: Vec<f64> = (0..n).map(|i| i as f64 - 3.0).collect();
+        let mut y = vec![1.0; n];
+        lower_matvec_add(&buffer, 0.5, &x, &mut y);
+        let expected = &chol * Mat::from_fn(n, 1, |i, _| x[i]);
+        assert!((0..n).all(|i| (y[i] - (1.0 + 0.5 * expected[(i, 0)])).abs() < 1e-12));
     }
 
     #[test]

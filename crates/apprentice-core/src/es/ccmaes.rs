@@ -350,11 +350,7 @@ impl CcmaesState {
         let n = self.dim;
         let z: Vec<f64> = (0..n).map(|_| rng.sample(StandardNormal)).collect();
         let mut theta = self.mean(context);
-        // θ += σ Σ_j z_j A[:, j], column j of the lower factor nonzero from row j.
-        for (j, zj) in z.iter().enumerate() {
-            let col = &self.chol[j * n..(j + 1) * n];
-            linalg::axpy(self.sigma * zj, &col[j..], &mut theta[j..]);
-        }
+        linalg::lower_matvec_add(&self.chol, self.sigma, &z, &mut theta);
         theta
     }
 

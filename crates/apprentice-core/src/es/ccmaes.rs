@@ -962,18 +962,20 @@ mod tests {
         assert!((st.chi_n - 3.0847).abs() < 1e-3, "{}", st.chi_n);
     }
 
+    /// Reward of the 6-D ellipsoid f = Σ 10^(3i/5) x_i², rotated by nothing:
+    /// C learns κ ≈ 1e3.
+    fn ellipsoid(_: &[f64], x: &[f64]) -> f64 {
+        -x.iter()
+            .enumerate()
+            .map(|(i, v)| 10f64.powf(3.0 * i as f64 / 5.0) * v * v)
+            .sum::<f64>()
+    }
+
     #[test]
     fn condition_estimate_tracks_the_exact_condition_number() {
         let settings = CcmaesSettings::default();
         let mut state = plain(&settings, &[3.0; 6], 1.0);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        // Ellipsoid f = Σ 10^(3i/(n−1)) x_i², rotated by nothing: C learns κ ≈ 1e3.
-        let ellipsoid = |_: &[f64], x: &[f64]| -> f64 {
-            -x.iter()
-                .enumerate()
-                .map(|(i, v)| 10f64.powf(3.0 * i as f64 / 5.0) * v * v)
-                .sum::<f64>()
-        };
         let mut telemetry = Telemetry::default();
         for _ in 0..400 {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], ellipsoid);
@@ -994,19 +996,13 @@ mod tests {
 
     #[test]
     fn the_carried_factor_stays_the_factor_of_c() {
-        // An ill-conditioned run (the ellipsoid above, κ → 1e3) for 3n
+        // An ill-conditioned run (`ellipsoid`, κ → 1e3) for 3n
         // generations: the rank-one updates' factor against a fresh Cholesky
         // factorization of the updated C, generation by generation.
         let n = 6;
         let settings = CcmaesSettings::default();
         let mut state = plain(&settings, &[3.0; 6], 1.0);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let ellipsoid = |_: &[f64], x: &[f64]| -> f64 {
-            -x.iter()
-                .enumerate()
-                .map(|(i, v)| 10f64.powf(3.0 * i as f64 / 5.0) * v * v)
-                .sum::<f64>()
-        };
         let mut carried = 0;
         for _ in 0..3 * n {
             let samples = generation(&state, &settings, &mut rng, |_| vec![], ellipsoid);

@@ -1132,27 +1132,6 @@ pub(crate) mod tests {
                 dense::row_major(b.as_ref()),
                 dense::col_major(g.as_ref()),
             );
-            let (mut dtheta, mut da, mut db) = (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
-            let value = kernel.backprop_cross_raw(
-                Rows {
-                    data: &ra,
-                    n: na,
-                    d,
-                },
-                Rows {
-                    data: &rb,
-                    n: nb,
-                    d,
-                },
-                &gc,
-                1.0,
-                &mut dtheta,
-                Some(&mut da),
-                Some(&mut db),
-                None,
-            );
-            assert!((value - contract(&kernel, &a, &b)).abs() < 1e-10 * value.abs().max(1.0));
-            // The same pass reading the forward pass's leaf values.
             let (ka, kb) = (
                 Rows {
                     data: &ra,
@@ -1165,6 +1144,19 @@ pub(crate) mod tests {
                     d,
                 },
             );
+            let (mut dtheta, mut da, mut db) = (Vec::new(), vec![0.0; na * d], vec![0.0; nb * d]);
+            let value = kernel.backprop_cross_raw(
+                ka,
+                kb,
+                &gc,
+                1.0,
+                &mut dtheta,
+                Some(&mut da),
+                Some(&mut db),
+                None,
+            );
+            assert!((value - contract(&kernel, &a, &b)).abs() < 1e-10 * value.abs().max(1.0));
+            // The same pass reading the forward pass's leaf values.
             let (values, leaves) = kernel.cross_with_leaves(ka, kb);
             assert_eq!(values, kernel.cross_raw(ka, kb));
             let (mut dtheta_l, mut da_l, mut db_l) =

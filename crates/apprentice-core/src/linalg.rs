@@ -272,8 +272,8 @@ widest_simd! {
 
 widest_simd! {
     /// `y += alpha · L x` for an n×n column-major lower-triangular `l` (its
-    /// upper triangle is not read), n = `x.len()` = `y.len()`: one axpy per
-    /// column, column j from row j on.
+    /// upper triangle is not read), n = `x.len()` = `y.len()`: for each column j,
+    /// `y[j..] += alpha · x_j · L[j.., j]`.
     pub(crate) fn lower_matvec_add(l: &[f64], alpha: f64, x: &[f64], y: &mut [f64]) {
         let n = x.len();
         for (j, xj) in x.iter().enumerate() {

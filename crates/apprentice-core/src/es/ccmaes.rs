@@ -494,9 +494,9 @@ impl CcmaesState {
             return self.refuse("cancelled".into());
         }
         // Covariance: (1 − c1 − cμ + c1 δ(h_σ)) C + c1 p_c p_cᵀ + cμ Σ w_j y_j y_jᵀ,
-        // i.e. decay·C + V diag(c1, cμ w) Vᵀ for V = [p_c, y_1 … y_μ], as one
-        // product on the lower triangle, then mirrored: C is symmetric, so its
-        // row-major and column-major layouts are the same array.
+        // i.e. decay·C + R Rᵀ for R = [√c1 p_c, √(cμ w_1) y_1 … √(cμ w_μ) y_μ],
+        // as one product on the lower triangle, then mirrored: C is symmetric,
+        // so its row-major and column-major layouts are the same array.
         let delta_h = (1.0 - h) * st.c_c * (2.0 - st.c_c);
         let decay = 1.0 - st.c_1 - st.c_mu + st.c_1 * delta_h;
         for col in 0..n {
@@ -505,21 +505,21 @@ impl CcmaesState {
                 .for_each(|c| *c *= decay);
         }
         let terms = st.mu + 1;
-        let mut vectors = Vec::with_capacity(terms * n);
-        vectors.extend_from_slice(&self.path_c);
-        vectors.extend_from_slice(&steps);
-        let mut weighted = Vec::with_capacity(terms * n);
-        weighted.extend(self.path_c.iter().map(|p| st.c_1 * p));
+        let mut roots = Vec::with_capacity(terms * n);
+        let root = st.c_1.sqrt();
+        roots.extend(self.path_c.iter().map(|p| root * p));
         for (w, y) in st.weights.iter().zip(steps.chunks_exact(n)) {
-            weighted.extend(y.iter().map(|y| st.c_mu * w * y));
+            let root = (st.c_mu * w).sqrt();
+            roots.extend(y.iter().map(|y| root * y));
         }
+        let r = MatRef::from_column_major_slice(&roots, n, terms);
         triangular::matmul(
             MatMut::from_column_major_slice_mut(&mut self.cov, n, n),
             BlockStructure::TriangularLower,
             Accum::Add,
-            MatRef::from_column_major_slice(&weighted, n, terms),
+            r,
             BlockStructure::Rectangular,
-            MatRef::from_column_major_slice(&vectors, n, terms).transpose(),
+            r.transpose(),
             BlockStructure::Rectangular,
             1.0,
             Par::Seq,
@@ -529,18 +529,13 @@ impl CcmaesState {
                 self.cov[row * n + col] = self.cov[col * n + row];
             }
         }
-        // Its factor: √decay·A through the same μ + 1 terms as rank-one updates
-        // (O(μn²)); factored anew from C every n generations, so that their
-        // rounding never builds up, and whenever an update fails.
+        // Its factor: √decay·A through the same columns of R as rank-one
+        // updates (O(μn²)); factored anew from C every n generations, so that
+        // their rounding never builds up, and whenever an update fails.
         let carried = (self.generation + 1) % n as i64 != 0 && {
             let root = decay.sqrt();
             self.chol.iter_mut().for_each(|a| *a *= root);
-            let weights = std::iter::once(st.c_1).chain(st.weights.iter().map(|w| st.c_mu * w));
-            for (v, weight) in vectors.chunks_exact_mut(n).zip(weights) {
-                let root = weight.sqrt();
-                v.iter_mut().for_each(|x| *x *= root);
-            }
-            linalg::cholesky_rank_update(&mut self.chol, &mut vectors)
+            linalg::cholesky_rank_update(&mut self.chol, &mut roots)
         };
         if !carried {
             if let Err(e) = cholesky_into(&self.cov, n, &mut self.chol) {

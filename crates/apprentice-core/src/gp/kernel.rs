@@ -408,10 +408,7 @@ impl Kernel {
     /// k(X, X) in tree order: [`Kernel::backprop_raw`] reads its values from
     /// there instead of evaluating the exponentials again.
     pub(crate) fn matrix_with_leaves(&self, x: Rows<'_>) -> (Vec<f64>, Vec<Vec<f64>>) {
-        let mut out = vec![0.0; x.n * x.n];
-        let mut leaves = Vec::new();
-        self.eval_into(x, x, true, 1.0, &mut out, Some(&mut leaves));
-        (out, leaves)
+        self.eval_with_leaves(x, x, true)
     }
 
     /// K(A, B) as an na×nb column-major buffer (no white noise).
@@ -425,9 +422,14 @@ impl Kernel {
     /// k(A, B) in tree order: [`Kernel::backprop_cross_raw`] reads its values
     /// from there instead of evaluating the exponentials again.
     pub(crate) fn cross_with_leaves(&self, a: Rows<'_>, b: Rows<'_>) -> (Vec<f64>, Vec<Vec<f64>>) {
+        self.eval_with_leaves(a, b, false)
+    }
+
+    /// K(A, B) (see [`Kernel::eval_into`] for `train`) and its leaf matrices.
+    fn eval_with_leaves(&self, a: Rows<'_>, b: Rows<'_>, train: bool) -> (Vec<f64>, Vec<Vec<f64>>) {
         let mut out = vec![0.0; a.n * b.n];
         let mut leaves = Vec::new();
-        self.eval_into(a, b, false, 1.0, &mut out, Some(&mut leaves));
+        self.eval_into(a, b, train, 1.0, &mut out, Some(&mut leaves));
         (out, leaves)
     }
 

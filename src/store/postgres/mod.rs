@@ -396,6 +396,52 @@ mod tests {
         store.close().await;
     }
 
+    /// The checks' functions (`is_finite`, `json_valid`) refuse what they
+    /// refused before they moved to PL/pgSQL: ±inf and NaN, text that is not
+    /// JSON; and they let finite reals and JSON through.
+    #[tokio::test]
+    async fn non_finite_reals_and_text_that_is_not_json_are_refused() {
+        use sqlx::Connection as _;
+        let Some((url, _guard)) = fresh_postgres_database().await else {
+            return;
+        };
+        let store = Store::open(&Location::Postgres(url.clone()), 1, Durability::Full)
+            .await
+            .unwrap();
+        store.close().await;
+        let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
+        let task_id: i64 = sqlx::query_scalar(
+            "INSERT INTO tasks (name, context_json, context_dim, encoding_kind, encoding_json,
+                                parameter_dim, created_at)
+             VALUES ('t', '[]', 0, 'raw', '{\"kind\":\"raw\",\"dim\":1}', 1, 'now') RETURNING id",
+        )
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+        let insert = |weights: &'static str, reward: f64| {
+            sqlx::query(
+                "INSERT INTO demonstrations (task_id, context_json, weights_json, reward, created_at)
+                 VALUES ($1, '[]', $2, $3, 'now')",
+            )
+            .bind(task_id)
+            .bind(weights)
+            .bind(reward)
+        };
+        for reward in [f64::INFINITY, f64::NEG_INFINITY, f64::NAN] {
+            let error = insert("[0]", reward).execute(&mut conn).await.unwrap_err();
+            assert!(error.to_string().contains("check constraint"), "{error}");
+        }
+        let error = insert("[0", 1.0).execute(&mut conn).await.unwrap_err();
+        assert!(error.to_string().contains("json"), "{error}");
+        insert("[0.5]", -f64::MAX).execute(&mut conn).await.unwrap();
+        let stored: i64 = sqlx::query_scalar("SELECT count(*) FROM demonstrations")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert_eq!(stored, 1);
+        conn.close().await.unwrap();
+    }
+
     #[test]
     fn the_group_takes_the_write_lock() {
         assert!(BEGIN_GROUP.contains(&format!("pg_advisory_xact_lock({WRITE_LOCK})")));

@@ -3,8 +3,9 @@
 -- function into every expression that calls it, and it prepares a table's
 -- CHECK expressions anew for each statement that writes the table, so each
 -- write parsed and analysed the function bodies once per check (five on
--- `trials`): a quarter of the database's CPU in the ask + tell loop. A PL/pgSQL
--- body is compiled once per session. Constraints refer to a function by its
+-- `trials`): the checks took a quarter of the database's CPU in the ask + tell
+-- loop, half of it preparing those bodies. A PL/pgSQL body is compiled once
+-- per session. Constraints refer to a function by its
 -- identity, so they keep their definitions and take the new bodies as they are.
 CREATE OR REPLACE FUNCTION json_valid(text) RETURNS boolean
     LANGUAGE plpgsql IMMUTABLE STRICT PARALLEL SAFE

@@ -345,6 +345,7 @@ pub fn ridge_least_squares(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gp::dense::col_major;
 
     fn max_abs_diff(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
         assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()));
@@ -461,7 +462,7 @@ mod tests {
         let (chol, _) = jittered_cholesky(spd(6).as_ref()).unwrap();
         let rhs = Mat::from_fn(6, 1, |i, _| i as f64 - 2.5);
         let expected = solve_lower(chol.as_ref(), rhs.as_ref());
-        let buffer: Vec<f64> = (0..36).map(|k| chol[(k % 6, k / 6)]).collect();
+        let buffer = col_major(chol.as_ref());
         let mut x: Vec<f64> = (0..6).map(|i| rhs[(i, 0)]).collect();
         forward_solve(&buffer, &mut x);
         assert!((0..6).all(|i| (x[i] - expected[(i, 0)]).abs() < 1e-12));
@@ -472,7 +473,7 @@ mod tests {
         let n = 9;
         let a = spd(n);
         let (chol, _) = jittered_cholesky(a.as_ref()).unwrap();
-        let mut factor: Vec<f64> = (0..n * n).map(|k| chol[(k % n, k / n)]).collect();
+        let mut factor = col_major(chol.as_ref());
         let mut updated = a.clone();
         let mut vs = Vec::new();
         for round in 0..3 {
@@ -500,7 +501,7 @@ mod tests {
     fn lower_matvec_add_matches_faer() {
         let n = 7;
         let (chol, _) = jittered_cholesky(spd(n).as_ref()).unwrap();
-        let buffer: Vec<f64> = (0..n * n).map(|k| chol[(k % n, k / n)]).collect();
+        let buffer = col_major(chol.as_ref());
         let x: Vec<f64> = (0..n).map(|i| i as f64 - 3.0).collect();
         let mut y = vec![1.0; n];
         lower_matvec_add(&buffer, 0.5, &x, &mut y);

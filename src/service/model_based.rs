@@ -441,7 +441,7 @@ impl App {
             }
         };
         let now = Timestamp::now();
-        let mut tx = self.store.begin_write().await?;
+        let mut tx = self.store.begin_run_write(run_id).await?;
         if store::optimizer_states::latest_id(&mut tx, run_id).await? != Some(snapshot) {
             // The state moved while we fitted: fit again on the newest data.
             self.model_based

@@ -44,7 +44,7 @@ impl App {
                 ),
                 None => None,
             };
-            let mut tx = self.store.begin_write().await?;
+            let mut tx = self.store.begin_run_write(run_id).await?;
             let now = tx.now();
             // Under the writer, which every rollback holds: none can come
             // between this and the snapshot id's read (see `snapshot_state`).
@@ -142,7 +142,7 @@ impl App {
             errors.into_result()?;
         }
         let run = self.run_spec(run_id).await?;
-        let mut tx = self.store.begin_write().await?;
+        let mut tx = self.store.begin_run_write(run_id).await?;
         // Taken under the writer (on PostgreSQL the database's clock as the
         // write lock was taken), so completion times follow commit order to
         // the millisecond. Two commits in one millisecond stamp the same time,
@@ -236,7 +236,7 @@ impl App {
         errors.text("reason", Some(&request.reason), MAX_REASON_CHARS);
         errors.into_result()?;
         self.run_spec(run_id).await?;
-        let mut tx = self.store.begin_write().await?;
+        let mut tx = self.store.begin_run_write(run_id).await?;
         let now = tx.now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         match trial.state {
@@ -264,7 +264,7 @@ impl App {
     /// Extends the lease of a leased trial by the run's lease length.
     pub async fn heartbeat(&self, run_id: i64, trial_id: i64) -> ServiceResult<Lease> {
         let run = self.run_spec(run_id).await?;
-        let mut tx = self.store.begin_write().await?;
+        let mut tx = self.store.begin_run_write(run_id).await?;
         let now = tx.now();
         let trial = self.trial_in(&mut tx, run_id, trial_id).await?;
         if trial.state != TrialState::Leased || lease_lapsed(&trial, now) {

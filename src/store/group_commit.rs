@@ -55,18 +55,23 @@ pub trait Backend: Send + Sync + 'static {
     /// The sqlx database.
     type Db: sqlx::Database;
 
+    /// What a group locks as it opens (PostgreSQL: which advisory locks), fixed
+    /// per writer.
+    type Lock: std::fmt::Debug + Send + Sync + 'static;
+
     /// Runs one statement that returns no rows.
     fn execute<'c>(
         conn: &'c mut PoolConnection<Self::Db>,
         sql: &'static str,
     ) -> impl Future<Output = Result<(), sqlx::Error>> + Send + 'c;
 
-    /// Opens the group's outer transaction or a member's savepoint in it, and
-    /// returns the time the member began: the database's clock where it decides
-    /// leases (PostgreSQL), else the process clock.
+    /// Opens the group's outer transaction (taking `lock`) or a member's
+    /// savepoint in it, and returns the time the member began: the database's
+    /// clock where it decides leases (PostgreSQL), else the process clock.
     fn begin<'c>(
         conn: &'c mut PoolConnection<Self::Db>,
         opening: Opening,
+        lock: &'c Self::Lock,
     ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c;
 
     /// `COMMIT`s the outer transaction, after `RELEASE member` when
@@ -129,6 +134,8 @@ struct Shared<B: Backend> {
     commit_due: Arc<Notify>,
     /// The group's rollback count, readable without the lock.
     rollbacks: Arc<AtomicU64>,
+    /// What each group locks as it opens.
+    lock: B::Lock,
 }
 
 /// The process's writer connection, shared by every write transaction, with
@@ -242,9 +249,9 @@ impl<B: Backend> Group<B> {
 }
 
 impl<B: Backend> GroupWriter<B> {
-    /// Takes its connections from `pool` (one at a time) and starts the
-    /// committer task.
-    pub fn new(pool: Pool<B::Db>) -> GroupWriter<B> {
+    /// Takes its connections from `pool` (one at a time), opens every group
+    /// with `lock`, and starts the committer task.
+    pub fn new(pool: Pool<B::Db>, lock: B::Lock) -> GroupWriter<B> {
         let rollbacks = Arc::new(AtomicU64::new(0));
         let group = Arc::new(Mutex::new(Group {
             conn: None,
@@ -261,6 +268,7 @@ impl<B: Backend> GroupWriter<B> {
             group: group.clone(),
             commit_due: commit_due.clone(),
             rollbacks,
+            lock,
         });
         tokio::spawn(committer(group, Arc::downgrade(&shared), commit_due));
         GroupWriter(shared)
@@ -306,7 +314,8 @@ impl<B: Backend> GroupWriter<B> {
             began_at: Timestamp::now(),
             writer: self.clone(),
         };
-        tx.began_at = B::begin(tx.pool_connection(), opening).await?;
+        let lock = &self.0.lock;
+        tx.began_at = B::begin(tx.pool_connection(), opening, lock).await?;
         tx.releasing = false;
         Ok(tx)
     }

@@ -230,12 +230,25 @@ impl Store {
         applied
     }
 
-    /// Starts a write transaction; writes are serialised, one transaction at a
-    /// time (on PostgreSQL across every instance on the database).
+    /// Starts a write transaction that may write anything; writes are
+    /// serialised, one transaction at a time (on PostgreSQL across every
+    /// instance on the database, and with every [`Store::begin_run_write`]).
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
         Ok(WriteTransaction(Connection(match &self.0 {
             Database::Sqlite(db) => Handle::SqliteWrite(db.begin_write().await?),
             Database::Postgres(db) => Handle::PostgresWrite(db.begin_write().await?),
+        })))
+    }
+
+    /// Starts a write transaction that writes the trials, events and optimiser
+    /// states of run `run_id` only. It is serialised with every other write of
+    /// the run and with every [`Store::begin_write`]; on PostgreSQL, writes of
+    /// runs in different lanes run at the same time
+    /// ([`postgres::RUN_LANES`]). On SQLite it is [`Store::begin_write`].
+    pub async fn begin_run_write(&self, run_id: i64) -> StoreResult<WriteTransaction> {
+        Ok(WriteTransaction(Connection(match &self.0 {
+            Database::Sqlite(db) => Handle::SqliteWrite(db.begin_write().await?),
+            Database::Postgres(db) => Handle::PostgresWrite(db.begin_run_write(run_id).await?),
         })))
     }
 

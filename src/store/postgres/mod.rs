@@ -1,17 +1,27 @@
 //! The PostgreSQL backend: sqlx over a pool on one database that any number of
 //! server instances share.
 //!
-//! Every write transaction runs under one transaction-scoped advisory lock
-//! ([`WRITE_LOCK`]), so the writes of all instances run one at a time, as on
-//! SQLite's single writer: each read-modify-write (the next trial number, a tell,
-//! an optimiser's generation update, lease expiry) sees every write committed
-//! before it, and no two writers can deadlock (the lock is the first one every
-//! write takes). Within an instance, concurrent write transactions share one
-//! lock hold and one `COMMIT` ([`super::group_commit`]): the group's first
-//! takes the lock, the others run under a savepoint each in the same
-//! transaction. Reads run in parallel on any instance; the fit queue's claims
-//! and heartbeats lock their own rows instead ([`Database::begin_row_locked`]).
-//! `Durability::Normal` turns `synchronous_commit` off for the sessions.
+//! Every write transaction runs under transaction-scoped advisory locks that
+//! every instance takes the same way, so each read-modify-write (the next
+//! trial number, a tell, an optimiser's generation update, lease expiry) sees
+//! every write committed before it that it could conflict with:
+//! - a write of one run's trials and optimiser state (ask, tell, fail,
+//!   heartbeat, a refit's new state) takes [`WRITE_LOCK`] shared and then its
+//!   run's lane lock ([`lane_lock`], one of [`RUN_LANES`]) exclusively, so
+//!   writes of runs in different lanes run at the same time, on every
+//!   instance, and writes of runs in one lane run one at a time;
+//! - every other write (tasks, models, runs' creation, lease expiry over all
+//!   runs, tokens, a copy) takes [`WRITE_LOCK`] exclusively, so it runs alone,
+//!   as every write did on SQLite's single writer.
+//!
+//! No two writers can deadlock on these locks: a write takes at most the two,
+//! in that order. Within an instance, concurrent write transactions of one
+//! lane (or of the exclusive writer) share one lock hold and one `COMMIT`
+//! ([`super::group_commit`]): the group's first takes the locks, the others
+//! run under a savepoint each in the same transaction. Reads run in parallel on
+//! any instance; the fit queue's claims and heartbeats lock their own rows
+//! instead ([`Database::begin_row_locked`]). `Durability::Normal` turns
+//! `synchronous_commit` off for the sessions.
 
 use std::future::Future;
 use std::str::FromStr;
@@ -28,8 +38,19 @@ use super::{Durability, StoreError, StoreResult, Timestamp};
 /// The schema migrations, embedded from `migrations/postgres/` at compile time.
 pub static MIGRATOR: Migrator = sqlx::migrate!("./migrations/postgres");
 
-/// The key of the advisory lock every write transaction takes first.
+/// The key of the advisory lock every write transaction takes first: shared
+/// by the writes of one run, exclusive by every other write.
 pub const WRITE_LOCK: i64 = 0x4150_5052_454e_5449; // "APPRENTI"
+
+/// How many lanes the runs' writes are spread over (run id modulo this). Every
+/// instance on a database must use the same count: it is part of the locking
+/// protocol, like the keys.
+pub const RUN_LANES: i64 = 4;
+
+/// The key of the advisory lock of the lane of run `run_id`.
+pub fn lane_lock(run_id: i64) -> i64 {
+    WRITE_LOCK + 1 + run_id.rem_euclid(RUN_LANES)
+}
 
 /// A connection borrowed from the pool.
 pub type ReadConnection = PoolConnection<Postgres>;
@@ -54,15 +75,32 @@ macro_rules! clock {
     };
 }
 
-/// Opens a group: the transaction, then the write lock, then the clock once
-/// the lock is held (the fenced subquery takes the lock before the clock is
-/// read), in one round trip, so the times of successive writes follow their
-/// commit order on every instance. The key is [`WRITE_LOCK`].
+/// Opens a group of the exclusive writer: the transaction, then the write
+/// lock, then the clock once the lock is held (the fenced subquery takes the
+/// lock before the clock is read), in one round trip, so the times of
+/// successive writes follow their commit order on every instance. The key is
+/// [`WRITE_LOCK`].
 const BEGIN_GROUP: &str = concat!(
     "BEGIN; SELECT ",
     clock!(),
     " FROM (SELECT pg_advisory_xact_lock(4706349924882469961) OFFSET 0) AS locked"
 );
+
+/// Opens a group of a lane's writer like [`BEGIN_GROUP`], with [`WRITE_LOCK`]
+/// shared and then the lane's lock `lane_key` exclusive (each fence takes its
+/// lock before the query around it runs).
+fn begin_lane_group(lane_key: i64) -> String {
+    format!(
+        "BEGIN; SELECT {} FROM (SELECT pg_advisory_xact_lock({lane_key}) \
+         FROM (SELECT pg_advisory_xact_lock_shared({WRITE_LOCK}) OFFSET 0) AS shared \
+         OFFSET 0) AS locked",
+        clock!()
+    )
+}
+
+/// The statements that open a writer's groups and take its locks.
+#[derive(Debug)]
+pub struct GroupLock(std::borrow::Cow<'static, str>);
 
 /// Opens a member of an open group, under the lock the group holds, with the clock.
 const BEGIN_MEMBER: &str = concat!("SAVEPOINT member; SELECT ", clock!());
@@ -77,6 +115,7 @@ pub struct GroupBackend;
 
 impl group_commit::Backend for GroupBackend {
     type Db = Postgres;
+    type Lock = GroupLock;
 
     async fn execute(
         conn: &mut PoolConnection<Postgres>,
@@ -88,9 +127,10 @@ impl group_commit::Backend for GroupBackend {
     fn begin<'c>(
         conn: &'c mut PoolConnection<Postgres>,
         opening: Opening,
+        lock: &'c GroupLock,
     ) -> impl Future<Output = Result<Timestamp, sqlx::Error>> + Send + 'c {
         let sql = match opening {
-            Opening::Group => BEGIN_GROUP,
+            Opening::Group => &*lock.0,
             Opening::Member {
                 release_previous: false,
             } => BEGIN_MEMBER,
@@ -125,20 +165,19 @@ impl group_commit::Backend for GroupBackend {
 
 /// Runs `sql` (statements, the last one reading the clock) in one round trip
 /// and returns the clock's text.
-async fn begin_with_clock(
-    conn: &mut sqlx::PgConnection,
-    sql: &'static str,
-) -> Result<String, sqlx::Error> {
+async fn begin_with_clock(conn: &mut sqlx::PgConnection, sql: &str) -> Result<String, sqlx::Error> {
     sqlx::Executor::fetch_one(conn, sqlx::raw_sql(sql))
         .await?
         .try_get(0)
 }
 
-/// An open PostgreSQL database: the pool and this instance's group writer.
+/// An open PostgreSQL database: the pool, this instance's exclusive writer and
+/// its writer of each run lane.
 #[derive(Clone, Debug)]
 pub struct Database {
     pool: PgPool,
     pub(super) writer: GroupWriter<GroupBackend>,
+    lane_writers: Vec<GroupWriter<GroupBackend>>,
 }
 
 /// Changes to `trials` after which [`Database::refresh_statistics`] analyzes
@@ -193,12 +232,23 @@ impl Database {
         read_connections: u32,
         durability: Durability,
     ) -> StoreResult<Database> {
-        // Reads and writes share the pool; writes wait on the lock, not on the
-        // pool, so a few connections beyond the readers keep them apart.
-        let pool = pool(url, read_connections.max(1) + 4, durability).await?;
+        // Reads and writes share the pool; each writer keeps one connection,
+        // and a few beyond the readers and writers keep them apart.
+        let writers = 1 + RUN_LANES as u32;
+        let pool = pool(url, read_connections.max(1) + writers + 4, durability).await?;
         MIGRATOR.run(&pool).await?;
-        let writer = GroupWriter::new(pool.clone());
-        Ok(Database { pool, writer })
+        let writer = GroupWriter::new(pool.clone(), GroupLock(BEGIN_GROUP.into()));
+        let lane_writers = (0..RUN_LANES)
+            .map(|lane| {
+                let opening = begin_lane_group(lane_lock(lane));
+                GroupWriter::new(pool.clone(), GroupLock(opening.into()))
+            })
+            .collect();
+        Ok(Database {
+            pool,
+            writer,
+            lane_writers,
+        })
     }
 
     /// How many migrations the database has applied.
@@ -210,11 +260,20 @@ impl Database {
         Ok(applied as usize)
     }
 
-    /// Starts a write transaction in this instance's group: the group's first
-    /// opens a transaction and takes the write lock, the others join it under
-    /// a savepoint; each reads the database's clock as it begins.
+    /// Starts a write transaction in the group of this instance's exclusive
+    /// writer: the group's first opens a transaction and takes the write lock
+    /// exclusively, the others join it under a savepoint; each reads the
+    /// database's clock as it begins.
     pub async fn begin_write(&self) -> StoreResult<WriteTransaction> {
         Ok(self.writer.begin().await?)
+    }
+
+    /// [`Database::begin_write`] for a write of run `run_id` only, in the
+    /// group of its lane's writer, under the write lock shared and the lane's
+    /// lock.
+    pub async fn begin_run_write(&self, run_id: i64) -> StoreResult<WriteTransaction> {
+        let lane = run_id.rem_euclid(RUN_LANES) as usize;
+        Ok(self.lane_writers[lane].begin().await?)
     }
 
     /// Starts a transaction without the write lock, with the database's time:
@@ -272,6 +331,9 @@ impl Database {
 
     /// Commits the open group, then closes every connection.
     pub async fn close(&self) {
+        for writer in &self.lane_writers {
+            writer.close().await;
+        }
         self.writer.close().await;
         self.pool.close().await;
         tracing::info!("PostgreSQL connections closed");

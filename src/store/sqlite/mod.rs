@@ -35,6 +35,8 @@ pub struct GroupBackend;
 
 impl group_commit::Backend for GroupBackend {
     type Db = Sqlite;
+    /// One writer connection: `BEGIN IMMEDIATE` locks the whole database.
+    type Lock = ();
 
     async fn execute(
         conn: &mut PoolConnection<Sqlite>,
@@ -48,6 +50,7 @@ impl group_commit::Backend for GroupBackend {
     async fn begin(
         conn: &mut PoolConnection<Sqlite>,
         opening: Opening,
+        _: &(),
     ) -> Result<Timestamp, sqlx::Error> {
         match opening {
             Opening::Group => Self::execute(conn, "BEGIN IMMEDIATE").await?,
@@ -124,7 +127,7 @@ impl Database {
             .connect_with(connect_options(path, durability))
             .await?;
         MIGRATOR.run(&writer).await?;
-        let group_writer = GroupWriter::new(writer.clone());
+        let group_writer = GroupWriter::new(writer.clone(), ());
         let reader = SqlitePoolOptions::new()
             .max_connections(read_connections.max(1))
             .test_before_acquire(false)

@@ -16,6 +16,11 @@
 # PostgreSQL's bin directory, one transaction = pg_advisory_xact_lock + one small
 # INSERT, at 1 and 8 connections, and the same without the lock.
 #
+# Then the Python clients again with MANY_RUNS (default 8; 0 skips it) runs per
+# optimiser, client i on run i mod MANY_RUNS, at 8 clients: the writes of runs in
+# different lanes run at the same time (src/store/postgres). Optuna's rows are
+# one study, so these rows get no ratio.
+#
 # BENCH_SECONDS (default 5) per level, LEVELS (default "8,32") client counts,
 # INSTANCES (default "1 2 3"), PGBENCH_SECONDS (default 10), BENCH_VENV (default
 # /tmp/apprentice-bench-venv; made on first use, deleted by nobody but you),
@@ -26,6 +31,7 @@ cd "$(dirname "$0")/.."
 export BENCH_SECONDS="${BENCH_SECONDS:-5}"
 levels=${LEVELS:-8,32}
 instances=${INSTANCES:-1 2 3}
+many_runs=${MANY_RUNS:-8}
 pgbench_seconds=${PGBENCH_SECONDS:-10}
 venv=${BENCH_VENV:-/tmp/apprentice-bench-venv}
 out=$(mktemp -d)
@@ -62,6 +68,14 @@ for n in $instances; do
     BENCH_DB="${postgres_url%/*}/apprentice_$n" BENCH_INSTANCES=$n BENCH_LEVELS=$levels \
         "$venv/bin/python" bench/python_roundtrip.py "$out/apprentice_pg$n.json"
 done
+if [[ $many_runs != 0 ]]; then
+    for n in $instances; do
+        echo "== Apprentice, $n instance(s) on PostgreSQL, $many_runs runs per optimiser =="
+        pg createdb "apprentice_runs_$n"
+        BENCH_DB="${postgres_url%/*}/apprentice_runs_$n" BENCH_INSTANCES=$n BENCH_LEVELS=8 \
+            BENCH_RUNS=$many_runs "$venv/bin/python" bench/python_roundtrip.py "$out/apprentice_pg${n}_runs.json"
+    done
+fi
 if [[ $rust_client == 1 ]]; then
     echo "== Apprentice on SQLite, Rust client =="
     BENCH_LEVELS=$levels BENCH_JSON="$out/rust_sqlite.json" "$rust_bench"
@@ -109,22 +123,26 @@ for client in ("python", "rust"):
     prefix = "apprentice" if client == "python" else "rust"
     rows += [(client, "SQLite", r) for r in load(f"{prefix}_sqlite.json")]
     rows += [(client, "PostgreSQL", r) for n in instances for r in load(f"{prefix}_pg{n}.json")]
+    rows += [(client, "PostgreSQL", r) for n in instances for r in load(f"{prefix}_pg{n}_runs.json")]
 rate = lambda r: "n/a" if r is None else f"{r:.1f}" if r else f"< {1 / seconds:.1f}"
-rows.sort(key=lambda x: (x[0], x[2]["optimizer"], x[2]["clients"], x[1] == "PostgreSQL", x[2].get("instances", 1)))
+rows.sort(key=lambda x: (x[0], x[2]["optimizer"], x[2]["clients"], x[2].get("runs", 1), x[1] == "PostgreSQL",
+                         x[2].get("instances", 1)))
 seconds = float(os.environ["BENCH_SECONDS"])
 # No Optuna trial told in the window: its rate is below one per window.
 ratio = lambda a, b: "n/a" if b is None else f"{a / b:.0f}×" if b else f"> {a * seconds:.0f}×"
-print("| client | store | instances | optimizer / Optuna sampler | clients | trials/s | ask p50 / p99 ms | errors "
+print("| client | store | instances | optimizer / Optuna sampler | runs | clients | trials/s | ask p50 / p99 ms | errors "
       "| server CPU ms/trial | database CPU ms/trial | Optuna PG threads trials/s | Optuna PG processes trials/s "
       "| ratio vs threads | ratio vs processes |")
-print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 for client, store, r in rows:
     s, k, a = peer.get(r["optimizer"], r["optimizer"]), r["clients"], r["trials_per_s"]
-    t, p = optuna.get((s, "threads", k)), optuna.get((s, "processes", k))
+    runs = r.get("runs", 1)
+    # Optuna's rows are one study: a ratio only for one run.
+    t, p = (optuna.get((s, "threads", k)), optuna.get((s, "processes", k))) if runs == 1 else (None, None)
     # The Rust client reports CPU %; per trial that is % / 100 * 1000 ms / rate.
     server_ms = r.get("server_cpu_ms_per_trial", 10 * r["server_cpu_percent"] / max(a, 1e-9))
     db_ms = f"{r['db_cpu_ms_per_trial']:.2f}" if "db_cpu_ms_per_trial" in r and store == "PostgreSQL" else "–"
-    print(f"| {client} | {store} | {r.get('instances', 1)} | {r['optimizer']} / {s} | {k} | {a:.0f} "
+    print(f"| {client} | {store} | {r.get('instances', 1)} | {r['optimizer']} / {s} | {runs} | {k} | {a:.0f} "
           f"| {r['ask_p50_ms']:.1f} / {r['ask_p99_ms']:.1f} | {r['errors']} | {server_ms:.2f} "
           f"| {db_ms} | {rate(t)} | {rate(p)} | {ratio(a, t)} | {ratio(a, p)} |")
 print()

@@ -5,9 +5,10 @@ target/release/apprentice) on free loopback ports, all on one database:
 BENCH_DB (a `postgres://` URL of an empty database) or, by default, a fresh
 SQLite file. Creates the raw task of
 benches/http_roundtrip.rs (D = 10, one context variable) and one run per
-optimiser (BENCH_OPTIMIZERS, default "random,ccmaes"); then for each K in
-BENCH_LEVELS (default "8") runs K client processes, client i on instance
-i mod N (round robin), each one keep-alive http.client connection looping
+optimiser (BENCH_OPTIMIZERS, default "random,ccmaes"), or BENCH_RUNS (default
+1) runs per optimiser; then for each K in BENCH_LEVELS (default "8") runs K
+client processes, client i on instance i mod N (round robin) and on run
+i mod BENCH_RUNS, each one keep-alive http.client connection looping
 POST ask / POST tell (reward -sum(w^2)) for BENCH_SECONDS (default 5) after a
 1 s warm-up. Server CPU is the sum over the instances; with BENCH_DB_PID (the
 PostgreSQL postmaster's pid) the database's CPU (postmaster and its children)
@@ -102,6 +103,7 @@ def main():
     levels = [int(k) for k in os.environ.get("BENCH_LEVELS", "8").split(",")]
     optimizers = os.environ.get("BENCH_OPTIMIZERS", "random,ccmaes").split(",")
     instances = int(os.environ.get("BENCH_INSTANCES", "1"))
+    runs_per_optimizer = int(os.environ.get("BENCH_RUNS", "1"))
     db_pid = int(os.environ["BENCH_DB_PID"]) if os.environ.get("BENCH_DB_PID") else None
     rows = []
     with tempfile.TemporaryDirectory() as directory:
@@ -119,13 +121,15 @@ def main():
                 "encoding": {"kind": "raw", "dim": DIM},
                 "bounds": {"lower": [-1.0] * DIM, "upper": [1.0] * DIM}})
             for optimizer in optimizers:
-                run = post(conn, f"/v1/tasks/{task['id']}/runs",
-                           {"optimizer": {"kind": optimizer.strip()}, "seed": 1})
+                runs = [post(conn, f"/v1/tasks/{task['id']}/runs",
+                             {"optimizer": {"kind": optimizer.strip()}, "seed": 1 + r})["id"]
+                        for r in range(runs_per_optimizer)]
                 for k in levels:
                     queue = multiprocessing.Queue()
                     start = time.time() + 0.5
                     procs = [multiprocessing.Process(target=client,
-                                                     args=(bases[i % instances], run["id"], start, seconds, queue))
+                                                     args=(bases[i % instances], runs[i % len(runs)], start, seconds,
+                                                           queue))
                              for i in range(k)]
                     for p in procs:
                         p.start()
@@ -143,7 +147,7 @@ def main():
                     asks = [ms for r in results for ms in r[1]]
                     errors = [e for r in results for e in r[2]]
                     rows.append({"optimizer": optimizer.strip(), "instances": instances,
-                                 "clients": k, "trials": trials,
+                                 "runs": len(runs), "clients": k, "trials": trials,
                                  "trials_per_s": trials / seconds, "ask_p50_ms": percentile(asks, 0.5),
                                  "ask_p99_ms": percentile(asks, 0.99), "errors": len(errors),
                                  "first_errors": errors[:3], "server_cpu_percent": server_cpu,
@@ -158,11 +162,11 @@ def main():
     backend = "PostgreSQL" if db.startswith("postgres") else "SQLite"
     print(f"Apprentice ask+tell, K Python clients (processes, http.client keep-alive), D={DIM}, "
           f"{seconds} s per level after 1 s warm-up; {instances} x server {binary} on {backend}\n")
-    print("| optimizer | instances | clients | trials/s | ask p50 ms | ask p99 ms | errors | server CPU % "
+    print("| optimizer | instances | runs | clients | trials/s | ask p50 ms | ask p99 ms | errors | server CPU % "
           "| server CPU ms/trial | database CPU ms/trial |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['optimizer']} | {r['instances']} | {r['clients']} | {r['trials_per_s']:.0f} | "
+        print(f"| {r['optimizer']} | {r['instances']} | {r['runs']} | {r['clients']} | {r['trials_per_s']:.0f} | "
               f"{r['ask_p50_ms']:.2f} | {r['ask_p99_ms']:.2f} | {r['errors']} | {r['server_cpu_percent']:.0f} | "
               f"{r['server_cpu_ms_per_trial']:.3f} | {r['db_cpu_ms_per_trial']:.3f} |")
         for e in r["first_errors"]:

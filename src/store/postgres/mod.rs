@@ -350,7 +350,9 @@ fn parse_clock(text: &str) -> StoreResult<Timestamp> {
 
 #[cfg(test)]
 mod tests {
-    use super::{redacted, BEGIN_GROUP, REANALYZE_CHANGES, WRITE_LOCK};
+    use std::time::{Duration, Instant};
+
+    use super::{redacted, BEGIN_GROUP, REANALYZE_CHANGES, RUN_LANES, WRITE_LOCK};
     use crate::store::test_support::{fresh_postgres_database, run_fixture_lease};
     use crate::store::{trials, Database, Durability, Location, Store, Timestamp};
 
@@ -502,6 +504,103 @@ mod tests {
             .unwrap();
         assert_eq!(stored, 1);
         conn.close().await.unwrap();
+    }
+
+    /// Waits until a session of the database waits for an advisory lock.
+    async fn until_a_session_waits_for_a_lock(conn: &mut sqlx::PgConnection) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            let waiting: i64 = sqlx::query_scalar(
+                "SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND NOT granted",
+            )
+            .fetch_one(&mut *conn)
+            .await
+            .unwrap();
+            if waiting > 0 {
+                return;
+            }
+            assert!(Instant::now() < deadline, "no session waits for a lock");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+
+    /// Two instances on one database: a write of a run in another lane than
+    /// an open one begins at once; a write of a run in the same lane, and an
+    /// exclusive write, wait until the open one commits; a run's write waits
+    /// for an open exclusive one.
+    #[tokio::test]
+    async fn writes_of_runs_in_different_lanes_do_not_wait_for_each_other() {
+        use sqlx::Connection as _;
+        let Some((url, _guard)) = fresh_postgres_database().await else {
+            return;
+        };
+        let location = Location::Postgres(url.clone());
+        let (one, two) = (
+            Store::open(&location, 1, Durability::Full).await.unwrap(),
+            Store::open(&location, 1, Durability::Full).await.unwrap(),
+        );
+        let (Database::Postgres(first), Database::Postgres(second)) = (&one.0, &two.0) else {
+            unreachable!("a postgres:// location opens PostgreSQL")
+        };
+        let mut observer = sqlx::PgConnection::connect(&url).await.unwrap();
+        let open_for = Duration::from_secs(10);
+
+        let held = first.begin_run_write(1).await.unwrap();
+        let other_lane = tokio::time::timeout(open_for, second.begin_run_write(2))
+            .await
+            .expect("a run of another lane does not wait")
+            .unwrap();
+        other_lane.commit().await.unwrap();
+        held.commit().await.unwrap();
+
+        let waiters = [
+            ("a run of the same lane", Some(1 + RUN_LANES)),
+            ("an exclusive write", None),
+        ];
+        for (what, run) in waiters {
+            let held = first.begin_run_write(1).await.unwrap();
+            let second = second.clone();
+            let waiter = tokio::spawn(async move {
+                let tx = match run {
+                    Some(run) => second.begin_run_write(run).await,
+                    None => second.begin_write().await,
+                };
+                tx.unwrap().commit().await.unwrap();
+            });
+            until_a_session_waits_for_a_lock(&mut observer).await;
+            assert!(!waiter.is_finished(), "{what} did not wait");
+            held.commit().await.unwrap();
+            tokio::time::timeout(open_for, waiter)
+                .await
+                .unwrap_or_else(|_| panic!("{what} waited past the commit"))
+                .unwrap();
+        }
+
+        let exclusive = second.begin_write().await.unwrap();
+        let first_clone = first.clone();
+        let waiter = tokio::spawn(async move {
+            first_clone
+                .begin_run_write(3)
+                .await
+                .unwrap()
+                .commit()
+                .await
+                .unwrap();
+        });
+        until_a_session_waits_for_a_lock(&mut observer).await;
+        assert!(
+            !waiter.is_finished(),
+            "a run's write did not wait for an exclusive one"
+        );
+        exclusive.commit().await.unwrap();
+        tokio::time::timeout(open_for, waiter)
+            .await
+            .unwrap()
+            .unwrap();
+
+        observer.close().await.unwrap();
+        one.close().await;
+        two.close().await;
     }
 
     #[test]

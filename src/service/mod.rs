@@ -65,6 +65,8 @@ pub struct App {
     limits: Limits,
     run_specs: Arc<RwLock<HashMap<i64, Arc<RunSpec>>>>,
     states: Arc<RwLock<HashMap<i64, CachedState>>>,
+    /// Where each run's next ask is expected to start, by run id.
+    positions: Arc<std::sync::Mutex<HashMap<i64, ExpectedPosition>>>,
     /// Progress of latent-model fits in flight, by model id.
     model_progress: Arc<RwLock<HashMap<i64, models::FitProgress>>>,
     /// Fitted latent models, decoded once, by model id.
@@ -92,6 +94,18 @@ struct CachedState {
     snapshot: i64,
     epoch: u64,
     state: Arc<OptimizerState>,
+}
+
+/// Where a run's next ask is expected to start: the position this process's
+/// last ask of the run left, with the store's rollback epoch then. Only a
+/// guess (another instance may have written since, or the ask's group rolled
+/// back): the writes that use it check it in their own statement
+/// (`store::trials::insert_leased_at`, `store::trials::complete_leased`).
+#[derive(Debug, Clone, Copy)]
+struct ExpectedPosition {
+    number: i64,
+    snapshot: i64,
+    epoch: u64,
 }
 
 /// What never changes about a run after its creation: its task, seed and lease,
@@ -142,6 +156,7 @@ impl App {
             limits,
             run_specs: Arc::default(),
             states: Arc::default(),
+            positions: Arc::default(),
             model_progress: Arc::default(),
             latent_models: Arc::default(),
             perception_progress: Arc::default(),
@@ -216,6 +231,42 @@ impl App {
         self.snapshot_state(conn, run_id, id, epoch).await
     }
 
+    /// Where the run's next ask is expected to start (see [`ExpectedPosition`]),
+    /// if this process saw it since the store's rollback epoch became `epoch`.
+    fn expected_position(&self, run_id: i64, epoch: u64) -> Option<store::trials::AskPosition> {
+        let positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
+        let expected = positions.get(&run_id).filter(|p| p.epoch == epoch)?;
+        Some(store::trials::AskPosition {
+            number: expected.number,
+            snapshot: Some(expected.snapshot),
+        })
+    }
+
+    /// Records that the run's next ask is expected at `number` on `snapshot`,
+    /// as written at rollback epoch `epoch`.
+    fn expect_position(&self, run_id: i64, number: i64, snapshot: i64, epoch: u64) {
+        let expected = ExpectedPosition {
+            number,
+            snapshot,
+            epoch,
+        };
+        self.positions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(run_id, expected);
+    }
+
+    /// The cached state of the run's snapshot `snapshot`, if the cache holds
+    /// it as read at rollback epoch `epoch`.
+    fn cached_state(&self, run_id: i64, snapshot: i64, epoch: u64) -> Option<Arc<OptimizerState>> {
+        self.states
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&run_id)
+            .filter(|cached| cached.snapshot == snapshot && cached.epoch == epoch)
+            .map(|cached| cached.state.clone())
+    }
+
     /// The state of a run's snapshot `id` (the newest, read on `conn` after the
     /// store's rollback epoch was `epoch`), from the cache when it holds that
     /// snapshot. Read `epoch` just before `id`, and when `id` is read in a write
@@ -230,14 +281,7 @@ impl App {
         let id = id.ok_or_else(|| {
             ServiceError::Internal(format!("run {run_id} has no optimiser state"))
         })?;
-        let cached = self
-            .states
-            .read()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(&run_id)
-            .filter(|cached| cached.snapshot == id && cached.epoch == epoch)
-            .map(|cached| cached.state.clone());
-        if let Some(state) = cached {
+        if let Some(state) = self.cached_state(run_id, id, epoch) {
             return Ok((id, state));
         }
         let (version, json) = store::optimizer_states::get(conn, id)

@@ -13,6 +13,8 @@ use crate::core::optimizer::{self, OptimizerState};
 use crate::store::trials::SampleSelection;
 use crate::store::{self, trials::Outcome, Timestamp};
 
+use super::RunSpec;
+
 /// Longest worker name.
 pub const MAX_WORKER_CHARS: usize = 200;
 /// Longest fail reason.
@@ -36,7 +38,7 @@ impl App {
         // run's next trial number under the writer and computed again on the newer
         // pending trials when that number was taken. Every round has a winner, and
         // the request timeout bounds how long one ask keeps losing.
-        let (now, mut tx, model_proposal, number, proposal) = loop {
+        let (now, trial_id, record) = loop {
             let model_proposal = match &run.model {
                 Some(hooks) => Some(
                     self.model_ask(run_id, &run, hooks, &request.context)
@@ -49,57 +51,77 @@ impl App {
             // Under the writer, which every rollback holds: none can come
             // between this and the snapshot id's read (see `snapshot_state`).
             let epoch = self.store.rollback_epoch();
-            let position = store::trials::ask_position(&mut tx, run_id).await?;
-            let number = position.number;
-            let proposal = match &model_proposal {
-                Some(model) if model.number != number => {
-                    tracing::debug!(
-                        run_id,
-                        number,
-                        "another instance leased first; asking again"
-                    );
-                    continue;
-                }
-                Some(model) => optimizer::Proposal {
-                    weights: model.x.clone(),
-                    generation: model.generation,
-                },
-                None => {
-                    let (_, state) = self
-                        .snapshot_state(&mut tx, run_id, position.snapshot, epoch)
-                        .await?;
-                    state
-                        .ask(run.seed, number as u64, &request.context)
-                        .map_err(|e| {
-                            ServiceError::Internal(format!("run {run_id} cannot sample: {e}"))
-                        })?
-                }
+            // A sampling ask first draws at the position this process's last
+            // ask of the run left, if it still has that snapshot's state, and
+            // its insert checks that position; when it moved, nothing is
+            // written and the ask reads the position.
+            let mut expected = match model_proposal {
+                None => self.expected_position(run_id, epoch),
+                Some(_) => None,
             };
-            break (now, tx, model_proposal, number, proposal);
+            let leased = loop {
+                let guess = expected.take();
+                let (position, proposal) = match guess {
+                    Some(position) => {
+                        let cached = position
+                            .snapshot
+                            .and_then(|snapshot| self.cached_state(run_id, snapshot, epoch));
+                        let Some(state) = cached else {
+                            continue;
+                        };
+                        (
+                            position,
+                            sample(&state, run_id, &run, position.number, &request)?,
+                        )
+                    }
+                    None => {
+                        let read = store::trials::ask_position(&mut tx, run_id).await?;
+                        match &model_proposal {
+                            Some(model) if model.number != read.number => break None,
+                            Some(model) => {
+                                let proposal = optimizer::Proposal {
+                                    weights: model.x.clone(),
+                                    generation: model.generation,
+                                };
+                                (read, proposal)
+                            }
+                            None => {
+                                let (_, state) = self
+                                    .snapshot_state(&mut tx, run_id, read.snapshot, epoch)
+                                    .await?;
+                                (read, sample(&state, run_id, &run, read.number, &request)?)
+                            }
+                        }
+                    }
+                };
+                let record = trial_record(run_id, &run, &request, position.number, proposal, now)?;
+                let trial_id = match (guess, position.snapshot) {
+                    (Some(_), Some(snapshot)) => {
+                        match store::trials::insert_leased_at(&mut tx, &record, snapshot, now)
+                            .await?
+                        {
+                            Some(trial_id) => trial_id,
+                            None => continue,
+                        }
+                    }
+                    _ => store::trials::insert_leased(&mut tx, &record, now).await?,
+                };
+                break Some((trial_id, record, position));
+            };
+            let Some((trial_id, record, position)) = leased else {
+                tracing::debug!(run_id, "another instance leased first; asking again");
+                continue;
+            };
+            // Before the commit, so the next ask of this group sees it too; a
+            // rollback leaves it stale, and the next insert's check then fails.
+            if let Some(snapshot) = position.snapshot {
+                self.expect_position(run_id, position.number + 1, snapshot, epoch);
+            }
+            tx.commit().await?;
+            drop(model_proposal);
+            break (now, trial_id, record);
         };
-        let (latent, weights) = run.space.weights_of(proposal.weights, &request.context)?;
-        if weights
-            .iter()
-            .chain(latent.iter().flatten())
-            .any(|w| !w.is_finite())
-        {
-            return Err(ServiceError::Internal(format!(
-                "run {run_id} proposed non-finite weights"
-            )));
-        }
-        let record = store::trials::NewTrialRecord {
-            run_id,
-            number,
-            context: request.context,
-            latent,
-            weights,
-            generation: proposal.generation,
-            worker: request.worker,
-            lease_expires_at: now.plus_seconds(i64::from(run.lease_seconds)),
-        };
-        let trial_id = store::trials::insert_leased(&mut tx, &record, now).await?;
-        tx.commit().await?;
-        drop(model_proposal);
+        let number = record.number;
         let mut trial = Trial {
             id: trial_id,
             run_id,
@@ -151,6 +173,13 @@ impl App {
         // model-based runs checks a count for that; the learning curve does not.
         let now = tx.now();
         let epoch = self.store.rollback_epoch();
+        if let Some(told) = self
+            .tell_live_lease(&mut tx, run_id, trial_id, &request, now, epoch)
+            .await?
+        {
+            tx.commit().await?;
+            return Ok(self.told(run_id, &run, told));
+        }
         let (trial, snapshot) = store::trials::get_with_snapshot(&mut tx, run_id, trial_id)
             .await?
             .ok_or_else(|| no_trial(run_id, trial_id))?;
@@ -190,11 +219,8 @@ impl App {
             late,
         };
         store::trials::transition(&mut tx, trial_id, trial.state, &outcome, now).await?;
-        update_if_due(self, &mut tx, run_id, &state, now).await?;
+        update_if_due(self, &mut tx, run_id, &state, None, now).await?;
         tx.commit().await?;
-        if run.model.is_some() {
-            self.schedule_refit(run_id);
-        }
         let told = Trial {
             state: TrialState::Completed,
             reward: Some(request.reward),
@@ -204,8 +230,61 @@ impl App {
             completed_at: Some(now.to_text()),
             ..trial
         };
+        Ok(self.told(run_id, &run, told))
+    }
+
+    /// A tell of a trial whose lease is live at `now`, written in the statement
+    /// that checks it ([`store::trials::complete_leased`]), on the snapshot this
+    /// process expects for the run (whose cached state judges the reward); the
+    /// completed trial, with the run's update done if due. `None`, with
+    /// nothing written, when this process has no such snapshot, its state
+    /// refuses the reward, or a check fails: the caller then reads the trial.
+    async fn tell_live_lease(
+        &self,
+        tx: &mut store::Connection,
+        run_id: i64,
+        trial_id: i64,
+        request: &TellRequest,
+        now: Timestamp,
+        epoch: u64,
+    ) -> ServiceResult<Option<Trial>> {
+        let Some(snapshot) = self
+            .expected_position(run_id, epoch)
+            .and_then(|position| position.snapshot)
+        else {
+            return Ok(None);
+        };
+        let Some(state) = self.cached_state(run_id, snapshot, epoch) else {
+            return Ok(None);
+        };
+        if state.reward_error(request.reward).is_some() {
+            return Ok(None);
+        }
+        let tell = store::trials::LeasedTell {
+            run_id,
+            trial_id,
+            snapshot,
+            generation: state.generation(),
+            reward: request.reward,
+            success: request.success,
+            metadata: request.metadata.as_ref(),
+        };
+        let Some(completion) = store::trials::complete_leased(tx, &tell, now).await? else {
+            return Ok(None);
+        };
+        let told = Some(completion.completed_in_generation);
+        update_if_due(self, tx, run_id, &state, told, now).await?;
+        Ok(Some(completion.trial))
+    }
+
+    /// What follows a committed tell: the refit of a model-based run, the
+    /// metrics and the log; returns the told trial.
+    fn told(&self, run_id: i64, run: &RunSpec, told: Trial) -> Trial {
+        if run.model.is_some() {
+            self.schedule_refit(run_id);
+        }
         self.metrics.record_trials(
-            if late {
+            if told.late {
                 TrialEvent::ToldLate
             } else {
                 TrialEvent::Told
@@ -214,12 +293,12 @@ impl App {
         );
         tracing::debug!(
             run_id,
-            trial_id,
-            reward = request.reward,
-            late,
+            trial_id = told.id,
+            reward = told.reward,
+            late = told.late,
             "trial told"
         );
-        Ok(told)
+        told
     }
 
     /// Marks a trial failed; the optimiser skips it.
@@ -359,6 +438,51 @@ fn no_trial(run_id: i64, trial_id: i64) -> ServiceError {
 }
 
 /// True when the trial's lease ended before `now`.
+/// A sampling optimiser's proposal for ask `number` of the run, from `state`.
+fn sample(
+    state: &OptimizerState,
+    run_id: i64,
+    run: &RunSpec,
+    number: i64,
+    request: &AskRequest,
+) -> ServiceResult<optimizer::Proposal> {
+    state
+        .ask(run.seed, number as u64, &request.context)
+        .map_err(|e| ServiceError::Internal(format!("run {run_id} cannot sample: {e}")))
+}
+
+/// The leased trial of ask `number` for `proposal`, in the run's space;
+/// non-finite weights are an internal error.
+fn trial_record(
+    run_id: i64,
+    run: &RunSpec,
+    request: &AskRequest,
+    number: i64,
+    proposal: optimizer::Proposal,
+    now: Timestamp,
+) -> ServiceResult<store::trials::NewTrialRecord> {
+    let (latent, weights) = run.space.weights_of(proposal.weights, &request.context)?;
+    if weights
+        .iter()
+        .chain(latent.iter().flatten())
+        .any(|w| !w.is_finite())
+    {
+        return Err(ServiceError::Internal(format!(
+            "run {run_id} proposed non-finite weights"
+        )));
+    }
+    Ok(store::trials::NewTrialRecord {
+        run_id,
+        number,
+        context: request.context.clone(),
+        latent,
+        weights,
+        generation: proposal.generation,
+        worker: request.worker.clone(),
+        lease_expires_at: now.plus_seconds(i64::from(run.lease_seconds)),
+    })
+}
+
 fn lease_lapsed(trial: &Trial, now: Timestamp) -> bool {
     Timestamp::parse(&trial.lease_expires_at).is_some_and(|end| end < now)
 }
@@ -402,7 +526,8 @@ fn finite_snapshot(state: &OptimizerState) -> Option<String> {
 
 /// Runs the optimiser's update when the current generation has enough tells,
 /// in the caller's transaction, and snapshots the new state. `current` is the
-/// run's newest state, read in that transaction. The samples come from the
+/// run's newest state, read in that transaction; `told`, the run's completed
+/// trials of its generation when the caller counted them already. The samples come from the
 /// trials table, the source of truth, so a crash between tell and update
 /// cannot lose or double-count one.
 async fn update_if_due(
@@ -410,13 +535,17 @@ async fn update_if_due(
     tx: &mut store::Connection,
     run_id: i64,
     current: &OptimizerState,
+    told: Option<usize>,
     now: Timestamp,
 ) -> ServiceResult<()> {
     let Some(rule) = current.update_rule() else {
         return Ok(());
     };
     let generation = current.generation();
-    let told = store::trials::count_completed_in_generation(tx, run_id, generation).await?;
+    let told = match told {
+        Some(told) => told,
+        None => store::trials::count_completed_in_generation(tx, run_id, generation).await?,
+    };
     if told < rule.samples_needed {
         return Ok(());
     }

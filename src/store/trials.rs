@@ -35,16 +35,16 @@ pub struct NewTrialRecord {
     pub lease_expires_at: Timestamp,
 }
 
-/// The columns [`trial_from_row`] reads, as a `SELECT` list.
-macro_rules! select_trial_columns {
+/// The columns [`trial_from_row`] reads.
+macro_rules! trial_columns {
     () => {
-        "SELECT id, run_id, number, state, context_json, latent_json,
+        "id, run_id, number, state, context_json, latent_json,
         weights_json, generation, worker, lease_expires_at, reward, success, late,
         metadata_json, fail_reason, created_at, completed_at"
     };
 }
-const SELECT_TRIAL_COLUMNS: &str = select_trial_columns!();
-const SELECT_TRIAL: &str = concat!(select_trial_columns!(), " FROM trials");
+const SELECT_TRIAL_COLUMNS: &str = concat!("SELECT ", trial_columns!());
+const SELECT_TRIAL: &str = concat!("SELECT ", trial_columns!(), " FROM trials");
 
 fn trial_from_row(row: &Row) -> StoreResult<Trial> {
     Ok(Trial {
@@ -140,6 +140,154 @@ pub async fn insert_leased(
         .await?;
     }
     Ok(id)
+}
+
+/// [`insert_leased`] in the same statement as the check that `trial.number` is
+/// still the run's next ask number and `snapshot` still its newest optimiser
+/// snapshot: `None`, with nothing written, when either moved (a write of
+/// another instance, or one rolled back, came between the caller's reading of
+/// them and this). Saves the ask the statement that reads its position.
+pub async fn insert_leased_at(
+    conn: &mut Connection,
+    trial: &NewTrialRecord,
+    snapshot: i64,
+    now: Timestamp,
+) -> StoreResult<Option<i64>> {
+    // The position's reads are [`ask_position`]'s.
+    const INSERT_TRIAL_AT: &str =
+        "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
+                             generation, worker, lease_expires_at, created_at)
+         SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10
+         WHERE coalesce((SELECT number FROM trials WHERE run_id = $1
+                         ORDER BY number DESC LIMIT 1), 0) = $2 - 1
+           AND (SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1) = $11
+         RETURNING id";
+    let dialect = conn.dialect();
+    let sql = with_event_row(dialect, INSERT_TRIAL_AT, "NULL, $3, $10, $8, NULL");
+    let id = query_scalar::<i64>(&sql)
+        .bind(trial.run_id)
+        .bind(trial.number)
+        .bind(TrialState::Leased.as_str())
+        .bind(to_json(&trial.context))
+        .bind(trial.latent.as_ref().map(to_json))
+        .bind(to_json(&trial.weights))
+        .bind(trial.generation)
+        .bind(&trial.worker)
+        .bind(trial.lease_expires_at.to_text())
+        .bind(now.to_text())
+        .bind(snapshot)
+        .fetch_optional(&mut *conn)
+        .await?;
+    if let (Some(id), Dialect::Sqlite) = (id, dialect) {
+        insert_event(
+            conn,
+            id,
+            None,
+            TrialState::Leased,
+            now,
+            trial.worker.as_deref(),
+            None,
+        )
+        .await?;
+    }
+    Ok(id)
+}
+
+/// A tell of a live lease, written by [`complete_leased`].
+#[derive(Debug, Clone)]
+pub struct Completion {
+    /// The trial as completed.
+    pub trial: Trial,
+    /// The run's completed trials of the generation the caller named, this one
+    /// included (what [`count_completed_in_generation`] reads after the tell).
+    pub completed_in_generation: usize,
+}
+
+/// A tell that [`complete_leased`] writes if its trial's lease is live.
+#[derive(Debug, Clone, Copy)]
+pub struct LeasedTell<'a> {
+    /// The run.
+    pub run_id: i64,
+    /// The trial told.
+    pub trial_id: i64,
+    /// The run's newest optimiser snapshot as the caller knows it.
+    pub snapshot: i64,
+    /// The generation whose completed trials are counted.
+    pub generation: i64,
+    /// Reward (finite).
+    pub reward: f64,
+    /// Success flag.
+    pub success: Option<bool>,
+    /// Metadata object.
+    pub metadata: Option<&'a serde_json::Map<String, serde_json::Value>>,
+}
+
+/// Completes the trial of `tell` (not late), with its event row, in the same
+/// statement as the checks that it is a leased trial of the run, that its
+/// lease has not lapsed at `now` and that the tell's snapshot is still the
+/// run's newest; `None`, with nothing written, when any check fails (the
+/// caller then reads the trial and decides as before). Saves the tell the
+/// statement that reads the trial, and an ES tell the count of its
+/// generation's tells (returned with it).
+pub async fn complete_leased(
+    conn: &mut Connection,
+    tell: &LeasedTell<'_>,
+    now: Timestamp,
+) -> StoreResult<Option<Completion>> {
+    // A lease lapses when its end is before `now`; the texts are all of
+    // `Timestamp::to_text`'s one width, so they compare as the times do.
+    // The count leaves this trial out by id and adds it by its generation, so
+    // it is the same whether or not the statement sees its own update.
+    const UPDATE: &str = "UPDATE trials SET state = 'completed', reward = $1, success = $2,
+                metadata_json = $3, late = 0, completed_at = $4
+         WHERE id = $5 AND run_id = $6 AND state = 'leased' AND lease_expires_at >= $4
+           AND (SELECT id FROM optimizer_states WHERE run_id = $6 ORDER BY id DESC LIMIT 1) = $7";
+    const COUNT: &str = "(SELECT count(*) FROM trials WHERE run_id = $6 AND state = 'completed'
+                           AND generation = $8 AND id <> $5)
+                + CASE WHEN generation = $8 THEN 1 ELSE 0 END AS completed_in_generation";
+    let dialect = conn.dialect();
+    let sql = match dialect {
+        Dialect::Sqlite => format!("{UPDATE} RETURNING {}, {COUNT}", trial_columns!()),
+        Dialect::Postgres => format!(
+            "WITH written AS ({UPDATE} RETURNING {}),
+             event AS (INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
+                       SELECT id, 'leased', 'completed', $4, NULL, NULL FROM written)
+             SELECT *, {COUNT} FROM written",
+            trial_columns!()
+        ),
+    };
+    let row = query(&sql)
+        .bind(tell.reward)
+        .bind(tell.success.map(i64::from))
+        .bind(tell.metadata.map(to_json))
+        .bind(now.to_text())
+        .bind(tell.trial_id)
+        .bind(tell.run_id)
+        .bind(tell.snapshot)
+        .bind(tell.generation)
+        .fetch_optional(&mut *conn)
+        .await?;
+    let Some(row) = row else {
+        return Ok(None);
+    };
+    let trial = trial_from_row(&row)?;
+    let completed: i64 = row.try_get("completed_in_generation")?;
+    if dialect == Dialect::Sqlite {
+        insert_event(
+            conn,
+            tell.trial_id,
+            Some(TrialState::Leased),
+            TrialState::Completed,
+            now,
+            None,
+            None,
+        )
+        .await?;
+    }
+    Ok(Some(Completion {
+        trial,
+        completed_in_generation: completed as usize,
+    }))
 }
 
 /// `statement`, which writes one trial and ends in `RETURNING id`, as it runs

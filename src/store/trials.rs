@@ -826,6 +826,7 @@ pub async fn late_tells(conn: &mut Connection, run_id: i64, limit: i64) -> Store
 mod tests {
     use super::*;
     use crate::store::contract::{lease, run_fixture};
+    use crate::store::sql::query_as;
     use crate::store::test_support::{fresh_postgres_store, fresh_store};
     use crate::store::{Store, StoreError};
 
@@ -938,6 +939,128 @@ mod tests {
         every_transition_writes_one_event(&store).await;
         if let Some((store, _guard)) = fresh_postgres_store().await {
             every_transition_writes_one_event(&store).await;
+            store.close().await;
+        }
+    }
+
+    /// The checked ask and tell write only where their checks hold, each with
+    /// one event row, and count the generation's tells with the new one.
+    async fn checked_writes_hold_to_their_checks(store: &Store) {
+        let run_id = run_fixture(store).await;
+        let now = Timestamp::now();
+        let later = now.plus_seconds(60);
+        let mut tx = store.begin_run_write(run_id).await.unwrap();
+        crate::store::optimizer_states::insert(&mut tx, run_id, 0, 1, "{}", now)
+            .await
+            .unwrap();
+        let snapshot = crate::store::optimizer_states::latest_id(&mut tx, run_id)
+            .await
+            .unwrap()
+            .unwrap();
+        let record = |number, generation, lease_expires_at| NewTrialRecord {
+            run_id,
+            number,
+            context: vec![],
+            latent: None,
+            weights: vec![0.5, -0.5],
+            generation,
+            worker: Some("w".into()),
+            lease_expires_at,
+        };
+        // No trial yet: the next number is 1.
+        for (number, expected) in [(2, snapshot), (0, snapshot), (1, snapshot + 1)] {
+            let ask = record(number, 0, later);
+            let written = insert_leased_at(&mut tx, &ask, expected, now)
+                .await
+                .unwrap();
+            assert_eq!(written, None, "ask {number} on {expected}");
+        }
+        let mut leased = Vec::new();
+        for (number, generation, end) in [(1, 0, later), (2, 1, later), (3, 0, now), (4, 0, now)] {
+            let ask = record(number, generation, end);
+            let written = insert_leased_at(&mut tx, &ask, snapshot, now)
+                .await
+                .unwrap();
+            leased.push(written.expect("at the expected position"));
+        }
+        let [first, second, ends_now, lapsed] = leased[..] else {
+            unreachable!("four asks")
+        };
+        let tell = |trial_id, snapshot| LeasedTell {
+            run_id,
+            trial_id,
+            snapshot,
+            generation: 0,
+            reward: -1.0,
+            success: Some(true),
+            metadata: None,
+        };
+        let after_the_end = now.plus_seconds(1);
+        let refused = [
+            (
+                LeasedTell {
+                    run_id: run_id + 1,
+                    ..tell(first, snapshot)
+                },
+                now,
+            ),
+            (tell(first, snapshot + 1), now),
+            (tell(lapsed, snapshot), after_the_end),
+        ];
+        for (refused, at) in refused {
+            let written = complete_leased(&mut tx, &refused, at).await.unwrap();
+            assert!(written.is_none(), "{refused:?} at {at:?}");
+        }
+        let mut counts = Vec::new();
+        for trial_id in [first, second, ends_now] {
+            let done = complete_leased(&mut tx, &tell(trial_id, snapshot), now)
+                .await
+                .unwrap()
+                .expect("a live lease");
+            assert_eq!(
+                (
+                    done.trial.id,
+                    done.trial.state,
+                    done.trial.reward,
+                    done.trial.late
+                ),
+                (trial_id, TrialState::Completed, Some(-1.0), false)
+            );
+            assert_eq!(done.trial.completed_at, Some(now.to_text()));
+            counts.push(done.completed_in_generation);
+        }
+        assert_eq!(counts, [1, 1, 2], "trials of generation 0 told");
+        assert_eq!(
+            count_completed_in_generation(&mut tx, run_id, 0)
+                .await
+                .unwrap(),
+            2
+        );
+        let again = complete_leased(&mut tx, &tell(first, snapshot), now)
+            .await
+            .unwrap();
+        assert!(again.is_none(), "a told trial is told once");
+        tx.commit().await.unwrap();
+
+        let events: Vec<(i64, i64)> = query_as(
+            "SELECT trial_id, count(*) FROM trial_events GROUP BY trial_id ORDER BY trial_id",
+        )
+        .fetch_all(&mut store.read().await.unwrap())
+        .await
+        .unwrap();
+        let expected = [(first, 2), (second, 2), (ends_now, 2), (lapsed, 1)];
+        assert_eq!(events, expected, "(trial, events)");
+        let mut conn = store.read().await.unwrap();
+        let lapsed = get(&mut conn, run_id, lapsed).await.unwrap().unwrap();
+        assert_eq!(lapsed.state, TrialState::Leased);
+    }
+
+    #[tokio::test]
+    async fn checked_writes_hold_to_their_checks_on_both_backends() {
+        let (store, _dir) = fresh_store().await;
+        checked_writes_hold_to_their_checks(&store).await;
+        if let Some((store, _guard)) = fresh_postgres_store().await {
+            checked_writes_hold_to_their_checks(&store).await;
             store.close().await;
         }
     }

@@ -264,7 +264,8 @@ impl App {
             run_id,
             trial_id,
             snapshot,
-            generation: state.generation(),
+            // Counted only where an update waits for the generation's tells.
+            generation: state.update_rule().map(|_| state.generation()),
             reward: request.reward,
             success: request.success,
             metadata: request.metadata.as_ref(),
@@ -272,7 +273,7 @@ impl App {
         let Some(completion) = store::trials::complete_leased(tx, &tell, now).await? else {
             return Ok(None);
         };
-        let told = Some(completion.completed_in_generation);
+        let told = completion.completed_in_generation;
         update_if_due(self, tx, run_id, &state, told, now).await?;
         Ok(Some(completion.trial))
     }

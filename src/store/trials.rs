@@ -199,8 +199,9 @@ pub struct Completion {
     /// The trial as completed.
     pub trial: Trial,
     /// The run's completed trials of the generation the caller named, this one
-    /// included (what [`count_completed_in_generation`] reads after the tell).
-    pub completed_in_generation: usize,
+    /// included (what [`count_completed_in_generation`] reads after the tell);
+    /// `None` when it named none.
+    pub completed_in_generation: Option<usize>,
 }
 
 /// A tell that [`complete_leased`] writes if its trial's lease is live.
@@ -212,8 +213,8 @@ pub struct LeasedTell<'a> {
     pub trial_id: i64,
     /// The run's newest optimiser snapshot as the caller knows it.
     pub snapshot: i64,
-    /// The generation whose completed trials are counted.
-    pub generation: i64,
+    /// The generation whose completed trials are counted, if any.
+    pub generation: Option<i64>,
     /// Reward (finite).
     pub reward: f64,
     /// Success flag.
@@ -228,7 +229,8 @@ pub struct LeasedTell<'a> {
 /// run's newest; `None`, with nothing written, when any check fails (the
 /// caller then reads the trial and decides as before). Saves the tell the
 /// statement that reads the trial, and an ES tell the count of its
-/// generation's tells (returned with it).
+/// generation's tells (returned with it; only when the tell names a
+/// generation: the count reads every told trial of it).
 pub async fn complete_leased(
     conn: &mut Connection,
     tell: &LeasedTell<'_>,
@@ -245,14 +247,21 @@ pub async fn complete_leased(
     const COUNT: &str = "(SELECT count(*) FROM trials WHERE run_id = $6 AND state = 'completed'
                            AND generation = $8 AND id <> $5)
                 + CASE WHEN generation = $8 THEN 1 ELSE 0 END AS completed_in_generation";
+    // Without a generation: $8 is NULL and unused but for its type.
+    const NO_COUNT: &str = "CAST($8 AS BIGINT) AS completed_in_generation";
+    let count = if tell.generation.is_some() {
+        COUNT
+    } else {
+        NO_COUNT
+    };
     let dialect = conn.dialect();
     let sql = match dialect {
-        Dialect::Sqlite => format!("{UPDATE} RETURNING {}, {COUNT}", trial_columns!()),
+        Dialect::Sqlite => format!("{UPDATE} RETURNING {}, {count}", trial_columns!()),
         Dialect::Postgres => format!(
             "WITH written AS ({UPDATE} RETURNING {}),
              event AS (INSERT INTO trial_events (trial_id, from_state, to_state, at, worker, detail)
                        SELECT id, 'leased', 'completed', $4, NULL, NULL FROM written)
-             SELECT *, {COUNT} FROM written",
+             SELECT *, {count} FROM written",
             trial_columns!()
         ),
     };
@@ -271,7 +280,7 @@ pub async fn complete_leased(
         return Ok(None);
     };
     let trial = trial_from_row(&row)?;
-    let completed: i64 = row.try_get("completed_in_generation")?;
+    let completed: Option<i64> = row.try_get("completed_in_generation")?;
     if dialect == Dialect::Sqlite {
         insert_event(
             conn,
@@ -286,7 +295,7 @@ pub async fn complete_leased(
     }
     Ok(Some(Completion {
         trial,
-        completed_in_generation: completed as usize,
+        completed_in_generation: completed.map(|n| n as usize),
     }))
 }
 
@@ -990,7 +999,7 @@ mod tests {
             run_id,
             trial_id,
             snapshot,
-            generation: 0,
+            generation: Some(0),
             reward: -1.0,
             success: Some(true),
             metadata: None,
@@ -1012,8 +1021,13 @@ mod tests {
             assert!(written.is_none(), "{refused:?} at {at:?}");
         }
         let mut counts = Vec::new();
-        for trial_id in [first, second, ends_now] {
-            let done = complete_leased(&mut tx, &tell(trial_id, snapshot), now)
+        let uncounted = LeasedTell {
+            generation: None,
+            ..tell(ends_now, snapshot)
+        };
+        for told in [tell(first, snapshot), tell(second, snapshot), uncounted] {
+            let trial_id = told.trial_id;
+            let done = complete_leased(&mut tx, &told, now)
                 .await
                 .unwrap()
                 .expect("a live lease");
@@ -1029,7 +1043,11 @@ mod tests {
             assert_eq!(done.trial.completed_at, Some(now.to_text()));
             counts.push(done.completed_in_generation);
         }
-        assert_eq!(counts, [1, 1, 2], "trials of generation 0 told");
+        assert_eq!(
+            counts,
+            [Some(1), Some(1), None],
+            "trials of generation 0 told"
+        );
         assert_eq!(
             count_completed_in_generation(&mut tx, run_id, 0)
                 .await

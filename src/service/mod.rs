@@ -106,7 +106,13 @@ struct ExpectedPosition {
     number: i64,
     snapshot: i64,
     epoch: u64,
+    /// Asks left that read the position instead of guessing, after a guess
+    /// missed (another instance asks the same run: most guesses would).
+    paused_asks: u32,
 }
+
+/// How many asks of a run read their position after one guess of it missed.
+const ASKS_WITHOUT_A_GUESS_AFTER_A_MISS: u32 = 16;
 
 /// What never changes about a run after its creation: its task, seed and lease,
 /// cached so the ask/tell path does not read them from the database every time.
@@ -242,18 +248,61 @@ impl App {
         })
     }
 
+    /// [`App::expected_position`] for an ask to guess at, unless guesses of
+    /// the run are paused after a miss (this call then counts one paused ask).
+    fn guessed_ask_position(&self, run_id: i64, epoch: u64) -> Option<store::trials::AskPosition> {
+        {
+            let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
+            let expected = positions.get_mut(&run_id)?;
+            if expected.paused_asks > 0 {
+                expected.paused_asks -= 1;
+                return None;
+            }
+        }
+        self.expected_position(run_id, epoch)
+    }
+
+    /// Pauses the guesses of the run's next asks after one missed.
+    fn missed_ask_guess(&self, run_id: i64) {
+        let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(expected) = positions.get_mut(&run_id) {
+            expected.paused_asks = ASKS_WITHOUT_A_GUESS_AFTER_A_MISS;
+        }
+    }
+
     /// Records that the run's next ask is expected at `number` on `snapshot`,
     /// as written at rollback epoch `epoch`.
     fn expect_position(&self, run_id: i64, number: i64, snapshot: i64, epoch: u64) {
+        let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
+        let paused_asks = positions.get(&run_id).map_or(0, |p| p.paused_asks);
         let expected = ExpectedPosition {
             number,
             snapshot,
             epoch,
+            paused_asks,
         };
-        self.positions
-            .lock()
+        positions.insert(run_id, expected);
+    }
+
+    /// Takes `state`, just written as the run's snapshot `snapshot` at
+    /// rollback epoch `epoch`, as the cached state and the expected snapshot
+    /// of the run's next ask, so neither reads it back.
+    fn adopt_snapshot(&self, run_id: i64, snapshot: i64, state: Arc<OptimizerState>, epoch: u64) {
+        self.states
+            .write()
             .unwrap_or_else(|e| e.into_inner())
-            .insert(run_id, expected);
+            .insert(
+                run_id,
+                CachedState {
+                    snapshot,
+                    epoch,
+                    state,
+                },
+            );
+        let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(expected) = positions.get_mut(&run_id).filter(|p| p.epoch == epoch) {
+            expected.snapshot = snapshot;
+        }
     }
 
     /// The cached state of the run's snapshot `snapshot`, if the cache holds

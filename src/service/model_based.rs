@@ -450,8 +450,9 @@ impl App {
                 .store(true, Ordering::SeqCst);
             return Ok(());
         }
-        if !super::trials::append_snapshot(&mut tx, run_id, &refitted, RunState::Active, now)
+        if super::trials::append_snapshot(&mut tx, run_id, &refitted, RunState::Active, now)
             .await?
+            .is_none()
         {
             tracing::error!(
                 run_id,

@@ -4,6 +4,8 @@
 //! `completed` (a late tell, flagged) | `failed`. Every transition is one
 //! transaction that writes the trial and one `trial_events` row.
 
+use std::sync::Arc;
+
 use super::metrics::TrialEvent;
 use super::{page, page_bounds, App, FieldErrors, ServiceError, ServiceResult};
 use crate::api::{AskRequest, FailRequest, Lease, Page, TellRequest, Trial};
@@ -56,7 +58,7 @@ impl App {
             // its insert checks that position; when it moved, nothing is
             // written and the ask reads the position.
             let mut expected = match model_proposal {
-                None => self.expected_position(run_id, epoch),
+                None => self.guessed_ask_position(run_id, epoch),
                 Some(_) => None,
             };
             let leased = loop {
@@ -101,7 +103,10 @@ impl App {
                             .await?
                         {
                             Some(trial_id) => trial_id,
-                            None => continue,
+                            None => {
+                                self.missed_ask_guess(run_id);
+                                continue;
+                            }
                         }
                     }
                     _ => store::trials::insert_leased(&mut tx, &record, now).await?,
@@ -489,20 +494,20 @@ fn lease_lapsed(trial: &Trial, now: Timestamp) -> bool {
 }
 
 /// Appends `state` as the run's newest snapshot and records its generation and
-/// `run_state`; `false`, with nothing written, when the state holds a
-/// non-finite number (see [`finite_snapshot`]).
+/// `run_state`; returns the snapshot's id, or `None`, with nothing written,
+/// when the state holds a non-finite number (see [`finite_snapshot`]).
 pub(super) async fn append_snapshot(
     tx: &mut store::Connection,
     run_id: i64,
     state: &OptimizerState,
     run_state: RunState,
     now: Timestamp,
-) -> ServiceResult<bool> {
+) -> ServiceResult<Option<i64>> {
     let Some(json) = finite_snapshot(state) else {
-        return Ok(false);
+        return Ok(None);
     };
     let generation = state.generation();
-    store::optimizer_states::insert(
+    let snapshot = store::optimizer_states::insert(
         tx,
         run_id,
         generation,
@@ -512,7 +517,7 @@ pub(super) async fn append_snapshot(
     )
     .await?;
     store::runs::set_progress(tx, run_id, generation, run_state).await?;
-    Ok(true)
+    Ok(Some(snapshot))
 }
 
 /// The state as JSON, or `None` when it holds a non-finite number: serde_json
@@ -580,7 +585,7 @@ async fn update_if_due(
     } else {
         RunState::Active
     };
-    if !append_snapshot(tx, run_id, &state, run_state, now).await? {
+    let Some(snapshot) = append_snapshot(tx, run_id, &state, run_state, now).await? else {
         // Keep the previous snapshot: the tell itself is still committed, and the
         // next tell of this generation retries the update.
         tracing::error!(
@@ -589,7 +594,7 @@ async fn update_if_due(
             "optimiser update produced non-finite state; kept the previous state"
         );
         return Ok(());
-    }
+    };
     tracing::info!(
         run_id,
         generation = state.generation(),
@@ -598,6 +603,9 @@ async fn update_if_due(
         kept_old_policy = telemetry.kept_old_policy.as_deref(),
         "optimiser updated"
     );
+    // Under the writer: a rollback of this group moves the epoch after this.
+    let epoch = app.store.rollback_epoch();
+    app.adopt_snapshot(run_id, snapshot, Arc::new(state), epoch);
     Ok(())
 }
 

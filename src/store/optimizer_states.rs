@@ -4,7 +4,7 @@ use crate::store::sql::{query, query_scalar};
 
 use crate::store::{Connection, StoreResult, Timestamp};
 
-/// Appends a snapshot of a run's optimiser state.
+/// Appends a snapshot of a run's optimiser state; returns its id.
 pub async fn insert(
     conn: &mut Connection,
     run_id: i64,
@@ -12,19 +12,19 @@ pub async fn insert(
     format_version: i64,
     state_json: &str,
     now: Timestamp,
-) -> StoreResult<()> {
-    query(
+) -> StoreResult<i64> {
+    let id = query_scalar(
         "INSERT INTO optimizer_states (run_id, generation, format_version, state_json, created_at)
-         VALUES ($1, $2, $3, $4, $5)",
+         VALUES ($1, $2, $3, $4, $5) RETURNING id",
     )
     .bind(run_id)
     .bind(generation)
     .bind(format_version)
     .bind(state_json)
     .bind(now.to_text())
-    .execute(conn)
+    .fetch_one(conn)
     .await?;
-    Ok(())
+    Ok(id)
 }
 
 /// Id of the newest snapshot of a run (snapshots are append-only, so an id names

@@ -284,21 +284,25 @@ impl App {
         positions.insert(run_id, expected);
     }
 
+    /// Caches `state` as the run's snapshot `snapshot`, read or written at
+    /// rollback epoch `epoch`.
+    fn cache_state(&self, run_id: i64, snapshot: i64, epoch: u64, state: Arc<OptimizerState>) {
+        let cached = CachedState {
+            snapshot,
+            epoch,
+            state,
+        };
+        self.states
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(run_id, cached);
+    }
+
     /// Takes `state`, just written as the run's snapshot `snapshot` at
     /// rollback epoch `epoch`, as the cached state and the expected snapshot
     /// of the run's next ask, so neither reads it back.
     fn adopt_snapshot(&self, run_id: i64, snapshot: i64, state: Arc<OptimizerState>, epoch: u64) {
-        self.states
-            .write()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(
-                run_id,
-                CachedState {
-                    snapshot,
-                    epoch,
-                    state,
-                },
-            );
+        self.cache_state(run_id, snapshot, epoch, state);
         let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(expected) = positions.get_mut(&run_id).filter(|p| p.epoch == epoch) {
             expected.snapshot = snapshot;
@@ -344,17 +348,7 @@ impl App {
         }
         let state: Arc<OptimizerState> =
             Arc::new(store::from_json("optimizer_states.state_json", &json)?);
-        self.states
-            .write()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(
-                run_id,
-                CachedState {
-                    snapshot: id,
-                    epoch,
-                    state: state.clone(),
-                },
-            );
+        self.cache_state(run_id, id, epoch, state.clone());
         Ok((id, state))
     }
 

@@ -12,7 +12,9 @@ use crate::store::sql::{query, query_scalar, Row};
 
 use super::sql::{text_enum, Dialect};
 use crate::api::{Trial, TrialState};
-use crate::store::{from_json, from_json_opt, to_json, Connection, StoreResult, Timestamp};
+use crate::store::{
+    from_json, from_json_opt, to_json, Connection, StoreError, StoreResult, Timestamp,
+};
 
 /// A freshly asked trial.
 #[derive(Debug, Clone)]
@@ -108,38 +110,9 @@ pub async fn insert_leased(
     trial: &NewTrialRecord,
     now: Timestamp,
 ) -> StoreResult<i64> {
-    const INSERT_TRIAL: &str =
-        "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
-                             generation, worker, lease_expires_at, created_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id";
-    let dialect = conn.dialect();
-    let sql = with_event_row(dialect, INSERT_TRIAL, "NULL, $3, $10, $8, NULL");
-    let id = query_scalar::<i64>(&sql)
-        .bind(trial.run_id)
-        .bind(trial.number)
-        .bind(TrialState::Leased.as_str())
-        .bind(to_json(&trial.context))
-        .bind(trial.latent.as_ref().map(to_json))
-        .bind(to_json(&trial.weights))
-        .bind(trial.generation)
-        .bind(&trial.worker)
-        .bind(trial.lease_expires_at.to_text())
-        .bind(now.to_text())
-        .fetch_one(&mut *conn)
-        .await?;
-    if dialect == Dialect::Sqlite {
-        insert_event(
-            conn,
-            id,
-            None,
-            TrialState::Leased,
-            now,
-            trial.worker.as_deref(),
-            None,
-        )
-        .await?;
-    }
-    Ok(id)
+    write_leased(conn, trial, None, now)
+        .await?
+        .ok_or(StoreError::Database(sqlx::Error::RowNotFound))
 }
 
 /// [`insert_leased`] in the same statement as the check that `trial.number` is
@@ -153,6 +126,20 @@ pub async fn insert_leased_at(
     snapshot: i64,
     now: Timestamp,
 ) -> StoreResult<Option<i64>> {
+    write_leased(conn, trial, Some(snapshot), now).await
+}
+
+/// [`insert_leased`], or with `snapshot` [`insert_leased_at`].
+async fn write_leased(
+    conn: &mut Connection,
+    trial: &NewTrialRecord,
+    snapshot: Option<i64>,
+    now: Timestamp,
+) -> StoreResult<Option<i64>> {
+    const INSERT_TRIAL: &str =
+        "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
+                             generation, worker, lease_expires_at, created_at)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id";
     // The position's reads are [`ask_position`]'s.
     const INSERT_TRIAL_AT: &str =
         "INSERT INTO trials (run_id, number, state, context_json, latent_json, weights_json,
@@ -163,8 +150,12 @@ pub async fn insert_leased_at(
            AND (SELECT id FROM optimizer_states WHERE run_id = $1 ORDER BY id DESC LIMIT 1) = $11
          RETURNING id";
     let dialect = conn.dialect();
-    let sql = with_event_row(dialect, INSERT_TRIAL_AT, "NULL, $3, $10, $8, NULL");
-    let id = query_scalar::<i64>(&sql)
+    let insert = match snapshot {
+        Some(_) => INSERT_TRIAL_AT,
+        None => INSERT_TRIAL,
+    };
+    let sql = with_event_row(dialect, insert, "NULL, $3, $10, $8, NULL");
+    let statement = query_scalar::<i64>(&sql)
         .bind(trial.run_id)
         .bind(trial.number)
         .bind(TrialState::Leased.as_str())
@@ -174,10 +165,12 @@ pub async fn insert_leased_at(
         .bind(trial.generation)
         .bind(&trial.worker)
         .bind(trial.lease_expires_at.to_text())
-        .bind(now.to_text())
-        .bind(snapshot)
-        .fetch_optional(&mut *conn)
-        .await?;
+        .bind(now.to_text());
+    let statement = match snapshot {
+        Some(snapshot) => statement.bind(snapshot),
+        None => statement,
+    };
+    let id = statement.fetch_optional(&mut *conn).await?;
     if let (Some(id), Dialect::Sqlite) = (id, dialect) {
         insert_event(
             conn,

@@ -1,11 +1,13 @@
-//! Group commit on one writer connection per process, for both backends.
+//! Group commit on a writer connection, for both backends (SQLite: one writer
+//! per process; PostgreSQL: one per run lane and one exclusive, see
+//! [`super::postgres`]).
 //!
-//! Write transactions are serialised, one at a time on the process's one
-//! writer connection, but they do not each pay a `COMMIT` (an fsync under
+//! A writer's transactions are serialised, one at a time on its connection,
+//! but they do not each pay a `COMMIT` (an fsync under
 //! SQLite's `synchronous = FULL` or PostgreSQL's `synchronous_commit = on`).
 //! The first transaction of a group opens the outer transaction (SQLite:
-//! `BEGIN IMMEDIATE`; PostgreSQL: `BEGIN` and the write lock every instance
-//! takes, see [`super::postgres`]); each later one runs inside it under its own
+//! `BEGIN IMMEDIATE`; PostgreSQL: `BEGIN` and the writer's advisory locks,
+//! which every instance takes the same way); each later one runs inside it under its own
 //! `SAVEPOINT member`. A transaction's [`WriteTransaction::commit`] ends its
 //! part, hands the connection to the next queued transaction and waits; the
 //! `RELEASE member` of its savepoint is sent with the statement that comes next

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Apprentice on PostgreSQL with 1, 2 and 3 server instances beside Apprentice on
 # SQLite and beside Optuna's RDB storage on the same PostgreSQL server, in one
-# script, with the ratios; then the database's own commit rate for the write
-# pattern every Apprentice write takes (the advisory lock), which bounds the
-# multi-instance throughput.
+# script, with the ratios; then the database's own commit rate with one shared
+# advisory lock (the pattern of an exclusive write, and of every write of one
+# lane) and without it (writes of runs in different lanes).
 #
 # Starts a throwaway PostgreSQL cluster (scripts/lib/postgres.sh, default
 # settings: synchronous_commit on, like `--durability full`). Apprentice: the

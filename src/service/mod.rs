@@ -65,8 +65,8 @@ pub struct App {
     limits: Limits,
     run_specs: Arc<RwLock<HashMap<i64, Arc<RunSpec>>>>,
     states: Arc<RwLock<HashMap<i64, CachedState>>>,
-    /// Where each run's next ask is expected to start, by run id.
-    positions: Arc<std::sync::Mutex<HashMap<i64, ExpectedPosition>>>,
+    /// The number each run's next ask is expected to take, by run id.
+    positions: Arc<std::sync::Mutex<HashMap<i64, ExpectedNumber>>>,
     /// Progress of latent-model fits in flight, by model id.
     model_progress: Arc<RwLock<HashMap<i64, models::FitProgress>>>,
     /// Fitted latent models, decoded once, by model id.
@@ -96,15 +96,14 @@ struct CachedState {
     state: Arc<OptimizerState>,
 }
 
-/// Where a run's next ask is expected to start: the position this process's
-/// last ask of the run left, with the store's rollback epoch then. Only a
-/// guess (another instance may have written since, or the ask's group rolled
-/// back): the writes that use it check it in their own statement
-/// (`store::trials::insert_leased_at`, `store::trials::complete_leased`).
+/// The number a run's next ask is expected to take: the one after this
+/// process's last ask of the run, with the store's rollback epoch then. Only a
+/// guess (another instance may have asked since, or the ask's group rolled
+/// back): the insert that uses it checks it in its own statement
+/// (`store::trials::insert_leased_at`), with the snapshot of `states`.
 #[derive(Debug, Clone, Copy)]
-struct ExpectedPosition {
+struct ExpectedNumber {
     number: i64,
-    snapshot: i64,
     epoch: u64,
     /// Asks left that read the position instead of guessing, after a guess
     /// missed (another instance asks the same run: most guesses would).
@@ -237,29 +236,29 @@ impl App {
         self.snapshot_state(conn, run_id, id, epoch).await
     }
 
-    /// Where the run's next ask is expected to start (see [`ExpectedPosition`]),
-    /// if this process saw it since the store's rollback epoch became `epoch`.
-    fn expected_position(&self, run_id: i64, epoch: u64) -> Option<store::trials::AskPosition> {
-        let positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
-        let expected = positions.get(&run_id).filter(|p| p.epoch == epoch)?;
-        Some(store::trials::AskPosition {
-            number: expected.number,
-            snapshot: Some(expected.snapshot),
-        })
-    }
-
-    /// [`App::expected_position`] for an ask to guess at, unless guesses of
-    /// the run are paused after a miss (this call then counts one paused ask).
-    fn guessed_ask_position(&self, run_id: i64, epoch: u64) -> Option<store::trials::AskPosition> {
-        {
+    /// Where the run's next ask is expected (see [`ExpectedNumber`]), with
+    /// the state of its snapshot, unless guesses of the run are paused after a
+    /// miss (this call then counts one paused ask).
+    fn guessed_ask(
+        &self,
+        run_id: i64,
+        epoch: u64,
+    ) -> Option<(store::trials::AskPosition, Arc<OptimizerState>)> {
+        let number = {
             let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
-            let expected = positions.get_mut(&run_id)?;
+            let expected = positions.get_mut(&run_id).filter(|p| p.epoch == epoch)?;
             if expected.paused_asks > 0 {
                 expected.paused_asks -= 1;
                 return None;
             }
-        }
-        self.expected_position(run_id, epoch)
+            expected.number
+        };
+        let (snapshot, state) = self.newest_cached_state(run_id, epoch)?;
+        let position = store::trials::AskPosition {
+            number,
+            snapshot: Some(snapshot),
+        };
+        Some((position, state))
     }
 
     /// Pauses the guesses of the run's next asks after one missed.
@@ -270,14 +269,13 @@ impl App {
         }
     }
 
-    /// Records that the run's next ask is expected at `number` on `snapshot`,
-    /// as written at rollback epoch `epoch`.
-    fn expect_position(&self, run_id: i64, number: i64, snapshot: i64, epoch: u64) {
+    /// Records that the run's next ask is expected to take `number`, as
+    /// written at rollback epoch `epoch`.
+    fn expect_number(&self, run_id: i64, number: i64, epoch: u64) {
         let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
         let paused_asks = positions.get(&run_id).map_or(0, |p| p.paused_asks);
-        let expected = ExpectedPosition {
+        let expected = ExpectedNumber {
             number,
-            snapshot,
             epoch,
             paused_asks,
         };
@@ -285,7 +283,8 @@ impl App {
     }
 
     /// Caches `state` as the run's snapshot `snapshot`, read or written at
-    /// rollback epoch `epoch`.
+    /// rollback epoch `epoch` (an update's new state is cached as it is
+    /// written, so neither the next ask nor tell reads it back).
     fn cache_state(&self, run_id: i64, snapshot: i64, epoch: u64, state: Arc<OptimizerState>) {
         let cached = CachedState {
             snapshot,
@@ -298,26 +297,16 @@ impl App {
             .insert(run_id, cached);
     }
 
-    /// Takes `state`, just written as the run's snapshot `snapshot` at
-    /// rollback epoch `epoch`, as the cached state and the expected snapshot
-    /// of the run's next ask, so neither reads it back.
-    fn adopt_snapshot(&self, run_id: i64, snapshot: i64, state: Arc<OptimizerState>, epoch: u64) {
-        self.cache_state(run_id, snapshot, epoch, state);
-        let mut positions = self.positions.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(expected) = positions.get_mut(&run_id).filter(|p| p.epoch == epoch) {
-            expected.snapshot = snapshot;
-        }
-    }
-
-    /// The cached state of the run's snapshot `snapshot`, if the cache holds
-    /// it as read at rollback epoch `epoch`.
-    fn cached_state(&self, run_id: i64, snapshot: i64, epoch: u64) -> Option<Arc<OptimizerState>> {
+    /// The run's cached snapshot id and state, if the cache holds them as read
+    /// or written at rollback epoch `epoch`: the newest snapshot this process
+    /// knows, a guess that the writes using it check.
+    fn newest_cached_state(&self, run_id: i64, epoch: u64) -> Option<(i64, Arc<OptimizerState>)> {
         self.states
             .read()
             .unwrap_or_else(|e| e.into_inner())
             .get(&run_id)
-            .filter(|cached| cached.snapshot == snapshot && cached.epoch == epoch)
-            .map(|cached| cached.state.clone())
+            .filter(|cached| cached.epoch == epoch)
+            .map(|cached| (cached.snapshot, cached.state.clone()))
     }
 
     /// The state of a run's snapshot `id` (the newest, read on `conn` after the
@@ -334,7 +323,10 @@ impl App {
         let id = id.ok_or_else(|| {
             ServiceError::Internal(format!("run {run_id} has no optimiser state"))
         })?;
-        if let Some(state) = self.cached_state(run_id, id, epoch) {
+        if let Some((_, state)) = self
+            .newest_cached_state(run_id, epoch)
+            .filter(|(snapshot, _)| *snapshot == id)
+        {
             return Ok((id, state));
         }
         let (version, json) = store::optimizer_states::get(conn, id)

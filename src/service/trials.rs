@@ -57,25 +57,17 @@ impl App {
             // ask of the run left, if it still has that snapshot's state, and
             // its insert checks that position; when it moved, nothing is
             // written and the ask reads the position.
-            let mut expected = match model_proposal {
-                None => self.guessed_ask_position(run_id, epoch),
+            let mut guess = match model_proposal {
+                None => self.guessed_ask(run_id, epoch),
                 Some(_) => None,
             };
             let leased = loop {
-                let guess = expected.take();
-                let (position, proposal) = match guess {
-                    Some(position) => {
-                        let cached = position
-                            .snapshot
-                            .and_then(|snapshot| self.cached_state(run_id, snapshot, epoch));
-                        let Some(state) = cached else {
-                            continue;
-                        };
-                        (
-                            position,
-                            sample(&state, run_id, &run, position.number, &request)?,
-                        )
-                    }
+                let guessed = guess.take();
+                let (position, proposal) = match &guessed {
+                    Some((position, state)) => (
+                        *position,
+                        sample(state, run_id, &run, position.number, &request)?,
+                    ),
                     None => {
                         let read = store::trials::ask_position(&mut tx, run_id).await?;
                         match &model_proposal {
@@ -97,7 +89,7 @@ impl App {
                     }
                 };
                 let record = trial_record(run_id, &run, &request, position.number, proposal, now)?;
-                let trial_id = match (guess, position.snapshot) {
+                let trial_id = match (guessed, position.snapshot) {
                     (Some(_), Some(snapshot)) => {
                         match store::trials::insert_leased_at(&mut tx, &record, snapshot, now)
                             .await?
@@ -119,9 +111,7 @@ impl App {
             };
             // Before the commit, so the next ask of this group sees it too; a
             // rollback leaves it stale, and the next insert's check then fails.
-            if let Some(snapshot) = position.snapshot {
-                self.expect_position(run_id, position.number + 1, snapshot, epoch);
-            }
+            self.expect_number(run_id, position.number + 1, epoch);
             tx.commit().await?;
             drop(model_proposal);
             break (now, trial_id, record);
@@ -239,8 +229,8 @@ impl App {
     }
 
     /// A tell of a trial whose lease is live at `now`, written in the statement
-    /// that checks it ([`store::trials::complete_leased`]), on the snapshot this
-    /// process expects for the run (whose cached state judges the reward); the
+    /// that checks it ([`store::trials::complete_leased`]), on the run's
+    /// snapshot this process cached (whose state judges the reward); the
     /// completed trial, with the run's update done if due. `None`, with
     /// nothing written, when this process has no such snapshot, its state
     /// refuses the reward, or a check fails: the caller then reads the trial.
@@ -253,13 +243,7 @@ impl App {
         now: Timestamp,
         epoch: u64,
     ) -> ServiceResult<Option<Trial>> {
-        let Some(snapshot) = self
-            .expected_position(run_id, epoch)
-            .and_then(|position| position.snapshot)
-        else {
-            return Ok(None);
-        };
-        let Some(state) = self.cached_state(run_id, snapshot, epoch) else {
+        let Some((snapshot, state)) = self.newest_cached_state(run_id, epoch) else {
             return Ok(None);
         };
         if state.reward_error(request.reward).is_some() {
@@ -605,7 +589,7 @@ async fn update_if_due(
     );
     // Under the writer: a rollback of this group moves the epoch after this.
     let epoch = app.store.rollback_epoch();
-    app.adopt_snapshot(run_id, snapshot, Arc::new(state), epoch);
+    app.cache_state(run_id, snapshot, epoch, Arc::new(state));
     Ok(())
 }
 

@@ -7,7 +7,7 @@
 //! every write committed before it that it could conflict with:
 //! - a write of one run's trials and optimiser state (ask, tell, fail,
 //!   heartbeat, a refit's new state) takes [`WRITE_LOCK`] shared and then its
-//!   run's lane lock ([`lane_lock`], one of [`RUN_LANES`]) exclusively, so
+//!   run's lane lock ([`lane`], [`lane_lock`]; one of [`RUN_LANES`]) exclusively, so
 //!   writes of runs in different lanes run at the same time, on every
 //!   instance, and writes of runs in one lane run one at a time;
 //! - every other write (tasks, models, runs' creation, lease expiry over all
@@ -47,9 +47,14 @@ pub const WRITE_LOCK: i64 = 0x4150_5052_454e_5449; // "APPRENTI"
 /// protocol, like the keys.
 pub const RUN_LANES: i64 = 4;
 
-/// The key of the advisory lock of the lane of run `run_id`.
-pub fn lane_lock(run_id: i64) -> i64 {
-    WRITE_LOCK + 1 + run_id.rem_euclid(RUN_LANES)
+/// The lane of run `run_id`.
+pub fn lane(run_id: i64) -> usize {
+    run_id.rem_euclid(RUN_LANES) as usize
+}
+
+/// The key of the advisory lock of lane `lane`.
+pub fn lane_lock(lane: usize) -> i64 {
+    WRITE_LOCK + 1 + lane as i64
 }
 
 /// A connection borrowed from the pool.
@@ -238,7 +243,7 @@ impl Database {
         let pool = pool(url, read_connections.max(1) + writers + 4, durability).await?;
         MIGRATOR.run(&pool).await?;
         let writer = GroupWriter::new(pool.clone(), GroupLock(BEGIN_GROUP.into()));
-        let lane_writers = (0..RUN_LANES)
+        let lane_writers = (0..RUN_LANES as usize)
             .map(|lane| {
                 let opening = begin_lane_group(lane_lock(lane));
                 GroupWriter::new(pool.clone(), GroupLock(opening.into()))
@@ -272,8 +277,7 @@ impl Database {
     /// group of its lane's writer, under the write lock shared and the lane's
     /// lock.
     pub async fn begin_run_write(&self, run_id: i64) -> StoreResult<WriteTransaction> {
-        let lane = run_id.rem_euclid(RUN_LANES) as usize;
-        Ok(self.lane_writers[lane].begin().await?)
+        Ok(self.lane_writers[lane(run_id)].begin().await?)
     }
 
     /// Starts a transaction without the write lock, with the database's time:
